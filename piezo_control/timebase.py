@@ -1,0 +1,28 @@
+"""One definition of time shared by the in-process loop and the ROS graph.
+
+ROS stamps are integer nanoseconds. If the in-process loop computed ``k / fs`` while the graph
+computed ``sec + nanosec / 1e9``, the controller would see different floats and the lockstep
+graph could not reproduce the simulation bit for bit. Everything converts with these functions.
+"""
+
+
+def seconds(t_ns: int) -> float:
+    """Seconds of an integer-nanosecond instant (the single conversion used everywhere)."""
+    return t_ns * 1e-9
+
+
+def period_ns(fs: float) -> int:
+    """Sample period in integer nanoseconds for a sample rate ``fs`` in Hz (2.5 kHz -> 400000)."""
+    if not fs > 0.0:
+        raise ValueError(f"fs={fs!r}: must be > 0")
+    return int(round(1e9 / fs))
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    """Integer nanoseconds of a ``builtin_interfaces/Time`` (sec, nanosec) pair."""
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+def ns_to_stamp(t_ns: int) -> tuple:
+    """(sec, nanosec) of an integer-nanosecond instant, for filling a ROS header."""
+    return divmod(int(t_ns), 1_000_000_000)

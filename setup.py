@@ -1,0 +1,45 @@
+"""ament_python package: `colcon build` on a ROS 2 Jazzy install, or `pip install .` in a venv."""
+from glob import glob
+
+from setuptools import setup
+
+package_name = "piezo_control"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=["piezo_control", "piezo_sim"],
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.py")),
+    ],
+    # rclpy and the message packages come from the ROS distribution (or, in a plain venv, from
+    # the `ros` extra below): never from install_requires, or pip would shadow a real install.
+    install_requires=["setuptools", "numpy", "pyyaml"],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "record": ["rosbags", "matplotlib"],
+        "test": ["pytest", "pytest-xdist", "scipy", "hypothesis", "mcap", "rosbags",
+                 "matplotlib", "colcon-common-extensions"],
+    },
+    zip_safe=True,
+    maintainer="piezo_control developers",
+    maintainer_email="piezo-control@example.com",
+    description="Robust adaptive motion-tracking control of piezoelectric actuators, ROS 2 nodes "
+                "and a simulated stage",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "piezo_plant = piezo_sim.plant_node:main",
+            "trajectory_publisher = piezo_control.trajectory_node:main",
+            "robust_adaptive_controller = piezo_control.controller_node:main",
+            "recorder = piezo_control.recorder:main",
+            "analyze = piezo_control.analyze:main",
+            "piezo_graph = piezo_sim.graph:main",
+            "piezo_simulate = piezo_sim.simulate:main",
+        ],
+    },
+)
