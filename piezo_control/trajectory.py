@@ -1,0 +1,439 @@
+"""Desired motion trajectory x_d(t): quintic polynomial segments joined by dwells.
+
+The paper (Section VI, Fig. 3) drives the stage along "segments of quintic polynomials [17]" and
+its stability argument (Section III) needs x_d twice continuously differentiable with bounded
+ẋ_d, ẍ_d. A quintic is the lowest-order polynomial that meets position, velocity and acceleration
+at both ends, so segments that share the values at every joint give a C2 trajectory by
+construction; the controller's feed-forward terms (x_d ϕ̂ in eq. 13/18, ẍ_eq in eq. 19) then see
+no jumps.
+
+Per-sample code (``Trajectory.sample``, ``Trajectory.is_moving``) is plain Python on floats:
+Horner evaluation of precomputed coefficients and a cached "current piece" so that the
+common monotone-time case costs two comparisons; arbitrary times fall back to ``bisect``.
+No rclpy, no numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from bisect import bisect_right
+from dataclasses import dataclass, field
+
+__all__ = ["TrajectoryError", "QuinticSegment", "Trajectory", "DEFAULTS"]
+
+# --- paper defaults (Fig. 3) -------------------------------------------------------------------
+# Section VII: 30 µm range, peak velocity 1.1 mm/s, peak acceleration ≈0.07 m/s². A rest-to-rest
+# quintic over h in T peaks at 1.875·h/T and 5.774·h/T² (= 10/√3·h/T²); h = 30 µm, T = 51 ms gives
+# 1.103 mm/s and 0.0666 m/s². The 5 µm offset keeps the 0-45 µm strain-gauge sensor off its lower
+# rail (a reading clipped at 0 would hide the error during the low dwells).
+_PAPER_WAYPOINTS = (5e-6, 35e-6, 5e-6)      # m
+_PAPER_MOVE_DURATIONS = (0.051, 0.051)      # s
+_PAPER_DWELLS = (0.1, 0.2, 0.2)             # s  -> total 0.602 s
+
+#: Paper defaults as plain lists (read by ``schemas.TRAJECTORY``). Velocities and accelerations
+#: are written as floats so that a ROS parameter declared from them is a DOUBLE_ARRAY.
+DEFAULTS = {
+    "waypoints": list(_PAPER_WAYPOINTS),
+    "move_durations": list(_PAPER_MOVE_DURATIONS),
+    "dwells": list(_PAPER_DWELLS),
+    "velocities": [0.0, 0.0, 0.0],
+    "accelerations": [0.0, 0.0, 0.0],
+    "cycles": 1,
+}
+
+
+class TrajectoryError(ValueError):
+    """A bad trajectory definition. ``.name`` (argument, with index), ``.value``, ``.rule``."""
+
+    def __init__(self, name, value, rule):
+        self.name = name
+        self.value = value
+        self.rule = rule
+        super().__init__(f"{name}={value!r}: {rule}")
+
+
+def _real(name, value):
+    """``value`` as a finite Python float, else TrajectoryError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TrajectoryError(name, value, "must be a real number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise TrajectoryError(name, value, "must be finite")
+    return v
+
+
+# --- one quintic segment -----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class QuinticSegment:
+    """x(τ) = c0 + c1 τ + … + c5 τ⁵, τ = t - t0 ∈ [0, duration], meeting (x0, v0, a0) at τ = 0
+    and (x1, v1, a1) at τ = T (the six boundary conditions fix the six coefficients).
+
+    Closed form (h = x1 - x0):
+        c0 = x0, c1 = v0, c2 = a0/2,
+        c3 = ( 20h - (8 v1 + 12 v0) T - (3 a0 -   a1) T²) / (2 T³)
+        c4 = (-30h + (14 v1 + 16 v0) T + (3 a0 - 2 a1) T²) / (2 T⁴)
+        c5 = ( 12h - 6 (v1 + v0) T     + (  a1 -   a0) T²) / (2 T⁵)
+    Rest-to-rest (v, a = 0 at both ends) this is h·(10 s³ - 15 s⁴ + 6 s⁵), s = τ/T: monotone,
+    peak velocity 1.875 h/T at s = 1/2, peak acceleration 10/√3 h/T² ≈ 5.774 h/T².
+    """
+
+    t0: float
+    duration: float
+    x0: float
+    v0: float
+    a0: float
+    x1: float
+    v1: float
+    a1: float
+    coefficients: tuple = field(init=False, repr=False, compare=False)  # (c0, …, c5)
+    _horner: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        for name in ("t0", "duration", "x0", "v0", "a0", "x1", "v1", "a1"):
+            object.__setattr__(self, name, _real(name, getattr(self, name)))
+        T = self.duration
+        if not T > 0.0:
+            raise TrajectoryError("duration", T, "must be > 0")
+        x0, v0, a0, x1, v1, a1 = self.x0, self.v0, self.a0, self.x1, self.v1, self.a1
+        h = x1 - x0
+        T2 = T * T
+        c3 = (20.0 * h - (8.0 * v1 + 12.0 * v0) * T - (3.0 * a0 - a1) * T2) / (2.0 * T2 * T)
+        c4 = ((-30.0 * h + (14.0 * v1 + 16.0 * v0) * T + (3.0 * a0 - 2.0 * a1) * T2)
+              / (2.0 * T2 * T2))
+        c5 = (12.0 * h - 6.0 * (v1 + v0) * T + (a1 - a0) * T2) / (2.0 * T2 * T2 * T)
+        c = (x0, v0, 0.5 * a0, c3, c4, c5)
+        object.__setattr__(self, "coefficients", c)
+        # Horner coefficients of x, v = x', a = x'' in one flat tuple (unpacked in one go).
+        object.__setattr__(self, "_horner", c + (
+            v0, a0, 3.0 * c3, 4.0 * c4, 5.0 * c5,
+            a0, 6.0 * c3, 12.0 * c4, 20.0 * c5))
+
+    @property
+    def t1(self) -> float:
+        """End time t0 + duration."""
+        return self.t0 + self.duration
+
+    def sample(self, t):
+        """(x, v, a) at time t. t is clamped to [t0, t0 + duration]; at the ends the boundary
+        values are returned exactly (not the rounded polynomial)."""
+        tau = t - self.t0
+        if tau <= 0.0:
+            return (self.x0, self.v0, self.a0)
+        if tau >= self.duration:
+            return (self.x1, self.v1, self.a1)
+        return _horner(self._horner, tau)
+
+    # -- analytic extrema (construction-time, not per sample) --
+
+    def _acc_s(self, s):
+        """a at normalised time s = τ/T."""
+        return _horner(self._horner, s * self.duration)[2]
+
+    def _jerk_roots(self):
+        """Roots of the jerk 6c3 + 24c4 τ + 60c5 τ² inside (0, T), as normalised s, sorted."""
+        _, _, _, c3, c4, c5 = self.coefficients
+        T = self.duration
+        # In s = τ/T every coefficient has units of jerk, so a relative degeneracy test is fair.
+        return _quadratic_roots_in_unit(60.0 * c5 * T * T, 24.0 * c4 * T, 6.0 * c3)
+
+    def _velocity_candidates(self):
+        """Normalised times where |v| can peak: ends and the roots of a (at most one per
+        interval between jerk roots, since a is monotone there; found by bisection)."""
+        knots = [0.0] + self._jerk_roots() + [1.0]
+        cand = [0.0, 1.0]
+        for lo, hi in zip(knots[:-1], knots[1:]):
+            flo, fhi = self._acc_s(lo), self._acc_s(hi)
+            if flo == 0.0:
+                cand.append(lo)
+            if fhi == 0.0:
+                cand.append(hi)
+            if flo * fhi < 0.0:
+                for _ in range(200):            # bisection: stops when the bracket stops shrinking
+                    mid = 0.5 * (lo + hi)
+                    if mid <= lo or mid >= hi:
+                        break
+                    fm = self._acc_s(mid)
+                    if fm == 0.0:
+                        lo = hi = mid
+                        break
+                    if (fm < 0.0) == (flo < 0.0):
+                        lo, flo = mid, fm
+                    else:
+                        hi = mid
+                cand.append(0.5 * (lo + hi))
+        return cand
+
+    def _peak(self, candidates, index):
+        best_v, best_t = -1.0, self.t0
+        h = self._horner
+        T = self.duration
+        for s in candidates:
+            val = abs(_horner(h, s * T)[index])
+            if val > best_v:
+                best_v, best_t = val, self.t0 + s * T
+        return best_v, best_t
+
+    def peak_velocity(self) -> float:
+        """max |v| over the segment (analytic: ends and the roots of a)."""
+        return self._peak(self._velocity_candidates(), 1)[0]
+
+    def peak_velocity_time(self) -> float:
+        """Time at which |v| is largest (first such candidate)."""
+        return self._peak(self._velocity_candidates(), 1)[1]
+
+    def peak_acceleration(self) -> float:
+        """max |a| over the segment (analytic: ends and the roots of the jerk)."""
+        return self._peak([0.0, 1.0] + self._jerk_roots(), 2)[0]
+
+    def peak_acceleration_time(self) -> float:
+        """Time at which |a| is largest (first such candidate)."""
+        return self._peak([0.0, 1.0] + self._jerk_roots(), 2)[1]
+
+
+def _horner(h, tau):
+    c0, c1, c2, c3, c4, c5, d1, d2, d3, d4, d5, e2, e3, e4, e5 = h
+    return (c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
+            d1 + tau * (d2 + tau * (d3 + tau * (d4 + tau * d5))),
+            e2 + tau * (e3 + tau * (e4 + tau * e5)))
+
+
+def _quadratic_roots_in_unit(A, B, C):
+    """Real roots of A s² + B s + C strictly inside (0, 1), sorted (degenerate cases handled)."""
+    scale = abs(A) + abs(B) + abs(C)
+    if scale == 0.0:
+        return []
+    roots = []
+    if abs(A) <= 1e-12 * scale:                 # effectively linear
+        if abs(B) > 1e-12 * scale:
+            roots = [-C / B]
+    else:
+        disc = B * B - 4.0 * A * C
+        if disc >= 0.0:
+            q = -0.5 * (B + math.copysign(math.sqrt(disc), B))   # stable form, no cancellation
+            roots = [q / A]
+            if q != 0.0:
+                roots.append(C / q)
+    return sorted(r for r in roots if 0.0 < r < 1.0)
+
+
+# --- the trajectory ----------------------------------------------------------------------------
+
+def _sequence(name, value):
+    if (isinstance(value, (str, bytes)) or not hasattr(value, "__len__")
+            or not hasattr(value, "__iter__")):
+        raise TrajectoryError(name, value, "must be a list or tuple of numbers")
+    return list(value)
+
+
+class Trajectory:
+    """A C2 desired trajectory: dwells at waypoints and quintic moves between them, optionally
+    repeated ``cycles`` times. Build it with :meth:`from_waypoints` or :meth:`paper`.
+
+    Piece order of one cycle: dwell[0] at waypoint 0, move 0, dwell[1] at waypoint 1, …,
+    move N-2, dwell[N-1] at waypoint N-1. Zero-length dwells are not pieces.
+    """
+
+    __slots__ = ("waypoints", "move_durations", "dwells", "velocities", "accelerations",
+                 "cycles", "start_time", "end_time", "duration", "segments",
+                 "_bounds", "_curs", "_cur", "_windows")
+
+    def __init__(self, waypoints, move_durations, dwells, velocities, accelerations, cycles,
+                 start_time):
+        """Internal: arguments already validated floats/tuples (use :meth:`from_waypoints`)."""
+        self.waypoints = waypoints
+        self.move_durations = move_durations
+        self.dwells = dwells
+        self.velocities = velocities
+        self.accelerations = accelerations
+        self.cycles = cycles
+        self.start_time = start_time
+        n = len(waypoints)
+
+        # Offsets of piece boundaries within one cycle, accumulated once; cycle c is shifted by
+        # c·period so that rounding does not drift across cycles.
+        pattern = []                              # (offset_start, offset_end, kind, i)
+        off = 0.0
+        for i in range(n):
+            if dwells[i] > 0.0:
+                pattern.append((off, off + dwells[i], "dwell", i))
+                off += dwells[i]
+            if i < n - 1:
+                pattern.append((off, off + move_durations[i], "motion", i))
+                off += move_durations[i]
+        period = off
+
+        bounds = []
+        curs = []
+        segments = []
+        kinds = []
+        for c in range(cycles):
+            base = c * period
+            for (o0, o1, kind, i) in pattern:
+                t_a = start_time + (base + o0)
+                t_b = start_time + (base + o1)
+                if kind == "dwell":
+                    curs.append((t_a, t_b, (waypoints[i], 0.0, 0.0), None))
+                else:
+                    seg = QuinticSegment(t_a, move_durations[i],
+                                         waypoints[i], velocities[i], accelerations[i],
+                                         waypoints[i + 1], velocities[i + 1], accelerations[i + 1])
+                    segments.append(seg)
+                    curs.append((t_a, t_b, None, seg._horner))
+                bounds.append(t_a)
+                kinds.append(kind)
+        end = curs[-1][1]                         # N >= 2, so there is at least one move
+        bounds.append(end)
+        self.end_time = end
+        self.duration = end - start_time
+        self.segments = tuple(segments)
+        self._bounds = bounds
+        # Cursors indexed by bisect_right(bounds, t): 0 = before the start, len(bounds) = after.
+        before = (waypoints[0], velocities[0], accelerations[0])
+        after = (waypoints[-1], velocities[-1], accelerations[-1])
+        self._curs = ([(-math.inf, start_time, before, None)] + curs
+                      + [(end, math.inf, after, None)])
+        # The current piece as ONE tuple (start, end, constant-or-None, horner-or-None): it is
+        # replaced atomically, so concurrent callers never see a start of one piece with the
+        # coefficients of another.
+        self._cur = self._curs[0]
+
+        # Maximal windows of one kind (adjacent dwells at a cycle joint, or moves through a via
+        # point with zero dwell, are one window).
+        win = []
+        for k, kind in enumerate(kinds):
+            t_a, t_b = bounds[k], bounds[k + 1]
+            if win and win[-1][2] == kind:
+                win[-1] = (win[-1][0], t_b, kind)
+            else:
+                win.append((t_a, t_b, kind))
+        self._windows = win
+
+    # -- construction --
+
+    @classmethod
+    def from_waypoints(cls, waypoints, move_durations, dwells, velocities=None,
+                       accelerations=None, cycles=1, start_time=0.0) -> "Trajectory":
+        """Trajectory through ``waypoints`` (m, N >= 2).
+
+        move_durations: N-1 values (s, > 0), move i goes waypoint i -> i+1.
+        dwells: N values (s, >= 0); dwell[i] is held at waypoint i before the move leaving it,
+            dwell[N-1] after the final move.
+        velocities, accelerations: N values at the waypoints (default 0). A nonzero one needs
+            dwell 0 at that waypoint (the stage cannot move while it dwells).
+        cycles: >= 1 repetitions of the whole pattern; > 1 requires the last waypoint (and its
+            velocity and acceleration) equal to the first, so the repeat joins C2.
+        start_time: time (s) of the beginning of dwell[0].
+        """
+        wp = _sequence("waypoints", waypoints)
+        if not wp:
+            raise TrajectoryError("waypoints", waypoints, "is empty, must have at least 2 entries")
+        if len(wp) < 2:
+            raise TrajectoryError("waypoints", waypoints,
+                                  f"must have at least 2 entries, got {len(wp)}")
+        n = len(wp)
+        md = _sequence("move_durations", move_durations)
+        dw = _sequence("dwells", dwells)
+        vel = [0.0] * n if velocities is None else _sequence("velocities", velocities)
+        acc = [0.0] * n if accelerations is None else _sequence("accelerations", accelerations)
+        for name, seq, want, rule in (
+                ("move_durations", md, n - 1, "len(waypoints) - 1"),
+                ("dwells", dw, n, "len(waypoints)"),
+                ("velocities", vel, n, "len(waypoints)"),
+                ("accelerations", acc, n, "len(waypoints)")):
+            if len(seq) != want:
+                raise TrajectoryError(name, list(seq),
+                                      f"has {len(seq)} entries, must have {rule} = {want}")
+        wp = tuple(_real(f"waypoints[{i}]", v) for i, v in enumerate(wp))
+        md = tuple(_real(f"move_durations[{i}]", v) for i, v in enumerate(md))
+        dw = tuple(_real(f"dwells[{i}]", v) for i, v in enumerate(dw))
+        vel = tuple(_real(f"velocities[{i}]", v) for i, v in enumerate(vel))
+        acc = tuple(_real(f"accelerations[{i}]", v) for i, v in enumerate(acc))
+        for i, v in enumerate(md):
+            if not v > 0.0:
+                raise TrajectoryError(f"move_durations[{i}]", v, "must be > 0")
+        for i, v in enumerate(dw):
+            if v < 0.0:
+                raise TrajectoryError(f"dwells[{i}]", v, "must be >= 0")
+        for name, seq in (("velocities", vel), ("accelerations", acc)):
+            for i, v in enumerate(seq):
+                if v != 0.0 and dw[i] > 0.0:
+                    raise TrajectoryError(f"{name}[{i}]", v,
+                                          f"must be 0 where dwells[{i}]={dw[i]!r} > 0 "
+                                          "(the stage is at rest during a dwell)")
+        if isinstance(cycles, bool) or not isinstance(cycles, numbers.Integral):
+            raise TrajectoryError("cycles", cycles, "must be an integer >= 1")
+        cycles = int(cycles)
+        if cycles < 1:
+            raise TrajectoryError("cycles", cycles, "must be >= 1")
+        if cycles > 1:
+            for name, seq in (("waypoints", wp), ("velocities", vel), ("accelerations", acc)):
+                if seq[-1] != seq[0]:
+                    raise TrajectoryError("cycles", cycles,
+                                          f"cycles > 1 needs {name}[-1]={seq[-1]!r} equal to "
+                                          f"{name}[0]={seq[0]!r} (the repeat must join C2)")
+        start_time = _real("start_time", start_time)
+        return cls(wp, md, dw, vel, acc, cycles, start_time)
+
+    @classmethod
+    def paper(cls) -> "Trajectory":
+        """Fig. 3 of the paper: 5 -> 35 -> 5 µm, 51 ms rest-to-rest quintic moves, dwells
+        0.1 / 0.2 / 0.2 s (0.602 s). Section VII reports a 30 µm range with peaks 1.1 mm/s and
+        0.07 m/s²; a rest-to-rest quintic peaks at 1.875·h/T and 5.774·h/T², so h = 30 µm needs
+        T ≈ 51 ms (1.103 mm/s, 0.0666 m/s²). The 5 µm offset keeps the 0-45 µm strain-gauge
+        sensor off its lower rail."""
+        return cls.from_waypoints(_PAPER_WAYPOINTS, _PAPER_MOVE_DURATIONS, _PAPER_DWELLS)
+
+    # -- per-sample --
+
+    def _seek(self, t):
+        if t != t:
+            raise TrajectoryError("t", t, "must not be NaN")
+        cur = self._curs[bisect_right(self._bounds, t)]
+        self._cur = cur
+        return cur
+
+    def sample(self, t):
+        """(x_d, ẋ_d, ẍ_d) at time t (s). Before the start: the first waypoint with its boundary
+        velocity/acceleration; at and after the end: the last waypoint. NaN t raises."""
+        a, b, k, h = self._cur
+        if not (a <= t < b):                     # also true for NaN -> _seek raises
+            a, b, k, h = self._seek(t)
+        if k is not None:
+            return k
+        tau = t - a
+        c0, c1, c2, c3, c4, c5, d1, d2, d3, d4, d5, e2, e3, e4, e5 = h
+        return (c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
+                d1 + tau * (d2 + tau * (d3 + tau * (d4 + tau * d5))),
+                e2 + tau * (e3 + tau * (e4 + tau * e5)))
+
+    def is_moving(self, t) -> bool:
+        """True inside a move (half-open [start, end) of a "motion" window)."""
+        cur = self._cur
+        if not (cur[0] <= t < cur[1]):
+            cur = self._seek(t)
+        return cur[2] is None
+
+    # -- summaries --
+
+    def windows(self):
+        """[(t_start, t_end, "motion"|"dwell"), …] in time order, half-open, covering
+        [start_time, end_time]; maximal (adjacent pieces of one kind are merged); zero-length
+        dwells omitted."""
+        return list(self._windows)
+
+    def peak_velocity(self) -> float:
+        """max |ẋ_d| over the trajectory (analytic, per segment)."""
+        return max([s.peak_velocity() for s in self.segments]
+                   + [abs(self.velocities[0]), abs(self.velocities[-1])])
+
+    def peak_acceleration(self) -> float:
+        """max |ẍ_d| over the trajectory (analytic, per segment)."""
+        return max([s.peak_acceleration() for s in self.segments]
+                   + [abs(self.accelerations[0]), abs(self.accelerations[-1])])
+
+    def __repr__(self):
+        return (f"Trajectory(waypoints={list(self.waypoints)}, move_durations="
+                f"{list(self.move_durations)}, dwells={list(self.dwells)}, cycles={self.cycles}, "
+                f"start_time={self.start_time}, duration={self.duration})")
