@@ -1,0 +1,96 @@
+# The paper's experiment (Section VI gains, Fig. 3 trajectory) on the default simulated stage.
+# GENERATED from the node schemas by `python -m piezo_sim.config --write`; do not edit by hand:
+# copy it and pass your copy with --params-file (or to piezo_sim.simulate --config).
+# `/**/name` matches the node in any namespace (several axes, remapping).
+/**/piezo_plant:
+  ros__parameters:
+    joint_name: piezo  # joint name in JointState/JointTrajectory messages; messages for another joint are ignored
+    fs: 2500.0  # sample rate of the loop [Hz]
+    qos_reliability: reliable  # reliability of the loop topics (position, voltage, setpoint); 'reliable' with depth 1 still gives the newest sample and lets default-QoS tools (echo, bag) connect
+    qos_depth: 1  # history depth (KEEP_LAST) of the loop topics; 1 = newest sample only, no backlog
+    diagnostics_period: 1.0  # period of /diagnostics [s]
+    m: 0.105  # effective mass of eq. 2 (volt units) [V s^2/m]
+    b: 3000.0  # effective damping of eq. 2 [V s/m]
+    k: 2000000.0  # effective stiffness of eq. 2 (45 um at 100 V with the hysteresis share) [V/m]
+    hysteresis: bouc_wen  # hysteresis model driven by the stack voltage
+    bw_a: 0.3  # Bouc-Wen a (dimensionless), h_dot = a u_dot - beta |u_dot| h - gamma u_dot |h|
+    bw_beta: 0.03  # Bouc-Wen beta [1/V]
+    bw_gamma: 0.0  # Bouc-Wen gamma [1/V]
+    v_dc: 2.0  # constant disturbance v_dc of eq. 2 [V]
+    v_dn_amplitudes: [0.1, 0.05]  # amplitudes of the sinusoids of the time-varying disturbance v_dn [V]
+    v_dn_frequencies_hz: [50.0, 120.0]  # frequencies of those sinusoids [Hz]
+    v_dn_noise_std: 0.02  # standard deviation of the band-limited noise in v_dn [V]
+    v_dn_noise_cutoff_hz: 100.0  # cut-off of that noise's first-order filter [Hz]
+    f_e: 0.0  # constant external load f_e of eq. 2 [V]
+    f_e_step: 0.0  # load step added at f_e_step_time [V]
+    f_e_step_time: 0.3  # time of the load step [s]
+    amp_v_min: -20.0  # amplifier lower output limit [V]
+    amp_v_max: 120.0  # amplifier upper output limit [V]
+    amp_bandwidth_hz: 5000.0  # amplifier first-order bandwidth [Hz]
+    dac_bits: 16  # D/A resolution over the amplifier range [bit]
+    sensor_min: 0.0  # sensor range, lower end [m]
+    sensor_max: 4.5e-05  # sensor range, upper end [m]
+    adc_bits: 16  # A/D resolution over the sensor range [bit]
+    sensor_noise_std: 2.0e-09  # strain-gauge noise (Gaussian, seeded) [m]
+    seed: 1  # seed of the disturbance and sensor noise
+    x0: 0.0  # initial position, at rest [m]
+    lockstep: false  # advance one sample only when the command answering the previous one has arrived, and publish /clock (use with use_sim_time)
+    lockstep_timeout: 2.0  # lockstep: report an ERROR on /diagnostics when no command arrived for this long (wall time), and keep waiting [s]
+    command_delay_samples: 0  # 0: the command computed from sample k is applied from t_k on; 1: from t_(k+1) on (a one-sample computational delay)
+    steps: 0  # stop after this many samples (0 = run forever)
+    command_timeout: 0.02  # real time: with no command for this long the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage) [s]
+    safe_voltage: 0.0  # voltage the plant ramps to on a command timeout [V]
+    safe_ramp_rate: 1000.0  # slew rate of that ramp [V/s]
+
+/**/trajectory_publisher:
+  ros__parameters:
+    joint_name: piezo  # joint name in JointState/JointTrajectory messages; messages for another joint are ignored
+    fs: 2500.0  # sample rate of the loop [Hz]
+    qos_reliability: reliable  # reliability of the loop topics (position, voltage, setpoint); 'reliable' with depth 1 still gives the newest sample and lets default-QoS tools (echo, bag) connect
+    qos_depth: 1  # history depth (KEEP_LAST) of the loop topics; 1 = newest sample only, no backlog
+    diagnostics_period: 1.0  # period of /diagnostics [s]
+    waypoints: [5.0e-06, 3.5e-05, 5.0e-06]  # positions the quintic segments join [m]
+    move_durations: [0.051, 0.051]  # duration of each move (one fewer than waypoints) [s]
+    dwells: [0.1, 0.2, 0.2]  # hold at each waypoint before the move leaving it; the last one after the final move [s]
+    velocities: [0.0, 0.0, 0.0]  # velocity at each waypoint [m/s]
+    accelerations: [0.0, 0.0, 0.0]  # acceleration at each waypoint [m/s^2]
+    cycles: 1  # times the pattern is run
+    start_time: 0.0  # time (clock of the node) the trajectory starts at [s]
+
+/**/robust_adaptive_controller:
+  ros__parameters:
+    joint_name: piezo  # joint name in JointState/JointTrajectory messages; messages for another joint are ignored
+    fs: 2500.0  # sample rate of the loop [Hz]
+    qos_reliability: reliable  # reliability of the loop topics (position, voltage, setpoint); 'reliable' with depth 1 still gives the newest sample and lets default-QoS tools (echo, bag) connect
+    qos_depth: 1  # history depth (KEEP_LAST) of the loop topics; 1 = newest sample only, no backlog
+    diagnostics_period: 1.0  # period of /diagnostics [s]
+    k_p: 5000.0  # proportional gain, eq. 18/46 [V/m]
+    k_v: 200.0  # derivative gain, eq. 18/46 [V s/m]
+    K_inv: [650000.0, 650000.0, 650000.0, 650000.0]  # diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13 [V s^4/m^3, V s^2/m^3, V/m^3, V/m]
+    epsilon: 1.0e-06  # epsilon of the special function rho, eq. 3 [m]
+    alpha: 0.01  # alpha of the switching function sigma, eq. 14 [m/s]
+    m_eq: 0.1  # m_eq of eqs. 7 and 18/46 [V s^2/m]
+    boundary_layer: 0.16  # boundary layer thickness Delta, eq. 45 [m/s]
+    delta_v_hd: 30.0  # bound on hysteresis + disturbance, eq. 16 [V]
+    epsilon_robust: 1.0  # positive scalar epsilon of eq. 20 [V]
+    d: 31.0  # robust gain, must be >= delta_v_hd + epsilon_robust (eq. 20) [V]
+    k_s: 150.0  # switching-function gain, eq. 18/46 [V s/m]
+    f_e: 0.0  # known external-load term f_e, eq. 18/46 [V]
+    phi_hat_0: [0.0, 0.0, 0.0, 0.0]  # initial estimate phi_hat(0) = [m*, b, k, v_dc], eq. 12 [V s^2/m, V s/m, V/m, V]
+    switching: sat  # 'sat': boundary-layer law eq. 46; 'sign': eq. 18
+    v_min: -20.0  # lower output limit (amplifier range) [V]
+    v_max: 120.0  # upper output limit (amplifier range) [V]
+    anti_windup: true  # freeze adaptation while the output is saturated in the direction the update would deepen
+    phi_hat_min: [-1000.0, -1000000.0, -1000000000.0, -1000.0]  # lower projection bounds of phi_hat
+    phi_hat_max: [1000.0, 1000000.0, 1000000000.0, 1000.0]  # upper projection bounds of phi_hat
+    adaptation: true  # ablation switch: false freezes phi_hat (K^-1 = 0)
+    robust: true  # ablation switch: false removes the d term (d = 0)
+    velocity_estimator: backward_difference  # velocity estimator feeding e_p_dot
+    velocity_cutoff_hz: 500.0  # cut-off of 'filtered_difference' [Hz]
+    alpha_beta: [0.5, 0.1]  # (alpha, beta) gains of the 'alpha_beta' estimator
+    m_hat: 0.105  # nominal mass estimate for the (32)/(34) stability check [V s^2/m]
+    b_hat: 3000.0  # nominal damping estimate for the stability check [V s/m]
+    k_hat: 2000000.0  # nominal stiffness estimate for the stability check [V/m]
+    safe_voltage: 0.0  # voltage published when disabled or in the safe state [V]
+    sensor_timeout: 0.004  # no position for this long puts the loop in its safe state (default ten sample periods) [s]
+    setpoint_timeout: 0.1  # no setpoint for this long holds the last position with zero velocity and acceleration [s]

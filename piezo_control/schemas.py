@@ -1,0 +1,139 @@
+"""The parameter schemas of the controller and trajectory nodes (see ``params.py``).
+
+Defaults come from the core classes themselves (``Gains()`` holds the paper's Section VI values,
+``trajectory.DEFAULTS`` the Fig. 3 trajectory), so a default is written exactly once.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from piezo_control.law import Gains
+from piezo_control.params import Param, Schema
+from piezo_control.trajectory import DEFAULTS as TRAJ, Trajectory
+from piezo_control.velocity import VELOCITY_ESTIMATORS
+
+_G = Gains()
+INF = float("inf")
+
+QOS_RELIABILITY = ("reliable", "best_effort")
+
+# Node-level parameters every node of the loop shares (same names, same meaning).
+def common_params(default_qos: str = "reliable") -> list:
+    """``joint_name``, ``fs``, QoS and diagnostics parameters shared by all nodes of one axis."""
+    return [
+        Param("joint_name", "piezo", "joint name in JointState/JointTrajectory messages; "
+              "messages for another joint are ignored", read_only=True),
+        Param("fs", 2500.0, "sample rate of the loop", "Hz", low=0.0, low_open=True,
+              high=100000.0, read_only=True),
+        Param("qos_reliability", default_qos, "reliability of the loop topics (position, voltage, "
+              "setpoint); 'reliable' with depth 1 still gives the newest sample and lets "
+              "default-QoS tools (echo, bag) connect", choices=QOS_RELIABILITY, read_only=True),
+        Param("qos_depth", 1, "history depth (KEEP_LAST) of the loop topics; 1 = newest sample "
+              "only, no backlog", low=1, high=1000, read_only=True),
+        Param("diagnostics_period", 1.0, "period of /diagnostics", "s", low=0.01, high=60.0,
+              read_only=True),
+    ]
+
+
+def _gain_params() -> list:
+    g = _G
+    pos = dict(low=0.0, low_open=True)
+    return [
+        Param("k_p", g.k_p, "proportional gain, eq. 18/46", "V/m"),
+        Param("k_v", g.k_v, "derivative gain, eq. 18/46", "V s/m"),
+        Param("K_inv", g.K_inv, "diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13",
+              "V s^4/m^3, V s^2/m^3, V/m^3, V/m", length=4, **pos),
+        Param("epsilon", g.epsilon, "epsilon of the special function rho, eq. 3", "m", **pos),
+        Param("alpha", g.alpha, "alpha of the switching function sigma, eq. 14", "m/s", **pos),
+        Param("m_eq", g.m_eq, "m_eq of eqs. 7 and 18/46", "V s^2/m", **pos),
+        Param("boundary_layer", g.boundary_layer, "boundary layer thickness Delta, eq. 45",
+              "m/s", **pos),
+        Param("delta_v_hd", g.delta_v_hd, "bound on hysteresis + disturbance, eq. 16", "V",
+              low=0.0),
+        Param("epsilon_robust", g.epsilon_robust, "positive scalar epsilon of eq. 20", "V", **pos),
+        Param("d", g.d, "robust gain, must be >= delta_v_hd + epsilon_robust (eq. 20)", "V",
+              low=0.0),
+        Param("k_s", g.k_s, "switching-function gain, eq. 18/46", "V s/m", **pos),
+        Param("f_e", g.f_e, "known external-load term f_e, eq. 18/46", "V"),
+        Param("phi_hat_0", g.phi_hat_0, "initial estimate phi_hat(0) = [m*, b, k, v_dc], eq. 12",
+              "V s^2/m, V s/m, V/m, V", length=4),
+        Param("switching", g.switching, "'sat': boundary-layer law eq. 46; 'sign': eq. 18",
+              choices=("sat", "sign")),
+        Param("v_min", g.v_min, "lower output limit (amplifier range)", "V"),
+        Param("v_max", g.v_max, "upper output limit (amplifier range)", "V"),
+        Param("anti_windup", g.anti_windup, "freeze adaptation while the output is saturated in "
+              "the direction the update would deepen"),
+        Param("phi_hat_min", g.phi_hat_min, "lower projection bounds of phi_hat", length=4),
+        Param("phi_hat_max", g.phi_hat_max, "upper projection bounds of phi_hat", length=4),
+        Param("adaptation", g.adaptation, "ablation switch: false freezes phi_hat (K^-1 = 0)"),
+        Param("robust", g.robust, "ablation switch: false removes the d term (d = 0)"),
+        Param("velocity_estimator", g.velocity_estimator, "velocity estimator feeding e_p_dot",
+              choices=VELOCITY_ESTIMATORS),
+        Param("velocity_cutoff_hz", g.velocity_cutoff_hz, "cut-off of 'filtered_difference'",
+              "Hz", **pos),
+        Param("alpha_beta", g.alpha_beta, "(alpha, beta) gains of the 'alpha_beta' estimator",
+              length=2, low=0.0),
+    ]
+
+
+GAIN_NAMES = tuple(p.name for p in _gain_params())
+
+
+def gains_from(values: Mapping[str, Any]) -> Gains:
+    """Build ``Gains`` from a dict holding (at least) every gain parameter."""
+    return Gains(**{name: values[name] for name in GAIN_NAMES})
+
+
+def _build_controller(values: Mapping[str, Any]) -> Gains:
+    return gains_from(values)
+
+
+CONTROLLER = Schema(
+    "robust_adaptive_controller",
+    common_params() + _gain_params() + [
+        Param("m_hat", 0.105, "nominal mass estimate for the (32)/(34) stability check",
+              "V s^2/m", low=0.0, low_open=True),
+        Param("b_hat", 3000.0, "nominal damping estimate for the stability check", "V s/m",
+              low=0.0),
+        Param("k_hat", 2.0e6, "nominal stiffness estimate for the stability check", "V/m",
+              low=0.0, low_open=True),
+        Param("safe_voltage", 0.0, "voltage published when disabled or in the safe state", "V",
+              low=-20.0, high=120.0),
+        Param("sensor_timeout", 0.004, "no position for this long puts the loop in its safe "
+              "state (default ten sample periods)", "s", low=0.0, low_open=True, high=10.0),
+        Param("setpoint_timeout", 0.1, "no setpoint for this long holds the last position with "
+              "zero velocity and acceleration", "s", low=0.0, low_open=True, high=60.0),
+    ],
+    _build_controller,
+    "The paper's robust adaptive law (eq. 46) on each position sample.",
+)
+
+
+def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
+    return Trajectory.from_waypoints(
+        values["waypoints"], values["move_durations"], values["dwells"],
+        velocities=values["velocities"], accelerations=values["accelerations"],
+        cycles=values["cycles"], start_time=values["start_time"])
+
+
+TRAJECTORY = Schema(
+    "trajectory_publisher",
+    common_params() + [
+        Param("waypoints", tuple(TRAJ["waypoints"]), "positions the quintic segments join",
+              "m", min_length=2),
+        Param("move_durations", tuple(TRAJ["move_durations"]), "duration of each move "
+              "(one fewer than waypoints)", "s", low=0.0, low_open=True, min_length=1),
+        Param("dwells", tuple(TRAJ["dwells"]), "hold at each waypoint before the move leaving "
+              "it; the last one after the final move", "s", low=0.0, min_length=2),
+        Param("velocities", tuple(float(v) for v in TRAJ["velocities"]),
+              "velocity at each waypoint", "m/s", min_length=2),
+        Param("accelerations", tuple(float(a) for a in TRAJ["accelerations"]),
+              "acceleration at each waypoint", "m/s^2", min_length=2),
+        Param("cycles", int(TRAJ["cycles"]), "times the pattern is run", low=1, high=1000000),
+        Param("start_time", 0.0, "time (clock of the node) the trajectory starts at", "s",
+              low=0.0),
+    ],
+    _build_trajectory,
+    "Streams (x_d, x_d_dot, x_d_ddot) of the quintic trajectory, one point per sample.",
+)

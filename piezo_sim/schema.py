@@ -1,0 +1,105 @@
+"""The parameter schema of the simulated stage node (see ``piezo_control/params.py``).
+
+Every field of :class:`piezo_sim.plant.StageParams` is a parameter, with its default taken from
+the dataclass (so it is written once); the table below only adds the description, unit and range.
+A field without an entry here fails at import, so the schema cannot silently fall behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from piezo_control.params import Param, Schema
+from piezo_control.schemas import common_params
+from piezo_sim.plant import StageParams
+
+_POS = dict(low=0.0, low_open=True)
+_NONNEG = dict(low=0.0)
+
+# name: (description, unit, rules, read_only)
+_DOCS = {
+    "fs": None,  # shared with the other nodes: see common_params()
+    "m": ("effective mass of eq. 2 (volt units)", "V s^2/m", _POS, False),
+    "b": ("effective damping of eq. 2", "V s/m", _NONNEG, False),
+    "k": ("effective stiffness of eq. 2 (45 um at 100 V with the hysteresis share)", "V/m",
+          _POS, False),
+    "hysteresis": ("hysteresis model driven by the stack voltage", "", {}, True),
+    "bw_a": ("Bouc-Wen a (dimensionless), h_dot = a u_dot - beta |u_dot| h - gamma u_dot |h|", "",
+             {}, False),
+    "bw_beta": ("Bouc-Wen beta", "1/V", {}, False),
+    "bw_gamma": ("Bouc-Wen gamma", "1/V", {}, False),
+    "v_dc": ("constant disturbance v_dc of eq. 2", "V", {}, False),
+    "v_dn_amplitudes": ("amplitudes of the sinusoids of the time-varying disturbance v_dn", "V",
+                        {}, False),
+    "v_dn_frequencies_hz": ("frequencies of those sinusoids", "Hz", _NONNEG, False),
+    "v_dn_noise_std": ("standard deviation of the band-limited noise in v_dn", "V", _NONNEG,
+                       False),
+    "v_dn_noise_cutoff_hz": ("cut-off of that noise's first-order filter", "Hz", _POS, False),
+    "f_e": ("constant external load f_e of eq. 2", "V", {}, False),
+    "f_e_step": ("load step added at f_e_step_time", "V", {}, False),
+    "f_e_step_time": ("time of the load step", "s", _NONNEG, False),
+    "amp_v_min": ("amplifier lower output limit", "V", {}, True),
+    "amp_v_max": ("amplifier upper output limit", "V", {}, True),
+    "amp_bandwidth_hz": ("amplifier first-order bandwidth", "Hz", _POS, True),
+    "dac_bits": ("D/A resolution over the amplifier range", "bit", dict(low=1, high=32), True),
+    "sensor_min": ("sensor range, lower end", "m", {}, True),
+    "sensor_max": ("sensor range, upper end", "m", {}, True),
+    "adc_bits": ("A/D resolution over the sensor range", "bit", dict(low=1, high=32), True),
+    "sensor_noise_std": ("strain-gauge noise (Gaussian, seeded)", "m", _NONNEG, False),
+    "seed": ("seed of the disturbance and sensor noise", "", dict(low=0, high=2**31 - 1), True),
+    "x0": ("initial position, at rest", "m", {}, True),
+}
+
+_FIELDS = [f for f in dataclasses.fields(StageParams)]
+_missing = [f.name for f in _FIELDS if f.name not in _DOCS]
+if _missing:  # pragma: no cover - a developer error, caught by the test suite at import
+    raise RuntimeError(f"piezo_sim.schema: StageParams fields without documentation: {_missing}")
+
+STAGE_NAMES = tuple(f.name for f in _FIELDS)
+_DEFAULT_STAGE = StageParams()
+
+
+def _stage_params() -> list:
+    out = []
+    for f in _FIELDS:
+        doc = _DOCS[f.name]
+        if doc is None:
+            continue
+        description, unit, rules, read_only = doc
+        default = getattr(_DEFAULT_STAGE, f.name)
+        if isinstance(default, list):
+            default = tuple(default)
+        out.append(Param(f.name, default, description, unit, read_only=read_only, **rules))
+    return out
+
+
+def stage_from(values: Mapping[str, Any]) -> StageParams:
+    """Build ``StageParams`` from a dict holding (at least) every stage parameter."""
+    return StageParams(**{name: values[name] for name in STAGE_NAMES})
+
+
+PLANT = Schema(
+    "piezo_plant",
+    common_params() + _stage_params() + [
+        Param("lockstep", False, "advance one sample only when the command answering the "
+              "previous one has arrived, and publish /clock (use with use_sim_time)",
+              read_only=True),
+        Param("lockstep_timeout", 2.0, "lockstep: report an ERROR on /diagnostics when no "
+              "command arrived for this long (wall time), and keep waiting", "s", **_POS,
+              high=3600.0),
+        Param("command_delay_samples", 0, "0: the command computed from sample k is applied "
+              "from t_k on; 1: from t_(k+1) on (a one-sample computational delay)",
+              low=0, high=1, read_only=True),
+        Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
+              high=2**62, read_only=True),
+        Param("command_timeout", 0.02, "real time: with no command for this long the plant "
+              "ramps its voltage to safe_voltage (a dead controller must not hold the stage at a "
+              "stale voltage)", "s", **_POS, high=60.0),
+        Param("safe_voltage", 0.0, "voltage the plant ramps to on a command timeout", "V",
+              low=-20.0, high=120.0),
+        Param("safe_ramp_rate", 1000.0, "slew rate of that ramp", "V/s", **_POS),
+    ],
+    stage_from,
+    "The simulated piezo stage of eq. 2 with amplifier, hysteresis and strain-gauge sensor.",
+)
