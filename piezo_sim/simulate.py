@@ -1,0 +1,67 @@
+"""Run the paper scenario in process and print its metrics (no ROS needed).
+
+    python -m piezo_sim.simulate --config config/paper.yaml [--json] [--steps N]
+        [--set controller.k_p=6000 --set plant.b=2500 ...]
+
+The loop is ``piezo_sim.loop.run``: the very sampled-data loop the lockstep ROS graph runs.
+Exit code 0 on success, 2 on a bad configuration (one line naming the parameter and the rule).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import yaml
+
+from piezo_control.metrics import format_table, meets_paper
+from piezo_control.params import ParamError
+from piezo_control.schemas import CONTROLLER, TRAJECTORY
+from piezo_sim.loop import Config, run
+from piezo_sim.schema import PLANT
+
+_SCHEMAS = {"plant": PLANT, "controller": CONTROLLER, "trajectory": TRAJECTORY}
+
+
+def load(config_path: str | None, overrides: list) -> Config:
+    """Config from a parameter file (or the defaults) with ``node.name=value`` overrides."""
+    values = {key: (s.load_yaml(config_path) if config_path else s.defaults())
+              for key, s in _SCHEMAS.items()}
+    for item in overrides:
+        target, sep, text = item.partition("=")
+        node, dot, name = target.partition(".")
+        if not sep or not dot or node not in _SCHEMAS:
+            raise ParamError("--set", item, "must be NODE.NAME=VALUE with NODE one of "
+                             + ", ".join(_SCHEMAS))
+        values[node][name] = yaml.safe_load(text)
+    return Config.from_values(values["plant"], values["controller"], values["trajectory"])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=None,
+                        help="ROS parameter file (default: the schemas' defaults = config/paper.yaml)")
+    parser.add_argument("--steps", type=int, default=None, help="samples to run (default: whole trajectory)")
+    parser.add_argument("--set", action="append", default=[], metavar="NODE.NAME=VALUE",
+                        help="override one parameter (NODE: plant, controller, trajectory)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    try:
+        config = load(args.config, args.set)
+        result = run(config, steps=args.steps)
+    except ParamError as exc:
+        print(f"piezo_sim.simulate: invalid parameter {exc}", file=sys.stderr)
+        return 2
+    m = result.metrics
+    if args.json:
+        print(json.dumps(m, sort_keys=True))
+    else:
+        print(format_table(m))
+        print(f"{m['steps']} samples in {m['wall_time_s']:.3f} s wall "
+              f"({m['real_time_factor']:.1f}x real time)")
+    return 0 if meets_paper(m) or args.json else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
