@@ -90,17 +90,19 @@ class RunResult:
 
 
 def run(config: Config, steps: int | None = None, record_terms: bool = False,
-        progress=None) -> RunResult:
+        progress=None, controller=None) -> RunResult:
     """Run the closed loop for ``steps`` samples (default: the whole trajectory).
 
     ``record_terms`` also keeps every term of ``v_in`` per sample (slower; for plots and the
     Lyapunov test). ``progress(k, steps)`` is called every 1000 samples when given.
+    ``controller`` replaces the paper's law by any object with the same ``update(t, x, x_d,
+    x_d_dot, x_d_ddot)``, ``terms()`` and ``TERM_NAMES`` (a baseline, e.g. ``piezo_control.pid``).
     """
     steps = config.default_steps() if steps is None else int(steps)
     if steps < 1:
         raise ValueError(f"steps={steps}: must be >= 1")
     stage = Stage(config.stage)
-    ctrl = RobustAdaptiveController(config.gains)
+    ctrl = RobustAdaptiveController(config.gains) if controller is None else controller
     traj_sample = config.trajectory.sample
     delay = config.command_delay_samples
     if period_ns(config.stage.fs) <= 0:  # pragma: no cover - guarded by validation
@@ -114,8 +116,7 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     xdd = np.empty(steps)
     xddd = np.empty(steps)
     vin = np.empty(steps)
-    terms = {name: np.empty(steps) for name in RobustAdaptiveController.TERM_NAMES} \
-        if record_terms else {}
+    terms = {name: np.empty(steps) for name in ctrl.TERM_NAMES} if record_terms else {}
 
     measure, step, update = stage.measure, stage.step, ctrl.update
     v_prev = 0.0
@@ -148,7 +149,7 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     sat = terms.get("saturated")
     metrics = tracking_metrics(t, xt, xd, xdd, xddd, voltage=vin,
                                saturated=sat if sat is not None
-                               else (vin >= config.gains.v_max) | (vin <= config.gains.v_min))
+                               else (vin >= config.stage.amp_v_max) | (vin <= config.stage.amp_v_min))
     metrics["steps"] = steps
     metrics["wall_time_s"] = wall
     metrics["steps_per_second"] = steps / wall if wall > 0 else float("inf")
