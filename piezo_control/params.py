@@ -264,6 +264,7 @@ class Schema:
                 d = "[" + ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in d) + "]"
             elif isinstance(d, float):
                 d = f"{d:g}"
+            desc = p.description.replace("|", "\\|")  # a '|' would split the table's cell
             rows.append(f"| `{p.name}` | `{d}` | {p.unit} | {p.rule()} | "
-                        f"{'no' if p.read_only else 'yes'} | {p.description} |")
+                        f"{'no' if p.read_only else 'yes'} | {desc} |")
         return "\n".join(rows) + "\n"
