@@ -161,3 +161,14 @@ def test_simulate_bad_override_is_one_clear_line():
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0
     assert "alpha=-1" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_closed_loop_integration_matches_solve_ivp_on_the_paper_scenario(paper_run):
+    # the exact command sequence of the closed-loop paper run, re-integrated by solve_ivp
+    # (DOP853, rtol 1e-11) from the continuous eq. (2): the issue asks <= 1 nm; measured ~1e-15 m
+    from test_plant import reference_deviation
+    from piezo_sim.plant import StageParams
+    dev, states = reference_deviation(StageParams(), list(paper_run.v_in))
+    np.testing.assert_array_equal(states[:-1, 0], paper_run.x_true)  # same stage, same run
+    assert dev[0] <= 1e-9
+    print(f"\nclosed-loop paper scenario: max |x - x_solve_ivp| = {dev[0]:.2e} m")
