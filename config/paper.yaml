@@ -64,6 +64,7 @@
     qos_reliability: reliable  # reliability of the loop topics (position, voltage, setpoint); 'reliable' with depth 1 still gives the newest sample and lets default-QoS tools (echo, bag) connect
     qos_depth: 1  # history depth (KEEP_LAST) of the loop topics; 1 = newest sample only, no backlog
     diagnostics_period: 1.0  # period of /diagnostics [s]
+    controller_type: robust_adaptive  # 'robust_adaptive': the paper's law (eq. 46); 'pid': the control_toolbox-style PID baseline (pid_* parameters), for comparison on the same graph
     k_p: 5000.0  # proportional gain, eq. 18/46 [V/m]
     k_v: 200.0  # derivative gain, eq. 18/46 [V s/m]
     K_inv: [650000.0, 650000.0, 650000.0, 650000.0]  # diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13 [V s^4/m^3, V s^2/m^3, V/m^3, V/m]
@@ -88,6 +89,18 @@
     velocity_estimator: backward_difference  # velocity estimator feeding e_p_dot
     velocity_cutoff_hz: 500.0  # cut-off of 'filtered_difference' [Hz]
     alpha_beta: [0.5, 0.1]  # (alpha, beta) gains of the 'alpha_beta' estimator
+    pid_p: 0.0  # PID proportional gain on error = x_d - x [V/m]
+    pid_i: 100000000.0  # PID integral gain (i_term += dt * pid_i * error) [V/(m s)]
+    pid_d: 0.0  # PID derivative gain on x_d_dot - x_dot_hat [V s/m]
+    pid_anti_windup: conditional  # PID anti-windup strategy
+    pid_tracking_time_constant: 0.0  # back_calculation tracking time constant; 0 = sqrt(pid_d/pid_i) (pid_p/pid_i if pid_d = 0) [s]
+    pid_i_clamp_min: -20.0  # lower bound of the integral term (<= pid_i_clamp_max) [V]
+    pid_i_clamp_max: 120.0  # upper bound of the integral term [V]
+    pid_ff_velocity: 0.0  # feed-forward gain of x_d_dot (0 = off) [V s/m]
+    pid_ff_acceleration: 0.0  # feed-forward gain of x_d_ddot (0 = off) [V s^2/m]
+    pid_velocity_estimator: filtered_difference  # velocity estimator of the derivative term
+    pid_velocity_cutoff_hz: 500.0  # cut-off of 'filtered_difference' for the derivative [Hz]
+    pid_alpha_beta: [0.5, 0.1]  # (alpha, beta) of the 'alpha_beta' estimator
     m_hat: 0.105  # nominal mass estimate for the (32)/(34) stability check [V s^2/m]
     b_hat: 3000.0  # nominal damping estimate for the stability check [V s/m]
     k_hat: 2000000.0  # nominal stiffness estimate for the stability check [V/m]

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from piezo_control.law import Gains
+from piezo_control.law import Gains, RobustAdaptiveController
 from piezo_control.params import Param, Schema
+from piezo_control.pid import Pid, pid_gains_from, pid_params
 from piezo_control.trajectory import DEFAULTS as TRAJ, Trajectory
 from piezo_control.velocity import VELOCITY_ESTIMATORS
 
@@ -85,13 +86,33 @@ def gains_from(values: Mapping[str, Any]) -> Gains:
     return Gains(**{name: values[name] for name in GAIN_NAMES})
 
 
+CONTROLLER_TYPES = ("robust_adaptive", "pid")
+
+
 def _build_controller(values: Mapping[str, Any]) -> Gains:
+    # both parameter sets are validated whichever runs, so a later switch cannot fail
+    pid_gains_from(values)
     return gains_from(values)
+
+
+def make_controller(values: Mapping[str, Any]):
+    """The controller object a full set of controller-node values asks for (law or PID).
+
+    Both share one interface (``update``, ``terms``, ``TERM_NAMES``, ``set_gains``,
+    ``set_enabled``, ``reset``), so the node and the in-process loop run either.
+    """
+    if values["controller_type"] == "pid":
+        return Pid(pid_gains_from(values))
+    return RobustAdaptiveController(gains_from(values))
 
 
 CONTROLLER = Schema(
     "robust_adaptive_controller",
-    common_params() + _gain_params() + [
+    common_params() + [
+        Param("controller_type", "robust_adaptive", "'robust_adaptive': the paper's law (eq. 46); "
+              "'pid': the control_toolbox-style PID baseline (pid_* parameters), for comparison "
+              "on the same graph", choices=CONTROLLER_TYPES, read_only=True),
+    ] + _gain_params() + pid_params() + [
         Param("m_hat", 0.105, "nominal mass estimate for the (32)/(34) stability check",
               "V s^2/m", low=0.0, low_open=True),
         Param("b_hat", 3000.0, "nominal damping estimate for the stability check", "V s/m",

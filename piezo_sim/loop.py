@@ -24,7 +24,7 @@ import numpy as np
 
 from piezo_control.law import Gains, RobustAdaptiveController
 from piezo_control.metrics import tracking_metrics
-from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from
+from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from, make_controller
 from piezo_control.timebase import period_ns, seconds
 from piezo_control.trajectory import Trajectory
 from piezo_sim.plant import Stage, StageParams
@@ -102,7 +102,12 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     if steps < 1:
         raise ValueError(f"steps={steps}: must be >= 1")
     stage = Stage(config.stage)
-    ctrl = RobustAdaptiveController(config.gains) if controller is None else controller
+    if controller is not None:
+        ctrl = controller
+    elif config.controller_values:
+        ctrl = make_controller(config.controller_values)  # law or PID, as the node would
+    else:
+        ctrl = RobustAdaptiveController(config.gains)
     traj_sample = config.trajectory.sample
     delay = config.command_delay_samples
     if period_ns(config.stage.fs) <= 0:  # pragma: no cover - guarded by validation

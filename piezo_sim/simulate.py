@@ -34,7 +34,13 @@ def load(config_path: str | None, overrides: list) -> Config:
         if not sep or not dot or node not in _SCHEMAS:
             raise ParamError("--set", item, "must be NODE.NAME=VALUE with NODE one of "
                              + ", ".join(_SCHEMAS))
-        values[node][name] = yaml.safe_load(text)
+        value = yaml.safe_load(text)
+        if isinstance(value, str):  # YAML 1.1 reads "1e8" as a string; a user means a number
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        values[node][name] = value
     return Config.from_values(values["plant"], values["controller"], values["trajectory"])
 
 
