@@ -1,0 +1,1 @@
+"""Benchmarks of piezo_control: baselines, robustness, tuning, ROS loop timing (python -m bench)."""

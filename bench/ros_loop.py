@@ -1,0 +1,547 @@
+"""The ROS loop's timing: real time at 2.5 kHz, lockstep throughput, and the middleware's limit.
+
+Every ROS process here runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
+``ROS_DOMAIN_ID`` of the bench's own (121-140), each measurement in its own domain.
+
+* **Ping-pong** (the middleware's limit on this machine): two processes, ``pingpong-drive``
+  publishes a ``sensor_msgs/JointState`` on ``ping`` (the loop's ``position`` type) and waits;
+  ``pingpong-echo`` answers each with a ``std_msgs/Float64`` on ``pong`` (the loop's ``voltage``
+  type); one message in flight, the same QoS as the loop (reliable, KEEP_LAST 1). Round trips per
+  second = the fastest a lockstep plant <-> controller exchange can go.
+* **Real time**: the three node executables (``python -m piezo_sim.plant_node``,
+  ``python -m piezo_control.trajectory_node``, ``python -m piezo_control.controller_node``) with
+  ``config/paper.yaml`` at 2.5 kHz, plus a ``monitor`` process that records the arrival (wall
+  clock) of every controller ``~/state`` message (stamped with its sample's stamp, published
+  right after the command) and the nodes' ``/diagnostics``. Achieved rate and late ticks come
+  from the plant's own counters; latency = arrival of the controller's output minus the sample's
+  stamp (in real time the plant stamps with the system clock, the monitor's clock); a sample
+  *missed* its deadline unless an output for it arrived within one period of its stamp (see
+  :func:`analyse_realtime`). CPU per node from ``/proc/<pid>/stat`` (utime + stime over the
+  window, polled every 0.1 s).
+* **Lockstep**: the same graph with ``lockstep: true`` / ``use_sim_time: true``; steps per second
+  from the plant's sample counter in its diagnostics (the monitor subscribes to nothing of the
+  loop, so it cannot slow it down), until the plant's latched ``~/done``.
+
+If the node executables are not there (yet), the graph parts are skipped with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from bench.common import REPO
+
+PY = sys.executable
+NODE_MODULES = {
+    "plant": ("piezo_sim", "plant_node"),
+    "trajectory": ("piezo_control", "trajectory_node"),
+    "controller": ("piezo_control", "controller_node"),
+}
+DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
+DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
+# rclpy's SingleThreadedExecutor and its EventsExecutor (the nodes' default, see
+# piezo_control.ros_support.make_executor): the graph is compared with the same executor.
+PINGPONG_EXECUTORS = ("single", "events")
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def ros_env(domain: int) -> dict:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env.pop("ROS_STATIC_PEERS", None)
+    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def nodes_available() -> tuple:
+    """(True, "") when the three node modules exist, else (False, what is missing)."""
+    missing = [f"{pkg}/{mod}.py" for pkg, mod in NODE_MODULES.values()
+               if not os.path.exists(os.path.join(REPO, pkg, mod + ".py"))]
+    return (not missing, ", ".join(missing))
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """utime + stime of a process from /proc/<pid>/stat (None if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK   # fields 14, 15 of stat(5)
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _stop(procs, timeout=5.0) -> dict:
+    """SIGINT every process we started, then SIGKILL stragglers; return exit codes."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    codes = {}
+    t_end = time.monotonic() + timeout
+    for name, p in procs.items():
+        try:
+            codes[name] = p.wait(max(0.1, t_end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[name] = p.wait()
+    return codes
+
+
+def _pctl(values, q):
+    import numpy as np
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+# =============================================================================================
+# ping-pong
+# =============================================================================================
+
+def _qos():
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def _executor(kind: str):
+    """rclpy's SingleThreadedExecutor ("single") or the EventsExecutor ("events")."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor()
+
+
+def pingpong_echo(executor: str = "single") -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.task import Future
+    from std_msgs.msg import Float64
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node("bench_pong")
+    pub = node.create_publisher(Float64, "pong", _qos())
+    out = Float64()
+
+    def on_ping(msg):
+        out.data = msg.position[0] if msg.position else 0.0
+        pub.publish(out)
+
+    node.create_subscription(JointState, "ping", on_ping, _qos())
+    ex = _executor(executor)
+    ex.add_node(node)
+    never = Future()
+    try:
+        # spun in slices, as the nodes do (ros_support.spin): signals are handled in between
+        while rclpy.ok():
+            ex.spin_until_future_complete(never, timeout_sec=0.2)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int = 200,
+                   timeout: float = 30.0) -> int:
+    import rclpy
+    from rclpy.task import Future
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    rclpy.init()
+    node = rclpy.create_node("bench_ping")
+    pub = node.create_publisher(JointState, "ping", _qos())
+    msg = JointState()
+    msg.name = ["piezo"]
+    msg.position = [0.0]
+    state = {"k": 0, "t0": None, "t_end": None}
+    total = n + warmup
+    done = Future()
+
+    def send():
+        t_ns = time.time_ns()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        msg.position[0] = float(state["k"])
+        pub.publish(msg)
+
+    def on_pong(_msg):
+        state["k"] += 1
+        if state["k"] == warmup:
+            state["t0"] = time.perf_counter()
+        if state["k"] >= total:
+            if state["t_end"] is None:
+                state["t_end"] = time.perf_counter()
+                done.set_result(True)
+            return
+        send()
+
+    node.create_subscription(Float64, "pong", on_pong, _qos())
+    ex = _executor(executor)
+    ex.add_node(node)
+    # wait until the echo is matched both ways, then start
+    t_start = time.monotonic()
+    while pub.get_subscription_count() < 1 or node.count_publishers("pong") < 1:
+        time.sleep(0.05)
+        if time.monotonic() - t_start > timeout:
+            break
+    time.sleep(0.5)
+    send()
+    ex.spin_until_future_complete(done, timeout_sec=timeout)
+    res = {"round_trips": n, "executor": executor, "ok": state["t_end"] is not None}
+    if res["ok"]:
+        dt = state["t_end"] - state["t0"]
+        res.update({"seconds": dt, "round_trips_per_s": n / dt, "us_per_round_trip": 1e6 * dt / n})
+    with open(out_path, "w", encoding="utf-8") as fh:
+        json.dump(res, fh)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0 if res["ok"] else 1
+
+
+def pingpong(n: int, tmp: str, executor: str = "single", domain: int = DOMAIN_BASE) -> dict:
+    """Round trips per second between two processes (see the module docstring)."""
+    env = ros_env(domain)
+    out = os.path.join(tmp, f"pingpong_{executor}.json")
+    echo = subprocess.Popen([PY, "-m", "bench.ros_loop", "pingpong-echo", "--executor",
+                             executor], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.perf_counter()
+    c0 = cpu_seconds(echo.pid)
+    try:
+        drive = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-drive", "--n", str(n),
+                                "--out", out, "--executor", executor], cwd=REPO, env=env,
+                               capture_output=True, text=True, timeout=120)
+        c1 = cpu_seconds(echo.pid)
+    finally:
+        codes = _stop({"echo": echo})
+    wall = time.perf_counter() - t0
+    if drive.returncode != 0 or not os.path.exists(out):
+        return {"ok": False, "executor": executor, "reason": f"ping-pong failed (rc "
+                f"{drive.returncode}): {drive.stderr[-400:]}"}
+    with open(out, encoding="utf-8") as fh:
+        res = json.load(fh)
+    res["echo_exit_code"] = codes["echo"]
+    res["domain"] = domain
+    if c0 is not None and c1 is not None:
+        res["echo_cpu_share"] = (c1 - c0) / wall
+    return res
+
+
+# =============================================================================================
+# the graph: monitor process + the three nodes
+# =============================================================================================
+
+def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: float = 10.0,
+            executor: str = "events", topics: str = "state,diagnostics") -> int:
+    """Record arrival times of ``position`` and ``robust_adaptive_controller/state``, and the
+    last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
+    monitor does not drop what it falls behind on; it never publishes."""
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.task import Future
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node("bench_monitor")
+    deep = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE)
+    pos_stamp, pos_arrival, st_stamp, st_arrival = [], [], [], []
+    diags = {}
+
+    def on_pos(msg):
+        pos_arrival.append(time.time_ns())
+        pos_stamp.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+    def on_state(msg):
+        st_arrival.append(time.time_ns())
+        st_stamp.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+    def on_diag(msg):
+        t = time.time_ns()
+        for st in msg.status:
+            diags.setdefault(st.name, []).append(
+                {"arrival": t, "level": int.from_bytes(st.level, "little")
+                 if isinstance(st.level, bytes) else int(st.level), "message": st.message,
+                 "values": {kv.key: kv.value for kv in st.values}})
+
+    wanted = set(topics.split(","))
+    done = []
+    if "position" in wanted:
+        node.create_subscription(JointState, "position", on_pos, deep)
+    if "state" in wanted:
+        node.create_subscription(JointState, "robust_adaptive_controller/state", on_state, deep)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+    if "done" in wanted:
+        from std_msgs.msg import Bool
+        from rclpy.qos import DurabilityPolicy
+        latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node.create_subscription(Bool, "piezo_plant/done",
+                                 lambda m: done.append(time.time_ns()) if m.data else None,
+                                 latched)
+    ex = _executor(executor)
+    ex.add_node(node)
+    never = Future()
+    t_start = time.monotonic()
+    first = None
+    last_n, last_change = 0, time.monotonic()
+    def progress():
+        n = len(pos_arrival) + len(st_arrival)
+        for h in diags.values():
+            n += len(h)
+        return n
+
+    while rclpy.ok():
+        ex.spin_until_future_complete(never, timeout_sec=0.1)
+        now = time.monotonic()
+        if (pos_arrival or st_arrival) and first is None:
+            first = now
+        n = progress()
+        if n != last_n:
+            last_n, last_change = n, now
+        if first is not None and duration > 0 and now - first >= duration:
+            break
+        if max_samples and len(st_arrival) >= max_samples:
+            break
+        if done:
+            break
+        if now - last_change > idle_timeout:
+            break
+        if now - t_start > 600.0:
+            break
+    # a last look at /diagnostics (the nodes publish about once a second)
+    t_end = time.monotonic() + 1.2
+    while time.monotonic() < t_end:
+        ex.spin_until_future_complete(never, timeout_sec=0.1)
+    with open(out_path, "w", encoding="utf-8") as fh:
+        json.dump({"pos_stamp": pos_stamp, "pos_arrival": pos_arrival, "state_stamp": st_stamp,
+                   "state_arrival": st_arrival, "diagnostics": diags, "done": done}, fh)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def _node_cmd(name: str, params: list, params_file: str) -> list:
+    pkg, mod = NODE_MODULES[name]
+    cmd = [PY, "-m", f"{pkg}.{mod}", "--ros-args", "--params-file", params_file]
+    for p in params:
+        cmd += ["-p", p]
+    return cmd
+
+
+def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
+              params_file: str | None = None) -> dict:
+    """Start monitor + the three nodes; return the monitor's record and CPU per node."""
+    params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
+    env = ros_env(domain)
+    rec = os.path.join(tmp, f"monitor_{mode}.json")
+    lock = mode == "lockstep"
+    extra = {"plant": [], "trajectory": [], "controller": []}
+    if lock:
+        extra["plant"] = ["lockstep:=true", "use_sim_time:=true", f"steps:={steps}"]
+        extra["trajectory"] = ["use_sim_time:=true", "cycles:=1000"]
+        extra["controller"] = ["use_sim_time:=true"]
+    else:
+        extra["trajectory"] = ["cycles:=1000"]
+    logs = {}
+    procs = {}
+    mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
+               "--duration", str(0 if lock else duration),
+               "--topics", "diagnostics,done" if lock else "state,diagnostics"]
+    procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL)
+    time.sleep(1.0)
+    # the plant last: it starts sampling at once; controller and trajectory must be listening
+    for name in ("controller", "trajectory", "plant"):
+        logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
+        procs[name] = subprocess.Popen(_node_cmd(name, extra[name], params_file), cwd=REPO,
+                                       env=env, stdout=logs[name], stderr=subprocess.STDOUT)
+        if name != "plant":
+            time.sleep(1.5)
+    t0 = time.perf_counter()
+    timeout = (duration + 60.0) if not lock else max(60.0, steps / 200.0)
+    cpu_trace = []          # (wall ns, {node: cpu s}) every 0.1 s, for the measurement window
+    while procs["monitor"].poll() is None and time.perf_counter() - t0 < timeout:
+        cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid)
+                                           for n in ("plant", "trajectory", "controller")}))
+        time.sleep(0.1)
+    cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid)
+                                       for n in ("plant", "trajectory", "controller")}))
+    wall = time.perf_counter() - t0
+    alive = {n: p.poll() is None for n, p in procs.items()}
+    codes = _stop(procs)
+    for fh in logs.values():
+        fh.close()
+    res = {"mode": mode, "domain": domain, "wall_s": wall, "exit_codes": codes,
+           "alive_at_end": alive, "cpu_trace": cpu_trace}
+    if not os.path.exists(rec):
+        res["ok"] = False
+        res["reason"] = "monitor wrote nothing"
+        return res
+    with open(rec, encoding="utf-8") as fh:
+        res["record"] = json.load(fh)
+    r_ = res["record"]
+    res["ok"] = (len(r_["state_stamp"]) > 10) if not lock else bool(r_["diagnostics"])
+    if not res["ok"]:
+        tails = {}
+        for name in ("plant", "trajectory", "controller"):
+            try:
+                with open(os.path.join(tmp, f"{mode}_{name}.log"), encoding="utf-8") as fh:
+                    tails[name] = fh.read()[-600:]
+            except OSError:
+                pass
+        res["reason"] = f"too few observations; node logs: {tails}"
+    return res
+
+
+def cpu_over(trace: list, w0_ns: int, w1_ns: int) -> dict:
+    """CPU share (of one core) of each node between two wall instants, from the 0.1 s trace."""
+    inside = [(t, c) for t, c in trace if w0_ns <= t <= w1_ns]
+    if len(inside) < 2:
+        return {}
+    (ta, ca), (tb, cb) = inside[0], inside[-1]
+    return {n: ((cb[n] - ca[n]) / ((tb - ta) * 1e-9) if ca.get(n) is not None
+                and cb.get(n) is not None else None) for n in ca}
+
+
+def _diag_rate(history: list, key_samples: str = "samples") -> float:
+    """Samples per second between the first and the last diagnostics report of a node."""
+    pts = [(h["arrival"], float(h["values"][key_samples])) for h in history
+           if key_samples in h["values"]]
+    if len(pts) < 2 or pts[-1][0] == pts[0][0]:
+        return float("nan")
+    return (pts[-1][1] - pts[0][1]) / ((pts[-1][0] - pts[0][0]) * 1e-9)
+
+
+def _node_history(rec: dict, key: str) -> list:
+    return next((v for k, v in rec.get("diagnostics", {}).items() if key in k), [])
+
+
+def analyse_realtime(res: dict, fs: float = 2500.0) -> dict:
+    """Rate, latency and deadline misses of a real-time run.
+
+    The window is the span of the plant's diagnostics reports; its samples and late ticks are
+    the differences of the plant's counters over it. Each controller output (``~/state``) whose
+    stamp falls inside is counted on time when it arrived within one period of its stamp;
+    ``missed`` = 1 - on-time outputs / plant samples (never computed, or late)."""
+    import numpy as np
+    rec = res["record"]
+    period_ns = int(round(1e9 / fs))
+    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
+    ctrl = _node_history(rec, "robust_adaptive_controller")
+    if len(plant) < 2:
+        return {"ok": False, "reason": "fewer than two plant diagnostics reports"}
+    a, b = plant[0], plant[-1]
+    w0, w1 = a["arrival"], b["arrival"]
+    span = (w1 - w0) * 1e-9
+    n_samples = float(b["values"]["samples"]) - float(a["values"]["samples"])
+    late = float(b["values"].get("deadline_misses", "nan")) - \
+        float(a["values"].get("deadline_misses", "nan"))
+    ss = np.asarray(rec["state_stamp"], dtype=np.int64)
+    sa = np.asarray(rec["state_arrival"], dtype=np.int64)
+    inside = (ss >= w0) & (ss < w1)
+    lat = (sa[inside] - ss[inside]) * 1e-9
+    _, first_idx = np.unique(ss[inside], return_index=True)
+    lat_first = lat[first_idx]
+    on_time = int(np.count_nonzero(lat_first <= period_ns * 1e-9))
+    out = {"ok": True, "span_s": span, "samples": int(n_samples),
+           "achieved_rate_hz": n_samples / span if span > 0 else float("nan"),
+           "target_rate_hz": fs,
+           "late_ticks_share": late / n_samples if n_samples else float("nan"),
+           "plant_max_interval_s": float(b["values"].get("max_interval_s", "nan")),
+           "outputs_in_window": int(len(lat_first)),
+           "controller_computed_share": len(lat_first) / n_samples if n_samples else float("nan"),
+           "latency_median_s": _pctl(lat_first, 50), "latency_p99_s": _pctl(lat_first, 99),
+           "latency_max_s": float(lat_first.max()) if len(lat_first) else float("nan"),
+           "missed_share": 1.0 - on_time / n_samples if n_samples else float("nan"),
+           "plant_diagnostics": b["values"],
+           "controller_diagnostics": ctrl[-1]["values"] if ctrl else {},
+           "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
+    return out
+
+
+def analyse_lockstep(res: dict, steps: int) -> dict:
+    """Steps per second from the plant's diagnostics (sample counter over wall time) while it
+    was stepping; the monitor subscribes to nothing of the loop, so it cannot slow it down."""
+    rec = res["record"]
+    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
+    running = [h for h in plant if 0 < float(h["values"]["samples"]) < steps]
+    if len(running) < 2:
+        return {"ok": False, "reason": f"fewer than two plant diagnostics reports while "
+                f"stepping ({len(running)}); run more steps"}
+    a, b = running[0], running[-1]
+    w0, w1 = a["arrival"], b["arrival"]
+    span = (w1 - w0) * 1e-9
+    n = float(b["values"]["samples"]) - float(a["values"]["samples"])
+    sps = n / span
+    return {"ok": True, "samples": int(n), "span_s": span, "steps_per_s": sps,
+            "real_time_factor_2500hz": sps / 2500.0, "finished": bool(rec.get("done")),
+            "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
+
+
+def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> dict:
+    """Everything of the module docstring; graph parts skipped when the nodes are missing."""
+    log = log or (lambda s: None)
+    dom = {k: domain_base + v for k, v in DOMAINS.items()}
+    out = {}
+    n_pp = 2000 if quick else 20000
+    for ex in PINGPONG_EXECUTORS:
+        log(f"[ros] ping-pong ({ex} executor), {n_pp} round trips")
+        out[f"pingpong_{ex}"] = pingpong(n_pp, tmp, executor=ex, domain=dom[f"pingpong_{ex}"])
+    ok, missing = nodes_available()
+    if not ok:
+        reason = f"SKIPPED: node executables not available ({missing})"
+        out["realtime"] = {"ok": False, "skipped": True, "reason": reason}
+        out["lockstep"] = {"ok": False, "skipped": True, "reason": reason}
+        log(f"[ros] {reason}")
+        return out
+    dur = 4.0 if quick else 20.0
+    log(f"[ros] real time at 2.5 kHz for {dur:g} s")
+    rt = run_graph(tmp, dom["realtime"], "realtime", duration=dur)
+    out["realtime"] = dict(analyse_realtime(rt), exit_codes=rt["exit_codes"]) if rt["ok"] \
+        else {k: v for k, v in rt.items() if k not in ("record", "cpu_trace")}
+    steps = 5000 if quick else 30000
+    log(f"[ros] lockstep, {steps} steps")
+    ls = run_graph(tmp, dom["lockstep"], "lockstep", steps=steps)
+    out["lockstep"] = dict(analyse_lockstep(ls, steps), exit_codes=ls["exit_codes"]) if ls["ok"] \
+        else {k: v for k, v in ls.items() if k not in ("record", "cpu_trace")}
+    for ex in PINGPONG_EXECUTORS:
+        pp = out[f"pingpong_{ex}"]
+        if out["lockstep"].get("ok") and pp.get("ok"):
+            out["lockstep"][f"ratio_to_pingpong_{ex}"] = (out["lockstep"]["steps_per_s"]
+                                                          / pp["round_trips_per_s"])
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="bench.ros_loop helper processes")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("pingpong-echo")
+    e.add_argument("--executor", default="single", choices=("single", "events"))
+    d = sub.add_parser("pingpong-drive")
+    d.add_argument("--n", type=int, default=10000)
+    d.add_argument("--out", required=True)
+    d.add_argument("--executor", default="single", choices=("single", "events"))
+    m = sub.add_parser("monitor")
+    m.add_argument("--out", required=True)
+    m.add_argument("--duration", type=float, default=10.0)
+    m.add_argument("--max-samples", type=int, default=0)
+    m.add_argument("--topics", default="state,diagnostics")
+    args = ap.parse_args(argv)
+    if args.cmd == "pingpong-echo":
+        return pingpong_echo(args.executor)
+    if args.cmd == "pingpong-drive":
+        return pingpong_drive(args.n, args.out, args.executor)
+    return monitor(args.duration, args.out, args.max_samples, topics=args.topics)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,404 @@
+"""Reproducible gain tuning in the in-process simulator (the PID and a "tuned" set of the law).
+
+    python -m bench.tune [--which law|pid|pid_ff|all] [--seed 1] [--quick] [--write]
+
+Procedure (the same for every controller; everything seeded, so the same command gives the same
+gains on any machine whose floating point is IEEE-754):
+
+* **Scenario**: the paper's Fig. 3 trajectory on the nominal simulated stage
+  (``StageParams()``: m = 0.105, b = 3000, k = 2e6, Bouc-Wen, v_dc = 2 V, noise seed 1).
+* **Objective**: the maximum |x - x_d| during motion (``piezo_control.metrics``), minimised.
+* **Constraints** (a candidate failing any is infeasible):
+  1. nominal run: *stable* (``bench.common.STABLE_RULE``), **no** saturated sample, and the
+     steady-state error at most ``STEADY_MAX_M`` (0.1 um: a set that only moves well is no use);
+  2. stability margin: the same gains on the 8 plants with m, b, k each at 0.7x or 1.3x nominal
+     (every corner of the +-30 % box) must each be stable, never saturate, and keep their max
+     error during motion within ``MARGIN_RATIO`` (2x) of the nominal one;
+  3. the law only: the paper's own gain conditions (32), (34) and m* > 0 hold at the nominal
+     plant (``law.check_stability``).
+* **Search**: numbers are searched on a log scale inside the box of :data:`SPACES` (the
+  velocity estimator is a choice of two), and every candidate is rounded to 3 significant
+  digits *before* it is evaluated (so the stored numbers are exactly the evaluated ones).
+  Phase 1: ``n_random`` (1500) log-uniform candidates drawn with
+  ``numpy.random.default_rng(seed)``, plus the start point of :data:`START`; candidates are
+  checked for feasibility in order of objective (so the 8-run margin check is only paid by
+  contenders) until ``n_starts`` (3) feasible ones are found; the start point is added if
+  feasible. Phase 2, from each of them: coordinate search -- for step factors 4, 2, 1.41,
+  1.19, 1.09, each coordinate is multiplied and divided by the factor (or switched to the other
+  choice) in turn, and a change is kept when it is feasible and lowers the objective; a factor
+  is repeated while its sweep improved (at most 3 sweeps). The best end point wins.
+* ``d`` of the law is searched with ``delta_v_hd = d - epsilon_robust`` (eq. 20 with equality).
+
+``--write`` stores the result in ``config/tuned_law.yaml`` / ``config/tuned_pid.yaml`` (ROS
+parameter files holding only the overridden ``/**/robust_adaptive_controller`` parameters);
+``pid_ff`` (the PID with feed-forward, an extra baseline of the bench) goes to
+``bench/tuned_pid_ff.yaml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from bench.common import (TUNED_LAW_YAML, TUNED_PID_FF_YAML, TUNED_PID_YAML, Candidate,
+                          evaluate, machine)
+from piezo_control.law import Gains, check_stability
+from piezo_control.pid import PidGains
+from piezo_sim.plant import StageParams
+
+STEADY_MAX_M = 0.1e-6
+MARGIN_RATIO = 2.0
+MARGIN_SCALE = 0.3
+NOMINAL = StageParams()
+FACTORS = (4.0, 2.0, 1.41, 1.19, 1.09)
+
+# name: (low, high) searched on a log scale, or a tuple of choices (strings); the start point of
+# each search is given below.
+ESTIMATORS = ("backward_difference", "filtered_difference")
+SPACES = {
+    "law": {
+        "k_p": (1e3, 1e7), "k_v": (1.0, 1e4), "k_s": (1.0, 1e4),
+        "K_inv0": (1e2, 1e10), "K_inv1": (1e2, 1e12), "K_inv2": (1e2, 1e15),
+        "K_inv3": (1e3, 1e8), "alpha": (1e-3, 1e-1), "boundary_layer": (1e-3, 1.0),
+        "m_eq": (0.01, 0.104), "d": (1.0, 100.0),
+        "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
+    },
+    "pid": {"p": (1e4, 1e7), "i": (1e7, 1e11), "d": (1.0, 1e4),
+            "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0)},
+    "pid_ff": {"p": (1e4, 1e7), "i": (1e7, 1e11), "d": (1.0, 1e4),
+               "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
+               "ff_velocity": (10.0, 1e4), "ff_acceleration": (1e-3, 1.0)},
+}
+_G = Gains()
+START = {
+    "law": {"k_p": _G.k_p, "k_v": _G.k_v, "k_s": _G.k_s, "K_inv0": _G.K_inv[0],
+            "K_inv1": _G.K_inv[1], "K_inv2": _G.K_inv[2], "K_inv3": _G.K_inv[3],
+            "alpha": _G.alpha, "boundary_layer": _G.boundary_layer, "m_eq": _G.m_eq,
+            "d": _G.d, "velocity_estimator": _G.velocity_estimator,
+            "velocity_cutoff_hz": _G.velocity_cutoff_hz},
+    "pid": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
+            "velocity_cutoff_hz": 500.0},
+    "pid_ff": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
+               "velocity_cutoff_hz": 500.0, "ff_velocity": 3000.0, "ff_acceleration": 0.1},
+}
+
+
+def round_sig(v: float, sig: int = 3) -> float:
+    """``v`` rounded to ``sig`` significant digits (as the stored YAML holds it)."""
+    if v == 0.0 or not math.isfinite(v):
+        return v
+    return float(f"{v:.{sig - 1}e}")
+
+
+def to_gains(which: str, x: dict):
+    """The Gains / PidGains of a point of the search space."""
+    if which == "law":
+        eps_r = _G.epsilon_robust
+        return Gains(k_p=x["k_p"], k_v=x["k_v"], k_s=x["k_s"],
+                     K_inv=(x["K_inv0"], x["K_inv1"], x["K_inv2"], x["K_inv3"]),
+                     alpha=x["alpha"], boundary_layer=x["boundary_layer"], m_eq=x["m_eq"],
+                     d=x["d"], delta_v_hd=max(0.0, x["d"] - eps_r),
+                     velocity_estimator=x["velocity_estimator"],
+                     velocity_cutoff_hz=x["velocity_cutoff_hz"])
+    return PidGains(anti_windup="conditional", **x)
+
+
+def margin_plants() -> list:
+    """The 8 corners of the +-30 % (m, b, k) box around the nominal stage."""
+    out = []
+    for fm in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
+        for fb in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
+            for fk in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
+                out.append(replace(NOMINAL, m=NOMINAL.m * fm, b=NOMINAL.b * fb,
+                                   k=NOMINAL.k * fk))
+    return out
+
+
+class Tuner:
+    """The search of the module docstring for one controller kind."""
+
+    def __init__(self, which: str, seed: int = 1, n_random: int = 1500, n_starts: int = 3,
+                 factors=FACTORS, max_sweeps: int = 3, log=None):
+        self.which = which
+        self.kind = "law" if which == "law" else "pid"
+        self.space = SPACES[which]
+        self.names = list(self.space)
+        self.seed = seed
+        self.n_random = n_random
+        self.n_starts = n_starts
+        self.factors = tuple(factors)
+        self.max_sweeps = max_sweeps
+        self.log = log or (lambda msg: None)
+        self.margin = margin_plants()
+        self.runs = 0
+        self._nominal_cache = {}
+        self._feasible_cache = {}
+
+    def _key(self, x):
+        return tuple(x[n] for n in self.names)
+
+    def clip_round(self, x: dict) -> dict:
+        out = {}
+        for n in self.names:
+            if isinstance(self.space[n][0], str):
+                out[n] = x[n]
+                continue
+            lo, hi = self.space[n]
+            out[n] = round_sig(min(max(x[n], lo), hi))
+        return out
+
+    def nominal(self, x: dict) -> dict:
+        """Objective and nominal constraints of a point (cached)."""
+        key = self._key(x)
+        got = self._nominal_cache.get(key)
+        if got is not None:
+            return got
+        try:
+            gains = to_gains(self.which, x)
+        except ValueError as exc:
+            res = {"J": math.inf, "ok": False, "why": f"invalid: {exc}"}
+            self._nominal_cache[key] = res
+            return res
+        if self.kind == "law":
+            rep = check_stability(gains, NOMINAL.m, NOMINAL.b, NOMINAL.k)
+            if not rep.ok:
+                res = {"J": math.inf, "ok": False, "why": "check_stability fails at nominal"}
+                self._nominal_cache[key] = res
+                return res
+        m = evaluate(NOMINAL, Candidate("x", self.kind, gains))
+        self.runs += 1
+        J = m["max_abs_error_motion_m"]
+        why = None
+        if not m["stable"]:
+            why = "unstable at nominal"
+        elif m["saturated_samples"] != 0:
+            why = "saturates at nominal"
+        elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
+            why = "steady error > 0.1 um at nominal"
+        res = {"J": J if why is None else math.inf, "J_raw": J, "ok": why is None, "why": why,
+               "metrics": m}
+        self._nominal_cache[key] = res
+        return res
+
+    def feasible(self, x: dict) -> tuple:
+        """(ok, worst margin-plant ratio, reason): constraint 2 for a nominal-feasible point."""
+        key = self._key(x)
+        got = self._feasible_cache.get(key)
+        if got is not None:
+            return got
+        nom = self.nominal(x)
+        if not nom["ok"]:
+            return (False, math.inf, nom["why"])
+        gains = to_gains(self.which, x)
+        worst = 0.0
+        res = (True, 0.0, None)
+        for sp in self.margin:
+            m = evaluate(sp, Candidate("x", self.kind, gains))
+            self.runs += 1
+            ratio = m["max_abs_error_motion_m"] / nom["J"]
+            worst = max(worst, ratio)
+            if not m["stable"]:
+                res = (False, math.inf, f"unstable at m={sp.m:.4g} b={sp.b:.4g} k={sp.k:.4g}")
+                break
+            if m["saturated_samples"] != 0:
+                res = (False, ratio, f"saturates at m={sp.m:.4g} b={sp.b:.4g} k={sp.k:.4g}")
+                break
+            if ratio > MARGIN_RATIO:
+                res = (False, ratio, f"error x{ratio:.2f} at m={sp.m:.4g} b={sp.b:.4g} "
+                       f"k={sp.k:.4g}")
+                break
+        else:
+            res = (True, worst, None)
+        self._feasible_cache[key] = res
+        return res
+
+    def _coordinate(self, best: dict, best_J: float) -> tuple:
+        """Coordinate search from a feasible point (module docstring, phase 2)."""
+        hist = []
+        for f in self.factors:
+            for _ in range(self.max_sweeps):
+                improved = False
+                for n in self.names:
+                    if isinstance(self.space[n][0], str):
+                        moves = [c for c in self.space[n] if c != best[n]]
+                    else:
+                        moves = [best[n] * f, best[n] / f]
+                    for value in moves:
+                        x = dict(best)
+                        x[n] = value
+                        x = self.clip_round(x)
+                        if x == best:
+                            continue
+                        J = self.nominal(x)["J"]
+                        if J < best_J and self.feasible(x)[0]:
+                            best, best_J, improved = x, J, True
+                            break
+                if not improved:
+                    break
+            hist.append((f, best_J))
+        return best, best_J, hist
+
+    def search(self) -> dict:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(self.seed)
+        start = self.clip_round(START[self.which])
+        pool = [start]
+        for _ in range(self.n_random):
+            x = {}
+            for n in self.names:
+                if isinstance(self.space[n][0], str):
+                    x[n] = self.space[n][int(rng.integers(len(self.space[n])))]
+                    continue
+                lo, hi = self.space[n]
+                x[n] = math.exp(rng.uniform(math.log(lo), math.log(hi)))
+            pool.append(self.clip_round(x))
+        scored = [(self.nominal(x)["J"], i, x) for i, x in enumerate(pool)]
+        scored.sort(key=lambda s: (s[0], s[1]))
+        starts, checked = [], 0
+        for J, _, x in scored:
+            if not math.isfinite(J) or len(starts) >= self.n_starts:
+                break
+            checked += 1
+            if self.feasible(x)[0]:
+                starts.append((x, J))
+        start_nom = self.nominal(start)
+        start_feas = self.feasible(start)
+        if start_feas[0] and all(x != start for x, _ in starts):
+            starts.append((start, start_nom["J"]))
+        self.log(f"[tune {self.which}] random phase: {len(pool)} candidates, "
+                 f"{sum(1 for s in scored if math.isfinite(s[0]))} nominal-feasible, "
+                 f"{checked} margin-checked; start points "
+                 + ", ".join(f"{J * 1e6:.4f}" for _, J in starts) + " um")
+        if not starts:
+            return {"which": self.which, "ok": False, "runs": self.runs,
+                    "reason": "no feasible candidate"}
+        best, best_J, history = None, math.inf, []
+        for k, (x0, J0) in enumerate(starts):
+            x, J, hist = self._coordinate(x0, J0)
+            self.log(f"[tune {self.which}] start {k}: {J0 * 1e6:.4f} -> {J * 1e6:.4f} um "
+                     f"({self.runs} runs, {time.perf_counter() - t0:.0f} s)")
+            history.append({"start": k, "from_m": J0, "to_m": J, "steps": hist})
+            if J < best_J:
+                best, best_J = x, J
+        nom = self.nominal(best)
+        ok, worst, _ = self.feasible(best)
+        return {"which": self.which, "ok": ok, "x": best, "objective_m": best_J,
+                "worst_margin_ratio": worst, "nominal_metrics": _jsonable(nom["metrics"]),
+                "runs": self.runs, "seconds": time.perf_counter() - t0,
+                "history": history, "seed": self.seed, "n_random": self.n_random,
+                "n_starts": self.n_starts,
+                "factors": list(self.factors),
+                "space": {k: list(v) for k, v in self.space.items()}}
+
+
+def _jsonable(d: dict) -> dict:
+    return {k: (v if not isinstance(v, float) or math.isfinite(v) else str(v))
+            for k, v in d.items()}
+
+
+def overrides(which: str, x: dict) -> dict:
+    """The controller-node parameters a result overrides (the content of the tuned YAML)."""
+    if which == "law":
+        g = to_gains("law", x)
+        return {"k_p": g.k_p, "k_v": g.k_v, "K_inv": list(g.K_inv), "alpha": g.alpha,
+                "m_eq": g.m_eq, "boundary_layer": g.boundary_layer,
+                "delta_v_hd": g.delta_v_hd, "d": g.d, "k_s": g.k_s,
+                "velocity_estimator": g.velocity_estimator,
+                "velocity_cutoff_hz": g.velocity_cutoff_hz}
+    out = {"controller_type": "pid"}
+    g = to_gains(which, x)
+    out.update({"pid_p": g.p, "pid_i": g.i, "pid_d": g.d, "pid_anti_windup": g.anti_windup,
+                "pid_velocity_estimator": g.velocity_estimator,
+                "pid_velocity_cutoff_hz": g.velocity_cutoff_hz})
+    if which == "pid_ff":
+        out.update({"pid_ff_velocity": g.ff_velocity, "pid_ff_acceleration": g.ff_acceleration})
+    return out
+
+
+_FILES = {"law": "config/tuned_law.yaml", "pid": "config/tuned_pid.yaml",
+          "pid_ff": "bench/tuned_pid_ff.yaml"}
+
+
+def yaml_text(which: str, result: dict, command: str) -> str:
+    """A ROS parameter file with only the overridden controller parameters, and its origin."""
+    import yaml
+    ov = overrides(which, result["x"])
+    m = result["nominal_metrics"]
+    what = "the paper's law (eq. 46)" if which == "law" else "the PID baseline (piezo_control.pid)"
+    lines = [
+        f"# Tuned gains of {what} for the simulated stage: GENERATED by",
+        f"#   {command}",
+        f"# (seed {result['seed']}, {result['n_random']} random candidates + coordinate search, "
+        f"{result['runs']} runs; procedure: bench/tune.py, BENCHMARKS.md).",
+        f"# Nominal plant: max error during motion {m['max_abs_error_motion_m'] * 1e6:.4f} um, "
+        f"steady {m['max_abs_error_steady_m'] * 1e6:.4f} um, max {m['max_voltage_v']:.2f} V, "
+        f"no saturation;",
+        f"# worst of the 8 +-30 % (m, b, k) corner plants: x{result['worst_margin_ratio']:.2f} "
+        "of the nominal error.",
+        "# Use it on top of config/paper.yaml: --params-file config/paper.yaml --params-file "
+        + _FILES[which],
+    ]
+    if which != "law":
+        lines.append("# controller_type and the pid_* parameters are read by the controller node "
+                     "(controller_type: pid selects piezo_control.pid.Pid).")
+    lines += ["/**/robust_adaptive_controller:", "  ros__parameters:"]
+    for k, v in ov.items():   # block style, one parameter a line (as config/paper.yaml)
+        text = yaml.safe_dump(v, default_flow_style=True, width=1000).strip()
+        if text.endswith("\n..."):
+            text = text[:-4].strip()
+        lines.append(f"    {k}: {text}")
+    return "\n".join(lines) + "\n"
+
+
+def tune(which: str, seed: int = 1, quick: bool = False, log=None) -> dict:
+    """Run the tuning of one controller kind (quick: a small budget, for the harness test)."""
+    if quick:
+        t = Tuner(which, seed=seed, n_random=12, n_starts=1, factors=(2.0,), max_sweeps=1,
+                  log=log)
+    else:
+        t = Tuner(which, seed=seed, log=log)
+    return t.search()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--which", default="all", choices=("law", "pid", "pid_ff", "all"))
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="tiny budget (harness check only)")
+    ap.add_argument("--write", action="store_true",
+                    help="write config/tuned_law.yaml, config/tuned_pid.yaml and "
+                    "bench/tuned_pid_ff.yaml")
+    ap.add_argument("--json", default=None, help="write all results to this JSON file")
+    args = ap.parse_args(argv)
+    which = ("law", "pid", "pid_ff") if args.which == "all" else (args.which,)
+    cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])
+    results = {}
+    for w in which:
+        res = tune(w, seed=args.seed, quick=args.quick, log=lambda s: print(s, flush=True))
+        results[w] = res
+        if res.get("ok"):
+            print(f"{w}: objective {res['objective_m'] * 1e6:.4f} um, worst margin "
+                  f"x{res['worst_margin_ratio']:.2f}, {res['runs']} runs, "
+                  f"{res['seconds']:.0f} s: {res['x']}")
+        else:
+            print(f"{w}: no feasible set ({res.get('reason')})")
+        if args.write and res.get("ok"):
+            path = {"law": TUNED_LAW_YAML, "pid": TUNED_PID_YAML, "pid_ff": TUNED_PID_FF_YAML}[w]
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(yaml_text(w, res, cmd.strip()))
+            print(f"wrote {path}")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump({"command": cmd.strip(), "machine": machine(), "results": results}, fh,
+                      indent=1, default=str)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""The benchmark harness runs end to end (`python -m bench --quick`) and writes its JSON and
+Markdown; no timing is asserted (timings on a shared machine are results, not requirements)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    md = out / "BENCHMARKS.md"
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench", "--quick", "--out", str(out), "--write-md",
+         "--md", str(md), "--ros-domain-base", "131"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    with open(out / "benchmarks.json", encoding="utf-8") as fh:
+        result = json.load(fh)
+    return out, md, result
+
+
+def test_json_states_command_machine_and_date(quick_run):
+    _, _, r = quick_run
+    assert r["command"].startswith("python -m bench --quick")
+    assert r["mode"] == "quick"
+    for key in ("date", "cores", "python", "rclpy"):
+        assert key in r["machine"]
+
+
+def test_tracking_table_has_every_controller_with_its_metrics(quick_run):
+    _, _, r = quick_run
+    tr = r["sections"]["tracking"]
+    for name in ("paper law (Section VI gains)", "tuned law", "tuned PID",
+                 "paper law, adaptation off (K^-1 = 0)", "paper law, robust term off (d = 0)",
+                 "paper law, sign switching (eq. 18)"):
+        assert name in tr
+        for key in ("max_abs_error_motion_m", "rms_error_motion_m", "max_abs_error_steady_m",
+                    "max_voltage_v", "saturated_samples"):
+            assert key in tr[name]
+
+
+def test_robustness_section_has_distributions_and_a_plot(quick_run):
+    out, _, r = quick_run
+    rob = r["sections"]["robustness"]
+    assert rob["n"] >= 10
+    for c in rob["controllers"].values():
+        assert 0.0 <= c["share_stable"] <= 1.0
+        assert set(c["max_error_motion_m"]) >= {"median", "p95", "max"}
+        assert set(c["max_error_steady_m"]) >= {"median", "p95", "max"}
+    assert (out / "robustness.png").stat().st_size > 1000
+
+
+def test_simulator_tuning_ros_and_goal_sections_are_present(quick_run):
+    _, _, r = quick_run
+    s = r["sections"]
+    assert s["simulator"]["throughput"]["loop_law_steps_per_s"] > 0
+    assert "max_dev_x_m" in s["simulator"]["accuracy"]
+    assert set(s["tuning"]["check"]) >= {"law", "pid"}
+    assert "quick_search" in s["tuning"]
+    # the ROS part either measured or says why not
+    for part in ("pingpong_single", "realtime", "lockstep"):
+        assert "ok" in s["ros"][part] or s["ros"].get("skipped")
+    assert all({"goal", "met", "detail"} <= set(g) for g in r["goals"])
+
+
+def test_markdown_is_written_with_its_sections(quick_run):
+    _, md, _ = quick_run
+    text = md.read_text(encoding="utf-8")
+    for heading in ("## Goals of issue 6", "## 1. Tracking", "## 2. Robustness",
+                    "## 3. The ROS loop", "## 4. Lockstep", "## 5. The in-process simulator"):
+        assert heading in text
