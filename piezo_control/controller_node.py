@@ -1,0 +1,500 @@
+"""``robust_adaptive_controller``: the paper's law (eq. 46) as a ROS 2 node.
+
+    ros2 run piezo_control robust_adaptive_controller --ros-args --params-file config/paper.yaml
+    python -m piezo_control.controller_node --ros-args --params-file config/paper.yaml
+
+A thin shell around :class:`piezo_control.law.RobustAdaptiveController`: it converts messages,
+owns the parameters (``schemas.CONTROLLER``), the timing and the safety rules; no control
+mathematics lives here.
+
+Timing. The law runs on each ``position`` message (no timer: chained timers add latency), at the
+measurement's stamp ``t_k``, with the reference *for that stamp*:
+
+* lockstep / sim time (``use_sim_time: true``): the setpoint whose stamp equals ``t_k``.
+  Setpoints are buffered by stamp; a position that arrives before its setpoint is kept pending
+  and computed when the setpoint arrives, so the arrival order of the two topics cannot change
+  the result. Exactly one ``voltage`` is published per accepted ``position`` (the plant pairs
+  them by count); a copy of the last answered sample (the plant sends sample 0 again when its
+  answer did not come) is answered again with the same voltage, without a new update. If the
+  matching setpoint never comes (a bag without it), the pending sample is computed as in real
+  time as soon as a later setpoint or position shows it will not.
+* real time: the newest setpoint with stamp <= ``t_k``, extrapolated to ``t_k`` with its velocity
+  and acceleration (``x + v dt + a dt^2/2``) over at most two sample periods; an older one is
+  held (its position, zero velocity and acceleration). Older than ``setpoint_timeout``: the same
+  hold, reported as WARN. Before the first setpoint the safe voltage is published and the law
+  is not run.
+
+Safety (issue 5). Bad ``position`` (non-finite, empty, several joints, another or no joint name)
+and bad ``setpoint`` messages (non-finite, no point, no position, joint mismatch; missing
+velocities/accelerations are taken as 0) are ignored, counted and warned about at most once a
+second per reason; a measurement stamp that repeats or goes back is ignored and counted (the law
+never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
+overflow) is counted and the last output is published again. No ``position`` for
+``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state -- the safe voltage
+is published, adaptation frozen, ERROR on ``/diagnostics`` -- left bumplessly when samples return.
+
+Topics: subscribes ``position`` (sensor_msgs/JointState), ``setpoint``
+(trajectory_msgs/JointTrajectory); publishes ``voltage`` (std_msgs/Float64), ``~/state``
+(sensor_msgs/JointState, a stamped named vector), ``/diagnostics``. Services: ``~/reset``
+(std_srvs/Trigger: phi_hat back to phi_hat(0), velocity estimator and history cleared),
+``~/enable`` (std_srvs/SetBool: disabled publishes ``safe_voltage`` and freezes adaptation;
+enabling is bumpless). Parameter changes are validated (refused with the reason), applied with
+``set_gains(bumpless=True)``; a change of a gain or of ``m_hat``/``b_hat``/``k_hat`` re-runs the
+(32)/(34) check and logs a warning when it fails (at start too).
+
+``~/state`` (one message per computed sample, ``header.stamp`` = the measurement's stamp;
+``name[i]`` labels ``position[i]``):
+
+| name | meaning | unit |
+|---|---|---|
+| `e_p` | position error x - x_d | m |
+| `e_p_dot` | velocity error x_dot_hat - x_d_dot | m/s |
+| `x_dot_hat` | estimated velocity | m/s |
+| `sigma` | switching function, eq. 14 | m/s |
+| `s` | s(e_p), eq. 4 | 1 |
+| `s_dot` | time derivative of s, eq. 6 | 1/s |
+| `x_eq_ddot` | equivalent acceleration, eq. 19 | m/s^2 |
+| `phi_hat_m` | estimate of m* (phi_hat[0]) | V s^2/m |
+| `phi_hat_b` | estimate of b (phi_hat[1]) | V s/m |
+| `phi_hat_k` | estimate of k (phi_hat[2]) | V/m |
+| `phi_hat_dc` | estimate of v_dc (phi_hat[3]) | V |
+| `v_p` | proportional term | V |
+| `v_v` | derivative term | V |
+| `v_hat_in` | adaptive feed-forward x_d^T phi_hat, eq. 15 | V |
+| `v_f_e` | known-load term f_e | V |
+| `v_eq` | m_eq x_eq_ddot term | V |
+| `v_s` | k_s sigma term | V |
+| `v_d` | robust term d sat(sigma/Delta) (eq. 46) or d sign(sigma) (eq. 18) | V |
+| `v_in_unsat` | the law's output before the limits | V |
+| `v_in` | published voltage (clamped, or the safe voltage) | V |
+| `saturated` | -1 at v_min, +1 at v_max, 0 inside | 1 |
+| `x` | measured position used | m |
+| `x_d` | desired position used | m |
+| `x_d_dot` | desired velocity used | m/s |
+| `x_d_ddot` | desired acceleration used | m/s^2 |
+| `enabled` | 1 when the law drives the output, 0 when disabled or in the safe state | 1 |
+| `safe_state` | 1 while in the sensor-timeout safe state | 1 |
+"""
+
+from __future__ import annotations
+
+import math
+from array import array
+from collections import deque
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from piezo_control.law import TERM_NAMES, RobustAdaptiveController, check_stability
+from piezo_control.params import ParamError
+from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
+                                       SchemaParameters, guarded, loop_qos, main as run_main,
+                                       observe_qos, stamp_ns, OBSERVE_DEPTH)
+from piezo_control.schemas import CONTROLLER, GAIN_NAMES, gains_from
+from piezo_control.timebase import period_ns, seconds
+
+NODE_NAME = "robust_adaptive_controller"
+STATE_EXTRA = ("x", "x_d", "x_d_dot", "x_d_ddot", "enabled", "safe_state")
+STATE_NAMES = tuple(TERM_NAMES) + STATE_EXTRA
+NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
+SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
+
+
+class BadInput(ValueError):
+    """A message that is ignored: ``reason`` (the counter key) and ``detail``."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+def parse_position(msg, joint: str) -> tuple:
+    """``(t_ns, x)`` of a ``position`` JointState, or :class:`BadInput`."""
+    pos = msg.position
+    names = msg.name
+    if len(pos) == 0:
+        raise BadInput("empty position array")
+    if len(pos) > 1 or len(names) > 1:
+        raise BadInput("several joints", f"names={list(names)}, {len(pos)} positions")
+    if len(names) == 0:
+        raise BadInput("missing joint name", f"expected '{joint}'")
+    if names[0] != joint:
+        raise BadInput("another joint", f"'{names[0]}' (expected '{joint}')")
+    x = float(pos[0])
+    if not math.isfinite(x):
+        raise BadInput("non-finite position", repr(x))
+    return stamp_ns(msg.header.stamp), x
+
+
+def parse_setpoint(msg, joint: str) -> tuple:
+    """``(t_ns, x_d, x_d_dot, x_d_ddot)`` of a ``setpoint`` JointTrajectory, or BadInput.
+
+    The point is for ``header.stamp + time_from_start``; missing velocities/accelerations are 0.
+    """
+    names = msg.joint_names
+    if len(names) != 1 or names[0] != joint:
+        raise BadInput("joint mismatch", f"joint_names={list(names)} (expected ['{joint}'])")
+    if len(msg.points) == 0:
+        raise BadInput("no points")
+    p = msg.points[0]
+    if len(p.positions) != 1:
+        raise BadInput("positions must hold one value", f"{len(p.positions)} values")
+    x = float(p.positions[0])
+    v = float(p.velocities[0]) if len(p.velocities) else 0.0
+    a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
+    if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
+        raise BadInput("non-finite setpoint", f"({x!r}, {v!r}, {a!r})")
+    tfs = p.time_from_start
+    t_ns = stamp_ns(msg.header.stamp) + tfs.sec * 1_000_000_000 + tfs.nanosec
+    return t_ns, x, v, a
+
+
+def reference_at(sp: tuple, t_ns: int, horizon_ns: int) -> tuple:
+    """The reference ``(x_d, x_d_dot, x_d_ddot)`` at ``t_ns`` from setpoint ``sp = (stamp, x, v,
+    a)``: exact at its own stamp, extrapolated (constant acceleration) within ``horizon_ns``,
+    held (position, zero velocity and acceleration) beyond it."""
+    dt_ns = t_ns - sp[0]
+    if dt_ns == 0:
+        return sp[1], sp[2], sp[3]
+    if abs(dt_ns) > horizon_ns:
+        return sp[1], 0.0, 0.0
+    dt = seconds(dt_ns)
+    return sp[1] + dt * (sp[2] + 0.5 * dt * sp[3]), sp[2] + dt * sp[3], sp[3]
+
+
+def _check_safe_voltage(values: dict) -> None:
+    """Node-level rule: the safe voltage must be one the law may output."""
+    sv, lo, hi = values["safe_voltage"], values["v_min"], values["v_max"]
+    if not lo <= sv <= hi:
+        raise ParamError("safe_voltage", sv, f"must be within [v_min, v_max] = [{lo:g}, {hi:g}]")
+
+
+class ControllerNode(Node):
+    """The controller node (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self.params = SchemaParameters(self, CONTROLLER, apply=self._apply,
+                                       check=_check_safe_voltage)
+        v = self.params.values
+        self.joint = v["joint_name"]
+        self.period_ns = period_ns(v["fs"])
+        self.horizon_ns = 2 * self.period_ns
+        self.ctrl = RobustAdaptiveController(gains_from(v))
+        self._report_stability(v)
+        self.sync = bool(self.get_parameter("use_sim_time").value)
+
+        # input state
+        self._last_t_ns = None          # stamp of the last sample answered
+        self._pending = None            # sync mode: (t_ns, x, stamp msg) waiting for its setpoint
+        self._sp_buf: dict = {}         # sync mode: stamp -> setpoint
+        self._sp_order: deque = deque()
+        self._sp_recent: deque = deque(maxlen=8)   # real time: newest setpoints, by stamp
+        self._last_rx_ns = None         # node-clock time of the last good position
+        self._user_enabled = True
+        self._safe_state = False
+        self._setpoint_stale = False
+        self._waiting_setpoint = True
+        # counters
+        self.samples = 0
+        self.update_errors = 0
+        self.unmatched = 0
+        self.stale_samples = 0
+        self.saturated = 0
+        self.no_setpoint = 0
+        self.safe_entries = 0
+        self.duplicates = 0
+        self._last_answer = 0.0
+        self.bad_position = Rejects(self, "position")
+        self.bad_setpoint = Rejects(self, "setpoint")
+        self._rate = RateMeter(seconds(self.period_ns))
+
+        qos = loop_qos(v["qos_reliability"], v["qos_depth"])
+        out = loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync)
+        self.pub_voltage = self.create_publisher(Float64, "voltage", out)
+        self.pub_state = self.create_publisher(
+            JointState, "~/state", observe_qos(max(OBSERVE_DEPTH, v["qos_depth"]), self.sync))
+        self._vmsg = Float64()
+        self._smsg = JointState()
+        self._smsg.name = list(STATE_NAMES)
+        self.create_subscription(JointState, "position", guarded(self, self._on_position), qos)
+        self.create_subscription(JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
+                                 qos)
+        self.create_service(Trigger, "~/reset", guarded(self, self._srv_reset))
+        self.create_service(SetBool, "~/enable", guarded(self, self._srv_enable))
+        self._watchdog = None
+        self._make_watchdog(v["sensor_timeout"])
+        self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
+        mode = "sim time (stamp-matched setpoints)" if self.sync else "real time"
+        self.get_logger().info(f"ready: joint '{self.joint}', {mode}, "
+                               f"QoS {v['qos_reliability']} depth {v['qos_depth']}")
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _report_stability(self, values: dict) -> None:
+        rep = check_stability(self.ctrl.gains, values["m_hat"], values["b_hat"], values["k_hat"])
+        if not rep.ok:
+            fails = "; ".join(f"{c.label}: {c.lhs:.6g} > {c.rhs:.6g} fails" for c in rep.failures())
+            self.get_logger().warning(f"stability conditions (32)/(34) not met: {fails}")
+        return rep
+
+    def _apply(self, values: dict, changed: dict) -> None:
+        gains_changed = any(n in GAIN_NAMES for n in changed)
+        if gains_changed:
+            self.ctrl.set_gains(gains_from(values), bumpless=True)
+        if gains_changed or any(n in NOMINAL_NAMES for n in changed):
+            self._report_stability(values)
+        if ("safe_voltage" in changed or gains_changed) and not self.ctrl.enabled:
+            self.ctrl.set_enabled(False, values["safe_voltage"])
+        if "sensor_timeout" in changed:
+            self._make_watchdog(values["sensor_timeout"])
+        self.get_logger().info("parameters applied: " + ", ".join(
+            f"{k}={v!r}" for k, v in changed.items()))
+
+    def _make_watchdog(self, timeout_s: float) -> None:
+        if self._watchdog is not None:
+            self.destroy_timer(self._watchdog)
+        self._sensor_timeout_ns = int(round(timeout_s * 1e9))
+        # node clock: simulated time in lockstep, so a loop waiting for its plant is not stale
+        self._watchdog = self.create_timer(max(timeout_s / 2.0, 1e-4),
+                                           guarded(self, self._on_watchdog))
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _on_position(self, msg) -> None:
+        try:
+            t_ns, x = parse_position(msg, self.joint)
+        except BadInput as exc:
+            self.bad_position(exc.reason, exc.detail)
+            return
+        pend = self._pending
+        if pend is not None:
+            if t_ns == pend[0]:                # a copy of the sample waiting for its setpoint
+                self.duplicates += 1
+                return
+            if t_ns > pend[0]:                 # its setpoint will not come: do not stall
+                self._compute_pending_fallback()
+        last = self._last_t_ns
+        if last is not None and t_ns <= last:
+            if self.sync and t_ns == last:
+                # lockstep: the plant sends sample 0 again when its answer may have been lost
+                # (an endpoint that matched late); answer it again, without a new update
+                self.duplicates += 1
+                self._vmsg.data = self._last_answer
+                self.pub_voltage.publish(self._vmsg)
+                return
+            self.bad_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
+            return
+        self._last_rx_ns = self.get_clock().now().nanoseconds
+        if self._safe_state:
+            self._leave_safe_state()
+        if self.sync:
+            sp = self._sp_buf.get(t_ns)
+            if sp is None:
+                self._pending = (t_ns, x, msg.header.stamp)
+                return
+            self._compute(t_ns, x, msg.header.stamp, (sp[1], sp[2], sp[3]))
+            return
+        ref = self._reference_realtime(t_ns)
+        if ref is None:
+            self.no_setpoint += 1
+            self._publish_safe()
+            self._last_t_ns = t_ns
+            return
+        self._compute(t_ns, x, msg.header.stamp, ref)
+
+    def _on_setpoint(self, msg) -> None:
+        try:
+            sp = parse_setpoint(msg, self.joint)
+        except BadInput as exc:
+            self.bad_setpoint(exc.reason, exc.detail)
+            return
+        self._waiting_setpoint = False
+        if self.sync:
+            t = sp[0]
+            if t not in self._sp_buf:
+                self._sp_order.append(t)
+                if len(self._sp_order) > SETPOINT_BUFFER:
+                    self._sp_buf.pop(self._sp_order.popleft(), None)
+            self._sp_buf[t] = sp
+            pend = self._pending
+            if pend is not None:
+                if t == pend[0]:
+                    self._pending = None
+                    self._compute(pend[0], pend[1], pend[2], (sp[1], sp[2], sp[3]))
+                elif t > pend[0]:
+                    self._compute_pending_fallback()
+            return
+        recent = self._sp_recent
+        if recent and sp[0] <= recent[-1][0]:
+            if sp[0] == recent[-1][0]:
+                recent[-1] = sp
+                return
+            self.bad_setpoint("stamp not increasing", f"{sp[0]} ns <= {recent[-1][0]} ns")
+            return
+        recent.append(sp)
+
+    def _reference_realtime(self, t_ns: int):
+        recent = self._sp_recent
+        if not recent:
+            return None
+        best = recent[0]
+        for sp in reversed(recent):
+            if sp[0] <= t_ns:
+                best = sp
+                break
+        stale = t_ns - best[0] > self._setpoint_timeout_ns()
+        if stale:
+            self.stale_samples += 1
+            if not self._setpoint_stale:
+                self.get_logger().warning(
+                    f"no setpoint for more than {self.params['setpoint_timeout']:g} s: holding "
+                    f"x_d = {best[1]:.6g} m with zero velocity and acceleration")
+        self._setpoint_stale = stale
+        return reference_at(best, t_ns, self.horizon_ns)
+
+    def _setpoint_timeout_ns(self) -> int:
+        return int(round(self.params["setpoint_timeout"] * 1e9))
+
+    def _compute_pending_fallback(self) -> None:
+        """Sync mode: the pending sample's own setpoint did not come; use the nearest one."""
+        pend, self._pending = self._pending, None
+        t_ns = pend[0]
+        best = None
+        for t in reversed(self._sp_order):
+            if t <= t_ns:
+                best = self._sp_buf[t]
+                break
+        if best is None and self._sp_order:
+            best = self._sp_buf[self._sp_order[0]]
+        self.unmatched += 1
+        if best is None:
+            self.no_setpoint += 1
+            self._publish_safe()
+            self._last_t_ns = t_ns
+            return
+        self._compute(t_ns, pend[1], pend[2], reference_at(best, t_ns, self.horizon_ns))
+
+    # -- the law --------------------------------------------------------------------------------
+    def _compute(self, t_ns: int, x: float, stamp, ref: tuple) -> None:
+        x_d, x_d_dot, x_d_ddot = ref
+        try:
+            v = self.ctrl.update(seconds(t_ns), x, x_d, x_d_dot, x_d_ddot)
+        except ValueError as exc:
+            self.update_errors += 1
+            if self.update_errors <= 3 or self.update_errors % 1000 == 0:
+                self.get_logger().error(f"law refused the sample ({self.update_errors} so far), "
+                                        f"holding {self.ctrl.last_output:g} V: {exc}")
+            v = self.ctrl.last_output
+        self._last_t_ns = t_ns
+        if self.sync:   # setpoints for this stamp and before are used up
+            order, buf = self._sp_order, self._sp_buf
+            while order and order[0] <= t_ns:
+                del buf[order.popleft()]
+        self._vmsg.data = v
+        self._last_answer = v
+        self.pub_voltage.publish(self._vmsg)
+        self.samples += 1
+        self._rate.tick()
+        terms = self.ctrl.terms()
+        if terms["saturated"]:
+            self.saturated += 1
+        s = self._smsg
+        s.header.stamp = stamp
+        vals = array("d", terms.values())
+        vals.extend((x, x_d, x_d_dot, x_d_ddot, 1.0 if self.ctrl.enabled else 0.0,
+                     1.0 if self._safe_state else 0.0))
+        s.position = vals
+        self.pub_state.publish(s)
+
+    def _publish_safe(self) -> None:
+        self._vmsg.data = float(self.params["safe_voltage"])
+        self.pub_voltage.publish(self._vmsg)
+
+    # -- safe state -----------------------------------------------------------------------------
+    def _on_watchdog(self) -> None:
+        if self._last_rx_ns is None:
+            return
+        if self._safe_state:
+            self._publish_safe()   # keep a (re)started plant at the safe voltage
+            return
+        now = self.get_clock().now().nanoseconds
+        if now - self._last_rx_ns > self._sensor_timeout_ns:
+            self._safe_state = True
+            self.safe_entries += 1
+            self.ctrl.set_enabled(False, self.params["safe_voltage"])
+            self._publish_safe()
+            self.get_logger().error(
+                f"no position for {self.params['sensor_timeout']:g} s: safe state, publishing "
+                f"{self.params['safe_voltage']:g} V, adaptation frozen")
+
+    def _leave_safe_state(self) -> None:
+        self._safe_state = False
+        if self._user_enabled:
+            self.ctrl.set_enabled(True)
+        self.get_logger().info("position samples are back: leaving the safe state (bumpless)")
+
+    # -- services -------------------------------------------------------------------------------
+    def _srv_reset(self, request, response):
+        self.ctrl.reset()
+        response.success = True
+        response.message = "phi_hat back to phi_hat_0; velocity estimator and history cleared"
+        self.get_logger().info("reset: " + response.message)
+        return response
+
+    def _srv_enable(self, request, response):
+        self._user_enabled = bool(request.data)
+        if self._user_enabled:
+            if not self._safe_state:
+                self.ctrl.set_enabled(True)
+            response.message = "enabled (bumpless)" + (
+                "; still in the safe state until positions return" if self._safe_state else "")
+        else:
+            self.ctrl.set_enabled(False, self.params["safe_voltage"])
+            response.message = f"disabled: publishing {self.params['safe_voltage']:g} V"
+        response.success = True
+        self.get_logger().info(response.message)
+        return response
+
+    # -- diagnostics ----------------------------------------------------------------------------
+    def _report(self):
+        rate = self._rate.rate()
+        if self._safe_state:
+            level, message = ERROR, "safe state: no position samples"
+        elif not self._user_enabled:
+            level, message = WARN, "disabled: publishing the safe voltage"
+        elif self._setpoint_stale:
+            level, message = WARN, "setpoint stale: holding the last position"
+        elif self._last_rx_ns is None:
+            level, message = OK, "waiting for position samples"
+        elif self._waiting_setpoint:
+            level, message = WARN, "no setpoint received yet"
+        else:
+            level, message = OK, "running"
+        ph = self.ctrl.phi_hat
+        return level, message, [
+            ("rate_hz", rate), ("samples", self.samples), ("saturated_samples", self.saturated),
+            ("enabled", self.ctrl.enabled), ("safe_state", self._safe_state),
+            ("safe_state_entries", self.safe_entries),
+            ("bad_position", self.bad_position.total), ("bad_setpoint", self.bad_setpoint.total),
+            ("rejects", dict(self.bad_position.counts, **{
+                "setpoint " + k: n for k, n in self.bad_setpoint.counts.items()})),
+            ("law_errors", self.update_errors), ("unmatched_setpoints", self.unmatched),
+            ("repeated_samples", self.duplicates),
+            ("stale_setpoint_samples", self.stale_samples),
+            ("no_setpoint_samples", self.no_setpoint), ("callback_errors", self.callback_errors),
+            ("phi_hat", f"[{ph[0]:.6g}, {ph[1]:.6g}, {ph[2]:.6g}, {ph[3]:.6g}]"),
+            ("max_interval_s", self._rate.max_interval), ("late_samples", self._rate.late),
+        ]
+
+
+def main(args=None) -> int:
+    """Entry point of ``robust_adaptive_controller``."""
+    return run_main(ControllerNode, NODE_NAME, args)
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""``trajectory_publisher``: streams the quintic trajectory's setpoints, one point per sample.
+
+    ros2 run piezo_control trajectory_publisher --ros-args --params-file config/paper.yaml
+    python -m piezo_control.trajectory_node --ros-args --params-file config/paper.yaml
+
+Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions``,
+``velocities``, ``accelerations`` = x_d, x_d_dot, x_d_ddot, ``time_from_start`` 0, so
+``header.stamp`` is the time the point is for) and ``/diagnostics``. The values come from
+:meth:`piezo_control.trajectory.Trajectory.sample`; no trajectory mathematics lives here.
+
+* Real time (``use_sim_time: false``): a timer at ``fs`` publishes ``sample(now - origin)``
+  stamped ``now``; ``origin`` is the node's start (or the last ``~/restart``).
+* Lockstep (``use_sim_time: true``): on each ``/clock`` message (its own reliable subscription,
+  not the time source's best-effort one) the point for that time is published, stamped with it;
+  ``origin`` is 0 so the point for ``t_k`` is ``sample(seconds(t_k))``, bit for bit the value the
+  in-process loop uses.
+* ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time.
+* Parameter changes are validated like every node's; a new trajectory takes effect at the next
+  ``~/restart`` (switching in the middle of a move would make the setpoint jump).
+"""
+
+from __future__ import annotations
+
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
+                                       guarded, loop_qos, main as run_main, set_stamp,
+                                       stamp_ns, steady_clock)
+from piezo_control.schemas import TRAJECTORY
+from piezo_control.timebase import period_ns, seconds
+
+NODE_NAME = "trajectory_publisher"
+TRAJECTORY_NAMES = ("waypoints", "move_durations", "dwells", "velocities", "accelerations",
+                    "cycles", "start_time")
+
+
+class TrajectoryNode(Node):
+    """The trajectory publisher (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self.params = SchemaParameters(self, TRAJECTORY, apply=self._apply)
+        v = self.params.values
+        self.joint = v["joint_name"]
+        self.traj = TRAJECTORY.build(v)
+        self._next_traj = None
+        self.sync = bool(self.get_parameter("use_sim_time").value)
+        self.period_ns = period_ns(v["fs"])
+        self._rate = RateMeter(seconds(self.period_ns))
+        self.published = 0
+        self._last_clock_ns = 0
+
+        self.pub = self.create_publisher(
+            JointTrajectory, "setpoint",
+            loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync))
+        self._msg = JointTrajectory()
+        self._msg.joint_names = [self.joint]
+        self._point = JointTrajectoryPoint()
+        self._msg.points = [self._point]
+        if self.sync:
+            self.origin_ns = 0
+            clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                   reliability=ReliabilityPolicy.RELIABLE,
+                                   durability=DurabilityPolicy.VOLATILE)
+            self.create_subscription(Clock, "/clock", guarded(self, self._on_clock), clock_qos)
+            self._timer = None
+        else:
+            self.origin_ns = self.get_clock().now().nanoseconds
+            # steady timer: ticks even if a user sets use_sim_time later; stamps use the clock
+            self._timer = self.create_timer(seconds(self.period_ns), guarded(self, self._on_tick),
+                                            clock=steady_clock())
+        self.create_service(Trigger, "~/restart", guarded(self, self._srv_restart))
+        self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
+        mode = "on /clock" if self.sync else f"{v['fs']:g} Hz timer"
+        self.get_logger().info(
+            f"ready: joint '{self.joint}', {self.traj.duration:g} s trajectory, {mode}")
+
+    def _apply(self, values: dict, changed: dict) -> None:
+        if any(n in TRAJECTORY_NAMES for n in changed):
+            self._next_traj = TRAJECTORY.build(values)
+            self.get_logger().info("new trajectory accepted: it takes effect at ~/restart")
+
+    def publish_at(self, t_ns: int) -> None:
+        """Publish the point for ``t_ns`` (trajectory time ``t_ns - origin``), stamped ``t_ns``."""
+        x, v, a = self.traj.sample(seconds(t_ns - self.origin_ns))
+        set_stamp(self._msg.header.stamp, t_ns)
+        p = self._point
+        p.positions = [x]
+        p.velocities = [v]
+        p.accelerations = [a]
+        self.pub.publish(self._msg)
+        self.published += 1
+        self._rate.tick()
+
+    def _on_clock(self, msg) -> None:
+        t_ns = stamp_ns(msg.clock)
+        self._last_clock_ns = t_ns
+        self.publish_at(t_ns)
+
+    def _on_tick(self) -> None:
+        self.publish_at(self.get_clock().now().nanoseconds)
+
+    def _srv_restart(self, request, response):
+        if self._next_traj is not None:
+            self.traj, self._next_traj = self._next_traj, None
+        now = self._last_clock_ns if self.sync else self.get_clock().now().nanoseconds
+        self.origin_ns = now
+        response.success = True
+        response.message = f"restarted at t = {seconds(now):.9f} s ({self.traj.duration:g} s)"
+        self.get_logger().info(response.message)
+        return response
+
+    def _report(self):
+        rate = self._rate.rate()
+        level, message = OK, "publishing"
+        if self.published == 0:
+            level, message = (OK, "waiting for /clock") if self.sync else (WARN, "not publishing")
+        return level, message, [
+            ("rate_hz", rate), ("published", self.published),
+            ("max_interval_s", self._rate.max_interval), ("late_ticks", self._rate.late),
+            ("pending_new_trajectory", self._next_traj is not None),
+            ("callback_errors", self.callback_errors),
+        ]
+
+
+def main(args=None) -> int:
+    """Entry point of ``trajectory_publisher``."""
+    return run_main(TrajectoryNode, NODE_NAME, args)
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

@@ -1,0 +1,451 @@
+"""``piezo_plant``: the simulated stage (:class:`piezo_sim.plant.Stage`) as a ROS 2 node.
+
+    ros2 run piezo_control piezo_plant --ros-args --params-file config/paper.yaml
+    python -m piezo_sim.plant_node --ros-args --params-file config/paper.yaml \
+        -p lockstep:=true -p use_sim_time:=true
+
+Publishes ``position`` (sensor_msgs/JointState: ``header.stamp`` = sample time, ``name =
+[joint_name]``, ``position = [measured x in m]``), ``~/ground_truth`` (sensor_msgs/JointState as
+a named vector, same stamp: :data:`GROUND_TRUTH_NAMES`), ``~/done`` (std_msgs/Bool, latched:
+true once ``steps`` samples were made), ``/clock`` (lockstep only) and ``/diagnostics``;
+subscribes ``voltage`` (std_msgs/Float64, V). Service ``~/reset`` (std_srvs/Trigger): back to
+rest, hysteresis state cleared, noise streams re-seeded; stamps keep increasing. The physics is
+all in ``Stage``; this file only moves its inputs and outputs.
+
+Real time (``lockstep: false``): a steady timer at ``fs``; each tick applies the latest command
+over the interval that just ended (zero-order hold; ``Stage.step``), then measures and publishes
+the new sample. Samples lie on a grid ``t_0 + k T`` of the node clock, as a DAQ's would: a tick
+the timer missed is integrated with the command held, and the sample then due is published, so
+the stamps the controller differentiates are always whole periods apart, like the stage's time. No command for ``command_timeout``: the applied
+voltage ramps to ``safe_voltage`` at ``safe_ramp_rate`` (a dead controller must not hold the
+stage at a stale voltage), WARN on ``/diagnostics``; it follows the commands again when they
+return.
+
+Lockstep (``lockstep: true``, ``use_sim_time: true`` on every node): the plant is the clock.
+For sample ``k`` it publishes ``/clock`` = ``t_k`` and then ``position``/``~/ground_truth`` at
+``t_k``; the controller answers each position with exactly one ``voltage``, so *the first voltage
+received after publishing sample k is the answer to sample k* (one message in flight per topic,
+reliable QoS: nothing can overtake or be lost once the endpoints are matched). Only then does
+the stage step and sample ``k+1`` go out: the run is the in-process loop
+(``piezo_sim.loop.run``) call for call, float for float, as fast as the graph allows. Before
+sample 0 the plant waits until the loop is connected (a subscriber of ``position``, a publisher
+of ``voltage``, both ends of ``setpoint``, a subscriber of ``/clock`` other than itself) and then
+:data:`LOCKSTEP_SETTLE_S` more, so that every endpoint has matched (a message published before its
+reader matched would be lost for good). Discovery can still lag by seconds on a loaded
+machine (an endpoint matching after sample 0 went out would never see it), so an unanswered
+sample 0 is sent again every :data:`RESEND_S` (``/clock`` and ``position``; the controller
+answers a repeated stamp again) and, if that happened, the plant waits :data:`QUIET_S` after the
+first answer so that the answers to the copies cannot be taken for the answer to sample 1.
+A missing answer after ``lockstep_timeout`` (wall time)
+is an ERROR on ``/diagnostics``; the plant keeps waiting (timers and services keep running: no
+blocking wait anywhere). ``steps`` > 0 stops after that many samples and sets ``~/done``.
+
+Commands: a non-finite voltage is ignored (the previous one holds; in lockstep it still answers
+the sample), counted and warned about; one outside ``[amp_v_min, amp_v_max]`` is counted and
+clamped, as the amplifier would (``Stage.step`` clamps). ``command_delay_samples = 1`` applies
+the command of sample ``k`` from ``t_(k+1)`` on, as in the in-process loop. Stage parameters
+changed at run time (validated like all parameters) take effect at the next ``~/reset``: the
+stage's state cannot be carried over to other physics without a jump.
+
+``~/ground_truth`` (``name[i]`` labels ``position[i]``; same stamp as the ``position`` sample):
+
+| name | meaning | unit |
+|---|---|---|
+| `x` | true position | m |
+| `x_dot` | true velocity | m/s |
+| `v_h` | hysteresis voltage (Bouc-Wen state h) | V |
+| `v_dn` | time-varying disturbance v_dn(t) | V |
+| `v_amp` | stack voltage (amplifier output) | V |
+| `v_cmd` | D/A output held over the interval that ended at this sample | V |
+| `f_e` | external load f_e(t) | V |
+| `x_measured` | the sensor reading published on ``position`` | m |
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64
+from std_srvs.srv import Trigger
+
+from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
+                                       SchemaParameters, guarded, latched_qos, loop_qos,
+                                       main as run_main, observe_qos, set_stamp, steady_clock,
+                                       OBSERVE_DEPTH)
+from piezo_control.timebase import seconds
+from piezo_sim.plant import Stage
+from piezo_sim.schema import PLANT, STAGE_NAMES, stage_from
+
+NODE_NAME = "piezo_plant"
+GROUND_TRUTH_NAMES = ("x", "x_dot", "v_h", "v_dn", "v_amp", "v_cmd", "f_e", "x_measured")
+LOCKSTEP_SETTLE_S = 0.5      # after the loop is connected, before sample 0 (endpoint matching)
+GATE_PERIOD_S = 0.02
+RESEND_S = 1.0               # lockstep: sample 0 unanswered this long -> /clock and position again
+QUIET_S = 1.0                # after a resend: answers to the duplicates are let pass this long
+
+
+class PlantNode(Node):
+    """The simulated stage node (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self.params = SchemaParameters(self, PLANT, apply=self._apply)
+        v = self.params.values
+        self.joint = v["joint_name"]
+        self.stage = Stage(stage_from(v))
+        self.period_ns = self.stage.period_ns
+        self.T = seconds(self.period_ns)
+        self.lockstep = v["lockstep"]
+        self.steps = v["steps"]
+        self.delay = v["command_delay_samples"]
+        self._pending_stage = None
+        self._reset_requested = False
+        self._offset_ns = 0            # stamps keep increasing across ~/reset
+        self.samples = 0               # samples published since start (and since a reset: k)
+        self._k = 0
+        self._v_prev = 0.0             # command_delay_samples = 1: the command of sample k-1
+        self._v_hold = 0.0             # last finite command
+        self._applied = 0.0            # real time: what the stage gets (ramps on timeout)
+        self._cmd = 0.0
+        self._cmd_rx = None
+        self._timed_out = False
+        self.timeouts = 0
+        self.commands = 0
+        self.clamped = 0
+        self.unexpected = 0
+        self.bad_command = Rejects(self, "voltage")
+        self._phase = "gate" if self.lockstep else "run"
+        self._sent_at = None
+        self._waiting_error = False
+        self.lockstep_errors = 0
+        self._gate_since = None
+        self._first_pending = self.lockstep   # sample 0 of the run not answered yet
+        self.resends = 0
+        self._quiet_timer = None
+        self._run_start = None         # wall time of sample 0 (lockstep) / the first tick
+        self._run_end = None
+        self._rate = RateMeter(self.T)
+        self._grid_ns = 0              # real time: stamp of sample 0 (node clock)
+        self._stage_k = 0              # real time: samples since then (grid index)
+        self.missed_ticks = 0
+
+        qos = loop_qos(v["qos_reliability"], v["qos_depth"])
+        self.pub_position = self.create_publisher(
+            JointState, "position", loop_qos(v["qos_reliability"], v["qos_depth"], self.lockstep))
+        self.pub_truth = self.create_publisher(
+            JointState, "~/ground_truth",
+            observe_qos(max(OBSERVE_DEPTH, v["qos_depth"]), self.lockstep))
+        self.pub_done = self.create_publisher(Bool, "~/done", latched_qos())
+        self.pub_clock = (self.create_publisher(Clock, "/clock", loop_qos("reliable", 10))
+                          if self.lockstep else None)
+        self._pmsg = JointState()
+        self._pmsg.name = [self.joint]
+        self._gmsg = JointState()
+        self._gmsg.name = list(GROUND_TRUTH_NAMES)
+        self._cmsg = Clock()
+        self.sub_voltage = self.create_subscription(Float64, "voltage",
+                                                    guarded(self, self._on_voltage), qos)
+        self.create_service(Trigger, "~/reset", guarded(self, self._srv_reset))
+        self.pub_done.publish(Bool(data=False))
+        if self.lockstep:
+            self._timer = self.create_timer(GATE_PERIOD_S, guarded(self, self._on_gate),
+                                            clock=steady_clock())
+            self._watch = self.create_timer(0.1, guarded(self, self._on_lockstep_watch),
+                                            clock=steady_clock())
+        else:
+            self._timer = self.create_timer(self.T, guarded(self, self._on_tick),
+                                            clock=steady_clock())
+        self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
+        self.get_logger().info(
+            f"ready: joint '{self.joint}', {'lockstep' if self.lockstep else 'real time'} at "
+            f"{v['fs']:g} Hz" + (f", {self.steps} steps" if self.steps else ""))
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _apply(self, values: dict, changed: dict) -> None:
+        if any(n in STAGE_NAMES for n in changed):
+            self._pending_stage = stage_from(values)
+            self.get_logger().info(
+                "stage parameters accepted: they take effect at the next ~/reset ("
+                + ", ".join(f"{k}={v!r}" for k, v in changed.items() if k in STAGE_NAMES) + ")")
+
+    # -- publishing ---------------------------------------------------------------------------
+    def _publish_sample(self, t_ns: int) -> None:
+        """Measure the stage and publish the sample (and, in lockstep, /clock first)."""
+        stage = self.stage
+        if self.pub_clock is not None:
+            set_stamp(self._cmsg.clock, t_ns)
+            self.pub_clock.publish(self._cmsg)
+        y = stage.measure()
+        p = self._pmsg
+        set_stamp(p.header.stamp, t_ns)
+        p.position = [y]
+        g = self._gmsg
+        g.header.stamp = p.header.stamp
+        gt = stage.ground_truth()
+        g.position = [gt["x"], gt["x_dot"], gt["v_h"], gt["v_dn"], gt["v_amp"], gt["v_cmd"],
+                      gt["f_e"], y]
+        self.pub_position.publish(p)
+        self.pub_truth.publish(g)
+        self.samples += 1
+        self._k += 1
+        self._rate.tick()
+
+    def _finish(self) -> None:
+        self._phase = "done"
+        self._run_end = time.monotonic()
+        self.pub_done.publish(Bool(data=True))
+        wall = self._run_end - (self._run_start or self._run_end)
+        self.get_logger().info(
+            f"{self.samples} samples done (steps={self.steps}) in {wall:.3f} s wall"
+            + (f", {self.samples / wall:.0f} samples/s" if wall > 0 else ""))
+        self.diagnostics.publish()
+
+    # -- commands -----------------------------------------------------------------------------
+    def _command(self, value: float) -> float:
+        """A received command as the value to use (non-finite -> previous; counted)."""
+        self.commands += 1
+        if not math.isfinite(value):
+            self.bad_command("non-finite voltage", repr(value))
+            return self._v_hold
+        if not self.stage.params.amp_v_min <= value <= self.stage.params.amp_v_max:
+            self.clamped += 1
+        self._v_hold = value
+        return value
+
+    def _on_voltage(self, msg) -> None:
+        v = self._command(float(msg.data))
+        if not self.lockstep:
+            self._cmd = v
+            self._cmd_rx = time.monotonic()
+            return
+        if self._phase != "wait":
+            self.unexpected += 1
+            return
+        if self._waiting_error:
+            self._waiting_error = False
+            self.get_logger().info("lockstep: the command arrived, continuing")
+        if self._first_pending:
+            self._first_pending = False
+            if self.resends:
+                # the controller answers each copy of sample 0: let the extra answers pass by
+                # before sample 1 goes out, so that none of them is taken for its answer
+                self._phase = "quiet"
+                self._quiet_timer = self.create_timer(
+                    QUIET_S, guarded(self, lambda: self._end_quiet(v)), clock=steady_clock())
+                return
+        self._phase = "step"
+        self._advance(v)
+
+    def _end_quiet(self, v: float) -> None:
+        self.destroy_timer(self._quiet_timer)
+        self._quiet_timer = None
+        self._phase = "step"
+        self._advance(v)
+
+    def _zoh(self, v: float) -> float:
+        """The command held over the coming interval (command_delay_samples)."""
+        if self.delay:
+            v, self._v_prev = self._v_prev, v
+        return v
+
+    def _advance(self, v: float) -> None:
+        """Lockstep: the answer to the last sample is here; step and publish the next one."""
+        if self._reset_requested:
+            self._do_reset()
+        else:
+            self.stage.step(self._zoh(v))
+        if self.steps and self.samples >= self.steps:
+            self._finish()
+            return
+        self._send_lockstep()
+
+    def _send_lockstep(self) -> None:
+        self._phase = "wait"
+        self._sent_at = time.monotonic()
+        if self._run_start is None:
+            self._run_start = self._sent_at
+        self._publish_sample(self._offset_ns + self.stage.t_ns)
+
+    # -- lockstep start and watch -------------------------------------------------------------
+    def _loop_connected(self) -> bool:
+        if self.pub_position.get_subscription_count() < 1:
+            return False
+        if self.sub_voltage.get_publisher_count() < 1:
+            return False
+        if self.count_publishers("setpoint") < 1 or self.count_subscribers("setpoint") < 1:
+            return False
+        me = (self.get_name(), self.get_namespace())
+        others = [i for i in self.get_subscriptions_info_by_topic(self.pub_clock.topic_name)
+                  if (i.node_name, i.node_namespace) != me]
+        return len(others) >= 1
+
+    def _on_gate(self) -> None:
+        if self._phase != "gate":
+            return
+        now = time.monotonic()
+        if not self._loop_connected():
+            self._gate_since = None
+            return
+        if self._gate_since is None:
+            self._gate_since = now
+            return
+        if now - self._gate_since < LOCKSTEP_SETTLE_S:
+            return
+        self.destroy_timer(self._timer)
+        self._timer = None
+        self.get_logger().info("lockstep: loop connected, starting")
+        if self.steps and self.samples >= self.steps:
+            self._finish()
+            return
+        self._send_lockstep()
+
+    def _on_lockstep_watch(self) -> None:
+        if self._phase != "wait" or self._sent_at is None:
+            return
+        waited = time.monotonic() - self._sent_at
+        if self._first_pending and waited > RESEND_S * (self.resends + 1):
+            # an endpoint that matched late missed sample 0 (discovery can lag by seconds):
+            # send /clock and position again; the controller answers a repeated stamp again
+            self.resends += 1
+            self.get_logger().warning(
+                f"lockstep: sample 0 unanswered after {waited:.1f} s: sending it again")
+            if self.pub_clock is not None:
+                self.pub_clock.publish(self._cmsg)
+            self.pub_position.publish(self._pmsg)
+        if waited > self.params["lockstep_timeout"] and not self._waiting_error:
+            self._waiting_error = True
+            self.lockstep_errors += 1
+            self.get_logger().error(
+                f"lockstep: no command for sample {self._k - 1} "
+                f"(t = {seconds(self._offset_ns + self.stage.t_ns):.6f} s) after {waited:.1f} s; "
+                "still waiting")
+            self.diagnostics.publish()
+
+    # -- real time ----------------------------------------------------------------------------
+    def _on_tick(self) -> None:
+        if self._phase == "done":
+            return
+        if self._run_start is None:
+            self._run_start = time.monotonic()
+        now = self.get_clock().now().nanoseconds
+        if self._reset_requested:
+            self._do_reset()
+        if self._k == 0:
+            self._grid_ns = now            # sample instants: grid_ns + k T (a DAQ's clock)
+            n = 0
+        else:
+            # the sample due now on the grid; ticks the timer missed are integrated with the
+            # command held (ZOH), so the stage's time and the stamps stay T apart
+            n = max(1, (now - self._grid_ns) // self.period_ns - self._stage_k)
+            if n > 1:
+                self.missed_ticks += n - 1
+        for _ in range(n):
+            self.stage.step(self._zoh(self._realtime_command()))
+        self._stage_k += n
+        self._publish_sample(self._grid_ns + self._stage_k * self.period_ns)
+        if self.steps and self.samples >= self.steps:
+            self._finish()
+
+    def _realtime_command(self) -> float:
+        rx = self._cmd_rx
+        if rx is None or time.monotonic() - rx > self.params["command_timeout"]:
+            if not self._timed_out:
+                self._timed_out = True
+                if rx is not None:
+                    self.timeouts += 1
+                    self.get_logger().warning(
+                        f"no command for {self.params['command_timeout']:g} s: ramping to "
+                        f"{self.params['safe_voltage']:g} V")
+            a, s = self._applied, self.params["safe_voltage"]
+            step = self.params["safe_ramp_rate"] * self.T
+            self._applied = min(a + step, s) if a < s else max(a - step, s)
+        else:
+            if self._timed_out:
+                self._timed_out = False
+                self.get_logger().info("commands are back")
+            self._applied = self._cmd
+        return self._applied
+
+    # -- reset --------------------------------------------------------------------------------
+    def _do_reset(self) -> None:
+        self._reset_requested = False
+        self._offset_ns += self.stage.t_ns + self.period_ns
+        if self._pending_stage is not None:
+            self.stage = Stage(self._pending_stage)
+            self._pending_stage = None
+        else:
+            self.stage.reset()
+        self._k = 0
+        self._stage_k = 0
+        self._v_prev = 0.0
+        self._applied = 0.0
+
+    def _srv_reset(self, request, response):
+        if self.lockstep and self._phase == "wait":
+            self._reset_requested = True    # at the next answer: the sample in flight is kept
+            response.message = "reset at the next sample"
+        elif self.lockstep:
+            self._do_reset()
+            response.message = "reset"
+        else:
+            self._reset_requested = True    # at the next tick
+            response.message = "reset at the next tick"
+        response.success = True
+        self.get_logger().info("~/reset: " + response.message)
+        return response
+
+    # -- diagnostics --------------------------------------------------------------------------
+    def _report(self):
+        rate = self._rate.rate()
+        waiting = (time.monotonic() - self._sent_at
+                   if self.lockstep and self._phase == "wait" and self._sent_at else 0.0)
+        if self._waiting_error:
+            level, message = ERROR, f"lockstep: no command for {waiting:.1f} s"
+        elif self._timed_out and self._cmd_rx is not None:
+            level, message = WARN, "command timeout: ramping to the safe voltage"
+        elif self._phase == "gate":
+            level, message = OK, "lockstep: waiting for the loop to connect"
+        elif self._phase == "done":
+            level, message = OK, f"done: {self.samples} samples"
+        elif not self.lockstep and self._cmd_rx is None:
+            level, message = WARN, "no command received yet"
+        else:
+            level, message = OK, "running"
+        run = ((self._run_end or time.monotonic()) - self._run_start) if self._run_start else 0.0
+        return level, message, [
+            ("mode", "lockstep" if self.lockstep else "real time"),
+            ("run_wall_s", run), ("samples_per_second", self.samples / run if run > 0 else 0.0),
+            ("rate_hz", rate), ("samples", self.samples),
+            ("t_s", seconds(self._offset_ns + self.stage.t_ns)),
+            ("deadline_misses", self._rate.late), ("max_interval_s", self._rate.max_interval),
+            ("missed_ticks", self.missed_ticks),
+            ("commands", self.commands), ("bad_commands", self.bad_command.total),
+            ("clamped_commands", self.clamped), ("unexpected_commands", self.unexpected),
+            ("command_timeouts", self.timeouts), ("lockstep_wait_s", waiting),
+            ("lockstep_errors", self.lockstep_errors), ("sample0_resends", self.resends),
+            ("callback_errors", self.callback_errors),
+            ("applied_voltage", self._applied if not self.lockstep else self._v_hold),
+        ]
+
+    def exit_report(self) -> str | None:
+        """One line for the exit: the real-time timer's statistics."""
+        if self.lockstep or self._rate.count < 2:
+            return None
+        return (f"timer: {self._rate.count} ticks, {self._rate.late} late (> 1.5 periods, "
+                f"{100.0 * self._rate.late / (self._rate.count - 1):.1f} %), max interval "
+                f"{self._rate.max_interval * 1e3:.2f} ms, {self.missed_ticks} sample periods "
+                "integrated without a tick")
+
+
+def main(args=None) -> int:
+    """Entry point of ``piezo_plant``."""
+    return run_main(PlantNode, NODE_NAME, args)
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

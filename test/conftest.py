@@ -1,0 +1,239 @@
+"""Shared fixtures of the ROS tests: a ROS domain of its own per test, node processes, a probe node.
+
+* ``ros_domain`` (and ``ros_env``, its environment variables) gives each test a ``ROS_DOMAIN_ID`` nobody else in this pytest run uses at the
+  same time: pytest-xdist worker ``gwN`` of ``W`` workers owns a block of the range, and a
+  counter walks through the block (a test's processes are gone before its domain comes round
+  again). The range is ``PIEZO_TEST_DOMAINS`` (``lo-hi``, default ``1-101``), so two test runs on
+  one machine can be kept apart. ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` always.
+* ``node_procs`` starts executables (``python -m module --ros-args ...``) in the test's domain,
+  output to files, and stops them with SIGINT/SIGTERM, giving back exit code, output and the
+  time the exit took; whatever is still running at teardown is killed (only our own pids).
+* ``ros_probe`` is an rclpy node in the test process on that domain (its own ``Context``),
+  with helpers to spin until something happened, call services and set/get parameters.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":  # never reach beyond this host
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+_counter = itertools.count()
+
+
+def _domain_range() -> tuple:
+    text = os.environ.get("PIEZO_TEST_DOMAINS", "1-101")
+    lo, _, hi = text.partition("-")
+    lo, hi = int(lo), int(hi or lo)
+    if not 0 <= lo <= hi <= 232:
+        raise ValueError(f"PIEZO_TEST_DOMAINS={text!r}: must be lo-hi within 0..232")
+    return lo, hi
+
+
+def allocate_domain() -> int:
+    """A domain id for one test: this worker's block of the range, round robin."""
+    lo, hi = _domain_range()
+    workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1))
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    index = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
+    size = max(1, (hi - lo + 1) // workers)
+    return lo + (index % workers) * size + next(_counter) % size
+
+
+@pytest.fixture(scope="session")
+def domain_allocator():
+    """``allocate_domain`` for module-scoped fixtures."""
+    return allocate_domain
+
+
+@pytest.fixture
+def ros_domain(monkeypatch) -> int:
+    domain = allocate_domain()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return domain
+
+
+@pytest.fixture
+def ros_env(ros_domain) -> dict:
+    """The variables a process of this test needs: its domain and LOCALHOST discovery."""
+    return {"ROS_DOMAIN_ID": str(ros_domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+
+
+def node_env(domain: int) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+class NodeProcess:
+    """One started node process; ``stop()`` -> (exit code, seconds the exit took)."""
+
+    def __init__(self, module: str, args: list, domain: int, log_dir, name: str):
+        self.name = name
+        self.cmd = [sys.executable, "-m", module, *args]
+        self.out_path = os.path.join(str(log_dir), f"{name}.out")
+        self.err_path = os.path.join(str(log_dir), f"{name}.err")
+        self._out = open(self.out_path, "wb")
+        self._err = open(self.err_path, "wb")
+        self.proc = subprocess.Popen(self.cmd, env=node_env(domain), cwd=ROOT,
+                                     stdout=self._out, stderr=self._err,
+                                     stdin=subprocess.DEVNULL)
+        self.returncode = None
+        self.exit_seconds = None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stderr(self) -> str:
+        if not self._err.closed:
+            self._err.flush()
+        with open(self.err_path, encoding="utf-8", errors="replace") as fh:
+            return fh.read()
+
+    def stdout(self) -> str:
+        with open(self.out_path, encoding="utf-8", errors="replace") as fh:
+            return fh.read()
+
+    def wait_exit(self, timeout: float = 20.0) -> int:
+        """Wait for the process to end by itself (e.g. a start-up error)."""
+        try:
+            self.returncode = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.returncode = self.proc.wait()
+        self._close()
+        return self.returncode
+
+    def send(self, sig) -> None:
+        self._t0 = time.monotonic()
+        self.proc.send_signal(sig)
+
+    def wait_stopped(self, timeout: float = 10.0) -> tuple:
+        try:
+            self.returncode = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.returncode = self.proc.wait()
+        self.exit_seconds = time.monotonic() - self._t0
+        self._close()
+        return self.returncode, self.exit_seconds
+
+    def stop(self, sig=signal.SIGINT, timeout: float = 10.0) -> tuple:
+        if self.proc.poll() is not None:
+            self.returncode = self.proc.returncode
+            self._close()
+            return self.returncode, 0.0
+        self.send(sig)
+        return self.wait_stopped(timeout)
+
+    def _close(self):
+        for fh in (self._out, self._err):
+            if not fh.closed:
+                fh.close()
+
+
+@pytest.fixture
+def node_procs(ros_domain, tmp_path):
+    """``start(module, *ros_args, name=...)`` -> NodeProcess in this test's domain."""
+    started = []
+
+    def start(module: str, *args: str, name: str | None = None) -> NodeProcess:
+        p = NodeProcess(module, list(args), ros_domain, tmp_path,
+                        name or f"{module.rsplit('.', 1)[-1]}_{len(started)}")
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        if p.alive():
+            p.proc.kill()
+            p.proc.wait()
+        p._close()
+
+
+class Probe:
+    """An rclpy node of the test, in its own context on the test's domain."""
+
+    def __init__(self, domain: int, name: str = "test_probe"):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        self.rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def spin_until(self, predicate, timeout: float = 20.0, what: str = "condition") -> None:
+        """Spin until ``predicate()``; a timeout fails the test with ``what``."""
+        end = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > end:
+                raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def wait_for_node(self, name: str, namespace: str = "/", timeout: float = 30.0) -> None:
+        self.spin_until(lambda: (name, namespace) in self.node.get_node_names_and_namespaces(),
+                        timeout, f"node {namespace.rstrip('/')}/{name}")
+
+    def call(self, srv_type, service: str, request, timeout: float = 20.0):
+        client = self.node.create_client(srv_type, service)
+        try:
+            self.spin_until(client.service_is_ready, timeout, f"service {service}")
+            future = client.call_async(request)
+            self.spin_until(future.done, timeout, f"answer of {service}")
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, node_name: str, values: dict, timeout: float = 20.0) -> list:
+        """SetParameters on ``node_name`` (one result per parameter, in order)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+        req = SetParameters.Request()
+        req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        return list(self.call(SetParameters, f"{node_name}/set_parameters", req,
+                              timeout).results)
+
+    def get_parameters(self, node_name: str, names: list, timeout: float = 20.0) -> dict:
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+        req = GetParameters.Request(names=list(names))
+        res = self.call(GetParameters, f"{node_name}/get_parameters", req, timeout)
+        return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
+
+    def close(self) -> None:
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+        finally:
+            self.node.destroy_node()
+            self.rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def ros_probe(ros_domain):
+    pytest.importorskip("rclpy")
+    probe = Probe(ros_domain)
+    yield probe
+    probe.close()

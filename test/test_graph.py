@@ -1,0 +1,493 @@
+"""The ROS graph: the three executables as separate processes, each test in its own domain.
+
+Lockstep graph == in-process loop bit for bit; the paper's figures through the graph; three axes
+side by side; parameters refused at run time and at start; SIGINT/SIGTERM; the services; a few of
+the bad-input and stale-input rules of issue 5 (the exhaustive fault tests live elsewhere).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import py_compile
+import signal
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from piezo_control.metrics import meets_paper  # noqa: E402
+from piezo_control.schemas import CONTROLLER, TRAJECTORY  # noqa: E402
+from piezo_sim.graph import Axis, axis_config, run_graph  # noqa: E402
+from piezo_sim.loop import run  # noqa: E402
+from piezo_sim.schema import PLANT  # noqa: E402
+
+from conftest import ROOT, node_env  # noqa: E402
+
+CONTROLLER_MOD = "piezo_control.controller_node"
+TRAJECTORY_MOD = "piezo_control.trajectory_node"
+PLANT_MOD = "piezo_sim.plant_node"
+CTRL = "/robust_adaptive_controller"
+PERIOD_NS = 400_000   # 2.5 kHz
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory) -> str:
+    """config/paper.yaml, or the same generated from the schemas if it is not there yet."""
+    path = os.path.join(ROOT, "config", "paper.yaml")
+    if os.path.exists(path):
+        return path
+    tmp = tmp_path_factory.mktemp("config") / "paper.yaml"
+    tmp.write_text("\n".join(s.yaml_text() for s in (PLANT, TRAJECTORY, CONTROLLER)))
+    return str(tmp)
+
+
+def ros_args(config, *params, sim=False):
+    args = ["--ros-args", "--params-file", config, "-p", f"use_sim_time:={str(sim).lower()}"]
+    for p in params:
+        args += ["-p", p]
+    return args
+
+
+# --- lockstep: the graph is the in-process loop ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def paper_run(config, domain_allocator, tmp_path_factory):
+    """The full paper scenario (1506 samples) through the lockstep graph, and in process."""
+    env = node_env(domain_allocator())
+    result = run_graph(config, [Axis()], lockstep=True, progress=False, env=env,
+                       log_dir=str(tmp_path_factory.mktemp("paper_logs")))[0]
+    return result, run(axis_config(config))
+
+
+def test_lockstep_graph_reproduces_the_in_process_loop_exactly(paper_run):
+    graph, loop = paper_run
+    assert graph.metrics["samples"] == loop.steps == 1506   # round(0.602 s * 2500 Hz) + 1
+    for name in ("t", "x_true", "x_measured", "v_in", "x_d", "x_d_dot", "x_d_ddot"):
+        a, b = getattr(graph, name), getattr(loop, name)
+        assert np.max(np.abs(a - b)) <= 1e-12, name     # the issue's bound ...
+        assert np.array_equal(a, b), name               # ... and in fact bit for bit
+
+
+def test_graph_meets_the_paper_figures_and_every_node_exits_0(paper_run):
+    graph, loop = paper_run
+    assert meets_paper(graph.metrics), graph.metrics
+    counts = dict(graph.counts)
+    assert counts.pop("voltage") >= 1506     # more only if the plant had to resend sample 0
+    assert counts == {"ground_truth": 1506, "position": 1506, "setpoint": 1506, "state": 1506}
+    assert graph.exit_codes == {"piezo_plant": 0, "trajectory_publisher": 0,
+                                "robust_adaptive_controller": 0}
+    print(f"lockstep: {graph.metrics['steps_per_second']:.0f} steps/s")
+
+
+def test_three_axes_in_one_domain_without_cross_talk(config, ros_domain, tmp_path):
+    # Different seeds and strokes per axis: a message of one axis reaching another would make
+    # that axis differ from its own in-process run.
+    axes = [Axis(ns, {"piezo_plant": {"seed": seed},
+                      "trajectory_publisher": {"waypoints": [5e-6, top, 5e-6]}})
+            for ns, seed, top in (("x", 1, 35e-6), ("y", 2, 30e-6), ("z", 3, 25e-6))]
+    axes[2].overrides["piezo_plant"]["command_delay_samples"] = 1   # the delayed loop too
+    steps = 400   # 0.16 s: the first dwell and the start of the first move
+    results = run_graph(config, axes, lockstep=True, steps=steps, progress=False,
+                        env=node_env(ros_domain), log_dir=str(tmp_path))
+    for axis, r in zip(axes, results):
+        loop = run(axis_config(config, axis), steps)
+        assert np.array_equal(r.x_true, loop.x_true), axis.ns
+        assert np.array_equal(r.v_in, loop.v_in), axis.ns
+        assert set(r.exit_codes.values()) == {0}, (axis.ns, r.exit_codes)
+    assert not np.array_equal(results[0].x_true, results[1].x_true)
+    assert not np.array_equal(results[1].v_in, results[2].v_in)
+
+
+# --- parameters --------------------------------------------------------------------------------
+
+def test_bad_parameters_are_refused_and_the_node_keeps_running(config, node_procs, ros_probe):
+    ctrl = node_procs(CONTROLLER_MOD, *ros_args(config), name="controller")
+    ros_probe.wait_for_node("robust_adaptive_controller")
+    refused = {
+        "epsilon": -1.0,            # eq. 3: epsilon > 0
+        "d": 10.0,                  # eq. 20: d >= delta_v_hd + epsilon_robust = 31
+        "K_inv": [1.0, 2.0, 3.0],   # four entries
+        "switching": "tanh",        # sat or sign
+        "k_p": "abc",               # type: rclpy refuses before the schema
+        "fs": 5000.0,               # read-only
+        "safe_voltage": 500.0,      # outside [-20, 120]
+    }
+    results = ros_probe.set_parameters(CTRL, refused)
+    for (name, value), res in zip(refused.items(), results):
+        assert not res.successful, name
+        assert res.reason, name
+    assert "epsilon" in results[0].reason and "must be > 0" in results[0].reason
+    assert "eq. 20" in results[1].reason
+    assert "read-only" in results[5].reason
+    # old values kept; rclpy's own parameter and a good value are accepted
+    accepted = ros_probe.set_parameters(CTRL, {"use_sim_time": False, "k_p": 6000.0})
+    assert [r.successful for r in accepted] == [True, True]
+    got = ros_probe.get_parameters(CTRL, ["epsilon", "d", "K_inv", "fs", "k_p", "switching"])
+    assert got["epsilon"] == 1e-6 and got["d"] == 31.0 and got["fs"] == 2500.0
+    assert list(got["K_inv"]) == [6.5e5] * 4 and got["switching"] == "sat"
+    assert got["k_p"] == 6000.0
+    assert ctrl.alive()
+    code, _ = ctrl.stop()
+    assert code == 0
+    assert "Traceback" not in ctrl.stderr()
+
+
+def test_a_failed_stability_check_is_a_warning_at_run_time(config, node_procs, ros_probe):
+    ctrl = node_procs(CONTROLLER_MOD, *ros_args(config), name="controller")
+    ros_probe.wait_for_node("robust_adaptive_controller")
+    # m_hat = 0.05 < m_eq = 0.1: m* < 0, the proof's u1 is not positive definite
+    assert ros_probe.set_parameters(CTRL, {"m_hat": 0.05})[0].successful
+    assert ctrl.stop()[0] == 0
+    err = ctrl.stderr()
+    assert "stability conditions (32)/(34) not met" in err and "m* = m - m_eq > 0" in err
+
+
+@pytest.mark.parametrize("module,param,expected", [
+    (CONTROLLER_MOD, "epsilon:=-1.0",
+     "robust_adaptive_controller: invalid parameter epsilon=-1.0: must be > 0"),
+    (CONTROLLER_MOD, "d:=10.0", "robust_adaptive_controller: invalid parameter d=10.0: must be "
+                                ">= delta_v_hd + epsilon_robust = 31.0 (eq. 20)"),
+    (CONTROLLER_MOD, "k_p:=abc",
+     "robust_adaptive_controller: invalid parameter k_p='abc': must be a number (float)"),
+    (CONTROLLER_MOD, "k_pp:=1.0", "robust_adaptive_controller: invalid parameter k_pp=1.0: "
+                                  "unknown parameter of this node"),
+    (PLANT_MOD, "safe_voltage:=500.0",
+     "piezo_plant: invalid parameter safe_voltage=500.0: must be in [-20, 120]"),
+    (TRAJECTORY_MOD, "move_durations:=[0.051]",
+     "trajectory_publisher: invalid parameter move_durations=[0.051]: has 1 entries, must have "
+     "len(waypoints) - 1 = 2"),
+])
+def test_an_invalid_start_parameter_is_one_line_and_exit_code_2(config, node_procs, module,
+                                                                 param, expected):
+    p = node_procs(module, *ros_args(config, param))
+    assert p.wait_exit() == 2
+    lines = [line for line in p.stderr().splitlines() if line.strip()]
+    assert lines == [expected]
+
+
+def test_an_integer_for_a_float_parameter_is_taken_at_start(config, node_procs, ros_probe):
+    node_procs(CONTROLLER_MOD, *ros_args(config, "k_p:=5500"), name="controller")
+    ros_probe.wait_for_node("robust_adaptive_controller")
+    assert ros_probe.get_parameters(CTRL, ["k_p"]) == {"k_p": 5500.0}
+
+
+# --- signals -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_every_executable_exits_0_within_2_s_of_the_signal(config, node_procs, ros_probe, sig):
+    procs = [node_procs(CONTROLLER_MOD, *ros_args(config), name="controller"),
+             node_procs(TRAJECTORY_MOD, *ros_args(config), name="trajectory"),
+             node_procs(PLANT_MOD, *ros_args(config), name="plant")]   # real time: timers run
+    for name in ("robust_adaptive_controller", "trajectory_publisher", "piezo_plant"):
+        ros_probe.wait_for_node(name)
+    for p in procs:
+        p.send(sig)
+    for p in procs:
+        code, seconds = p.wait_stopped()
+        assert code == 0, (p.name, p.stderr())
+        assert seconds <= 2.0, (p.name, seconds)
+        assert "Traceback" not in p.stderr(), p.name
+
+
+def test_the_launch_file_compiles(tmp_path):
+    py_compile.compile(os.path.join(ROOT, "launch", "closed_loop.launch.py"),
+                       cfile=str(tmp_path / "launch.pyc"), doraise=True)
+
+
+# --- a probe that stands in for the plant and the trajectory -----------------------------------
+
+class FakeLoop:
+    """Publishes setpoint + position pairs (same stamp) and collects voltage and ~/state."""
+
+    def __init__(self, probe, ns="", sim=True):
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        from trajectory_msgs.msg import JointTrajectory
+        self.probe = probe
+        node = probe.node
+        # sim time: the controller's writers are transient-local, so a reader of ours that
+        # matched a little late still gets what was published before (discovery may lag)
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if sim
+                         else DurabilityPolicy.VOLATILE)
+        self.JointState, self.JointTrajectory = JointState, JointTrajectory
+        self.pub_pos = node.create_publisher(JointState, f"{ns}/position", 10)
+        self.pub_sp = node.create_publisher(JointTrajectory, f"{ns}/setpoint", 10)
+        self.voltages = []
+        self.states = []
+        self.sub_v = node.create_subscription(Float64, f"{ns}/voltage",
+                                              lambda m: self.voltages.append(m.data), qos)
+        self.sub_s = node.create_subscription(JointState, f"{ns}{CTRL}/state",
+                                              lambda m: self.states.append(m), qos)
+
+    def connect(self):
+        self.probe.spin_until(lambda: self.pub_pos.get_subscription_count() >= 1
+                              and self.pub_sp.get_subscription_count() >= 1
+                              and self.sub_v.get_publisher_count() >= 1
+                              and self.sub_s.get_publisher_count() >= 1,
+                              what="the controller's topics")
+
+    def setpoint(self, k, x_d, v=0.0, a=0.0):
+        from trajectory_msgs.msg import JointTrajectoryPoint
+        m = self.JointTrajectory(joint_names=["piezo"])
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
+        m.points = [JointTrajectoryPoint(positions=[x_d], velocities=[v], accelerations=[a])]
+        self.pub_sp.publish(m)
+
+    def position(self, k, x, names=("piezo",)):
+        m = self.JointState(name=list(names), position=[x] if not isinstance(x, list) else x)
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
+        self.pub_pos.publish(m)
+
+    def sample(self, k, x, x_d) -> float:
+        """One sample; returns the voltage answering it (the v_in of its ~/state)."""
+        nv, ns = len(self.voltages), len(self.states)
+        self.setpoint(k, x_d)
+        self.position(k, x)
+        self.probe.spin_until(lambda: len(self.voltages) > nv and len(self.states) > ns,
+                              what=f"the answer to sample {k}")
+        return self.state("v_in")
+
+    def state(self, name):
+        m = self.states[-1]
+        return m.position[list(m.name).index(name)]
+
+
+def test_enable_false_publishes_the_safe_voltage_and_enabling_is_bumpless(config, node_procs,
+                                                                        ros_probe):
+    from std_srvs.srv import SetBool
+    node_procs(CONTROLLER_MOD, *ros_args(config, sim=True), name="controller")
+    loop = FakeLoop(ros_probe)
+    loop.connect()
+    v = [loop.sample(k, 5e-6, 6e-6) for k in range(5)]
+    assert all(x > 0.0 for x in v)      # 1 um below the setpoint: pushing up
+    assert ros_probe.call(SetBool, f"{CTRL}/enable", SetBool.Request(data=False)).success
+    assert loop.sample(5, 5e-6, 6e-6) == 0.0            # the safe voltage, exactly
+    assert loop.voltages[-1] == 0.0
+    assert loop.state("enabled") == 0.0
+    ros_probe.call(SetBool, f"{CTRL}/enable", SetBool.Request(data=True))
+    first = loop.sample(6, 5e-6, 6e-6)
+    assert abs(first - 0.0) < 1e-9      # continues from the applied safe voltage (bumpless)
+    assert loop.state("enabled") == 1.0
+    assert loop.sample(7, 5e-6, 6e-6) > 1e-3            # and the law drives again
+
+
+def test_reset_sets_phi_hat_back_to_phi_hat_0(config, node_procs, ros_probe):
+    from std_srvs.srv import Trigger
+    node_procs(CONTROLLER_MOD, *ros_args(config, sim=True), name="controller")
+    loop = FakeLoop(ros_probe)
+    loop.connect()
+    for k in range(5):
+        loop.sample(k, 5e-6, 6e-6)
+    assert loop.state("phi_hat_dc") != 0.0            # adapting (x_d != 0, sigma != 0)
+    res = ros_probe.call(Trigger, f"{CTRL}/reset", Trigger.Request())
+    assert res.success
+    loop.sample(5, 5e-6, 6e-6)                           # a first update again: no adaptation
+    assert [loop.state(n) for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k", "phi_hat_dc")] == \
+        [0.0, 0.0, 0.0, 0.0]
+    assert loop.state("x_dot_hat") == 0.0              # estimator history cleared too
+
+
+def _diagnostics(probe, node_suffix):
+    """Latest /diagnostics values of the node whose status name ends with ``node_suffix``."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    latest = {}
+
+    def on(msg):
+        for st in msg.status:
+            if st.name.endswith(node_suffix):
+                latest.clear()
+                latest.update({kv.key: kv.value for kv in st.values}, _level=st.level)
+    probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
+    return latest
+
+
+def test_bad_position_messages_are_ignored_and_counted(config, node_procs, ros_probe):
+    ctrl = node_procs(CONTROLLER_MOD, *ros_args(config, "diagnostics_period:=0.05", sim=True),
+                      name="controller")
+    diag = _diagnostics(ros_probe, "robust_adaptive_controller")
+    loop = FakeLoop(ros_probe)
+    loop.connect()
+    loop.sample(0, 5e-6, 6e-6)
+    loop.setpoint(1, 6e-6)
+    bad = [(math.nan, ("piezo",)), (5e-6, ("other",)), ([5e-6, 6e-6], ("piezo", "b")),
+           ([], ())]
+    for i, (x, names) in enumerate(bad, 1):   # one at a time: the reader keeps the newest only
+        loop.position(1, x, names=names)
+        ros_probe.spin_until(lambda: diag.get("bad_position") == str(i),
+                             what=f"bad position {i} counted")
+    assert len(loop.voltages) == 1                      # none of them was answered
+    n = len(loop.voltages)
+    loop.position(0, 5e-6)      # a copy of the sample answered last: answered again, same value
+    ros_probe.spin_until(lambda: len(loop.voltages) > n, what="the repeated answer")
+    assert loop.voltages[-1] == loop.voltages[0]
+    v = loop.sample(2, 5e-6, 6e-6)
+    assert math.isfinite(v) and v != loop.voltages[0]
+    assert ctrl.stop()[0] == 0
+    err = ctrl.stderr()
+    for reason in ("non-finite position", "another joint", "several joints",
+                   "empty position array"):
+        assert f"position ignored: {reason}" in err
+
+
+def test_no_position_for_sensor_timeout_is_a_safe_state_left_bumplessly(config, node_procs,
+                                                                      ros_probe):
+    # real time: the watchdog runs on the wall clock; 50 ms so the probe's pace cannot trip it
+    node_procs(CONTROLLER_MOD, *ros_args(config, "sensor_timeout:=0.05",
+                                         "setpoint_timeout:=60.0"), name="controller")
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = 0
+    while not loop.states:      # real time: until a setpoint is there the answer is safe
+        n = len(loop.voltages)
+        loop.setpoint(k, 6e-6)
+        loop.position(k, 5e-6)
+        ros_probe.spin_until(lambda: len(loop.voltages) > n, what=f"an answer to sample {k}")
+        k += 1
+    assert loop.state("v_in") > 0.0 and loop.state("safe_state") == 0.0
+    n = len(loop.voltages)
+    ros_probe.spin_until(lambda: len(loop.voltages) > n, what="the safe voltage")
+    assert loop.voltages[n] == 0.0                      # no position for 50 ms: safe voltage
+    first = loop.sample(k + 100, 5e-6, 6e-6)            # samples return
+    assert abs(first) < 1e-9                            # continues from the safe voltage
+    assert loop.state("safe_state") == 0.0
+
+
+def test_trajectory_restart_starts_again_from_the_current_time(config, node_procs, ros_probe):
+    from rosgraph_msgs.msg import Clock
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory
+    node_procs(TRAJECTORY_MOD, *ros_args(config, sim=True), name="trajectory")
+    got = []
+    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 10)
+    pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 2,   # its time source + its own
+                         what="the trajectory publisher")
+
+    def tick(t_ns):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
+
+        def answered():   # the same tick again until its point is here (matching may lag)
+            pub.publish(m)
+            ros_probe.spin_for(0.05)
+            return any((p.header.stamp.sec, p.header.stamp.nanosec) == divmod(t_ns, 10**9)
+                       for p in got)
+        ros_probe.spin_until(answered, what=f"the setpoint for {t_ns} ns")
+        return got[-1].points[0].positions[0], got[-1].points[0].velocities[0]
+
+    # Fig. 3: dwell 0.1 s at 5 um, 51 ms up, dwell 0.2 s at 35 um (0.151 .. 0.351 s)
+    assert tick(300_000_000) == (35e-6, 0.0)
+    assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
+    assert tick(300_400_000) == (5e-6, 0.0)           # 0.4 ms into the restarted trajectory
+    stamp = got[-1].header.stamp
+    assert (stamp.sec, stamp.nanosec) == (0, 300_400_000)   # stamped with the clock
+
+
+def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    from std_srvs.srv import Trigger
+    # real time at 250 Hz: a probe in Python keeps up with every sample even on a busy machine
+    node_procs(PLANT_MOD, *ros_args(config, "fs:=250.0"), name="plant")
+    truth = []
+    sub = ros_probe.node.create_subscription(
+        JointState, "/piezo_plant/ground_truth",
+        lambda m: truth.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                dict(zip(m.name, m.position)))), 1000)
+    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 1, what="the plant")
+
+    def drive_until(pred, what):
+        def ok():
+            pub.publish(Float64(data=60.0))
+            return bool(truth) and pred(truth[-1][1])
+        ros_probe.spin_until(ok, what=what)
+
+    drive_until(lambda g: g["x"] > 10e-6, "the stage to move")     # 60 V ~ 25 um
+    n = len(truth)
+    assert ros_probe.call(Trigger, "/piezo_plant/reset", Trigger.Request()).success
+    ros_probe.spin_until(lambda: len(truth) > n + 20, what="samples after the reset")
+    after = [g for _, g in truth[n:]]
+    rest = [g for g in after if g["x"] == 0.0 and g["x_dot"] == 0.0 and g["v_amp"] == 0.0
+            and g["v_h"] == 0.0]
+    assert rest, "no sample at rest after ~/reset"
+    stamps = [t for t, _ in truth]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))   # time goes on
+
+
+def test_a_non_finite_voltage_is_ignored_by_the_plant(config, node_procs, ros_probe):
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    plant = node_procs(PLANT_MOD, *ros_args(config, "command_timeout:=60.0", "fs:=250.0"),
+                       name="plant")
+    truth = []
+    sub = ros_probe.node.create_subscription(
+        JointState, "/piezo_plant/ground_truth",
+        lambda m: truth.append(dict(zip(m.name, m.position))), 1000)
+    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 1, what="the plant")
+    pub.publish(Float64(data=50.0))
+    ros_probe.spin_until(lambda: truth and abs(truth[-1]["v_cmd"] - 50.0) < 0.01,
+                         what="50 V applied")
+    pub.publish(Float64(data=math.nan))
+    pub.publish(Float64(data=math.inf))
+    n = len(truth)
+    ros_probe.spin_until(lambda: len(truth) > n + 50, what="samples after the bad commands")
+    assert all(abs(g["v_cmd"] - 50.0) < 0.01 for g in truth[n:])   # 50 V still holds
+    assert all(math.isfinite(v) for g in truth for v in g.values())
+    assert plant.stop()[0] == 0
+    assert "voltage ignored: non-finite voltage" in plant.stderr()
+
+
+def test_a_command_timeout_ramps_the_plant_to_the_safe_voltage(config, node_procs, ros_probe):
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    # command_timeout 20 ms, 1000 V/s; 250 Hz so that the probe sees every sample
+    node_procs(PLANT_MOD, *ros_args(config, "fs:=250.0"), name="plant")
+    truth = []
+    sub = ros_probe.node.create_subscription(
+        JointState, "/piezo_plant/ground_truth",
+        lambda m: truth.append(dict(zip(m.name, m.position),
+                                    t=m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)), 1000)
+    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 1, what="the plant")
+
+    def commanded():
+        pub.publish(Float64(data=60.0))
+        return bool(truth) and abs(truth[-1]["v_cmd"] - 60.0) < 0.01
+    ros_probe.spin_until(commanded, what="60 V applied")
+    n = len(truth)                                       # the "controller" dies here
+    ros_probe.spin_until(lambda: len(truth) > n and abs(truth[-1]["v_cmd"]) < 0.01,
+                         what="the ramp down to 0 V")
+    g = truth[n - 1:]
+    lsb = 140.0 / 65535
+    # a ramp of 1000 V/s (4 V per 4 ms sample, plus one D/A step), never a jump; samples lie
+    # whole periods apart (a tick the timer missed is integrated, not skipped)
+    for a, b in zip(g, g[1:]):
+        periods = round((b["t"] - a["t"]) / 4e-3)
+        assert periods >= 1
+        assert a["v_cmd"] - b["v_cmd"] <= periods * 4.0 + lsb + 1e-9
+    assert g[-1]["t"] - g[0]["t"] >= 0.06 - 1e-6         # 60 V at 1000 V/s: 60 ms at least
+
+
+# --- real time ---------------------------------------------------------------------------------
+
+def test_the_real_time_graph_runs_and_every_node_exits_0(config, ros_domain, tmp_path):
+    r = run_graph(config, [Axis()], lockstep=False, duration=1.0, progress=False,
+                  env=node_env(ros_domain), log_dir=str(tmp_path))[0]
+    assert r.exit_codes == {"piezo_plant": 0, "trajectory_publisher": 0,
+                            "robust_adaptive_controller": 0}
+    assert len(r.x_true) >= 100     # ~2500 in 1 s at 2.5 kHz; a loaded machine stalls the timer
+    assert np.all(np.isfinite(r.v_in)) and np.all(r.v_in <= 120.0) and np.all(r.v_in >= -20.0)
+    plant = r.diagnostics.get("piezo_plant", {})
+    print("real-time plant timer:", {k: plant.get(k) for k in
+                                     ("rate_hz", "samples", "deadline_misses", "max_interval_s")},
+          "max error in motion (um):", r.metrics["max_abs_error_motion_m"] * 1e6)
