@@ -1,0 +1,85 @@
+"""The package builds with colcon as a ROS 2 ament_python package and its executables start.
+
+colcon-common-extensions comes from the package index (test extra); the build goes into a
+temporary directory so the work tree stays clean.
+"""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BIN = os.path.dirname(sys.executable)
+COLCON = shutil.which("colcon", path=BIN) or shutil.which("colcon")
+EXECUTABLES = ("piezo_plant", "trajectory_publisher", "robust_adaptive_controller")
+
+pytestmark = pytest.mark.skipif(COLCON is None, reason="colcon-common-extensions not installed")
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("ws")
+    os.makedirs(ws / "src")
+    # a copy, not a link: colcon must see exactly the files a user's checkout has
+    shutil.copytree(ROOT, ws / "src" / "piezo_control",
+                    ignore=shutil.ignore_patterns(".git", ".venv", "build", "install", "log",
+                                                  "__pycache__", "*.egg-info", ".hypothesis",
+                                                  ".pytest_cache", "runs"))
+    env = dict(os.environ, PATH=BIN + os.pathsep + os.environ.get("PATH", ""))
+    build = subprocess.run([COLCON, "build", "--packages-select", "piezo_control"], cwd=ws,
+                           env=env, capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stdout + build.stderr
+    return ws, env
+
+
+def test_colcon_lists_an_ament_python_package(workspace):
+    ws, env = workspace
+    out = subprocess.run([COLCON, "list"], cwd=ws, env=env, capture_output=True, text=True,
+                         check=True).stdout
+    name, _, build_type = out.split()[:3]
+    assert (name, build_type) == ("piezo_control", "(ros.ament_python)")
+
+
+def test_install_layout(workspace):
+    ws, _ = workspace
+    lib = ws / "install" / "piezo_control" / "lib" / "piezo_control"
+    for exe in EXECUTABLES:
+        assert os.access(lib / exe, os.X_OK), f"{exe} missing from {lib}"
+    share = ws / "install" / "piezo_control" / "share" / "piezo_control"
+    assert (share / "package.xml").is_file()
+    assert (share / "config" / "paper.yaml").is_file()
+    assert (share / "launch" / "closed_loop.launch.py").is_file()
+    marker = ws / "install" / "piezo_control" / "share" / "ament_index" / "resource_index" / \
+        "packages" / "piezo_control"
+    assert marker.is_file()
+
+
+def test_installed_executable_starts_after_sourcing_setup(workspace, ros_env):
+    ws, env = workspace
+    env = dict(env, **ros_env)
+    # what `ros2 run piezo_control robust_adaptive_controller` runs, after sourcing the overlay
+    script = (f"source {ws}/install/setup.bash && "
+              f"exec {ws}/install/piezo_control/lib/piezo_control/robust_adaptive_controller "
+              f"--ros-args --params-file {ws}/install/piezo_control/share/piezo_control/config/"
+              f"paper.yaml")
+    proc = subprocess.Popen(["bash", "-c", script], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    time.sleep(3.0)
+    assert proc.poll() is None, proc.communicate()[0]
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=10)
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out
+
+
+def test_package_xml_is_valid_for_catkin_pkg():
+    # the parser colcon and rosdep use; validate() checks the maintainer email among others
+    catkin_pkg = pytest.importorskip("catkin_pkg.package")
+    package = catkin_pkg.parse_package(ROOT)
+    package.validate()
+    assert package.name == "piezo_control" and package.package_format == 3
