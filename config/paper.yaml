@@ -107,3 +107,13 @@
     safe_voltage: 0.0  # voltage published when disabled or in the safe state [V]
     sensor_timeout: 0.004  # no position for this long puts the loop in its safe state (default ten sample periods) [s]
     setpoint_timeout: 0.1  # no setpoint for this long holds the last position with zero velocity and acceleration [s]
+
+/**/recorder:
+  ros__parameters:
+    topics: [position, setpoint, voltage, robust_adaptive_controller/state, piezo_plant/ground_truth, /diagnostics]  # topics to record; relative names resolve in the recorder's namespace
+    output: ''  # bag folder to create (must not exist; parents are created); empty: rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory
+    discovery_period: 0.1  # how often the graph is polled for topics not yet recorded [s]
+    qos_depth: 10000  # subscription history depth (KEEP_LAST): the backlog a lagging recorder absorbs without losing a message (4 s of a 2.5 kHz topic)
+    nice: 10  # add this to the nice value of the recorder's Python threads (executor, bag writer; not the middleware's receive threads) so that on a busy machine the loop gets the CPU first; the deep queues (qos_depth) absorb the delay and the recorder catches up while the loop waits (0: leave it)
+    poll_period: 0.005  # the recording thread takes the queued messages of every topic and writes them this often [s]
+    drain_timeout: 5.0  # on SIGINT/SIGTERM, the longest the recorder keeps taking the messages still on their way (its backlog) before it closes the bag; it stops as soon as nothing came for 0.1 s [s]

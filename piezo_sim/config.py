@@ -14,11 +14,12 @@ import os
 import re
 import sys
 
+from piezo_control.recorder import RECORDER
 from piezo_control.schemas import CONTROLLER, TRAJECTORY
 from piezo_sim.schema import PLANT
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCHEMAS = (PLANT, TRAJECTORY, CONTROLLER)
+SCHEMAS = (PLANT, TRAJECTORY, CONTROLLER, RECORDER)
 
 HEADER = """\
 # The paper's experiment (Section VI gains, Fig. 3 trajectory) on the default simulated stage.

@@ -1,0 +1,338 @@
+"""The bag analysis: same metrics as the in-process runner, the paper's figures, clear errors.
+
+Bags here are written directly with rosbags (the topics and stamps the graph publishes), so these
+tests need no ROS graph; test_recorder.py analyses a bag recorded from the real graph.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+rosbags = pytest.importorskip("rosbags")
+from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from piezo_control import analyze  # noqa: E402
+from piezo_control.law import RobustAdaptiveController  # noqa: E402
+from piezo_control.metrics import tracking_metrics  # noqa: E402
+from piezo_control.timebase import ns_to_stamp  # noqa: E402
+from piezo_sim.loop import Config, run  # noqa: E402
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+T = TS.types
+PERIOD_NS = 400_000  # 2.5 kHz
+
+
+def _header(t_ns):
+    sec, nsec = ns_to_stamp(t_ns)
+    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                    frame_id="")
+
+
+def _joint_state(t_ns, names, values):
+    return T["sensor_msgs/msg/JointState"](
+        header=_header(t_ns), name=list(names), position=np.array(values, dtype=float),
+        velocity=np.array([], dtype=float), effort=np.array([], dtype=float))
+
+
+def _setpoint(t_ns, x, v, a, from_start_ns=0):
+    d = T["builtin_interfaces/msg/Duration"]
+    sec, nsec = ns_to_stamp(from_start_ns)
+    point = T["trajectory_msgs/msg/JointTrajectoryPoint"](
+        positions=np.array([x]), velocities=np.array([v]), accelerations=np.array([a]),
+        effort=np.array([], dtype=float), time_from_start=d(sec=sec, nanosec=nsec))
+    return T["trajectory_msgs/msg/JointTrajectory"](header=_header(t_ns - from_start_ns),
+                                                     joint_names=["x"], points=[point])
+
+
+def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=True, state=True,
+              ground_truth=True, state_names=RobustAdaptiveController.TERM_NAMES):
+    """A bag with the graph's topics. ``samples``: dicts with t_ns, x_m, x, x_dot, x_d, v_d, a_d,
+    v_in and (for state) terms (a sequence in ``state_names`` order)."""
+    topics = {}
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        def conn(name, msgtype):
+            topics[name] = w.add_connection(f"{ns}/{name}", msgtype, typestore=TS)
+        if position:
+            conn("position", "sensor_msgs/msg/JointState")
+        if setpoint:
+            conn("setpoint", "trajectory_msgs/msg/JointTrajectory")
+        if voltage:
+            conn("voltage", "std_msgs/msg/Float64")
+        if state:
+            conn("robust_adaptive_controller/state", "sensor_msgs/msg/JointState")
+        if ground_truth:
+            conn("piezo_plant/ground_truth", "sensor_msgs/msg/JointState")
+
+        def put(name, t, msg):
+            if name in topics:
+                w.write(topics[name], t, TS.serialize_cdr(msg, topics[name].msgtype))
+
+        for s in samples:
+            t = s["t_ns"]
+            put("setpoint", t, _setpoint(t, s["x_d"], s["v_d"], s["a_d"]))
+            put("piezo_plant/ground_truth", t,
+                _joint_state(t, ["x", "x_dot", "v_h"], [s["x"], s["x_dot"], 0.0]))
+            put("position", t, _joint_state(t, ["x"], [s["x_m"]]))
+            put("robust_adaptive_controller/state", t + 1, _joint_state(t, state_names, s["terms"]))
+            put("voltage", t + 1, T["std_msgs/msg/Float64"](data=s["v_in"]))
+
+
+def samples_of(result):
+    """Per-sample dicts of a piezo_sim.loop RunResult (recorded with terms)."""
+    names = RobustAdaptiveController.TERM_NAMES
+    out = []
+    for k in range(result.steps):
+        out.append(dict(t_ns=k * PERIOD_NS, x_m=result.x_measured[k], x=result.x_true[k],
+                        x_dot=result.x_dot_true[k], x_d=result.x_d[k], v_d=result.x_d_dot[k],
+                        a_d=result.x_d_ddot[k], v_in=result.v_in[k],
+                        terms=[result.terms[n][k] for n in names]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    return run(Config.from_values(), record_terms=True)
+
+
+@pytest.fixture(scope="module")
+def paper_bag(tmp_path_factory, paper_run):
+    path = tmp_path_factory.mktemp("bags") / "paper"
+    write_bag(path, samples_of(paper_run))
+    return str(path)
+
+
+def _terms(v_in):
+    names = RobustAdaptiveController.TERM_NAMES
+    return [v_in if n in ("v_in", "v_in_unsat") else 0.0 for n in names]
+
+
+def _tiny_samples():
+    # Three samples, 0.4 ms apart: at rest, moving, at rest.
+    return [dict(t_ns=0, x_m=1.0e-6, x=1.01e-6, x_dot=0.0, x_d=1.0e-6, v_d=0.0, a_d=0.0,
+                 v_in=10.0, terms=_terms(10.0)),
+            dict(t_ns=400_000, x_m=2.0e-6, x=1.97e-6, x_dot=1e-3, x_d=2.0e-6, v_d=1e-3, a_d=0.0,
+                 v_in=20.0, terms=_terms(20.0)),
+            dict(t_ns=800_000, x_m=3.0e-6, x=3.02e-6, x_dot=0.0, x_d=3.0e-6, v_d=0.0, a_d=0.0,
+                 v_in=15.0, terms=_terms(15.0))]
+
+
+# --- the metrics -------------------------------------------------------------------------------
+
+def test_metrics_of_a_bag_equal_the_in_process_run(paper_bag, paper_run):
+    m = analyze.compute_metrics(analyze.load_bag(paper_bag))
+    ref = paper_run.metrics
+    for key in ("max_abs_error_motion_m", "rms_error_motion_m", "max_abs_error_steady_m",
+                "rms_error_steady_m"):
+        assert abs(m[key] - ref[key]) <= 1e-12, key
+    for key in ("samples", "motion_samples", "steady_samples", "saturated_samples"):
+        assert m[key] == ref[key], key
+    assert m["max_voltage_v"] == ref["max_voltage_v"]
+    assert m["min_voltage_v"] == ref["min_voltage_v"]
+    assert m["duration_s"] == ref["duration_s"]
+    assert m["x_source"] == "ground_truth"
+
+
+def test_hand_checked_metrics_of_a_tiny_bag(tmp_path):
+    write_bag(tmp_path / "b", _tiny_samples())
+    m = analyze.compute_metrics(analyze.load_bag(str(tmp_path / "b")))
+    # errors x - x_d (true x): +0.01, -0.03, +0.02 um. Motion = sample 1 only (v_d != 0):
+    # max |e| = 0.03 um. Dwells: [0] and [2], each a one-sample dwell whose second half is itself,
+    # so steady = samples 0 and 2: max |e| = 0.02 um, rms = sqrt((0.01^2 + 0.02^2)/2) um.
+    assert m["max_abs_error_motion_m"] == pytest.approx(0.03e-6, abs=1e-18)
+    assert m["max_abs_error_steady_m"] == pytest.approx(0.02e-6, abs=1e-18)
+    assert m["rms_error_steady_m"] == pytest.approx(math.sqrt((0.01**2 + 0.02**2) / 2) * 1e-6,
+                                                    abs=1e-18)
+    assert (m["samples"], m["motion_samples"], m["steady_samples"]) == (3, 1, 2)
+    assert (m["max_voltage_v"], m["min_voltage_v"]) == (20.0, 10.0)
+
+
+def test_without_ground_truth_the_measured_position_is_used(tmp_path):
+    write_bag(tmp_path / "b", _tiny_samples(), ground_truth=False)
+    data = analyze.load_bag(str(tmp_path / "b"))
+    m = analyze.compute_metrics(data)
+    # measured x equals x_d exactly in _tiny_samples: every error is 0
+    assert data.x_source == "measured"
+    assert m["max_abs_error_motion_m"] == 0.0 and m["max_abs_error_steady_m"] == 0.0
+    assert any("ground truth" in n for n in data.notes)
+
+
+def test_without_state_the_voltage_topic_gives_the_control_input(tmp_path):
+    write_bag(tmp_path / "b", _tiny_samples(), state=False)
+    data = analyze.load_bag(str(tmp_path / "b"))
+    assert data.terms == {}
+    assert data.voltage.tolist() == [10.0, 20.0, 15.0]
+    assert data.voltage_source.startswith("voltage topic")
+    assert any("no controller state" in n for n in data.notes)
+
+
+def test_voltage_by_reception_time_when_counts_differ():
+    # 3 measurements received at 0, 10, 20; commands at 5 (answers the 1st) and 25 (the 3rd):
+    # the 2nd sample holds the 1st command (zero-order hold).
+    stamps = [100, 200, 300]
+    order = [(0, 100), (10, 200), (20, 300)]
+    v, source = analyze._voltage_per_sample(stamps, order, [(5, 1.0), (25, 3.0)])
+    assert v.tolist() == [1.0, 1.0, 3.0]
+    assert "reception" in source
+
+
+def test_setpoint_time_is_stamp_plus_time_from_start(tmp_path):
+    with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
+        cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
+        w.write(cp, 1, TS.serialize_cdr(_joint_state(1_400_000, ["x"], [2e-6]), cp.msgtype))
+        # header stamp 1.0 ms + time_from_start 0.4 ms = 1.4 ms, the measurement's stamp
+        w.write(cs, 2, TS.serialize_cdr(_setpoint(1_400_000, 1.5e-6, 0.0, 0.0,
+                                                  from_start_ns=400_000), cs.msgtype))
+    data = analyze.load_bag(str(tmp_path / "b"))
+    assert data.t_ns.tolist() == [1_400_000]
+    assert data.error.tolist() == pytest.approx([0.5e-6], abs=1e-18)
+
+
+def test_real_time_stamps_take_the_latest_setpoint_extrapolated(tmp_path):
+    # Setpoints at 0 and 0.4 ms; samples at 0.1, 0.5 and 0.9 ms (another clock, real time).
+    # Horizon = 2 sample periods = 0.8 ms. Constant-acceleration extrapolation (reference_at):
+    #   0.1 ms from sp0 (x=1 um, v=1 mm/s, a=0):   x_d = 1 um + 1e-4 s * 1e-3 m/s = 1.1 um
+    #   0.5 ms from sp1 (x=2 um, v=0, a=10 m/s^2): x_d = 2 um + 0.5 * 10 * (1e-4)^2 = 2.05 um
+    #   0.9 ms from sp1 is 0.5 ms away (< 0.8 ms): x_d = 2 um + 0.5 * 10 * (5e-4)^2 = 3.25 um
+    with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
+        cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
+        for t, x, v, a in ((0, 1e-6, 1e-3, 0.0), (400_000, 2e-6, 0.0, 10.0)):
+            w.write(cs, t, TS.serialize_cdr(_setpoint(t, x, v, a), cs.msgtype))
+        for t in (100_000, 500_000, 900_000):
+            w.write(cp, t, TS.serialize_cdr(_joint_state(t, ["x"], [3e-6]), cp.msgtype))
+    data = analyze.load_bag(str(tmp_path / "b"))
+    assert data.t_ns.tolist() == [100_000, 500_000, 900_000]
+    assert data.t.tolist() == pytest.approx([0.0, 4e-4, 8e-4], abs=1e-15)  # from the 1st sample
+    assert data.x_d.tolist() == pytest.approx([1.1e-6, 2.05e-6, 3.25e-6], abs=1e-15)
+    assert any("real time" in n for n in data.notes)
+
+
+def test_several_axes_need_a_namespace(tmp_path):
+    write_bag(tmp_path / "b", _tiny_samples(), ns="/x", voltage=False, state=False)
+    with Writer(tmp_path / "two", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        for ns in ("/x", "/y"):
+            c = w.add_connection(f"{ns}/setpoint", "trajectory_msgs/msg/JointTrajectory",
+                                 typestore=TS)
+            w.write(c, 0, TS.serialize_cdr(_setpoint(0, 0.0, 0.0, 0.0), c.msgtype))
+            c = w.add_connection(f"{ns}/position", "sensor_msgs/msg/JointState", typestore=TS)
+            w.write(c, 0, TS.serialize_cdr(_joint_state(0, ["x"], [1e-6]), c.msgtype))
+    with pytest.raises(analyze.AnalysisError, match="several axes.*/x, /y.*--namespace"):
+        analyze.load_bag(str(tmp_path / "two"))
+    data = analyze.load_bag(str(tmp_path / "two"), namespace="y")
+    assert data.topics.position == "/y/position"
+    assert analyze.load_bag(str(tmp_path / "b")).topics.namespace == "/x"
+
+
+def test_find_topics_recognises_roles_by_name_and_type():
+    t = analyze.find_topics({
+        "/a/position": "sensor_msgs/msg/JointState",
+        "/a/setpoint": "trajectory_msgs/msg/JointTrajectory",
+        "/a/voltage": "std_msgs/msg/Float64",
+        "/a/robust_adaptive_controller/state": "sensor_msgs/msg/JointState",
+        "/a/piezo_plant/ground_truth": "sensor_msgs/msg/JointState",
+        "/a/position_other": "sensor_msgs/msg/JointState",
+        "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+    })
+    assert (t.namespace, t.position, t.setpoint, t.voltage, t.state, t.ground_truth) == (
+        "/a", "/a/position", "/a/setpoint", "/a/voltage", "/a/robust_adaptive_controller/state",
+        "/a/piezo_plant/ground_truth")
+
+
+# --- the figures and files ---------------------------------------------------------------------
+
+def test_figures_have_the_papers_axes(paper_bag):
+    figs = analyze.make_figures(analyze.load_bag(paper_bag))
+    # Fig. 3: position, velocity, acceleration; Figs. 4-6: two panels each
+    assert {k: len(f.axes) for k, f in figs.items()} == {"fig3": 3, "fig4": 2, "fig5": 2,
+                                                          "fig6": 2}
+    labels = " ".join(ax.get_ylabel() + ax.get_xlabel() for f in figs.values() for ax in f.axes)
+    for unit in ("(µm)", "(mm/s)", "(V)", "(s)"):
+        assert unit in labels
+
+
+def test_figures_without_state_keep_their_axes_and_say_so(tmp_path):
+    write_bag(tmp_path / "b", _tiny_samples(), state=False, ground_truth=False)
+    figs = analyze.make_figures(analyze.load_bag(str(tmp_path / "b")))
+    assert {k: len(f.axes) for k, f in figs.items()} == analyze.FIGURE_AXES
+    fig5_text = " ".join(t.get_text() for t in figs["fig5"].axes[0].texts)
+    assert "σ not available" in fig5_text
+
+
+def test_main_writes_metrics_json_and_pngs(paper_bag, paper_run, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert analyze.main([paper_bag, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "max |error| during motion (um)" in printed and str(out) in printed
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["max_abs_error_motion_m"] == paper_run.metrics["max_abs_error_motion_m"]
+    assert doc["topics"]["setpoint"] == "/setpoint"
+    for name in analyze.FIGURE_FILES.values():
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+
+
+def test_metrics_json_writes_nan_as_null(tmp_path):
+    # a bag that never moves: the motion metrics are NaN (nothing to report) -> null in JSON
+    samples = [dict(s, v_d=0.0) for s in _tiny_samples()]
+    write_bag(tmp_path / "b", samples)
+    assert analyze.main([str(tmp_path / "b"), "--out", str(tmp_path / "o"), "--no-figures"]) == 0
+    doc = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert doc["max_abs_error_motion_m"] is None
+    assert doc["motion_samples"] == 0
+
+
+def test_default_output_folder_is_beside_the_bag(tmp_path):
+    assert analyze.default_out_dir(str(tmp_path / "run" / "bag")) == str(
+        (tmp_path / "run" / "bag_analysis").resolve())
+
+
+# --- the errors --------------------------------------------------------------------------------
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "piezo_control.analyze", *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_a_folder_that_is_no_bag_is_a_clear_error(tmp_path):
+    r = _cli(str(tmp_path))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"analyze: error: {tmp_path}: not a rosbag2 bag "
+                                             "(no metadata.yaml)"]
+
+
+def test_a_missing_path_is_a_clear_error(tmp_path, capsys):
+    assert analyze.main([str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert "no such file or folder" in err and "Traceback" not in err
+
+
+def test_a_bag_without_the_needed_topics_names_them(tmp_path, capsys):
+    write_bag(tmp_path / "b", _tiny_samples(), setpoint=False)
+    assert analyze.main([str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "lacks the topics needed" in err and "setpoint" in err
+
+
+def test_an_empty_bag_is_a_clear_error(tmp_path, capsys):
+    write_bag(tmp_path / "b", [])
+    assert analyze.main([str(tmp_path / "b")]) == 2
+    assert "the bag is empty (0 messages)" in capsys.readouterr().err
+
+
+def test_unmatched_stamps_are_a_clear_error(tmp_path, capsys):
+    s = _tiny_samples()
+    with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
+        cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
+        w.write(cp, 0, TS.serialize_cdr(_joint_state(0, ["x"], [s[0]["x_m"]]), cp.msgtype))
+        w.write(cs, 0, TS.serialize_cdr(_setpoint(5, 0.0, 0.0, 0.0), cs.msgtype))
+    assert analyze.main([str(tmp_path / "b"), "--no-figures"]) == 2
+    assert "no sample to analyse" in capsys.readouterr().err  # position before every setpoint

@@ -1,0 +1,513 @@
+"""The recorder: an ordinary rosbag2 v9 MCAP bag, bytes unchanged, nothing lost, clean exits."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("rclpy")
+pytest.importorskip("rosbags")
+from rosbags.rosbag2 import Reader  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from conftest import NodeProcess, node_env  # noqa: E402  (the shared ROS test helpers)
+from piezo_control import recorder  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TS = get_typestore(Stores.ROS2_JAZZY)
+
+
+RECORDER_MOD = "piezo_control.recorder"
+
+
+def ros_args(*params):
+    args = ["--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    return args
+
+
+def wait_for_text(proc, text, timeout=20.0):
+    """Wait until ``text`` is in the process' stderr (where rclpy logs go)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in proc.stderr():
+            return
+        if not proc.alive():
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"{text!r} not seen from {proc.name} (alive={proc.alive()}):\n"
+                         + proc.stderr())
+
+
+# A small publisher standing in for the loop: a reliable JointState on `position` (like the
+# plant), a best-effort Float64 on `voltage`, and /clock before every sample (lockstep sim time).
+PUBLISHER = r"""
+import sys, time, rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from rosgraph_msgs.msg import Clock
+n_msgs = int(sys.argv[1])
+rclpy.init()
+node = rclpy.create_node('fake_loop')
+keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+pos = node.create_publisher(JointState, 'position', keep_all)
+volt = node.create_publisher(Float64, 'voltage',
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+clock = node.create_publisher(Clock, '/clock', keep_all)
+deadline = time.monotonic() + 20
+while (pos.get_subscription_count() < 1 or volt.get_subscription_count() < 1
+       or clock.get_subscription_count() < 1) and time.monotonic() < deadline:
+    time.sleep(0.02)
+time.sleep(0.5)  # let the reader side finish matching too (best effort drops until then)
+first = open(sys.argv[2], 'rb').read()  # sample 0, pre-serialised by the test
+for k in range(n_msgs):
+    t_ns = (k + 1) * 400000
+    c = Clock(); c.clock.sec, c.clock.nanosec = divmod(t_ns, 10**9)
+    clock.publish(c)
+    m = JointState(); m.header.stamp = c.clock; m.name = ['x']; m.position = [k * 1e-9]
+    pos.publish(first if k == 0 else m)
+    volt.publish(Float64(data=float(k)))
+    time.sleep(0.0005)
+time.sleep(0.5)
+"""
+
+
+def marked_first_sample():
+    """CDR of the fake loop's sample 0 with every padding byte set to 0xAB.
+
+    Any deserialise/re-serialise on the way to disk writes zero padding, so finding these exact
+    bytes in the bag proves the recorder wrote what came off the wire. A padding byte is one
+    whose value does not change the deserialised message.
+    """
+    import numpy as np
+
+    t = TS.types
+    stamp = t["builtin_interfaces/msg/Time"](sec=0, nanosec=400000)
+    m = t["sensor_msgs/msg/JointState"](
+        header=t["std_msgs/msg/Header"](stamp=stamp, frame_id=""),
+        name=["x"], position=np.array([0.0]), velocity=np.array([]), effort=np.array([]))
+    raw = bytearray(TS.serialize_cdr(m, "sensor_msgs/msg/JointState"))
+    ref = TS.deserialize_cdr(bytes(raw), "sensor_msgs/msg/JointState")
+    padding = []
+    for i in range(4, len(raw)):  # after the 4-byte encapsulation header
+        probe = bytearray(raw)
+        probe[i] = 0xAB
+        try:
+            same = repr(TS.deserialize_cdr(bytes(probe), "sensor_msgs/msg/JointState")) == repr(ref)
+        except Exception:
+            same = False
+        if same:
+            padding.append(i)
+    assert padding, "a JointState with a 1-char name has padding"
+    for i in padding:
+        raw[i] = 0xAB
+    return bytes(raw)
+
+N_MSGS = 400
+
+
+@pytest.fixture(scope="module")
+def fake_run(tmp_path_factory, domain_allocator):
+    """Record the fake loop once; the tests below each check one property of the result."""
+    tmp = tmp_path_factory.mktemp("rec")
+    domain = domain_allocator()
+    bag = tmp / "nested" / "folders" / "bag"
+    rec = NodeProcess(RECORDER_MOD, ros_args(f"output:={bag}", "topics:=[position, voltage]",
+                                             "use_sim_time:=true"), domain, tmp, "recorder")
+    try:
+        wait_for_text(rec, "recording into")
+        first = tmp / "first.cdr"
+        first.write_bytes(marked_first_sample())
+        pub = subprocess.run([sys.executable, "-c", PUBLISHER, str(N_MSGS), str(first)],
+                             env=node_env(domain), capture_output=True, text=True, timeout=60)
+        assert pub.returncode == 0, pub.stderr
+        rc, _ = rec.stop(signal.SIGTERM)   # the graph run below stops its recorder with SIGINT
+    finally:
+        if rec.alive():
+            rec.proc.kill()
+    return dict(bag=str(bag), rc=rc, log=rec.stderr(), first=first.read_bytes())
+
+
+def _messages(bag):
+    with Reader(bag) as r:
+        return [(c.topic, t, raw) for c, t, raw in r.messages()]
+
+
+def test_sigterm_exits_0_and_closes_the_bag(fake_run):
+    assert fake_run["rc"] == 0, fake_run["log"]
+    assert "Traceback" not in fake_run["log"]
+    assert "bag closed" in fake_run["log"]
+
+
+def test_parent_folders_are_created_and_the_bag_is_mcap_v9(fake_run):
+    import yaml
+    meta = yaml.safe_load(open(os.path.join(fake_run["bag"], "metadata.yaml")))
+    info = meta["rosbag2_bagfile_information"]
+    assert info["version"] == 9
+    assert info["storage_identifier"] == "mcap"
+    assert info["relative_file_paths"] == ["bag.mcap"]
+    with Reader(fake_run["bag"]) as r:
+        assert {c.topic: c.msgtype for c in r.connections} == {
+            "/position": "sensor_msgs/msg/JointState", "/voltage": "std_msgs/msg/Float64"}
+        assert {c.digest for c in r.connections} == {
+            TS.hash_rihs01("sensor_msgs/msg/JointState"), TS.hash_rihs01("std_msgs/msg/Float64")}
+
+
+def test_every_published_message_is_recorded(fake_run):
+    msgs = _messages(fake_run["bag"])
+    counts = {t: sum(1 for m in msgs if m[0] == t) for t in ("/position", "/voltage")}
+    assert counts == {"/position": N_MSGS, "/voltage": N_MSGS}
+
+
+def test_the_cdr_bytes_are_written_unchanged(fake_run):
+    first = next(raw for topic, _, raw in _messages(fake_run["bag"]) if topic == "/position")
+    assert bytes(first) == fake_run["first"]  # what the publisher's rclpy serialised
+
+
+def test_timestamps_are_monotonic(fake_run):
+    stamps = [t for _, t, _ in _messages(fake_run["bag"])]
+    assert stamps == sorted(stamps)
+
+
+def test_timestamps_are_the_sim_time_at_reception(fake_run):
+    # sample k went out right after /clock = (k + 1) * 0.4 ms: the node clock reads that when
+    # the sample arrives (a tick less if that /clock came late, more if the sample was resent)
+    got = [(t, round(TS.deserialize_cdr(raw, "sensor_msgs/msg/JointState").position[0] * 1e9))
+           for topic, t, raw in _messages(fake_run["bag"]) if topic == "/position"]
+    assert [k for _, k in got] == list(range(N_MSGS))
+    assert all(k * 400_000 <= t <= N_MSGS * 400_000 for t, k in got)
+
+
+def test_offered_qos_is_recorded_and_followed(fake_run):
+    with Reader(fake_run["bag"]) as r:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in r.connections}
+    assert [q.reliability.name for q in qos["/position"]] == ["RELIABLE"]
+    assert [q.reliability.name for q in qos["/voltage"]] == ["BEST_EFFORT"]
+    log = fake_run["log"]
+    assert "subscribed to /position [sensor_msgs/msg/JointState] (reliable" in log
+    assert "subscribed to /voltage [std_msgs/msg/Float64] (best_effort" in log
+
+
+def test_the_mcap_reader_reads_the_bag(fake_run):
+    from mcap.reader import make_reader
+
+    path = os.path.join(fake_run["bag"], "bag.mcap")
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        schemas = {s.name for s in summary.schemas.values()}
+        log_times, topics = [], []
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            log_times.append(message.log_time)
+            topics.append(channel.topic)
+    assert schemas == {"sensor_msgs/msg/JointState", "std_msgs/msg/Float64"}
+    assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+    assert topics.count("/position") == N_MSGS and topics.count("/voltage") == N_MSGS
+    assert log_times == sorted(log_times)
+    assert summary.statistics.message_count == 2 * N_MSGS
+
+
+def test_an_existing_output_is_refused(tmp_path, node_procs):
+    existing = tmp_path / "bag"
+    existing.mkdir()
+    (existing / "keep.txt").write_text("mine")
+    proc = node_procs(RECORDER_MOD, *ros_args(f"output:={existing}"), name="recorder")
+    assert proc.wait_exit(30) == 2
+    text = proc.stderr()
+    assert "Traceback" not in text
+    assert text.strip().splitlines() == [
+        f"recorder: output {str(existing)!r} exists already: refusing to overwrite it "
+        "(choose another output or remove it)"]
+    assert os.listdir(existing) == ["keep.txt"]
+
+
+def test_a_recorder_that_saw_no_topic_leaves_an_empty_complete_bag(tmp_path, node_procs):
+    bag = tmp_path / "bag"
+    proc = node_procs(RECORDER_MOD, *ros_args(f"output:={bag}", "topics:=[nobody_publishes]"),
+                      name="recorder")
+    wait_for_text(proc, "recording into")
+    assert proc.stop(signal.SIGINT)[0] == 0
+    with Reader(bag) as r:  # no topic appeared: an empty, complete bag
+        assert r.message_count == 0
+    assert "never appeared: /nobody_publishes" in proc.stderr()
+
+
+def test_a_bad_parameter_is_one_line_and_exit_2(tmp_path, node_procs):
+    proc = node_procs(RECORDER_MOD, *ros_args("discovery_period:=0.0",
+                                              f"output:={tmp_path / 'b'}"), name="recorder")
+    assert proc.wait_exit(30) == 2
+    text = proc.stderr()
+    assert "Traceback" not in text
+    assert text.strip().splitlines() == [
+        "recorder: invalid parameter discovery_period=0.0: must be in [0.001, 60]"]
+    assert not (tmp_path / "b").exists()
+
+
+# --- a real lockstep graph ---------------------------------------------------------------------
+
+# The plant starts its lockstep run once the loop is connected; the recorder is not part of the
+# loop, so this stand-in for `python -m piezo_sim.plant_node` also waits for a gate file, which
+# the test creates when the recorder's ~/ready says it listens to every topic (see the report:
+# the plant should wait for the recorder itself).
+GATED_PLANT = """
+import os, sys
+import piezo_sim.plant_node as plant_node
+gate = os.environ["PIEZO_TEST_GATE"]
+connected = plant_node.PlantNode._loop_connected
+plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
+sys.exit(plant_node.main())
+"""
+GRAPH_STEPS = 400   # 0.16 s: the initial dwell and the start of the first move
+GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controller/state",
+                "/piezo_plant/ground_truth")
+
+
+def _node_args(*params):
+    return ["--ros-args", "--params-file", os.path.join(ROOT, "config", "paper.yaml"),
+            "-p", "use_sim_time:=true", *[a for p in params for a in ("-p", p)]]
+
+
+@pytest.fixture(scope="module")
+def graph_run(tmp_path_factory, domain_allocator):
+    """The three loop nodes in lockstep and the recorder, recorded once for the tests below."""
+    if not all(os.path.exists(os.path.join(ROOT, f)) for f in
+               ("piezo_sim/plant_node.py", "piezo_control/controller_node.py",
+                "piezo_control/trajectory_node.py", "config/paper.yaml")):
+        pytest.skip("the loop nodes are not there yet")
+    tmp = tmp_path_factory.mktemp("graph")
+    domain = domain_allocator()
+    gate = tmp / "gate"
+    (tmp / "gated_plant.py").write_text(GATED_PLANT)
+    bag = tmp / "bag"
+    rec = NodeProcess(RECORDER_MOD, ros_args(f"output:={bag}", "use_sim_time:=true"), domain,
+                      tmp, "recorder")
+    procs = {}
+    try:
+        wait_for_text(rec, "recording into")
+        procs["controller"] = NodeProcess("piezo_control.controller_node", _node_args(), domain,
+                                          tmp, "controller")
+        procs["trajectory"] = NodeProcess("piezo_control.trajectory_node", _node_args(), domain,
+                                          tmp, "trajectory")
+        with pytest.MonkeyPatch.context() as mp:   # the plant process gets the gate
+            mp.setenv("PYTHONPATH", str(tmp) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            mp.setenv("PIEZO_TEST_GATE", str(gate))
+            procs["plant"] = NodeProcess("gated_plant", _node_args(
+                "lockstep:=true", f"steps:={GRAPH_STEPS}"), domain, tmp, "plant")
+        wait_for_text(rec, "ready: every topic subscribed and matched", timeout=40)
+        gate.write_text("go")
+        wait_for_text(procs["plant"], f"{GRAPH_STEPS} samples done", timeout=60)
+        time.sleep(0.3)   # the last answer (voltage, state) may still be on its way
+        # The recorder first (either order works): it takes its backlog, then closes the bag.
+        codes = {"recorder": rec.stop()[0]}
+        codes.update({name: p.stop()[0] for name, p in reversed(list(procs.items()))})
+    finally:
+        for p in list(procs.values()) + [rec]:
+            if p.alive():
+                p.proc.kill()
+    logs = {name: p.stderr() for name, p in procs.items()}
+    logs["recorder"] = rec.stderr()
+    return dict(bag=str(bag), codes=codes, logs=logs, out=str(tmp / "analysis"))
+
+
+def test_graph_run_every_node_exits_0(graph_run):
+    assert graph_run["codes"] == {"plant": 0, "trajectory": 0, "controller": 0, "recorder": 0}, \
+        graph_run["logs"]
+
+
+def test_graph_run_records_every_published_message(graph_run):
+    # in lockstep the plant publishes exactly `steps` samples; the controller answers each with
+    # one voltage and one state, the trajectory publishes one setpoint per /clock tick
+    with Reader(graph_run["bag"]) as r:
+        counts = {t: info.msgcount for t, info in r.topics.items()}
+    assert {t: counts.get(t) for t in GRAPH_TOPICS} == {t: GRAPH_STEPS for t in GRAPH_TOPICS}
+    assert counts.get("/diagnostics", 0) >= 1
+
+
+def test_graph_run_stamps_are_monotonic_sim_time(graph_run):
+    with Reader(graph_run["bag"]) as r:
+        conns = [c for c in r.connections if c.topic == "/position"]
+        bag_t, stamps = [], []
+        for c, t, raw in r.messages(connections=conns):
+            bag_t.append(t)
+            h = TS.deserialize_cdr(raw, c.msgtype).header.stamp
+            stamps.append(h.sec * 10**9 + h.nanosec)
+    assert stamps == [k * 400_000 for k in range(GRAPH_STEPS)]
+    assert bag_t == sorted(bag_t)
+    # The plant publishes /clock = t_k, then the sample stamped t_k: the recorder's clock reads
+    # t_k when the sample arrives, one tick less if that /clock came late, later ones if the
+    # sample itself had to be repaired (reliable resend). Sim time, never past the run's end.
+    assert all(s - 400_000 <= t <= (GRAPH_STEPS - 1) * 400_000 for s, t in zip(stamps, bag_t))
+
+
+def test_graph_run_is_readable_by_the_mcap_reader(graph_run):
+    from mcap.reader import make_reader
+    with open(os.path.join(graph_run["bag"], "bag.mcap"), "rb") as fh:
+        reader = make_reader(fh)
+        counts = {}
+        for _, channel, _ in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        stats = reader.get_summary().statistics
+    assert {t: counts.get(t) for t in GRAPH_TOPICS} == {t: GRAPH_STEPS for t in GRAPH_TOPICS}
+    assert stats.message_count == sum(counts.values())
+
+
+def test_graph_run_analysis_equals_the_in_process_run(graph_run):
+    from piezo_control import analyze
+    from piezo_sim.loop import Config, run
+    ref = run(Config.from_yaml(os.path.join(ROOT, "config", "paper.yaml")), steps=GRAPH_STEPS,
+              record_terms=True).metrics
+    data = analyze.load_bag(graph_run["bag"])
+    m = analyze.compute_metrics(data)
+    for key in ("max_abs_error_motion_m", "rms_error_motion_m", "max_abs_error_steady_m",
+                "rms_error_steady_m"):
+        assert abs(m[key] - ref[key]) <= 1e-12, key
+    for key in ("samples", "motion_samples", "steady_samples", "saturated_samples",
+                "max_voltage_v", "min_voltage_v"):
+        assert m[key] == ref[key], key
+    figs = analyze.write_outputs(data, m, graph_run["out"])
+    for key in analyze.FIGURE_FILES:
+        assert os.path.getsize(figs[key]) > 10_000
+
+
+# --- pure parts (no graph) ---------------------------------------------------------------------
+
+def _profile(reliable, latched):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE if reliable
+                      else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                      else DurabilityPolicy.VOLATILE)
+
+
+@pytest.mark.parametrize("offered, reliable, latched", [
+    ([(True, False)], True, False),                  # one reliable publisher
+    ([(True, False), (False, False)], False, False),  # one best effort: all best effort
+    ([(True, True), (True, True)], True, True),      # all transient local
+    ([(True, True), (True, False)], True, False),    # one volatile: volatile
+])
+def test_subscription_qos_follows_ros2_bag_record(offered, reliable, latched):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+    q = recorder.adapt_qos([_profile(*o) for o in offered], depth=1000)
+    assert (q.reliability == ReliabilityPolicy.RELIABLE) is reliable
+    assert (q.durability == DurabilityPolicy.TRANSIENT_LOCAL) is latched
+    assert (q.history, q.depth) == (HistoryPolicy.KEEP_LAST, 1000)
+
+
+def test_qos_profile_to_bag_metadata():
+    from rclpy.duration import Duration
+    p = _profile(True, True)
+    p.deadline = Duration(seconds=1, nanoseconds=5)
+    q = recorder.to_bag_qos(p)
+    assert (q.history.name, q.depth, q.reliability.name, q.durability.name) == (
+        "KEEP_LAST", 1, "RELIABLE", "TRANSIENT_LOCAL")
+    assert (q.deadline.sec, q.deadline.nsec) == (1, 5)
+
+
+def test_schema_defaults_are_the_six_topics():
+    assert recorder.RECORDER.defaults()["topics"] == (
+        "position", "setpoint", "voltage", "robust_adaptive_controller/state",
+        "piezo_plant/ground_truth", "/diagnostics")
+
+
+def test_schema_rejects_a_repeated_topic():
+    with pytest.raises(ValueError, match="topics=.*must not repeat a topic"):
+        recorder.RECORDER.validate({"topics": ["position", "position"]})
+
+
+def test_default_output_is_the_ros2_bag_record_name():
+    import datetime
+    assert recorder.default_output(datetime.datetime(2024, 5, 6, 7, 8, 9)) == \
+        "rosbag2_2024_05_06-07_08_09"
+
+
+# --- the recording thread's bookkeeping (fake subscriptions, no graph) ---------------------------
+
+class _FakeHandle:
+    def __init__(self, messages):
+        self.messages = list(messages)   # (cdr, received_ns, publication_sequence_number)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def take_message(self, msg_type, raw):
+        if not self.messages:
+            return None
+        data, received, seq = self.messages.pop(0)
+        return data, {"received_timestamp": received, "publication_sequence_number": seq}
+
+
+class _FakeSub:
+    def __init__(self, messages):
+        self.handle, self.msg_type = _FakeHandle(messages), object
+
+
+class _FakeSink:
+    def __init__(self):
+        self.items = []
+
+    def write(self, items):
+        self.items += items
+
+
+class _Conn:
+    def __init__(self, topic):
+        self.topic = topic
+
+
+def _clock_cdr(t_ns):
+    import struct
+    return b"\x00\x01\x00\x00" + struct.pack("<iI", *divmod(t_ns, 10**9))
+
+
+def _inbox(use_sim_time, *entries):
+    sink = _FakeSink()
+    inbox = recorder.Inbox(sink, poll_period=60.0, use_sim_time=use_sim_time)
+    inbox.stop()   # these tests call poll_once themselves
+    for e in entries:
+        inbox.add(e)
+    return inbox, sink
+
+
+def test_clock_ns_reads_a_serialised_clock():
+    # sec = 3, nanosec = 5 -> 3 * 1e9 + 5 ns
+    assert recorder.clock_ns(_clock_cdr(3_000_000_005)) == 3_000_000_005
+
+
+def test_sim_time_stamp_is_the_last_clock_received_before_the_message():
+    # /clock 0.4 ms received at 100, 0.8 ms at 300 (wall ns); samples received at 200 and 350:
+    # stamped 0.4 ms and 0.8 ms, in reception order though taken topic by topic
+    pos = recorder._Entry(_FakeSub([(b"a", 200, 1), (b"b", 350, 2)]), _Conn("/p"), "/p")
+    clock = recorder._Entry(_FakeSub([(_clock_cdr(400_000), 100, 1),
+                                      (_clock_cdr(800_000), 300, 2)]),
+                            None, "/clock", is_clock=True, track=False)
+    inbox, sink = _inbox(True, pos, clock)
+    assert inbox.poll_once() == 2
+    assert [(c.topic, t, d) for c, t, d in sink.items] == [("/p", 400_000, b"a"),
+                                                            ("/p", 800_000, b"b")]
+
+
+def test_real_time_stamp_is_the_reception_time_and_never_decreases():
+    # received at 500 (first batch), then one received at 400 taken in the next batch: 500 again
+    pos = recorder._Entry(_FakeSub([(b"a", 500, 1)]), _Conn("/p"), "/p")
+    inbox, sink = _inbox(False, pos)
+    inbox.poll_once()
+    pos.sub.handle.messages.append((b"b", 400, 2))
+    inbox.poll_once()
+    assert [t for _, t, _ in sink.items] == [500, 500]
+
+
+def test_a_gap_in_the_publication_sequence_counts_as_lost():
+    # sequence 1, 2, 5: samples 3 and 4 never arrived -> 2 lost
+    pos = recorder._Entry(_FakeSub([(b"a", 1, 1), (b"b", 2, 2), (b"c", 3, 5)]), _Conn("/p"),
+                          "/p")
+    inbox, _ = _inbox(False, pos)
+    inbox.poll_once()
+    assert inbox.lost == 2
