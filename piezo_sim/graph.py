@@ -439,7 +439,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
                 files.append(extra)
             remaps = [("/clock", f"{a.ns}/clock")] if (lockstep and a.ns) else []
             if record:
-                out = record if len(axes) == 1 else os.path.join(record, a.ns.strip("/"))
+                out = bag_dir(record, a.ns, len(axes))
                 children.append(Child(f"{a.ns}/recorder", node_command(
                     RECORDER_MODULE, [], a.ns, lockstep, {"output": out}, remaps), env, log_dir))
             # All at once: discovery may lag by seconds, but in lockstep the plant resends an
@@ -567,6 +567,29 @@ def _tail(text: str, n: int = 20) -> str:
     return "\n".join(text.rstrip().splitlines()[-n:])
 
 
+def bag_dir(record: str, ns: str, n_axes: int) -> str:
+    """Where ``--record DIR`` puts an axis's bag: ``DIR/bag`` (one axis) or ``DIR/<ns>/bag``."""
+    return os.path.join(record, "bag") if n_axes == 1 else os.path.join(record, ns.strip("/"),
+                                                                         "bag")
+
+
+def _analyse(record: str, results) -> int:
+    """Analyse each recorded bag (``piezo_control.analyze``) into ``.../analysis``: the metrics
+    the user's files hold, figures and metrics.json. Returns the worst exit code."""
+    from piezo_control import analyze
+
+    worst = 0
+    for r in results:
+        bag = bag_dir(record, r.namespace if r.namespace != "/" else "", len(results))
+        out = os.path.join(os.path.dirname(bag), "analysis")
+        print(f"\nanalysis of the recorded bag {bag}:", flush=True)
+        code = analyze.main([bag, "--out", out])
+        worst = max(worst, code)
+    print(f"\noutput folder: {os.path.abspath(record)} (bag/: rosbag2 MCAP; analysis/: "
+          f"metrics.json and the paper's Figs. 3-6 as PNG)")
+    return worst
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m piezo_sim.graph", description=__doc__.split(
         "\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -584,10 +607,15 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="lockstep: number of samples")
     ap.add_argument("--json", action="store_true", help="print the metrics as JSON")
     ap.add_argument("--record", metavar="DIR", default=None,
-                    help="also record each axis with piezo_control.recorder into DIR")
+                    help="also record each axis with piezo_control.recorder into DIR/bag "
+                         "(DIR/<ns>/bag with several axes) and analyse it into DIR/analysis")
     ap.add_argument("--timeout", type=float, default=None, help="give up after this many s")
     args = ap.parse_args(argv)
     axes = [Axis(ns) for ns in (args.namespace or [""])]
+    if args.record and os.path.exists(args.record):
+        print(f"graph: --record {args.record}: already exists; choose a new folder "
+              f"(a recording is never overwritten)", file=sys.stderr)
+        return 2
     try:
         results = run_graph(args.config, axes, lockstep=args.lockstep, steps=args.steps,
                             duration=args.duration, record=args.record, timeout=args.timeout,
@@ -614,6 +642,9 @@ def main(argv=None) -> int:
                   + ")")
             print(format_table(r.metrics))
             print(f"node exit codes: {r.exit_codes}")
+    if args.record and not args.json:
+        if _analyse(args.record, results) != 0:
+            return 1
     return 0 if codes_ok else 1
 
 
