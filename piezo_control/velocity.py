@@ -46,19 +46,10 @@ def _check_first(name: str, t: float, x: float) -> None:
         raise _nonfinite(name, t, x)
 
 
-class BackwardDifference:
-    """Backward difference ``v_k = (x_k - x_{k-1}) / dt_k``.
-
-    Delay: half a sample. ``v_k`` is the mean velocity over ``[t_{k-1}, t_k]``, which for a
-    uniformly accelerating position equals the true velocity at ``t_k - dt/2`` exactly; on a
-    ramp (constant velocity) it is exact. Noise: a white position noise of std ``s`` gives a
-    velocity noise of std ``sqrt(2) s / dt`` (at 2.5 kHz and 2 nm: 7 um/s).
-    """
+class _DifferenceState:
+    """The (t, x, v) history shared by the difference estimators, with one level of undo."""
 
     __slots__ = ("_t", "_x", "_v", "_ot", "_ox", "_ov")
-
-    def __init__(self) -> None:
-        self.reset()
 
     def reset(self) -> None:
         """Forget all history: the next update is a first update (returns 0)."""
@@ -76,6 +67,21 @@ class BackwardDifference:
     def undo(self) -> None:
         """Revert the last state-changing update (one level)."""
         self._t, self._x, self._v = self._ot, self._ox, self._ov
+
+
+class BackwardDifference(_DifferenceState):
+    """Backward difference ``v_k = (x_k - x_{k-1}) / dt_k``.
+
+    Delay: half a sample. ``v_k`` is the mean velocity over ``[t_{k-1}, t_k]``, which for a
+    uniformly accelerating position equals the true velocity at ``t_k - dt/2`` exactly; on a
+    ramp (constant velocity) it is exact. Noise: a white position noise of std ``s`` gives a
+    velocity noise of std ``sqrt(2) s / dt`` (at 2.5 kHz and 2 nm: 7 um/s).
+    """
+
+    __slots__ = ()
+
+    def __init__(self) -> None:
+        self.reset()
 
     def update(self, t: float, x: float) -> float:
         """Velocity estimate at ``t`` (m/s); first call and dt rules: see the module docstring."""
@@ -104,7 +110,7 @@ class BackwardDifference:
         return 0.5 / fs
 
 
-class FilteredDifference:
+class FilteredDifference(_DifferenceState):
     """Backward difference through a first-order low-pass of cut-off ``cutoff_hz``.
 
     ``u_k = (x_k - x_{k-1}) / dt_k`` (mean velocity over the step) drives the low-pass
@@ -121,7 +127,7 @@ class FilteredDifference:
     ``T/2 + 1/(2 pi f_c)``. At 2.5 kHz and 500 Hz: 0.359 ms (0.9 sample).
     """
 
-    __slots__ = ("cutoff_hz", "_w", "_t", "_x", "_v", "_ot", "_ox", "_ov", "_dt_a", "_a")
+    __slots__ = ("cutoff_hz", "_w", "_dt_a", "_a")
 
     def __init__(self, cutoff_hz: float = 500.0) -> None:
         cutoff_hz = float(cutoff_hz)
@@ -132,23 +138,6 @@ class FilteredDifference:
         self._dt_a = None          # cache of a = exp(-dt w) for the last dt (dt is ~constant)
         self._a = 0.0
         self.reset()
-
-    def reset(self) -> None:
-        """Forget all history: the next update is a first update (returns 0)."""
-        self._t = None
-        self._x = 0.0
-        self._v = 0.0
-        self._ot = None
-        self._ox = 0.0
-        self._ov = 0.0
-
-    def prime(self, t: float, x: float, v: float = 0.0) -> None:
-        """Set the state as if the last sample had been ``(t, x)`` with filter output ``v``."""
-        self._t, self._x, self._v = float(t), float(x), float(v)
-
-    def undo(self) -> None:
-        """Revert the last state-changing update (one level)."""
-        self._t, self._x, self._v = self._ot, self._ox, self._ov
 
     def update(self, t: float, x: float) -> float:
         """Filtered velocity estimate at ``t`` (m/s)."""
