@@ -29,18 +29,20 @@ and bad ``setpoint`` messages (non-finite, no point, no position, joint mismatch
 velocities/accelerations are taken as 0) are ignored, counted and warned about at most once a
 second per reason; a measurement stamp that repeats or goes back is ignored and counted (the law
 never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
-overflow) is counted and the last output is published again. No ``position`` for
-``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state -- the safe voltage
-is published, adaptation frozen, ERROR on ``/diagnostics`` -- left bumplessly when samples return.
+overflow), or any arithmetic error, is counted and the last output is published again. No
+``position`` for ``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state --
+the safe voltage is published, adaptation frozen, ERROR on ``/diagnostics`` -- left bumplessly
+when samples return.
 
 Topics: subscribes ``position`` (sensor_msgs/JointState), ``setpoint``
 (trajectory_msgs/JointTrajectory); publishes ``voltage`` (std_msgs/Float64), ``~/state``
 (sensor_msgs/JointState, a stamped named vector), ``/diagnostics``. Services: ``~/reset``
 (std_srvs/Trigger: phi_hat back to phi_hat(0), velocity estimator and history cleared),
 ``~/enable`` (std_srvs/SetBool: disabled publishes ``safe_voltage`` and freezes adaptation;
-enabling is bumpless). Parameter changes are validated (refused with the reason), applied with
+enabling is bumpless). Parameter changes are validated (refused with the reason; gains that the
+law's bumpless transfer cannot take at its last sample are refused too), applied with
 ``set_gains(bumpless=True)``; a change of a gain or of ``m_hat``/``b_hat``/``k_hat`` re-runs the
-(32)/(34) check and logs a warning when it fails (at start too).
+(32)/(34) check and logs a warning when it fails or cannot be evaluated (at start too).
 
 ``~/state`` (one message per computed sample, ``header.stamp`` = the measurement's stamp;
 ``name[i]`` labels ``position[i]``):
@@ -78,6 +80,7 @@ enabling is bumpless). Parameter changes are validated (refused with the reason)
 
 from __future__ import annotations
 
+import copy
 import math
 from array import array
 from collections import deque
@@ -173,13 +176,28 @@ def _check_safe_voltage(values: dict) -> None:
         raise ParamError("safe_voltage", sv, f"must be within [v_min, v_max] = [{lo:g}, {hi:g}]")
 
 
+def check_gains_transfer(ctrl, old: dict, values: dict) -> None:
+    """Node-level rule at run time: new gains must go through the bumpless transfer at the
+    law's last sample (``set_gains`` re-evaluates the law there); gains that overflow it are
+    refused, so the parameters never say what the law does not run. Tried on a copy."""
+    gains = gains_from(values)
+    if ctrl is None or gains == ctrl.gains:
+        return
+    try:
+        copy.copy(ctrl).set_gains(gains, bumpless=True)
+    except (ValueError, ArithmeticError) as exc:
+        changed = [n for n in GAIN_NAMES if values[n] != old.get(n)] or ["(gains)"]
+        raise ParamError(changed[0], values.get(changed[0]),
+                         f"the law cannot take it at its last sample ({exc})") from None
+
+
 class ControllerNode(Node):
     """The controller node (see the module docstring)."""
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        self.params = SchemaParameters(self, CONTROLLER, apply=self._apply,
-                                       check=_check_safe_voltage)
+        self.ctrl = None
+        self.params = SchemaParameters(self, CONTROLLER, apply=self._apply, check=self._check)
         v = self.params.values
         self.joint = v["joint_name"]
         self.period_ns = period_ns(v["fs"])
@@ -234,8 +252,19 @@ class ControllerNode(Node):
                                f"QoS {v['qos_reliability']} depth {v['qos_depth']}")
 
     # -- parameters ---------------------------------------------------------------------------
+    def _check(self, values: dict) -> None:
+        _check_safe_voltage(values)
+        if self.ctrl is not None:    # at run time (at start there is no state to transfer)
+            check_gains_transfer(self.ctrl, self.params.values, values)
+
     def _report_stability(self, values: dict) -> None:
-        rep = check_stability(self.ctrl.gains, values["m_hat"], values["b_hat"], values["k_hat"])
+        try:
+            rep = check_stability(self.ctrl.gains, values["m_hat"], values["b_hat"],
+                                  values["k_hat"])
+        except ArithmeticError as exc:   # e.g. epsilon**2 underflowing to 0 for epsilon < 1e-162
+            self.get_logger().warning(f"stability conditions (32)/(34) could not be evaluated: "
+                                      f"{type(exc).__name__}: {exc}")
+            return None
         if not rep.ok:
             fails = "; ".join(f"{c.label}: {c.lhs:.6g} > {c.rhs:.6g} fails" for c in rep.failures())
             self.get_logger().warning(f"stability conditions (32)/(34) not met: {fails}")
@@ -382,8 +411,8 @@ class ControllerNode(Node):
         x_d, x_d_dot, x_d_ddot = ref
         try:
             v = self.ctrl.update(seconds(t_ns), x, x_d, x_d_dot, x_d_ddot)
-        except ValueError as exc:
-            self.update_errors += 1
+        except (ValueError, ArithmeticError) as exc:   # (the law raises ValueError; an
+            self.update_errors += 1                     # arithmetic error must not stall it)
             if self.update_errors <= 3 or self.update_errors % 1000 == 0:
                 self.get_logger().error(f"law refused the sample ({self.update_errors} so far), "
                                         f"holding {self.ctrl.last_output:g} V: {exc}")

@@ -10,9 +10,19 @@ of truth) with :class:`SchemaParameters`:
   float parameter (``-p k_p:=5000``) is taken as a float; an invalid value raises
   :class:`StartupError`, which :func:`main` turns into the one line
   ``<node>: invalid parameter <name>=<value>: <rule>`` on stderr and exit code 2 (no traceback);
+  arguments rcl cannot parse (a params file that is missing or not YAML, a malformed ``-p``)
+  give ``<node>: invalid arguments: <rcl's reason>``, exit code 2;
+* rcl merges several params files by type, not by order: a value given with another type than
+  in an earlier file (``k_p: 6000.5`` after ``k_p: 5000``, ``k_p: "fast"`` after ``k_p: 5000.0``)
+  is dropped silently and the earlier one kept. The files are therefore read here too
+  (:func:`params_file_values`): a value they give that the schema refuses, or that rcl did not
+  deliver, is a start-up error as well (``-p`` values are not affected: they replace);
 * an on-set callback looks only at this schema's parameters (``use_sim_time`` and unknown names
   are never its business), validates the full candidate set with ``Schema.validate`` and refuses
   with the reason, the old value kept; a post-set callback hands the accepted change to the node.
+  An arithmetic error of the core object on values its rules let pass (an overflow, a division
+  by an underflowed square) is a refusal too: ``<name>=<value>: cannot be evaluated: ...``
+  (at start: ``invalid parameters: they cannot be evaluated together (...)``, exit code 2).
 
 QoS (:func:`loop_qos`): the loop topics (``position``, ``voltage``, ``setpoint``) default to
 RELIABLE + KEEP_LAST 1 + VOLATILE. Depth 1: a controller wants the newest sample, never a backlog.
@@ -51,13 +61,17 @@ import faulthandler
 import functools
 import math
 import os
+import re
 import signal
 import sys
+import tempfile
 import threading
 import time
+import traceback
 from typing import Any, Callable, Mapping, Sequence
 
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
@@ -201,6 +215,7 @@ class SchemaParameters:
                 exc = ParamError(name, _from_ros(overrides[name].value),
                                  "unknown parameter of this node")
                 raise StartupError(f"invalid parameter {exc}")
+        self._check_params_files(overrides)
         start = {}
         for p in self.schema:
             value = p.default
@@ -216,6 +231,9 @@ class SchemaParameters:
                 self._check(values)
         except ParamError as exc:
             raise StartupError(f"invalid parameter {exc}") from None
+        except ArithmeticError as exc:   # the core overflowed on values its rules let pass
+            raise StartupError(f"invalid parameters: they cannot be evaluated together "
+                               f"({type(exc).__name__}: {exc})") from None
         for p in self.schema:
             try:
                 node.declare_parameter(p.name, _ros_value(p, values[p.name]), descriptor_for(p),
@@ -224,6 +242,36 @@ class SchemaParameters:
                 raise StartupError(f"invalid parameter {p.name}={values[p.name]!r}: "
                                    f"{type(exc).__name__}: {exc}") from None
         return values
+
+    def _check_params_files(self, overrides: Mapping) -> None:
+        """What the params files give must be valid and must be what rcl delivered (see the
+        module docstring: rcl drops a value of another type than an earlier file's)."""
+        files, command_line = ros_arguments(_LAUNCH_ARGS)
+        if not files:
+            return
+        node = self.node
+        given = params_file_values(files, node.get_fully_qualified_name())
+        for name, value in given.items():
+            p = self.schema.by_name.get(name)
+            if p is None or name in command_line:
+                continue   # unknown names are refused above; -p replaces whatever the files say
+            value = _yaml_number(p, value)
+            try:
+                want = p.check(value)
+            except ParamError as exc:
+                raise StartupError(f"invalid parameter {exc}") from None
+            if name not in overrides:
+                continue
+            try:
+                got = p.check(_from_ros(overrides[name].value))
+            except ParamError:
+                continue   # refused below, with the value rcl delivered
+            if got != want:
+                shown = list(got) if isinstance(got, tuple) else got
+                raise StartupError(
+                    f"invalid parameter {name}={value!r}: given with another type than in an "
+                    f"earlier params file, whose {shown!r} rcl keeps instead; write it as a "
+                    f"{p.kind} in every file")
 
     # -- run time ---------------------------------------------------------------------------
     def _candidate(self, parameters: Sequence[Parameter]) -> dict | None:
@@ -235,9 +283,14 @@ class SchemaParameters:
             if p.type_ == Parameter.Type.NOT_SET:
                 raise ParamError(p.name, None, "cannot be undeclared")
             candidate[p.name] = _from_ros(p.value)
-        values = self.schema.validate(candidate)
-        if self._check is not None:
-            self._check(values)
+        try:
+            values = self.schema.validate(candidate)
+            if self._check is not None:
+                self._check(values)
+        except ArithmeticError as exc:   # the core overflowed on values its rules let pass
+            name, value = ((mine[0].name, _from_ros(mine[0].value)) if len(mine) == 1
+                           else ("(parameters)", None))
+            raise ParamError(name, value, f"cannot be evaluated: {type(exc).__name__}: {exc}")
         return values
 
     def _on_set(self, parameters: list) -> SetParametersResult:
@@ -264,6 +317,96 @@ class SchemaParameters:
                 self.node.get_logger().error(
                     f"accepted {sorted(changed)} but could not apply it: "
                     f"{type(exc).__name__}: {exc}")
+
+
+_LAUNCH_ARGS: Sequence[str] | None = None   # the arguments main() initialised rclpy with
+
+
+def ros_arguments(argv: Sequence[str] | None) -> tuple:
+    """``(params files, names given with -p)`` of a command line (``sys.argv`` if None)."""
+    argv = sys.argv if argv is None else argv
+    files: list = []
+    names: set = set()
+    inside = False
+    it = iter(argv)
+    for tok in it:
+        if tok == "--ros-args":
+            inside = True
+        elif tok == "--":
+            inside = False
+        elif inside and tok == "--params-file":
+            path = next(it, None)
+            if path:
+                files.append(path)
+        elif inside and tok in ("-p", "--param"):
+            rule = next(it, "")
+            # name:=value, or node:name:=value (a rule for one node of a process)
+            names.add(rule.split(":=", 1)[0].rsplit(":", 1)[-1])
+    return files, names
+
+
+def _node_key_matches(key: str, fqn: str) -> bool:
+    """rcl's matching of a params-file node key (``/**`` any number of tokens, ``/*`` one, a
+    leading ``/`` implied) against a fully qualified node name."""
+    def match(pat, name):
+        if not pat:
+            return not name
+        if pat[0] == "**":
+            return any(match(pat[1:], name[i:]) for i in range(len(name) + 1))
+        return bool(name) and pat[0] in ("*", name[0]) and match(pat[1:], name[1:])
+    return match([t for t in key.split("/") if t], [t for t in fqn.split("/") if t])
+
+
+def _walk_sections(doc, prefix: str = ""):
+    """``(node key, ros__parameters mapping)`` of a params-file document (nested form too)."""
+    if not isinstance(doc, Mapping):
+        return
+    for key, value in doc.items():
+        if not isinstance(value, Mapping):
+            continue
+        path = f"{prefix}/{str(key).strip('/')}"
+        if isinstance(value.get("ros__parameters"), Mapping):
+            yield path, value["ros__parameters"]
+        yield from _walk_sections({k: v for k, v in value.items() if k != "ros__parameters"},
+                                  path)
+
+
+def _flatten(params: Mapping, prefix: str = ""):
+    for k, v in params.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            yield from _flatten(v, name + ".")
+        else:
+            yield name, v
+
+
+def params_file_values(files: Sequence[str], fqn: str) -> dict:
+    """Name -> value the params files give the node ``fqn``, read with PyYAML; later files
+    (and later sections of a file) win, as the user means them to. A file PyYAML cannot read
+    is skipped (rcl read it, or the start failed already)."""
+    out: dict = {}
+    for path in files:
+        try:
+            with open(path, encoding="utf-8") as fh:
+                doc = yaml.safe_load(fh)
+        except (OSError, yaml.YAMLError, UnicodeDecodeError):
+            continue
+        for key, params in _walk_sections(doc):
+            if _node_key_matches(key, fqn):
+                out.update(_flatten(params))
+    return out
+
+
+def _yaml_number(p: Param, value: Any) -> Any:
+    """PyYAML reads ``1e-6`` (no dot) as a string where rcl reads a number: take it as one."""
+    if isinstance(value, str) and p.kind in ("int", "float", "float[]"):
+        try:
+            return int(value) if p.kind == "int" else float(value)
+        except ValueError:
+            return value
+    if isinstance(value, list) and p.kind == "float[]":
+        return [_yaml_number(Param(p.name, 0.0, ""), v) for v in value]
+    return value
 
 
 # --- QoS -------------------------------------------------------------------------------------
@@ -438,7 +581,9 @@ def spin(executor, context=None, until: Callable[[], bool] | None = None) -> Non
 def main(node_factory: Callable[[], Any], node_name: str, args=None,
          hard_exit: bool = True) -> int:
     """Run one node: init, build (a :class:`StartupError` -> one line on stderr, exit 2), spin
-    until SIGINT/SIGTERM, then end the process with code 0.
+    until SIGINT/SIGTERM, then end the process with code 0. Arguments rcl cannot parse: one
+    line, exit 2. Any other exception while building or spinning is a bug: its traceback,
+    exit code 1.
 
     Signals are ours, not rclpy's: its handlers raise ``KeyboardInterrupt`` wherever Python
     happens to be, often inside a callback at 2.5 kHz; our handler only sets a flag, which the
@@ -454,7 +599,16 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
     the code instead; a guard thread still ends the process after :data:`EXIT_GUARD_S` if that
     hangs.
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    global _LAUNCH_ARGS
+    _LAUNCH_ARGS = args
+    try:
+        _init_quietly(args)
+    except Exception as exc:  # RCLError: a params file or a -p rule rcl cannot parse
+        print(f"{node_name}: invalid arguments: {_rcl_reason(exc)}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        if hard_exit:
+            os._exit(2)
+        return 2
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -478,6 +632,10 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
             spin(executor, until=stop.is_set)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # a bug (not a bad parameter): its traceback, never a silent exit 0
+        traceback.print_exc()
+        sys.stderr.flush()
+        code = 1
     finally:
         if node is not None:
             try:   # plain stderr: the logger may need the context, and this is the last word
@@ -514,6 +672,34 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
 
 
 _KEEP: list = []   # executors of main(): alive until the process ends
+
+
+def _init_quietly(args) -> None:
+    """``rclpy.init`` with what rcl writes to stderr held back: on arguments it cannot parse
+    it logs a line of its own ("Failed to parse global arguments") before raising, and the
+    caller prints the one line instead. Whatever it writes on a successful init is passed on."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    ok = False
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                text = held.read()
+                if text:
+                    os.write(2, text)
+
+
+def _rcl_reason(exc: Exception) -> str:
+    """rcl's message without its prefix and source locations (``, at /path/file.c:123``)."""
+    text = str(exc).strip().removeprefix("failed to initialize rcl: ")
+    return re.sub(r", at [^,]*:\d+", "", text).strip() or type(exc).__name__
 
 
 def _exit_now(node_name: str, code: int) -> None:

@@ -1,0 +1,1461 @@
+"""Issue 5: the loop stays safe under bad input and faults.
+
+Every fault is injected into the real nodes, each running as a separate process as in a user's
+graph (``conftest.node_procs``); this test process stands in for the parts it replaces (the
+plant, the trajectory publisher or the controller) with its probe node. Each test asserts the
+outcome and that the nodes kept running (alive, answering, exit code 0 on SIGINT, no traceback).
+
+* bad messages: ``position`` (non-finite, empty, another / no joint name, several joints),
+  ``setpoint`` (non-finite, no point, no / several positions, joint mismatch; missing
+  velocities/accelerations are zeros), ``voltage`` at the plant (non-finite: the previous one
+  holds; out of range: clamped), stamps that repeat or go back;
+* stale inputs: ``sensor_timeout`` (safe state, ERROR, bumpless resume), ``setpoint_timeout``
+  (hold, WARN), a controller killed mid-run (the plant ramps to its safe voltage) and restarted;
+* bad parameters: at start (YAML and ``-p``: exit code 2, one line), at run time (a hypothesis
+  fuzz of every parameter of the controller, plant and trajectory nodes against the schema);
+* bounded adaptation (in process): seconds of saturation, then recovery;
+* load: three axes in lockstep with a recorder each (``PIEZO_LONG_TESTS=1``: 60 simulated s).
+
+Where a node's answer can be computed, it is: the voltage of every controller test is replayed
+through an in-process :class:`RobustAdaptiveController` fed with the samples the node reports
+in ``~/state``, and must match bit for bit (so an ignored message provably changed nothing).
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from dataclasses import replace as dataclasses_replace
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from hypothesis import HealthCheck, Phase, given, settings, strategies as st  # noqa: E402
+
+from conftest import ROOT  # noqa: E402
+from piezo_control.law import Gains, RobustAdaptiveController  # noqa: E402
+from piezo_control.params import ParamError  # noqa: E402
+from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
+from piezo_control.timebase import seconds  # noqa: E402
+from piezo_control.trajectory import Trajectory  # noqa: E402
+from piezo_sim.loop import Config, run  # noqa: E402
+from piezo_sim.plant import StageParams  # noqa: E402
+from piezo_sim.schema import PLANT as PLANT_SCHEMA  # noqa: E402
+
+CONFIG = os.path.join(ROOT, "config", "paper.yaml")
+CONTROLLER_MOD = "piezo_control.controller_node"
+TRAJECTORY_MOD = "piezo_control.trajectory_node"
+PLANT_MOD = "piezo_sim.plant_node"
+RECORDER_MOD = "piezo_control.recorder"
+CTRL = "robust_adaptive_controller"
+PLANT = "piezo_plant"
+TRAJ = "trajectory_publisher"
+PERIOD_NS = 400_000                 # 2.5 kHz
+DAC_LSB = 140.0 / 65535             # 16-bit D/A over [-20, 120] V
+
+if not os.path.exists(CONFIG):  # pragma: no cover - the lead generates it
+    pytest.skip("config/paper.yaml is not there", allow_module_level=True)
+
+CTRL_VALUES = CONTROLLER.load_yaml(CONFIG)
+GAINS = gains_from(CTRL_VALUES)
+
+
+def ros_args(*params, sim=False, config=CONFIG, remaps=()):
+    args = ["--ros-args"]
+    if config:
+        args += ["--params-file", config]
+    args += ["-p", f"use_sim_time:={str(sim).lower()}"]
+    for a, b in remaps:
+        args += ["-r", f"{a}:={b}"]
+    for p in params:
+        args += ["-p", p]
+    return args
+
+
+def assert_clean_exit(*procs):
+    """SIGINT -> exit code 0 and no traceback: the node survived whatever the test did."""
+    for p in procs:
+        assert p.alive(), f"{p.name} died:\n{p.stderr()}"
+    for p in procs:
+        code, _ = p.stop()
+        err = p.stderr()
+        assert code == 0, (p.name, code, err)
+        assert "Traceback" not in err, (p.name, err)
+
+
+def set_time(stamp, t_ns: int) -> None:
+    stamp.sec, stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
+
+
+def t_ns_of(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+# --- /diagnostics -----------------------------------------------------------------------------
+
+class Diag:
+    """The latest ``/diagnostics`` status of every node, by status name."""
+
+    def __init__(self, probe):
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.probe = probe
+        self.latest: dict = {}
+        self.levels: dict = {}      # name -> every (level, message) seen, in order
+        probe.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, 100)
+
+    def _on(self, msg):
+        for s in msg.status:
+            level = s.level[0] if isinstance(s.level, bytes) else int(s.level)  # a byte field
+            self.latest[s.name] = (level, s.message, {kv.key: kv.value for kv in s.values})
+            self.levels.setdefault(s.name, []).append((level, s.message))
+
+    def get(self, name):
+        return self.latest.get(name)
+
+    def value(self, name, key, default=None):
+        st_ = self.latest.get(name)
+        return st_[2].get(key, default) if st_ else default
+
+    def wait(self, name, pred, what, timeout=20.0):
+        """Spin until ``pred(level, message, values)`` holds for ``name``'s latest status."""
+        self.probe.spin_until(lambda: name in self.latest and pred(*self.latest[name]),
+                              timeout, f"{what} (last /diagnostics of {name}: "
+                              f"{self.latest.get(name)})")
+        return self.latest[name]
+
+    def wait_count(self, name, key, n, timeout=20.0):
+        return self.wait(name, lambda lv, m, v: v.get(key) == str(n), f"{key} == {n}", timeout)
+
+    def rejects(self, name) -> dict:
+        return ast.literal_eval(self.value(name, "rejects", "{}"))
+
+
+# --- the test in place of the plant and the trajectory ----------------------------------------
+
+class FakeLoop:
+    """Publishes ``position`` and ``setpoint`` messages of any shape; collects the controller's
+    ``voltage`` and ``~/state`` (as dicts, with ``t_ns``)."""
+
+    def __init__(self, probe, sim: bool):
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+        self.probe = probe
+        self.JointState, self.JointTrajectory = JointState, JointTrajectory
+        self.Point = JointTrajectoryPoint
+        node = probe.node
+        # sim time: the controller's writers are transient-local (a reader of ours that matched
+        # a little late still gets everything); real time: volatile, as the reader must be
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if sim
+                         else DurabilityPolicy.VOLATILE)
+        self.pub_pos = node.create_publisher(JointState, "/position", 10)
+        self.pub_sp = node.create_publisher(JointTrajectory, "/setpoint", 10)
+        self.voltages: list = []
+        self.states: list = []
+        self.sub_v = node.create_subscription(Float64, "/voltage",
+                                              lambda m: self.voltages.append(m.data), qos)
+        self.sub_s = node.create_subscription(JointState, f"/{CTRL}/state", self._on_state, qos)
+
+    def _on_state(self, m):
+        d = dict(zip(m.name, m.position))
+        d["t_ns"] = t_ns_of(m.header.stamp)
+        self.states.append(d)
+
+    def connect(self):
+        self.probe.spin_until(lambda: self.pub_pos.get_subscription_count() >= 1
+                              and self.pub_sp.get_subscription_count() >= 1
+                              and self.sub_v.get_publisher_count() >= 1
+                              and self.sub_s.get_publisher_count() >= 1,
+                              what="the controller's topics")
+
+    def position(self, k, positions=(5e-6,), names=("piezo",)):
+        m = self.JointState(name=list(names), position=[float(p) for p in positions])
+        set_time(m.header.stamp, k * PERIOD_NS)
+        self.pub_pos.publish(m)
+
+    def setpoint(self, k, positions=(6e-6,), velocities=(0.0,), accelerations=(0.0,),
+                 names=("piezo",), points=True):
+        m = self.JointTrajectory(joint_names=list(names))
+        set_time(m.header.stamp, k * PERIOD_NS)
+        if points:
+            m.points = [self.Point(positions=[float(v) for v in positions],
+                                   velocities=[float(v) for v in velocities],
+                                   accelerations=[float(v) for v in accelerations])]
+        self.pub_sp.publish(m)
+
+    def wait_state(self, k):
+        """The ~/state of the sample stamped k (it answers that sample)."""
+        t = k * PERIOD_NS
+        self.probe.spin_until(lambda: any(s["t_ns"] == t for s in self.states[-3:]),
+                              what=f"the answer to sample {k}")
+        return next(s for s in self.states if s["t_ns"] == t)
+
+    def sample(self, k, x=5e-6, x_d=6e-6, v=0.0, a=0.0) -> dict:
+        """Setpoint and position for stamp k; the ~/state that answered them."""
+        self.setpoint(k, (x_d,), (v,), (a,))
+        self.position(k, (x,))
+        return self.wait_state(k)
+
+    def start_realtime(self, k=0, x=5e-6, x_d=6e-6) -> int:
+        """Real time: until a setpoint is there the controller answers with the safe voltage
+        and publishes no state; send pairs until a state comes. Returns the next free k."""
+        while not self.states:
+            nv = len(self.voltages)
+            self.setpoint(k, (x_d,))
+            self.position(k, (x,))
+            self.probe.spin_until(lambda: len(self.voltages) > nv,
+                                  what=f"an answer to sample {k}")
+            k += 1
+        self.probe.spin_for(0.2)    # a state still on its way arrives
+        return k
+
+
+def replay(states, gains=GAINS, events=None) -> list:
+    """The voltages an in-process controller gives for the samples in ``states`` (``events``:
+    index -> callable(ctrl) run before that sample, e.g. the safe state's set_enabled)."""
+    ctrl = RobustAdaptiveController(gains)
+    out = []
+    for i, s in enumerate(states):
+        if events and i in events:
+            events[i](ctrl)
+        out.append(ctrl.update(seconds(s["t_ns"]), s["x"], s["x_d"], s["x_d_dot"],
+                               s["x_d_ddot"]))
+    return out
+
+
+def replay_with_safe_states(states, safe, gains=GAINS) -> list:
+    """Real time: a loaded machine may stall the test's samples for longer than the
+    sensor timeout, and a safe state the test did not ask for is left bumplessly. Replays
+    ``states`` like :func:`replay`; where a sample's voltage differs, it must be exactly what
+    the law gives after passing through the safe state (``set_enabled(False, safe)``, then
+    ``True``). Returns the indices of the samples that followed a safe state."""
+    import copy
+    ctrl = RobustAdaptiveController(gains)
+    after_safe = []
+    for i, s in enumerate(states):
+        args = (seconds(s["t_ns"]), s["x"], s["x_d"], s["x_d_dot"], s["x_d_ddot"])
+        trial = copy.deepcopy(ctrl)
+        if trial.update(*args) != s["v_in"]:
+            ctrl.set_enabled(False, safe)
+            ctrl.set_enabled(True)
+            after_safe.append(i)
+        assert ctrl.update(*args) == s["v_in"], f"sample {i} is not the law's"
+    return after_safe
+
+
+def controller(node_procs, *params, sim=True, diag_period="0.05"):
+    return node_procs(CONTROLLER_MOD, *ros_args(f"diagnostics_period:={diag_period}", *params,
+                                                sim=sim), name="controller")
+
+
+# --- bad position messages --------------------------------------------------------------------
+
+BAD_POSITIONS = [   # (reason counted, positions, names)
+    ("non-finite position", (math.nan,), ("piezo",)),
+    ("non-finite position", (math.inf,), ("piezo",)),
+    ("non-finite position", (-math.inf,), ("piezo",)),
+    ("empty position array", (), ("piezo",)),
+    ("empty position array", (), ()),
+    ("another joint", (5e-6,), ("other",)),
+    ("missing joint name", (5e-6,), ()),
+    ("several joints", (5e-6, 6e-6), ("piezo", "b")),
+    ("several joints", (5e-6, 6e-6), ("piezo",)),        # two values for one name
+    ("several joints", (5e-6,), ("piezo", "b")),         # two names for one value
+]
+
+
+def test_bad_position_messages_are_ignored_counted_and_change_nothing(node_procs, ros_probe):
+    ctrl = controller(node_procs)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    loop.sample(0)
+    loop.setpoint(1)                          # sample 1's setpoint: only bad positions for it
+    expected: dict = {}
+    for i, (reason, positions, names) in enumerate(BAD_POSITIONS, 1):
+        loop.position(1, positions, names)    # one at a time: the reader keeps the newest only
+        diag.wait_count(CTRL, "bad_position", i)
+        expected[reason] = expected.get(reason, 0) + 1
+    assert diag.rejects(CTRL) == expected
+    states = [loop.states[0], loop.sample(1), loop.sample(2, x=5.5e-6)]
+    # no bad message was answered: one voltage per good sample, nothing else ...
+    assert len(loop.voltages) == len(loop.states) == 3
+    assert loop.voltages == [s["v_in"] for s in states]
+    # ... and none of them touched the law's state: an in-process law fed with the good samples
+    # only gives the same voltages, bit for bit
+    assert replay(states) == loop.voltages
+    assert all(math.isfinite(v) and -20.0 <= v <= 120.0 for v in loop.voltages)
+    diag.wait(CTRL, lambda lv, m, v: v["samples"] == "3", "3 samples")
+    assert diag.value(CTRL, "law_errors") == "0" and diag.value(CTRL, "callback_errors") == "0"
+    assert_clean_exit(ctrl)
+    err = ctrl.stderr()
+    for reason in expected:                  # the warning names what was wrong
+        assert f"position ignored: {reason}" in err, reason
+    assert "position ignored: another joint: 'other' (expected 'piezo')" in err
+
+
+def test_a_burst_of_bad_positions_is_counted_in_full_and_warned_about_once_a_second(
+        node_procs, ros_probe):
+    # a deep reader so that none of the burst is dropped before it is counted
+    ctrl = controller(node_procs, "qos_depth:=1000")
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    loop.sample(0)
+    n = 200
+    t0 = time.monotonic()
+    for _ in range(n):
+        loop.position(1, (math.nan,))
+    diag.wait_count(CTRL, "bad_position", n)
+    elapsed = time.monotonic() - t0
+    assert diag.rejects(CTRL) == {"non-finite position": n}
+    assert len(loop.voltages) == 1            # still only the answer to sample 0
+    assert_clean_exit(ctrl)
+    warnings = [line for line in ctrl.stderr().splitlines()
+                if "position ignored: non-finite position" in line]
+    # throttled: at most one warning per second of the burst (plus the first), never 200
+    assert 1 <= len(warnings) <= 2 + elapsed, (len(warnings), elapsed)
+    assert warnings[0].endswith("position ignored: non-finite position: nan (1 so far)")
+
+
+# --- bad setpoint messages --------------------------------------------------------------------
+
+BAD_SETPOINTS = [   # (reason counted, setpoint() keyword arguments)
+    ("non-finite setpoint", dict(positions=(math.nan,))),
+    ("non-finite setpoint", dict(positions=(math.inf,))),
+    ("non-finite setpoint", dict(velocities=(math.inf,))),
+    ("non-finite setpoint", dict(accelerations=(-math.nan,))),
+    ("no points", dict(points=False)),
+    ("positions must hold one value", dict(positions=())),
+    ("positions must hold one value", dict(positions=(6e-6, 7e-6))),
+    ("joint mismatch", dict(names=("other",))),
+    ("joint mismatch", dict(names=())),
+    ("joint mismatch", dict(names=("piezo", "other"))),
+]
+
+
+def test_bad_setpoint_messages_are_ignored_and_counted(node_procs, ros_probe):
+    ctrl = controller(node_procs)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    first = loop.sample(0)
+    expected: dict = {}
+    for i, (reason, kwargs) in enumerate(BAD_SETPOINTS, 1):
+        loop.setpoint(1, **kwargs)
+        diag.wait_count(CTRL, "bad_setpoint", i)
+        expected["setpoint " + reason] = expected.get("setpoint " + reason, 0) + 1
+    assert diag.rejects(CTRL) == expected
+    # sample 1's position: its setpoint never came (all were bad), so it waits for one
+    loop.position(1, (5e-6,))
+    ros_probe.spin_for(0.3)
+    assert len(loop.states) == 1 and len(loop.voltages) == 1
+    loop.setpoint(1, (7e-6,), (1e-4,), (0.5,))          # the good one: sample 1 is computed
+    second = loop.wait_state(1)
+    assert (second["x_d"], second["x_d_dot"], second["x_d_ddot"]) == (7e-6, 1e-4, 0.5)
+    assert replay([first, second]) == loop.voltages
+    assert_clean_exit(ctrl)
+    err = ctrl.stderr()
+    for reason in expected:
+        assert f"setpoint ignored: {reason[len('setpoint '):]}" in err, reason
+
+
+def test_missing_velocities_and_accelerations_are_taken_as_zero(node_procs, ros_probe):
+    ctrl = controller(node_procs)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    states = [loop.sample(0)]
+    for k, kwargs in ((1, dict(velocities=(), accelerations=())),
+                      (2, dict(velocities=(2e-4,), accelerations=())),
+                      (3, dict(velocities=(), accelerations=(0.7,)))):
+        loop.setpoint(k, (6e-6,), **kwargs)
+        loop.position(k, (5e-6,))
+        states.append(loop.wait_state(k))
+    assert [(s["x_d_dot"], s["x_d_ddot"]) for s in states[1:]] == \
+        [(0.0, 0.0), (2e-4, 0.0), (0.0, 0.7)]
+    assert replay(states) == loop.voltages
+    diag.wait(CTRL, lambda lv, m, v: v["samples"] == "4", "4 samples")
+    assert diag.value(CTRL, "bad_setpoint") == "0"       # accepted, not ignored
+    assert_clean_exit(ctrl)
+
+
+# --- stamps that repeat or go back ------------------------------------------------------------
+
+def test_real_time_repeated_and_backward_stamps_are_ignored_and_counted(node_procs, ros_probe):
+    ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=60.0", sim=False)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = loop.start_realtime(0)
+    last = loop.states[-1]["t_ns"] // PERIOD_NS
+    nv = len(loop.voltages)
+    for i, bad_k in enumerate((last, last - 1, 0), 1):   # the same stamp, one back, far back
+        loop.position(bad_k, (9e-6,))
+        diag.wait_count(CTRL, "bad_position", i)
+    assert diag.rejects(CTRL) == {"stamp not increasing": 3}
+    loop.position(k + 1, (5e-6,))
+    loop.wait_state(k + 1)
+    assert len(loop.voltages) == nv + 1                  # only the good sample was answered
+    # the law never saw dt <= 0 (no law error) and the ignored samples changed nothing
+    assert replay(loop.states) == [s["v_in"] for s in loop.states]
+    diag.wait(CTRL, lambda lv, m, v: v["samples"] == str(len(loop.states)), "samples")
+    assert diag.value(CTRL, "law_errors") == "0"
+    assert_clean_exit(ctrl)
+    assert "position ignored: stamp not increasing" in ctrl.stderr()
+
+
+def test_lockstep_repeated_stamp_is_answered_again_without_an_update(node_procs, ros_probe):
+    # in lockstep the plant sends sample 0 again when its answer may have been lost: the
+    # controller answers a copy of the last sample with the same voltage and no new update
+    ctrl = controller(node_procs)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    states = [loop.sample(0), loop.sample(1, x=5.2e-6)]
+    nv = len(loop.voltages)
+    loop.position(1, (9e-6,))                            # a copy (x differs: it is not used)
+    ros_probe.spin_until(lambda: len(loop.voltages) > nv, what="the repeated answer")
+    assert loop.voltages[-1] == states[-1]["v_in"]
+    loop.position(0, (9e-6,))                            # backwards: ignored, counted
+    diag.wait_count(CTRL, "bad_position", 1)
+    assert diag.rejects(CTRL) == {"stamp not increasing": 1}
+    states.append(loop.sample(2, x=5.4e-6))
+    assert len(loop.states) == 3 and len(loop.voltages) == 4
+    assert replay(states) == [s["v_in"] for s in states]
+    diag.wait(CTRL, lambda lv, m, v: v["repeated_samples"] == "1", "the repeat counted")
+    assert_clean_exit(ctrl)
+
+
+# --- the plant's voltage input ----------------------------------------------------------------
+
+class PlantProbe:
+    """Publishes ``voltage`` to a real-time plant and collects its ``~/ground_truth``."""
+
+    def __init__(self, probe):
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        self.probe, self.Float64 = probe, Float64
+        self.truth: list = []
+        self.sub = probe.node.create_subscription(
+            JointState, f"/{PLANT}/ground_truth",
+            lambda m: self.truth.append(dict(zip(m.name, m.position),
+                                             t_ns=t_ns_of(m.header.stamp))), 10000)
+        self.pub = probe.node.create_publisher(Float64, "/voltage", 10)
+        probe.spin_until(lambda: self.sub.get_publisher_count() >= 1
+                         and self.pub.get_subscription_count() >= 1, what="the plant")
+
+    def send(self, v):
+        self.pub.publish(self.Float64(data=float(v)))
+
+    def apply(self, v, expect=None):
+        """Send ``v`` until the plant's D/A output shows ``expect`` (default ``v``)."""
+        want = v if expect is None else expect
+
+        def applied():
+            self.send(v)
+            self.probe.spin_for(0.02)
+            return bool(self.truth) and abs(self.truth[-1]["v_cmd"] - want) <= DAC_LSB
+        self.probe.spin_until(applied, what=f"{want} V applied")
+
+    def after(self, n_samples):
+        n = len(self.truth)
+        self.probe.spin_until(lambda: len(self.truth) > n + n_samples,
+                              what=f"{n_samples} more samples")
+        return self.truth[n:]
+
+
+def plant_realtime(node_procs, *params):
+    # 250 Hz: a probe in Python sees every sample even on a busy machine
+    return node_procs(PLANT_MOD, *ros_args("fs:=250.0", "diagnostics_period:=0.05", *params),
+                      name="plant")
+
+
+def test_a_non_finite_voltage_is_ignored_and_the_previous_one_holds(node_procs, ros_probe):
+    plant = plant_realtime(node_procs, "command_timeout:=60.0")
+    diag = Diag(ros_probe)
+    pp = PlantProbe(ros_probe)
+    pp.apply(50.0)
+    for i, bad in enumerate((math.nan, math.inf, -math.inf), 1):
+        pp.send(bad)
+        diag.wait_count(PLANT, "bad_commands", i)
+    after = pp.after(25)
+    assert all(abs(g["v_cmd"] - 50.0) <= DAC_LSB for g in after)     # 50 V still holds
+    assert all(math.isfinite(v) for g in pp.truth for v in g.values())
+    assert diag.value(PLANT, "clamped_commands") == "0"
+    pp.apply(30.0)                                 # and the next good command is followed
+    assert_clean_exit(plant)
+    err = plant.stderr()
+    assert "voltage ignored: non-finite voltage: nan (1 so far)" in err
+
+
+def test_an_out_of_range_voltage_is_clamped_as_the_amplifier_would(node_procs, ros_probe):
+    plant = plant_realtime(node_procs, "command_timeout:=60.0")
+    diag = Diag(ros_probe)
+    pp = PlantProbe(ros_probe)
+    for i, (v, clamped) in enumerate(((500.0, 120.0), (-300.0, -20.0), (1e308, 120.0),
+                                      (-1e308, -20.0)), 1):
+        pp.apply(v, expect=clamped)
+        diag.wait(PLANT, lambda lv, m, vals: int(vals["clamped_commands"]) >= i,
+                  f"{i} clamped commands")
+        after = pp.after(5)
+        assert all(abs(g["v_cmd"] - clamped) <= DAC_LSB for g in after), v
+        # the stack voltage follows the clamped command, never beyond the amplifier's range
+        assert all(-20.0 - 1e-9 <= g["v_amp"] <= 120.0 + 1e-9 for g in pp.truth)
+    assert diag.value(PLANT, "bad_commands") == "0"
+    assert_clean_exit(plant)
+
+
+def test_in_lockstep_a_non_finite_voltage_still_answers_the_sample(node_procs, ros_probe):
+    """The probe plays controller and trajectory for a lockstep plant; its answers to samples
+    0..5 are 10, nan, inf, 500, -inf, 10 V. The plant must step on every answer (no stall),
+    hold the last finite command for the non-finite ones and clamp 500 V to 120 V."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Bool, Float64
+    from trajectory_msgs.msg import JointTrajectory
+    from piezo_control.ros_support import latched_qos
+    steps = 7
+    plant = node_procs(PLANT_MOD, *ros_args("lockstep:=true", f"steps:={steps}",
+                                            "diagnostics_period:=0.05", sim=True), name="plant")
+    diag = Diag(ros_probe)
+    node = ros_probe.node
+    durable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    answers = [10.0, math.nan, math.inf, 500.0, -math.inf, 10.0, 10.0]
+    truth, done, seen = [], [], []
+    pub_v = node.create_publisher(Float64, "/voltage", 10)
+
+    def on_position(m):     # the controller: one answer per sample, by stamp
+        k = t_ns_of(m.header.stamp) // PERIOD_NS
+        seen.append(k)
+        pub_v.publish(Float64(data=answers[k]))
+    node.create_subscription(JointState, "/position", on_position, durable)
+    node.create_subscription(JointState, f"/{PLANT}/ground_truth",
+                             lambda m: truth.append(dict(zip(m.name, m.position))), durable)
+    node.create_subscription(Bool, f"/{PLANT}/done", lambda m: done.append(m.data),
+                             latched_qos())
+    node.create_subscription(Clock, "/clock", lambda m: None, 10)
+    node.create_subscription(JointTrajectory, "/setpoint", lambda m: None, 10)
+    node.create_publisher(JointTrajectory, "/setpoint", 10)   # the loop must look complete
+    ros_probe.spin_until(lambda: True in done, timeout=60, what="the plant's run to finish")
+    ros_probe.spin_until(lambda: len(truth) >= steps, what="every ground-truth sample")
+    assert sorted(set(seen)) == list(range(steps))
+    # v_cmd at sample k is the command applied over [t_(k-1), t_k): the answer to sample k-1
+    expected = [0.0, 10.0, 10.0, 10.0, 120.0, 120.0, 10.0]
+    assert [abs(g["v_cmd"] - e) <= DAC_LSB for g, e in zip(truth, expected)] == [True] * steps
+    diag.wait(PLANT, lambda lv, m, v: m.startswith("done"), "the plant done")
+    assert diag.value(PLANT, "bad_commands") == "3"
+    assert diag.value(PLANT, "clamped_commands") == "1"
+    assert_clean_exit(plant)
+
+
+# --- stale inputs -----------------------------------------------------------------------------
+
+def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumplessly(
+        node_procs, ros_probe):
+    safe = 10.0     # not 0 V, so that "the output is the safe voltage" cannot be a coincidence
+    # 1 s: long enough that a probe slowed down by a loaded machine does not trip it
+    ctrl = controller(node_procs, "sensor_timeout:=1.0", "setpoint_timeout:=60.0",
+                      f"safe_voltage:={safe}", sim=False)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = loop.start_realtime(0)
+    for _ in range(5):
+        loop.sample(k, x_d=6e-6)
+        k += 1
+    entries = int(diag.wait(CTRL, lambda lv, m, v: True, "a report")[2]["safe_state_entries"])
+    before = len(loop.states)
+    last = loop.states[-1]
+    assert last["safe_state"] == 0.0
+    # no position for 1 s: the safe voltage on the voltage topic, ERROR on /diagnostics
+    nv = len(loop.voltages)
+    ros_probe.spin_until(lambda: safe in loop.voltages[nv:], what="the safe voltage")
+    level, message, values = diag.wait(CTRL, lambda lv, m, v: lv == 2, "ERROR")
+    assert message == "safe state: no position samples"
+    assert values["safe_state"] == "True" and values["enabled"] == "False"
+    assert int(values["safe_state_entries"]) == entries + 1
+    # adaptation frozen: phi_hat is still what the last sample left
+    ph = [last[n] for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k", "phi_hat_dc")]
+    assert values["phi_hat"] == "[" + ", ".join(f"{p:.6g}" for p in ph) + "]"
+    assert set(loop.voltages[nv:]) == {safe}           # the watchdog repeats the safe voltage
+    assert len(loop.states) == before                  # and the law did not run
+    # samples return: the first output continues from the safe voltage (bumpless) ...
+    first = loop.sample(k + 1000, x_d=6e-6)
+    assert first["v_in"] == pytest.approx(safe, abs=1e-9)
+    assert first["safe_state"] == 0.0 and first["enabled"] == 1.0
+    # ... and the law drives again: the in-process law, passed through the same safe state,
+    # agrees to the last bit over the whole run
+    for j in range(2, 6):
+        loop.sample(k + 1000 + j, x_d=6e-6)
+    assert abs(loop.states[-1]["v_in"] - safe) > 1e-3
+    after_safe = replay_with_safe_states(loop.states, safe)
+    assert before in after_safe and len(after_safe) == entries + 1
+    diag.wait(CTRL, lambda lv, m, v: lv == 0 and m == "running", "OK again")
+    assert_clean_exit(ctrl)
+    assert "no position for 1 s: safe state" in ctrl.stderr()
+
+
+def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node_procs,
+                                                                           ros_probe):
+    from piezo_control.controller_node import reference_at
+    ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=0.05", sim=False)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    x, v, a = 6e-6, 1e-3, 0.5           # a moving setpoint, so that extrapolation shows
+    k = 0
+    while not loop.states:              # until the law runs (a setpoint has arrived)
+        nv = len(loop.voltages)
+        loop.setpoint(k, (x,), (v,), (a,))
+        loop.position(k, (5e-6,))
+        ros_probe.spin_until(lambda: len(loop.voltages) > nv, what=f"an answer to {k}")
+        k += 1
+    last_sp = (k - 1) * PERIOD_NS       # the last setpoint sent; no more from here on
+    ros_probe.spin_for(0.2)             # (it has arrived by now)
+    diag.wait(CTRL, lambda lv, m, vals: lv == 0, "OK while setpoints are fresh")
+
+    def ref(kk):
+        loop.position(kk, (5e-6,))
+        s = loop.wait_state(kk)
+        return s["x_d"], s["x_d_dot"], s["x_d_ddot"]
+
+    sp = (last_sp, x, v, a)
+    # one period after the last setpoint: extrapolated with its velocity and acceleration
+    # (x + v dt + a dt^2/2, v + a dt, a)
+    first = ref(k)
+    assert first == reference_at(sp, k * PERIOD_NS, 2 * PERIOD_NS)
+    assert first[1] == v + a * 4e-4 and first[2] == a
+    # 10 periods (4 ms) later: held with zero velocity and acceleration, not stale yet
+    assert ref(k + 9) == (x, 0.0, 0.0)
+    assert diag.wait(CTRL, lambda lv, m, vals: True, "a report")[2][
+        "stale_setpoint_samples"] == "0"
+    # 80 ms > setpoint_timeout later: the same hold, reported as WARN
+    assert ref(k + 200) == (x, 0.0, 0.0)
+    level, message, values = diag.wait(CTRL, lambda lv, m, vals: lv == 1, "WARN")
+    assert message == "setpoint stale: holding the last position"
+    assert values["stale_setpoint_samples"] == "1"
+    assert all(math.isfinite(s["v_in"]) and -20.0 <= s["v_in"] <= 120.0 for s in loop.states)
+    assert replay(loop.states) == [s["v_in"] for s in loop.states]
+    # a new setpoint: fresh again
+    loop.setpoint(k + 201, (7e-6,))
+    ros_probe.spin_for(0.2)
+    loop.position(k + 201, (5e-6,))
+    assert loop.wait_state(k + 201)["x_d"] == 7e-6
+    diag.wait(CTRL, lambda lv, m, vals: lv == 0, "OK again")
+    assert_clean_exit(ctrl)
+    assert "no setpoint for more than 0.05 s: holding x_d = 6e-06 m" in ctrl.stderr()
+
+
+def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_takes_over(
+        node_procs, ros_probe):
+    """Real time, 2.5 kHz. The probe holds a setpoint of 30 um (about 60 V); the controller is
+    killed (SIGKILL: no goodbye), the plant ramps to its safe voltage (0 V) at 1000 V/s after
+    its command timeout (0.25 s here: a controller slowed down by a loaded machine must not
+    trip it before the kill), WARN; a new controller process takes over."""
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    ctrl_args = ("sensor_timeout:=1.0", "setpoint_timeout:=60.0")
+    plant = node_procs(PLANT_MOD, *ros_args("command_timeout:=0.25", "diagnostics_period:=0.1"),
+                       name="plant")
+    ctrl = controller(node_procs, *ctrl_args, sim=False)
+    diag = Diag(ros_probe)
+    node = ros_probe.node
+    x_d = 30e-6
+    truth, states = [], []
+    node.create_subscription(
+        JointState, f"/{PLANT}/ground_truth",
+        lambda m: truth.append(dict(zip(m.name, m.position), t_ns=t_ns_of(m.header.stamp))),
+        10000)
+    sub_state = node.create_subscription(
+        JointState, f"/{CTRL}/state",
+        lambda m: states.append(dict(zip(m.name, m.position), t_ns=t_ns_of(m.header.stamp))),
+        10000)
+    pub_sp = node.create_publisher(JointTrajectory, "/setpoint", 10)
+    holding = [True]
+
+    def publish_setpoint():
+        if holding[0]:
+            m = JointTrajectory(joint_names=["piezo"])
+            m.header.stamp = node.get_clock().now().to_msg()
+            m.points = [JointTrajectoryPoint(positions=[x_d], velocities=[0.0],
+                                             accelerations=[0.0])]
+            pub_sp.publish(m)
+    node.create_timer(0.02, publish_setpoint)
+    ros_probe.spin_until(lambda: truth and abs(truth[-1]["x"] - x_d) < 0.2e-6, timeout=60,
+                         what="the stage at 30 um")
+    ros_probe.spin_for(0.3)
+    held = truth[-1]["v_cmd"]
+    assert held > 20.0          # about 60 V (more while a loaded machine makes it oscillate)
+    # (a controller slowed down by a loaded machine may have tripped the timeout already)
+    timeouts = int(diag.wait(PLANT, lambda lv, m, v: lv == 0, "the plant OK")[2][
+        "command_timeouts"])
+
+    # the controller dies
+    holding[0] = False
+    ctrl.proc.kill()
+    kill_ns = time.time_ns()       # the plant's real-time stamps are this clock too
+    assert ctrl.proc.wait() == -signal.SIGKILL
+    ros_probe.spin_until(lambda: abs(truth[-1]["v_cmd"]) <= DAC_LSB, timeout=30,
+                         what="the ramp down to 0 V")
+    level, message, values = diag.wait(PLANT, lambda lv, m, v: lv == 1, "WARN")
+    assert message == "command timeout: ramping to the safe voltage"
+    assert int(values["command_timeouts"]) == timeouts + 1
+    ros_probe.spin_for(0.3)
+    # Only a command can make the applied voltage rise, or fall faster than the ramp (1000 V/s:
+    # 0.4 V per 0.4 ms sample, plus one D/A step). The last such change must come before the
+    # controller died (200 ms of slack for a command in flight to a plant slowed down by a
+    # loaded machine: the ramp starts 250 ms after the last command); after it the plant holds
+    # and ramps only, down to 0 V, where it stays. (Not "from the kill on": a controller slowed
+    # down by a loaded machine may have sent its last command well before it was killed.) Samples
+    # lie whole periods apart: a tick the timer missed is integrated, not skipped.
+    seg = [g for g in truth if g["t_ns"] >= kill_ns - 1_000_000_000]
+    changes = [0]
+    for i in range(1, len(seg)):
+        a, b = seg[i - 1], seg[i]
+        periods = round((b["t_ns"] - a["t_ns"]) / PERIOD_NS)
+        assert periods >= 1
+        if (b["v_cmd"] > a["v_cmd"] + DAC_LSB + 1e-9
+                or a["v_cmd"] - b["v_cmd"] > periods * 0.4 + DAC_LSB + 1e-9):
+            changes.append(i)
+    ramp = seg[changes[-1]:]
+    assert ramp[0]["t_ns"] < kill_ns + 200_000_000, (ramp[0]["t_ns"] - kill_ns) * 1e-6
+    assert ramp[0]["v_cmd"] > 5.0, [round(g["v_cmd"], 2) for g in seg[::10]]   # a ramp, no jump
+    end = next(i for i, g in enumerate(ramp) if abs(g["v_cmd"]) <= DAC_LSB)
+    assert all(abs(g["v_cmd"]) <= DAC_LSB for g in ramp[end:])
+    assert plant.alive()
+    at_rest = truth[-1]
+
+    # a new controller process takes over
+    ctrl2 = controller(node_procs, *ctrl_args, sim=False)
+    ros_probe.spin_until(lambda: sub_state.get_publisher_count() >= 1
+                         and pub_sp.get_subscription_count() >= 1, what="the new controller")
+    ros_probe.spin_for(0.5)     # its reader of setpoint has matched us too
+    n_take, n_states = len(truth), len(states)     # (the old controller's are all in)
+    holding[0] = True
+    ros_probe.spin_until(lambda: len(states) > n_states, what="the new controller's first sample")
+    s0 = states[n_states]
+    # its first output starts from the measured state: a fresh law at that sample ...
+    fresh = RobustAdaptiveController(GAINS)
+    assert s0["v_in"] == fresh.update(seconds(s0["t_ns"]), s0["x"], s0["x_d"], s0["x_d_dot"],
+                                      s0["x_d_ddot"])
+    # ... which, with the stage at rest at 0 V (about 3 um: hysteresis), is a small step:
+    # e_p ~ -27 um gives -k_p e_p = 0.14 V, -k_s sigma = 150 * 0.01 = 1.5 V and
+    # -d sat(sigma/Delta) = 31 * 0.01/0.16 = 1.94 V (sigma = alpha s(e_p) ~ -0.01 m/s: the
+    # velocity estimate is 0 at a first sample, phi_hat(0) = 0): 3.6 V, not the 60 V the old
+    # controller held
+    assert s0["x_dot_hat"] == 0.0 and abs(s0["x"] - at_rest["x_measured"]) < 1e-6
+    assert 0.0 < s0["v_in"] < 4.0
+    ros_probe.spin_until(lambda: abs(truth[-1]["x"] - x_d) < 0.2e-6, timeout=60,
+                         what="the stage back at 30 um")
+    # commands are back and the stage is at the setpoint again. (How far it overshoots on the
+    # way -- the law's answer to a 27 um step: 0.6 um in process, 1.2 um measured here on a
+    # quiet machine -- depends on how many ticks a loaded machine makes the timer miss, so it
+    # is printed, not asserted.)
+    print(f"takeover: first output {s0['v_in']:.3f} V, overshoot "
+          f"{(max(g['x'] for g in truth[n_take:]) - x_d) * 1e6:.2f} um")
+    diag.wait(PLANT, lambda lv, m, v: lv == 0 and m == "running", "the plant OK again")
+    assert_clean_exit(ctrl2, plant)
+
+
+# --- bad parameters at start ------------------------------------------------------------------
+
+def _yaml(tmp, name, node, text):
+    path = tmp / f"{name}.yaml"
+    path.write_text(f"/**/{node}:\n  ros__parameters:\n" + "".join(
+        f"    {line}\n" for line in text.splitlines()))
+    return str(path)
+
+
+# (id, module, node, args builder(tmp) -> list, expected stderr line (or builder(tmp) -> line))
+START_CASES = [
+    ("p-epsilon", CONTROLLER_MOD, CTRL, lambda t: ["-p", "epsilon:=-1.0"],
+     "invalid parameter epsilon=-1.0: must be > 0"),
+    ("p-nan", CONTROLLER_MOD, CTRL, lambda t: ["-p", "k_p:=.nan"],
+     "invalid parameter k_p=nan: must be finite"),
+    ("p-vmin", CONTROLLER_MOD, CTRL, lambda t: ["-p", "v_min:=130.0"],
+     "invalid parameter v_min=130.0: must be < v_max = 120.0"),
+    ("p-safe-voltage", CONTROLLER_MOD, CTRL,
+     lambda t: ["-p", "v_max:=40.0", "-p", "safe_voltage:=50.0"],
+     "invalid parameter safe_voltage=50.0: must be within [v_min, v_max] = [-20, 40]"),
+    ("p-choice", CONTROLLER_MOD, CTRL, lambda t: ["-p", "velocity_estimator:=kalman"],
+     "invalid parameter velocity_estimator='kalman': must be one of backward_difference, "
+     "filtered_difference, alpha_beta"),
+    ("p-type", CONTROLLER_MOD, CTRL, lambda t: ["-p", "sensor_timeout:=[0.1]"],
+     "invalid parameter sensor_timeout=[0.1]: must be a number (float)"),
+    ("p-unparsable", CONTROLLER_MOD, CTRL, lambda t: ["-p", "K_inv:=[1.0, abc]"],
+     "invalid arguments: Couldn't parse parameter override rule: '-p K_inv:=[1.0, abc]'. "
+     "Error: Sequence should be of same type. Value type 'string' do not belong at line_num 1"),
+    ("yaml-length", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c1", CTRL, "K_inv: [1.0, 2.0, 3.0]")],
+     "invalid parameter K_inv=[1.0, 2.0, 3.0]: must have 4 elements"),
+    ("yaml-typo", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c2", CTRL, "k_pp: 1.0")],
+     "invalid parameter k_pp=1.0: unknown parameter of this node"),
+    ("yaml-eq20", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c3", CTRL, "d: 10.0")],
+     "invalid parameter d=10.0: must be >= delta_v_hd + epsilon_robust = 31.0 (eq. 20)"),
+    ("yaml-projection", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c4", CTRL, "phi_hat_min: [0.0, 0.0, 0.0, 1.0]")],
+     "invalid parameter phi_hat_0=0.0: must be within [phi_hat_min[3], phi_hat_max[3]] = "
+     "[1.0, 1000.0]"),
+    # rcl drops a value of another type than an earlier file's (here paper.yaml's 5000.0) and
+    # keeps the earlier one; the node reads the files too and refuses to start
+    ("yaml-string", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c5", CTRL, 'k_p: "fast"')],
+     "invalid parameter k_p='fast': must be a number (float)"),
+    ("yaml-type-dropped", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c7", CTRL, "k_p: 5000"),
+                "--params-file", _yaml(t, "c8", CTRL, "k_p: 6000.5")],
+     "invalid parameter k_p=6000.5: given with another type than in an earlier params file, "
+     "whose 5000.0 rcl keeps instead; write it as a float in every file"),
+    ("yaml-broken", CONTROLLER_MOD, CTRL,
+     lambda t: ["--params-file", _yaml(t, "c6", CTRL, "k_p: [1.0, 2.0")],
+     lambda t: f"invalid arguments: Couldn't parse params file: '--params-file {t}/c6.yaml'. "
+               "Error: Error parsing a event near line 3"),
+    ("yaml-missing", CONTROLLER_MOD, CTRL, lambda t: ["--params-file", f"{t}/nowhere.yaml"],
+     lambda t: f"invalid arguments: Couldn't parse params file: '--params-file "
+               f"{t}/nowhere.yaml'. Error: Error opening YAML file"),
+    ("plant-p-range", PLANT_MOD, PLANT, lambda t: ["-p", "amp_v_min:=130.0"],
+     "invalid parameter amp_v_min=130.0: must be < amp_v_max=120.0"),
+    ("plant-p-int", PLANT_MOD, PLANT, lambda t: ["-p", "dac_bits:=0"],
+     "invalid parameter dac_bits=0: must be in [1, 32]"),
+    ("plant-yaml-timeout", PLANT_MOD, PLANT,
+     lambda t: ["--params-file", _yaml(t, "p1", PLANT, "command_timeout: 0.0")],
+     "invalid parameter command_timeout=0.0: must be in (0, 60]"),
+    ("trajectory-p-cycles", TRAJECTORY_MOD, TRAJ, lambda t: ["-p", "cycles:=0"],
+     "invalid parameter cycles=0: must be in [1, 1e+06]"),
+    ("trajectory-yaml-waypoints", TRAJECTORY_MOD, TRAJ,
+     lambda t: ["--params-file", _yaml(t, "t1", TRAJ, "waypoints: [5.0e-6]")],
+     "invalid parameter waypoints=[5e-06]: must have at least 2 elements"),
+    # valid one by one, but the quintic's 1/T^5 overflows: the core's arithmetic error
+    ("trajectory-p-overflow", TRAJECTORY_MOD, TRAJ,
+     lambda t: ["-p", "move_durations:=[0.051, 1.0e-300]"],
+     "invalid parameters: they cannot be evaluated together (ZeroDivisionError: float division "
+     "by zero)"),
+    ("trajectory-yaml-lengths", TRAJECTORY_MOD, TRAJ,
+     lambda t: ["--params-file", _yaml(t, "t2", TRAJ, "move_durations: [0.051]")],
+     "invalid parameter move_durations=[0.051]: has 1 entries, must have "
+     "len(waypoints) - 1 = 2"),
+]
+
+
+@pytest.fixture(scope="module")
+def start_failures(tmp_path_factory, domain_allocator):
+    """Every START_CASES process at once (they end by themselves within a second or two)."""
+    from conftest import NodeProcess
+    tmp = tmp_path_factory.mktemp("start")
+    domain = domain_allocator()
+    procs = {}
+    for case, module, node, args, _ in START_CASES:
+        procs[case] = NodeProcess(module, ["--ros-args", "--params-file", CONFIG, *args(tmp)],
+                                  domain, tmp, case)
+    out = {}
+    for case, p in procs.items():
+        code = p.wait_exit(timeout=60)
+        out[case] = (code, p.stderr(), p.stdout())
+    return tmp, out
+
+
+@pytest.mark.parametrize("case,module,node,args,expected", START_CASES,
+                         ids=[c[0] for c in START_CASES])
+def test_an_invalid_start_parameter_ends_the_node_with_one_line(start_failures, case, module,
+                                                                node, args, expected):
+    tmp, results = start_failures
+    code, err, out = results[case]
+    line = expected(tmp) if callable(expected) else expected
+    assert code == 2, (code, err)
+    assert [x for x in err.splitlines() if x.strip()] == [f"{node}: {line}"]
+    assert out == ""
+
+
+def test_override_files_of_the_same_or_an_integer_type_are_taken(node_procs, ros_probe,
+                                                                  tmp_path):
+    # the file check above must not refuse what rcl takes: an integer over a float, a number
+    # PyYAML reads as a string (2e-6 has no dot), a later file over an earlier one, -p last
+    override = _yaml(tmp_path, "over", CTRL, "k_p: 6000\nepsilon: 2e-6\nk_v: 150.0\n"
+                                           "K_inv: [1.0e5, 2e5, 3.0e5, 4.0e5]")
+    later = _yaml(tmp_path, "later", CTRL, "k_v: 160.0")
+    node_procs(CONTROLLER_MOD, "--ros-args", "--params-file", CONFIG, "--params-file",
+               override, "--params-file", later, "-p", "k_p:=7000.0", name="controller")
+    ros_probe.wait_for_node(CTRL)
+    got = ros_probe.get_parameters(f"/{CTRL}", ["k_p", "epsilon", "k_v", "K_inv"])
+    assert got["k_p"] == 7000.0 and got["epsilon"] == 2e-6 and got["k_v"] == 160.0
+    assert list(got["K_inv"]) == [1e5, 2e5, 3e5, 4e5]
+
+
+def test_extreme_but_valid_start_values_start_the_node(node_procs, ros_probe):
+    # epsilon = 1e-200 is > 0, so valid; the (32)/(34) check divides by epsilon^2 (0 in
+    # floating point): the node must warn and run, not end (it used to exit 0 silently)
+    ctrl = controller(node_procs, "epsilon:=1e-200", sim=True)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    s = loop.sample(0)
+    assert math.isfinite(s["v_in"]) and -20.0 <= s["v_in"] <= 120.0
+    assert_clean_exit(ctrl)
+    assert "stability conditions (32)/(34) could not be evaluated" in ctrl.stderr()
+
+
+CRASHING_NODE = """
+import sys
+from piezo_control.ros_support import main
+def factory():
+    raise RuntimeError("a bug in the node's constructor")
+sys.exit(main(factory, "crashing_node"))
+"""
+
+
+def test_a_crash_while_starting_is_never_a_silent_exit_0(node_procs, tmp_path, monkeypatch):
+    (tmp_path / "crashing_node.py").write_text(CRASHING_NODE)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = node_procs("crashing_node", "--ros-args", name="crashing")
+    assert p.wait_exit() == 1
+    err = p.stderr()
+    assert "Traceback" in err and "RuntimeError: a bug in the node's constructor" in err
+
+
+# --- bad parameters at run time: a fuzz of every parameter ------------------------------------
+
+def _ros_types():
+    from rcl_interfaces.msg import ParameterType as T
+    return {"bool": T.PARAMETER_BOOL, "int": T.PARAMETER_INTEGER, "float": T.PARAMETER_DOUBLE,
+            "str": T.PARAMETER_STRING, "float[]": T.PARAMETER_DOUBLE_ARRAY,
+            "str[]": T.PARAMETER_STRING_ARRAY, "int[]": T.PARAMETER_INTEGER_ARRAY,
+            "bool[]": T.PARAMETER_BOOL_ARRAY, "unset": T.PARAMETER_NOT_SET}
+
+
+def _value_msg(kind, value):
+    from rcl_interfaces.msg import ParameterValue
+    t = _ros_types()[kind]
+    v = ParameterValue(type=t)
+    field = {"bool": "bool_value", "int": "integer_value", "float": "double_value",
+             "str": "string_value", "float[]": "double_array_value",
+             "str[]": "string_array_value", "int[]": "integer_array_value",
+             "bool[]": "bool_array_value"}.get(kind)
+    if field:
+        setattr(v, field, value)
+    return v
+
+
+INT64 = (-2**63, 2**63 - 1)
+TEXT = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"),
+               max_size=12)
+
+
+def _float_values(p, scale):
+    specials = [0.0, -0.0, 1.0, -1.0, 5e-324, 1e-300, -1e-300, 1e300, -1e300, 1.7e308,
+                math.inf, -math.inf, math.nan]
+    for bound in (p.low, p.high):
+        if bound is not None:
+            specials += [float(bound), math.nextafter(bound, -math.inf),
+                         math.nextafter(bound, math.inf)]
+    near = st.floats(-3.0, 3.0).map(lambda f: f * scale)
+    return st.one_of(st.sampled_from(specials), near, st.floats(), st.floats(-1e3, 1e3))
+
+
+def param_values(p):
+    """(kind, value) pairs for parameter ``p``: mostly its own type, around and across its
+    rules; sometimes another type (or an attempt to undeclare it)."""
+    kind = p.kind
+    if kind == "bool":
+        own = st.booleans()
+    elif kind == "int":
+        lo = int(p.low) if p.low is not None else -10
+        hi = int(min(p.high, 2**40)) if p.high is not None else 10
+        own = st.one_of(st.integers(lo - 2, lo + 3), st.integers(hi - 3, hi + 2),
+                        st.integers(*INT64))
+        if p.name == "cycles":
+            # KNOWN DEFECT (reported): Trajectory builds every cycle's segments eagerly, so a
+            # valid cycles near its limit (1e6) takes minutes and gigabytes to validate and
+            # blocks the node; the fuzz stays below 1e3 (0.2 s) and just above the limit
+            own = st.one_of(st.integers(lo - 2, 1000), st.integers(p.high + 1, INT64[1]),
+                            st.integers(INT64[0], lo - 1))
+    elif kind == "float":
+        own = _float_values(p, abs(p.default) or 1.0)
+    elif kind == "str":
+        own = st.one_of(st.sampled_from(p.choices or (p.default,)), TEXT)
+    elif kind == "float[]":
+        n = p.length or len(p.default)
+        scale = max((abs(x) for x in p.default), default=1.0) or 1.0
+        elems = st.one_of(_float_values(p, scale), st.sampled_from(p.default))
+        # mostly the right length with values near the current ones, sometimes any length
+        own = st.one_of(st.lists(st.sampled_from(p.default).flatmap(
+                                 lambda d: st.floats(0.2, 5.0).map(lambda f: d * f)),
+                                 min_size=n, max_size=n),
+                        st.lists(elems, min_size=n, max_size=n),
+                        st.lists(elems, max_size=6))
+    else:  # str[]
+        own = st.lists(TEXT, max_size=4)
+    own = own.map(lambda v, k=kind: (k, v))
+    other = st.one_of(
+        st.booleans().map(lambda v: ("bool", v)),
+        st.integers(*INT64).map(lambda v: ("int", v)),
+        st.floats().map(lambda v: ("float", v)),
+        TEXT.map(lambda v: ("str", v)),
+        st.lists(st.floats(), max_size=4).map(lambda v: ("float[]", v)),
+        st.lists(st.integers(*INT64), max_size=4).map(lambda v: ("int[]", v)),
+        st.lists(st.booleans(), max_size=4).map(lambda v: ("bool[]", v)),
+        st.just(("unset", None)),
+    ).filter(lambda kv, k=kind: kv[0] != k)
+    return st.one_of(own, own, own, own, other)
+
+
+def _ros_range_refuses(p, value) -> bool:
+    """Whether rclpy's own range check (the descriptor's closed range, see ros_support)
+    refuses ``value`` before the node's callback sees it; rclpy takes a float within a
+    relative 1e-6 of a bound as on it."""
+    from piezo_control.ros_support import descriptor_for
+    d = descriptor_for(p)
+    if p.kind == "int" and d.integer_range:
+        r = d.integer_range[0]
+        return not r.from_value <= value <= r.to_value
+    if p.kind == "float" and d.floating_point_range:
+        r = d.floating_point_range[0]
+        if math.isclose(value, r.from_value, rel_tol=1e-6) or \
+                math.isclose(value, r.to_value, rel_tol=1e-6):
+            return False
+        return not r.from_value < value < r.to_value
+    return False
+
+
+def expected_outcome(schema, current, name, kind, value, check=None):
+    """The oracle: ``(accepted, new values or None, reason or None)`` by the same rules the
+    node must follow -- rclpy refuses read-only parameters, a type other than the declared one
+    and a value outside the descriptor's range; then ``Schema.validate`` of the full candidate
+    set and the node's own rules (``check(old, new)``) decide, and their message is the reason
+    (an arithmetic error of the core object is a refusal too: see ros_support)."""
+    p = schema.by_name[name]
+    if p.read_only or kind != p.kind or _ros_range_refuses(p, value):
+        return False, None, None
+    candidate = dict(current)
+    candidate[name] = value
+    try:
+        values = schema.validate(candidate)
+        if check is not None:
+            check(current, values)
+    except ParamError as exc:
+        return False, None, str(exc)
+    except ArithmeticError as exc:
+        return False, None, str(ParamError(
+            name, value, f"cannot be evaluated: {type(exc).__name__}: {exc}"))
+    return True, values, None
+
+
+class ParamClient:
+    """Persistent SetParameters / GetParameters clients of one node."""
+
+    def __init__(self, probe, node_name):
+        from rcl_interfaces.srv import GetParameters, SetParameters
+        self.probe = probe
+        self.set_srv, self.get_srv = SetParameters, GetParameters
+        self.set_client = probe.node.create_client(SetParameters, f"/{node_name}/set_parameters")
+        self.get_client = probe.node.create_client(GetParameters, f"/{node_name}/get_parameters")
+        probe.spin_until(lambda: self.set_client.service_is_ready()
+                         and self.get_client.service_is_ready(), what=f"{node_name} services")
+
+    def _call(self, client, req):
+        future = client.call_async(req)
+        self.probe.spin_until(future.done, what="a parameter service answer")
+        return future.result()
+
+    def set(self, items):
+        from rcl_interfaces.msg import Parameter as PMsg
+        req = self.set_srv.Request(parameters=[PMsg(name=n, value=_value_msg(k, v))
+                                               for n, k, v in items])
+        return list(self._call(self.set_client, req).results)
+
+    def get(self, names):
+        from rclpy.parameter import parameter_value_to_python
+        res = self._call(self.get_client, self.get_srv.Request(names=list(names)))
+        return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
+
+
+def _same(node_value, oracle_value):
+    if isinstance(oracle_value, tuple):
+        return list(node_value) == list(oracle_value)
+    return node_value == oracle_value and type(node_value) is type(oracle_value)
+
+
+def fuzz_parameters(probe, node_name, schema, start_values, check=None, on_accept=None,
+                    examples=60):
+    """Hypothesis-generated SetParameters requests against the running node; each answer
+    must be the oracle's. Every parameter of the schema gets its own run (so each is fuzzed):
+    requests of that parameter and up to 3 others, ``examples`` requests in all. At the end
+    the node's parameters must be the oracle's (refused values left the old ones in place).
+    ``on_accept(old, new)`` follows an accepted change (a model of the node's state).
+    Returns the oracle's final values and the number of changes accepted / refused."""
+    client = ParamClient(probe, node_name)
+    names = [p.name for p in schema]
+    strategies = {p.name: param_values(p) for p in schema}
+    state = {"current": dict(start_values), "accepted": 0, "refused": 0}
+    per_param = max(2, math.ceil(examples / len(names)))
+
+    def request(items):
+        results = client.set(items)
+        assert len(results) == len(items)
+        for (name, kind, value), res in zip(items, results):
+            ok, values, reason = expected_outcome(schema, state["current"], name, kind,
+                                                  value, check)
+            if res.successful:          # keep the oracle in step with the node, whatever
+                state["accepted"] += 1
+                old = state["current"]
+                state["current"] = values if ok else dict(old, **{name: value})
+                if ok and on_accept is not None:
+                    on_accept(old, values)
+            else:
+                state["refused"] += 1
+            assert res.successful == ok, (name, kind, value, res.reason, reason)
+            assert res.successful or res.reason
+            if reason is not None:      # refused by the schema: the node gives the same reason
+                assert res.reason == reason, (name, kind, value)
+
+    def run_for(first):
+        # generate only: the node is one long-running process whose parameters each request
+        # changes, so replaying or shrinking an example would not meet it in the same state
+        @settings(max_examples=per_param, deadline=None, database=None,
+                  phases=[Phase.generate], suppress_health_check=list(HealthCheck))
+        @given(data=st.data())
+        def one_request(data):
+            others = data.draw(st.lists(st.sampled_from(names), max_size=3, unique=True),
+                               label="others")
+            request([(n,) + data.draw(strategies[n], label=n)
+                     for n in [first] + [o for o in others if o != first]])
+        one_request()
+
+    for first in names:
+        run_for(first)
+    got = client.get(names)
+    for n in names:
+        assert _same(got[n], state["current"][n]), (n, got[n], state["current"][n])
+    return state
+
+
+def _assert_survived(proc, diag, name):
+    st_ = diag.wait(name, lambda lv, m, v: True, "a report after the fuzz")
+    assert st_[2]["callback_errors"] == "0", st_
+    err = proc.stderr()
+    assert "could not apply" not in err and "Traceback" not in err, err[-3000:]
+
+
+def test_gains_the_law_cannot_take_at_its_last_sample_are_refused(node_procs, ros_probe):
+    # alpha = 1.7e308 is > 0, but the bumpless transfer at the last sample overflows with it:
+    # accepted, the parameter would say what the law does not run
+    ctrl = controller(node_procs)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    states = [loop.sample(k) for k in range(3)]
+    res = ros_probe.set_parameters(f"/{CTRL}", {"alpha": 1.7e308, "k_p": 6000.0})
+    assert [r.successful for r in res] == [False, True]
+    assert res[0].reason == ("alpha=1.7e+308: the law cannot take it at its last sample "
+                             "(set_gains: the new gains overflow at the last state)")
+    assert ros_probe.get_parameters(f"/{CTRL}", ["alpha"]) == {"alpha": 0.01}
+    model = RobustAdaptiveController(GAINS)
+    for st_ in states:
+        model.update(seconds(st_["t_ns"]), st_["x"], st_["x_d"], st_["x_d_dot"],
+                     st_["x_d_ddot"])
+    model.set_gains(dataclasses_replace(GAINS, k_p=6000.0), bumpless=True)
+    assert loop.sample(3)["v_in"] == model.update(seconds(3 * PERIOD_NS), 5e-6, 6e-6, 0.0, 0.0)
+    assert_clean_exit(ctrl)
+    assert "could not apply" not in ctrl.stderr()
+
+
+def test_values_the_trajectory_cannot_evaluate_are_refused_at_run_time(node_procs, ros_probe):
+    traj = node_procs(TRAJECTORY_MOD, *ros_args("fs:=100.0"), name="trajectory")
+    ros_probe.wait_for_node(TRAJ)
+    res = ros_probe.set_parameters(f"/{TRAJ}", {"move_durations": [0.051, 5e-324]})
+    assert not res[0].successful
+    assert res[0].reason == ("move_durations=[0.051, 5e-324]: cannot be evaluated: "
+                             "ZeroDivisionError: float division by zero")
+    assert list(ros_probe.get_parameters(f"/{TRAJ}", ["move_durations"])["move_durations"]) \
+        == [0.051, 0.051]
+    assert_clean_exit(traj)
+
+
+def test_fuzzed_run_time_parameters_of_the_controller(node_procs, ros_probe):
+    from piezo_control.controller_node import _check_safe_voltage, check_gains_transfer
+    ctrl = controller(node_procs)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    states = [loop.sample(k) for k in range(3)]   # a last state for set_gains' transfer
+    # a model of the node's law, fed the same samples and every accepted change: it predicts
+    # the refusals of gains the bumpless transfer cannot take, and the next output exactly
+    model = RobustAdaptiveController(GAINS)
+    assert replay(states) == [model.update(seconds(s["t_ns"]), s["x"], s["x_d"], s["x_d_dot"],
+                                           s["x_d_ddot"]) for s in states]
+
+    def check(old, new):
+        _check_safe_voltage(new)
+        check_gains_transfer(model, old, new)
+
+    def on_accept(old, new):
+        if gains_from(new) != model.gains:
+            model.set_gains(gains_from(new), bumpless=True)
+    start = dict(CTRL_VALUES, diagnostics_period=0.05)
+    state = fuzz_parameters(ros_probe, CTRL, CONTROLLER, start, check, on_accept)
+    assert state["accepted"] > 0 and state["refused"] > 0
+    s = loop.sample(3)          # still computing, with what was accepted, within its limits
+    try:
+        expected = model.update(seconds(3 * PERIOD_NS), 5e-6, 6e-6, 0.0, 0.0)
+    except (ValueError, ArithmeticError):
+        expected = model.last_output          # the node holds the last output then
+    assert s["v_in"] == expected
+    cur = state["current"]
+    assert math.isfinite(s["v_in"]) and cur["v_min"] <= s["v_in"] <= cur["v_max"]
+    _assert_survived(ctrl, diag, CTRL)
+    assert_clean_exit(ctrl)
+    print(f"controller fuzz: {state['accepted']} accepted, {state['refused']} refused")
+
+
+def test_fuzzed_run_time_parameters_of_the_plant(node_procs, ros_probe):
+    from std_srvs.srv import Trigger
+    plant = plant_realtime(node_procs)      # real time at 250 Hz: its timer keeps running
+    diag = Diag(ros_probe)
+    start = dict(PLANT_SCHEMA.load_yaml(CONFIG), fs=250.0, diagnostics_period=0.05)
+    state = fuzz_parameters(ros_probe, PLANT, PLANT_SCHEMA, start)
+    assert state["accepted"] > 0 and state["refused"] > 0
+    _assert_survived(plant, diag, PLANT)
+    # the accepted stage takes effect at ~/reset: the node builds it and keeps running
+    assert ros_probe.call(Trigger, f"/{PLANT}/reset", Trigger.Request()).success
+    ros_probe.spin_for(0.3)
+    assert plant.alive()
+    assert ros_probe.get_parameters(f"/{PLANT}", ["fs"]) == {"fs": 250.0}   # still answering
+    err = plant.stderr()
+    assert "could not apply" not in err and "Traceback" not in err
+    assert_clean_exit(plant)
+    print(f"plant fuzz: {state['accepted']} accepted, {state['refused']} refused")
+
+
+def test_fuzzed_run_time_parameters_of_the_trajectory(node_procs, ros_probe):
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory
+    traj = node_procs(TRAJECTORY_MOD, *ros_args("fs:=100.0", "diagnostics_period:=0.05"),
+                      name="trajectory")
+    diag = Diag(ros_probe)
+    start = dict(TRAJECTORY.load_yaml(CONFIG), fs=100.0, diagnostics_period=0.05)
+    state = fuzz_parameters(ros_probe, TRAJ, TRAJECTORY, start)
+    assert state["accepted"] > 0 and state["refused"] > 0
+    # the accepted trajectory takes effect at ~/restart; its points are finite
+    got = []
+    ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
+    assert ros_probe.call(Trigger, f"/{TRAJ}/restart", Trigger.Request()).success
+    ros_probe.spin_until(lambda: len(got) > 20, what="setpoints after the restart")
+    assert all(math.isfinite(v) for m in got for p in m.points
+               for v in (*p.positions, *p.velocities, *p.accelerations))
+    _assert_survived(traj, diag, TRAJ)
+    assert_clean_exit(traj)
+    print(f"trajectory fuzz: {state['accepted']} accepted, {state['refused']} refused")
+
+
+# --- bounded adaptation (in process) ----------------------------------------------------------
+
+# 5 um -> 80 um -> 20 um. 80 um is beyond the amplifier: 120 V holds the stage at 54 um, so the
+# loop sits saturated at v_max for the 2 s dwell there, then must come back to 20 um. The
+# sensor range is widened to 100 um so that it is the amplifier, not the sensor, that limits.
+SAT_TRAJ = Trajectory.from_waypoints([5e-6, 80e-6, 20e-6], [0.05, 0.05], [0.1, 2.0, 0.5])
+SAT_STAGE = StageParams(sensor_max=100e-6)
+SAT_BACK = 0.1 + 0.05 + 2.0 + 0.05      # the end of the move back to 20 um (s)
+# projection bounds of a plausible stage: |m*| <= 1 V s^2/m, |b| <= 1e4 V s/m,
+# |k| <= 1e7 V/m, |v_dc| <= 140 V (the amplifier's span: a larger offset estimate is useless)
+BOUNDS = dict(phi_hat_min=(-1.0, -1e4, -1e7, -140.0), phi_hat_max=(1.0, 1e4, 1e7, 140.0))
+PHI = ("phi_hat_m", "phi_hat_b", "phi_hat_k", "phi_hat_dc")
+OVERSHOOT_BOUND = 0.1e-6   # m: past 20 um after the move back (measured: 0.02 um)
+
+
+def _saturated_run(**gains):
+    g = Gains(**gains)
+    r = run(Config(SAT_STAGE, g, SAT_TRAJ), record_terms=True)
+    during = (r.t > 0.3) & (r.t < 2.1)       # the dwell at the unreachable 80 um
+    back = r.t >= SAT_BACK
+    return g, r, during, back
+
+
+def test_seconds_of_saturation_then_recovery_without_overshoot():
+    g, r, during, back = _saturated_run(anti_windup=True, **BOUNDS)
+    assert np.all(r.terms["saturated"][during] == 1)      # 1.8 s pinned at v_max ...
+    assert np.all(r.v_in[during] == 120.0)
+    assert r.x_true.max() < 60e-6                          # ... the stage cannot get to 80 um
+    phi = np.array([r.terms[n] for n in PHI])
+    lo, hi = np.array(BOUNDS["phi_hat_min"])[:, None], np.array(BOUNDS["phi_hat_max"])[:, None]
+    assert np.all((phi >= lo) & (phi <= hi))               # phi_hat inside the box, always
+    assert np.all(np.isfinite(r.v_in)) and np.all((r.v_in >= -20.0) & (r.v_in <= 120.0))
+    # back at 20 um: no undershoot beyond the bound (the move comes down), and tracking within
+    # 0.1 um from 50 ms after the end of the move on
+    assert 20e-6 - r.x_true[back].min() < OVERSHOOT_BOUND
+    settled = r.t >= SAT_BACK + 0.05
+    assert np.max(np.abs(r.x_true[settled] - 20e-6)) < 0.1e-6
+
+
+def test_projection_alone_stops_the_windup_at_its_bound():
+    # anti-windup off: phi_hat_dc winds up during saturation until the projection stops it
+    g, r, during, back = _saturated_run(anti_windup=False, **BOUNDS)
+    assert np.max(r.terms["phi_hat_dc"][during]) == 140.0
+    assert 20e-6 - r.x_true[back].min() < OVERSHOOT_BOUND
+    assert np.max(np.abs(r.x_true[r.t >= SAT_BACK + 0.05] - 20e-6)) < 0.1e-6
+
+
+def test_without_anti_windup_and_projection_the_estimate_winds_up_and_recovery_fails():
+    # the contrast that shows the two tests above measure something: no anti-windup, bounds
+    # practically infinite -> phi_hat_dc winds up to ~1.3e4 V during the 2 s, and 0.5 s after
+    # the setpoint came back the loop is still pinned at v_max, the stage 34 um too high
+    g, r, during, back = _saturated_run(anti_windup=False, phi_hat_min=(-1e12,) * 4,
+                                        phi_hat_max=(1e12,) * 4)
+    assert np.max(r.terms["phi_hat_dc"]) > 1e4
+    assert np.all(r.v_in[back] == 120.0)
+    assert r.x_true[back].min() - 20e-6 > 10e-6
+
+
+# --- load: three axes in lockstep with a recorder each ----------------------------------------
+
+GATED_PLANT = """
+import os, sys
+import piezo_sim.plant_node as plant_node
+gate = os.environ["PIEZO_TEST_GATE"]
+connected = plant_node.PlantNode._loop_connected
+plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
+sys.exit(plant_node.main())
+"""
+AXES = ("x", "y", "z")
+LOOP_TOPICS = ("position", "setpoint", "voltage", f"{CTRL}/state", f"{PLANT}/ground_truth")
+
+
+def rss_kib(pid) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
+    """3 axes x (plant, controller, trajectory, recorder) in lockstep, ``steps`` samples each.
+    The plants start when every recorder is ready (a gate file). RSS of every node is read at
+    ``warm`` samples (all axes) and when all are done; then every node must answer a
+    GetParameters request, and the bags must hold every message."""
+    from std_msgs.msg import Bool
+    from piezo_control.ros_support import latched_qos
+    diag = Diag(ros_probe)
+    gate = tmp_path / "gate"
+    (tmp_path / "gated_plant.py").write_text(GATED_PLANT)
+    procs = {}
+    ready, done = {}, {}
+    for ns in AXES:
+        remaps = [("__ns", f"/{ns}"), ("/clock", f"/{ns}/clock")]
+        procs[f"{ns}/recorder"] = node_procs(
+            RECORDER_MOD, *ros_args(f"output:={tmp_path / ('bag_' + ns)}", sim=True, config=None,
+                                    remaps=remaps), name=f"recorder_{ns}")
+        procs[f"{ns}/{CTRL}"] = node_procs(CONTROLLER_MOD, *ros_args(sim=True, remaps=remaps),
+                                           name=f"controller_{ns}")
+        procs[f"{ns}/{TRAJ}"] = node_procs(TRAJECTORY_MOD, *ros_args(sim=True, remaps=remaps),
+                                           name=f"trajectory_{ns}")
+        with pytest.MonkeyPatch.context() as mp:   # only the plant gets the gate
+            mp.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            mp.setenv("PIEZO_TEST_GATE", str(gate))
+            procs[f"{ns}/{PLANT}"] = node_procs("gated_plant", *ros_args(
+                "lockstep:=true", f"steps:={steps}", sim=True, remaps=remaps),
+                name=f"plant_{ns}")
+        ros_probe.node.create_subscription(Bool, f"/{ns}/recorder/ready",
+                                           lambda m, ns=ns: ready.__setitem__(ns, m.data),
+                                           latched_qos())
+        ros_probe.node.create_subscription(Bool, f"/{ns}/{PLANT}/done",
+                                           lambda m, ns=ns: done.__setitem__(ns, m.data),
+                                           latched_qos())
+    ros_probe.spin_until(lambda: all(ready.get(ns) for ns in AXES), timeout=120,
+                         what="every recorder ready")
+    gate.write_text("go")
+    t0 = time.monotonic()
+
+    def samples(ns):
+        return int(diag.value(f"{ns}/{PLANT}", "samples", "0"))
+    ros_probe.spin_until(lambda: all(samples(ns) >= warm for ns in AXES), timeout=300,
+                         what=f"{warm} samples on every axis")
+    rss0 = {name: rss_kib(p.proc.pid) for name, p in procs.items()}
+    ros_probe.spin_until(lambda: all(done.get(ns) for ns in AXES),
+                         timeout=120 + steps * len(AXES) / 50.0, what="every axis done")
+    wall = time.monotonic() - t0
+    rss1 = {name: rss_kib(p.proc.pid) for name, p in procs.items()}
+    answers = {}
+    for name in procs:        # every node still answers (ros2 param get)
+        answers[name] = ros_probe.get_parameters(f"/{name}", ["use_sim_time"])["use_sim_time"]
+    # the published counts, from each node's last report
+    for ns in AXES:
+        diag.wait(f"{ns}/{PLANT}", lambda lv, m, v: m.startswith("done"), f"{ns} plant done")
+        diag.wait(f"{ns}/{CTRL}", lambda lv, m, v: v["samples"] == str(steps),
+                  f"{ns} controller")
+        diag.wait(f"{ns}/{TRAJ}", lambda lv, m, v: int(v["published"]) >= steps,
+                  f"{ns} trajectory")
+    published = {ns: {k: diag.latest[f"{ns}/{n}"][2] for k, n in (
+        ("plant", PLANT), ("controller", CTRL), ("trajectory", TRAJ))} for ns in AXES}
+    codes = {}
+    for group in ([n for n in procs if not n.endswith("recorder")],
+                  [n for n in procs if n.endswith("recorder")]):
+        for n in group:
+            procs[n].send(signal.SIGINT)
+        for n in group:
+            codes[n] = procs[n].wait_stopped(timeout=60)[0]
+    return dict(procs=procs, rss0=rss0, rss1=rss1, answers=answers, codes=codes,
+                published=published, wall=wall)
+
+
+def check_load(result, tmp_path, steps, bound_kib):
+    from rosbags.rosbag2 import Reader
+    procs = result["procs"]
+    assert result["codes"] == {n: 0 for n in procs}, {n: procs[n].stderr()[-2000:]
+                                                      for n, c in result["codes"].items() if c}
+    assert result["answers"] == {n: True for n in procs}
+    growth = {n: result["rss1"][n] - result["rss0"][n] for n in procs}
+    print(f"load: {steps} samples x {len(AXES)} axes in {result['wall']:.1f} s wall; "
+          f"RSS growth (KiB) {growth}; RSS at the end (KiB) {result['rss1']}")
+    assert max(growth.values()) < bound_kib, growth
+    for ns in AXES:
+        pub = result["published"][ns]
+        resends = int(pub["plant"]["sample0_resends"])
+        assert pub["plant"]["samples"] == str(steps)
+        with Reader(tmp_path / f"bag_{ns}") as r:
+            counts = {t: info.msgcount for t, info in r.topics.items()}
+        got = {t: counts.get(f"/{ns}/{t}") for t in LOOP_TOPICS}
+        print(f"axis {ns}: recorded {got}, published {pub['plant']['samples']} samples, "
+              f"{pub['trajectory']['published']} setpoints, {pub['controller']['samples']} "
+              f"states, resends {resends}")
+        # every message published was recorded: the plant's samples (and copies of sample 0),
+        # the trajectory's setpoints, one state per computed sample, >= one voltage per sample
+        assert got["position"] == steps + resends
+        assert got[f"{PLANT}/ground_truth"] == steps
+        assert got["setpoint"] == int(pub["trajectory"]["published"]) >= steps
+        assert got[f"{CTRL}/state"] == int(pub["controller"]["samples"]) == steps
+        assert got["voltage"] >= steps
+        if resends == 0:
+            assert got["voltage"] == got["setpoint"] == steps
+        rec = procs[f"{ns}/recorder"].stderr()
+        assert "none lost" in rec and "LOST" not in rec, rec[-2000:]
+
+
+def test_three_axes_and_recorders_in_lockstep_lose_nothing_and_stay_flat(node_procs, ros_probe,
+                                                                        tmp_path):
+    # 2 simulated seconds per axis (5000 samples). RSS is read at sample 1000 and at the end.
+    # The bound allows for what the lockstep writers keep by design: a transient-local history
+    # of LOCKSTEP_HISTORY = 10000 samples per topic fills during this run (measured ~1 KiB per
+    # sample and node, ~4 MiB over these 4000 samples); a leak of more than ~3 KiB per sample
+    # fails. PIEZO_LONG_TESTS=1 runs the 60 s version, whose histories are full before the
+    # first reading, with a much tighter bound.
+    steps = 5000
+    result = lockstep_load(node_procs, ros_probe, tmp_path, steps, warm=1000)
+    check_load(result, tmp_path, steps, bound_kib=12 * 1024)
+
+
+@pytest.mark.skipif(os.environ.get("PIEZO_LONG_TESTS") != "1",
+                    reason="60 simulated s x 3 axes takes minutes: PIEZO_LONG_TESTS=1")
+def test_sixty_simulated_seconds_of_three_axes_and_recorders(node_procs, ros_probe, tmp_path):
+    # 60 s at 2.5 kHz = 150001 samples per axis; RSS read at sample 15000 (every history full)
+    steps = 150_001
+    result = lockstep_load(node_procs, ros_probe, tmp_path, steps, warm=15_000)
+    check_load(result, tmp_path, steps, bound_kib=4 * 1024)
