@@ -64,7 +64,7 @@
     qos_reliability: reliable  # reliability of the loop topics (position, voltage, setpoint); 'reliable' with depth 1 still gives the newest sample and lets default-QoS tools (echo, bag) connect
     qos_depth: 1  # history depth (KEEP_LAST) of the loop topics; 1 = newest sample only, no backlog
     diagnostics_period: 1.0  # period of /diagnostics [s]
-    controller_type: robust_adaptive  # 'robust_adaptive': the paper's law (eq. 46); 'pid': the control_toolbox-style PID baseline (pid_* parameters), for comparison on the same graph
+    controller_type: robust_adaptive  # 'robust_adaptive': the paper's law (eq. 46); 'pid': the control_toolbox-style PID baseline (pid_* parameters), in the in-process loop and the benchmarks (the node refuses it at start: not wired yet)
     k_p: 5000.0  # proportional gain, eq. 18/46 [V/m]
     k_v: 200.0  # derivative gain, eq. 18/46 [V s/m]
     K_inv: [650000.0, 650000.0, 650000.0, 650000.0]  # diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13 [V s^4/m^3, V s^2/m^3, V/m^3, V/m]

@@ -94,6 +94,7 @@ from trajectory_msgs.msg import JointTrajectory
 from piezo_control.law import TERM_NAMES, RobustAdaptiveController, check_stability
 from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
+                                       StartupError,
                                        SchemaParameters, guarded, loop_qos, main as run_main,
                                        observe_qos, stamp_ns, OBSERVE_DEPTH)
 from piezo_control.schemas import CONTROLLER, GAIN_NAMES, gains_from
@@ -199,6 +200,12 @@ class ControllerNode(Node):
         self.ctrl = None
         self.params = SchemaParameters(self, CONTROLLER, apply=self._apply, check=self._check)
         v = self.params.values
+        if v["controller_type"] != "robust_adaptive":
+            # the PID baseline runs in the in-process loop and the benchmarks; this node does
+            # not wire it yet, and running the law instead of what was asked would be a lie
+            raise StartupError(f"invalid parameter controller_type={v['controller_type']!r}: "
+                               f"this node runs only 'robust_adaptive' so far (the PID baseline "
+                               f"runs in python -m piezo_sim.simulate and python -m bench)")
         self.joint = v["joint_name"]
         self.period_ns = period_ns(v["fs"])
         self.horizon_ns = 2 * self.period_ns
@@ -411,8 +418,8 @@ class ControllerNode(Node):
         x_d, x_d_dot, x_d_ddot = ref
         try:
             v = self.ctrl.update(seconds(t_ns), x, x_d, x_d_dot, x_d_ddot)
-        except (ValueError, ArithmeticError) as exc:   # (the law raises ValueError; an
-            self.update_errors += 1                     # arithmetic error must not stall it)
+        except (ValueError, ArithmeticError) as exc:   # no voltage would stall the loop
+            self.update_errors += 1
             if self.update_errors <= 3 or self.update_errors % 1000 == 0:
                 self.get_logger().error(f"law refused the sample ({self.update_errors} so far), "
                                         f"holding {self.ctrl.last_output:g} V: {exc}")

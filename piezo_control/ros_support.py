@@ -89,6 +89,7 @@ __all__ = [
     "StartupError", "SchemaParameters", "descriptor_for", "loop_qos", "observe_qos",
     "OBSERVE_DEPTH", "Diagnostics", "OK", "WARN", "ERROR", "Rejects", "guarded",
     "make_executor", "spin", "main", "steady_clock", "stamp_ns", "set_stamp",
+    "ros_arguments", "params_file_values",
 ]
 
 # rclpy's own parameters (and its QoS-override namespace) are not ours to validate.
@@ -290,7 +291,8 @@ class SchemaParameters:
         except ArithmeticError as exc:   # the core overflowed on values its rules let pass
             name, value = ((mine[0].name, _from_ros(mine[0].value)) if len(mine) == 1
                            else ("(parameters)", None))
-            raise ParamError(name, value, f"cannot be evaluated: {type(exc).__name__}: {exc}")
+            raise ParamError(name, value,
+                             f"cannot be evaluated: {type(exc).__name__}: {exc}") from None
         return values
 
     def _on_set(self, parameters: list) -> SetParametersResult:

@@ -110,8 +110,8 @@ CONTROLLER = Schema(
     "robust_adaptive_controller",
     common_params() + [
         Param("controller_type", "robust_adaptive", "'robust_adaptive': the paper's law (eq. 46); "
-              "'pid': the control_toolbox-style PID baseline (pid_* parameters), for comparison "
-              "on the same graph", choices=CONTROLLER_TYPES, read_only=True),
+              "'pid': the control_toolbox-style PID baseline (pid_* parameters), in the in-process "
+              "loop and the benchmarks (the node refuses it at start: not wired yet)", choices=CONTROLLER_TYPES, read_only=True),
     ] + _gain_params() + pid_params() + [
         Param("m_hat", 0.105, "nominal mass estimate for the (32)/(34) stability check",
               "V s^2/m", low=0.0, low_open=True),

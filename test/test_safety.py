@@ -11,8 +11,11 @@ outcome and that the nodes kept running (alive, answering, exit code 0 on SIGINT
   holds; out of range: clamped), stamps that repeat or go back;
 * stale inputs: ``sensor_timeout`` (safe state, ERROR, bumpless resume), ``setpoint_timeout``
   (hold, WARN), a controller killed mid-run (the plant ramps to its safe voltage) and restarted;
-* bad parameters: at start (YAML and ``-p``: exit code 2, one line), at run time (a hypothesis
-  fuzz of every parameter of the controller, plant and trajectory nodes against the schema);
+* bad parameters: at start (YAML and ``-p``: exit code 2, one line; also what rcl itself cannot
+  parse, and a params-file value rcl would drop), at run time (a hypothesis fuzz of every
+  parameter of the controller, plant and trajectory nodes against an oracle built from the same
+  ``Schema.validate``; gains the law cannot take at its last sample; values the core object
+  cannot evaluate); a crash while starting is never a silent exit 0;
 * bounded adaptation (in process): seconds of saturation, then recovery;
 * load: three axes in lockstep with a recorder each (``PIEZO_LONG_TESTS=1``: 60 simulated s).
 
