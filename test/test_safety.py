@@ -836,7 +836,7 @@ START_CASES = [
      lambda t: ["--params-file", _yaml(t, "p1", PLANT, "command_timeout: 0.0")],
      "invalid parameter command_timeout=0.0: must be in (0, 60]"),
     ("trajectory-p-cycles", TRAJECTORY_MOD, TRAJ, lambda t: ["-p", "cycles:=0"],
-     "invalid parameter cycles=0: must be in [1, 1e+06]"),
+     "invalid parameter cycles=0: must be in [1, 1000]"),
     ("trajectory-yaml-waypoints", TRAJECTORY_MOD, TRAJ,
      lambda t: ["--params-file", _yaml(t, "t1", TRAJ, "waypoints: [5.0e-6]")],
      "invalid parameter waypoints=[5e-06]: must have at least 2 elements"),
