@@ -64,3 +64,12 @@ def test_package_xml_declares_the_runtime_dependencies():
     assert "python3-pytest" in {e.text for e in root.findall("test_depend")}
     email = root.find("maintainer").get("email")
     assert "@" in email and "." in email.split("@")[1]
+
+
+def test_ci_runs_the_readmes_test_command_verbatim():
+    readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    block = readme.split("<!-- test-command -->", 1)[1].split("<!-- /test-command -->", 1)[0]
+    command = [ln for ln in block.splitlines() if ln.strip() and not ln.startswith("```")]
+    assert len(command) == 1
+    ci = open(os.path.join(ROOT, ".ci", "run"), encoding="utf-8").read().splitlines()
+    assert command[0] in ci
