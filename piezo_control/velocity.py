@@ -47,7 +47,10 @@ def _check_first(name: str, t: float, x: float) -> None:
 
 
 class _DifferenceState:
-    """The (t, x, v) history shared by the difference estimators, with one level of undo."""
+    """The (t, x, v) history shared by the estimators, with one level of undo.
+
+    ``prime(t, x, v)`` sets the state as if the last sample had been ``(t, x)`` with estimate
+    ``v`` (for the alpha-beta tracker: ``x_hat = x``, ``v_hat = v``)."""
 
     __slots__ = ("_t", "_x", "_v", "_ot", "_ox", "_ov")
 
@@ -172,7 +175,7 @@ class FilteredDifference(_DifferenceState):
         return 0.5 * T + T * a / (1.0 - a)
 
 
-class AlphaBeta:
+class AlphaBeta(_DifferenceState):
     """Alpha-beta tracker with gains ``(alpha, beta)``.
 
     Per sample (``dt`` the actual step): predict ``x_p = x_hat + dt v_hat``, residual
@@ -190,7 +193,7 @@ class AlphaBeta:
     1.41 s/T for the backward difference).
     """
 
-    __slots__ = ("alpha", "beta", "_t", "_x", "_v", "_ot", "_ox", "_ov")
+    __slots__ = ("alpha", "beta")   # (t, x_hat, v_hat) history: _DifferenceState
 
     def __init__(self, alpha: float = 0.5, beta: float = 0.1) -> None:
         alpha, beta = float(alpha), float(beta)
@@ -202,23 +205,6 @@ class AlphaBeta:
         self.alpha = alpha
         self.beta = beta
         self.reset()
-
-    def reset(self) -> None:
-        """Forget all history: the next update is a first update (returns 0)."""
-        self._t = None
-        self._x = 0.0
-        self._v = 0.0
-        self._ot = None
-        self._ox = 0.0
-        self._ov = 0.0
-
-    def prime(self, t: float, x: float, v: float = 0.0) -> None:
-        """Set the state as if the last sample had been ``(t, x)``: ``x_hat = x``, ``v_hat = v``."""
-        self._t, self._x, self._v = float(t), float(x), float(v)
-
-    def undo(self) -> None:
-        """Revert the last state-changing update (one level)."""
-        self._t, self._x, self._v = self._ot, self._ox, self._ov
 
     def update(self, t: float, x: float) -> float:
         """Tracked velocity estimate at ``t`` (m/s)."""
