@@ -104,6 +104,19 @@ _FLOAT_FIELDS = ("fs", "m", "b", "k", "bw_a", "bw_beta", "bw_gamma", "v_dc", "v_
                  "sensor_noise_std", "x0")
 
 
+def _nearest_code(y: float, lo: float, hi: float, inv_lsb: float, top: int, lsb: float) -> float:
+    """A converter's output for ``y``: clipped to ``[lo, hi]``, else the nearest code (half up)
+    of the ``lo + code * lsb`` grid (``top`` = the last code); shared by the D/A and the A/D."""
+    if y <= lo:
+        return lo
+    if y >= hi:
+        return hi
+    code = math.floor((y - lo) * inv_lsb + 0.5)
+    if code >= top:
+        return hi
+    return lo + code * lsb
+
+
 @dataclass(frozen=True)
 class StageParams:
     """Every constant of the simulated stage (units: volts, metres, seconds, hertz).
@@ -466,30 +479,15 @@ class Stage:
 
     def measure(self) -> float:
         """Sensor reading (m) at ``t_ns``: ``x + noise``, range clip, A/D rounding (half up)."""
-        y = self._x + self._sn[self._j]
-        smin = self._smin
-        if y <= smin:
-            return smin
-        if y >= self._smax:
-            return self._smax
-        code = math.floor((y - smin) * self._adc_inv + 0.5)
-        if code >= self._adc_n:
-            return self._smax
-        return smin + code * self.adc_lsb
+        return _nearest_code(self._x + self._sn[self._j], self._smin, self._smax,
+                             self._adc_inv, self._adc_n, self.adc_lsb)
 
     def quantise_command(self, v_cmd: float) -> float:
         """D/A output for a command: clamp to the amplifier range, nearest code (half up)."""
         if v_cmd - v_cmd != 0.0:  # NaN or +-inf
             raise PlantError("v_cmd", v_cmd, "must be finite")
-        vmin = self._vmin
-        if v_cmd <= vmin:
-            return vmin
-        if v_cmd >= self._vmax:
-            return self._vmax
-        code = math.floor((v_cmd - vmin) * self._dac_inv + 0.5)
-        if code >= self._dac_n:
-            return self._vmax
-        return vmin + code * self.dac_lsb
+        return _nearest_code(v_cmd, self._vmin, self._vmax, self._dac_inv, self._dac_n,
+                             self.dac_lsb)
 
     def ground_truth(self) -> dict:
         """True signals at ``t_ns``: x, x_dot, v_h, v_dn, v_amp (stack voltage), v_cmd, f_e."""
