@@ -475,6 +475,8 @@ def guarded(node, fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        if _STOP_HOOK:
+            _STOP_HOOK[0]()      # a stop signal came while the executor kept dispatching
         try:
             return fn(*args, **kwargs)
         except (KeyboardInterrupt, ExternalShutdownException):
@@ -597,7 +599,9 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
     fini) and the executor's own destructor, about once in fifty exits, the main thread holding
     the GIL while an executor thread waits for it -- so once the spin loop has ended the process
     is ended with ``os._exit`` (after flushing stdout/stderr), with no teardown: DDS peers drop
-    the node when its lease expires. ``hard_exit=False`` (in-process use) tears down and returns
+    the node when its lease expires. Its spin slice does not end while events keep coming (a
+    2.5 kHz timer on a starved machine held it for 3 s after SIGINT), so after a signal the next
+    callback (:func:`guarded`) ends the process at its start instead. ``hard_exit=False`` (in-process use) tears down and returns
     the code instead; a guard thread still ends the process after :data:`EXIT_GUARD_S` if that
     hangs.
     """
@@ -612,14 +616,20 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
             os._exit(2)
         return 2
     stop = threading.Event()
+    node = None
+    executor = None
 
     def on_signal(signum, frame):
         stop.set()
+        if isinstance(executor, SingleThreadedExecutor) or not hard_exit:
+            return
+        # The EventsExecutor does not end a spin slice while events keep coming (a 2.5 kHz
+        # timer on a starved machine kept it in one for seconds): the next callback ends the
+        # process instead, at a callback boundary, as the spin loop would have.
+        _STOP_HOOK[:] = [lambda: _end_process(node, node_name, 0)]
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1: stacks to stderr
-    node = None
-    executor = None
     code = 0
     try:
         try:
@@ -639,19 +649,11 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
         sys.stderr.flush()
         code = 1
     finally:
-        if node is not None:
-            try:   # plain stderr: the logger may need the context, and this is the last word
-                report = getattr(node, "exit_report", None)
-                text = report() if report is not None else None
-                if text:
-                    print(f"[INFO] [{node_name}]: {text}", file=sys.stderr, flush=True)
-            except Exception:  # pragma: no cover - never block the exit
-                pass
+        _STOP_HOOK.clear()
         events = executor is not None and not isinstance(executor, SingleThreadedExecutor)
         if hard_exit and (events or node is None):
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(code)
+            _end_process(node, node_name, code)
+        _print_exit_report(node, node_name)
         guard = threading.Timer(EXIT_GUARD_S, _exit_now, args=(node_name, code))
         guard.daemon = True
         guard.start()
@@ -674,6 +676,27 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
 
 
 _KEEP: list = []   # executors of main(): alive until the process ends
+_STOP_HOOK: list = []   # [callable] once a stop signal came (see main's on_signal)
+
+
+def _print_exit_report(node, node_name: str) -> None:
+    if node is None:
+        return
+    try:   # plain stderr: the logger may need the context, and this is the last word
+        report = getattr(node, "exit_report", None)
+        text = report() if report is not None else None
+        if text:
+            print(f"[INFO] [{node_name}]: {text}", file=sys.stderr, flush=True)
+    except Exception:  # pragma: no cover - never block the exit
+        pass
+
+
+def _end_process(node, node_name: str, code: int) -> None:
+    """The EventsExecutor's end (see :func:`main`): the exit report, flush, ``os._exit``."""
+    _print_exit_report(node, node_name)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _init_quietly(args) -> None:
