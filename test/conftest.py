@@ -19,6 +19,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -117,8 +118,17 @@ class NodeProcess:
         return self.returncode
 
     def send(self, sig) -> None:
+        """Send ``sig``; a thread notes when the process ends, so that waiting for several
+        processes one after the other does not add one's exit time to the next's."""
         self._t0 = time.monotonic()
+        self._t_end = None
         self.proc.send_signal(sig)
+
+        def note_end():
+            self.proc.wait()
+            self._t_end = time.monotonic()
+        self._waiter = threading.Thread(target=note_end, daemon=True)
+        self._waiter.start()
 
     def wait_stopped(self, timeout: float = 10.0) -> tuple:
         try:
@@ -126,7 +136,11 @@ class NodeProcess:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.returncode = self.proc.wait()
-        self.exit_seconds = time.monotonic() - self._t0
+        waiter = getattr(self, "_waiter", None)
+        if waiter is not None:
+            waiter.join()
+        end = getattr(self, "_t_end", None) or time.monotonic()
+        self.exit_seconds = end - self._t0
         self._close()
         return self.returncode, self.exit_seconds
 

@@ -182,6 +182,8 @@ def test_every_executable_exits_0_within_2_s_of_the_signal(config, node_procs, r
              node_procs(PLANT_MOD, *ros_args(config), name="plant")]   # real time: timers run
     for name in ("robust_adaptive_controller", "trajectory_publisher", "piezo_plant"):
         ros_probe.wait_for_node(name)
+        # answering a service means it is spinning: the 2 s are the exit's, not a slow start's
+        ros_probe.get_parameters(f"/{name}", ["use_sim_time"])
     for p in procs:
         p.send(sig)
     for p in procs:
@@ -392,8 +394,9 @@ def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
     from std_srvs.srv import Trigger
-    # real time at 250 Hz: a probe in Python keeps up with every sample even on a busy machine
-    node_procs(PLANT_MOD, *ros_args(config, "fs:=250.0"), name="plant")
+    # real time at 50 Hz: the one sample at rest must not be lost, and ~/ground_truth keeps
+    # 100 samples (2 s here) for a reader that a busy machine stalls
+    node_procs(PLANT_MOD, *ros_args(config, "fs:=50.0"), name="plant")
     truth = []
     sub = ros_probe.node.create_subscription(
         JointState, "/piezo_plant/ground_truth",
@@ -412,7 +415,7 @@ def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
     drive_until(lambda g: g["x"] > 10e-6, "the stage to move")     # 60 V ~ 25 um
     n = len(truth)
     assert ros_probe.call(Trigger, "/piezo_plant/reset", Trigger.Request()).success
-    ros_probe.spin_until(lambda: len(truth) > n + 20, what="samples after the reset")
+    ros_probe.spin_until(lambda: len(truth) > n + 10, what="samples after the reset")
     after = [g for _, g in truth[n:]]
     rest = [g for g in after if g["x"] == 0.0 and g["x_dot"] == 0.0 and g["v_amp"] == 0.0
             and g["v_h"] == 0.0]
