@@ -138,6 +138,15 @@ class Diag:
         return ast.literal_eval(self.value(name, "rejects", "{}"))
 
 
+def fresh_report(diag, name, timeout=20.0) -> dict:
+    """The values of a ``/diagnostics`` report of ``name`` made after this call (the second to
+    arrive: the first may have been on its way)."""
+    n = len(diag.levels.get(name, ()))
+    diag.probe.spin_until(lambda: len(diag.levels.get(name, ())) > n + 1, timeout,
+                          f"a new report of {name}")
+    return diag.latest[name][2]
+
+
 # --- the test in place of the plant and the trajectory ----------------------------------------
 
 class FakeLoop:
@@ -208,7 +217,11 @@ class FakeLoop:
 
     def start_realtime(self, k=0, x=5e-6, x_d=6e-6) -> int:
         """Real time: until a setpoint is there the controller answers with the safe voltage
-        and publishes no state; send pairs until a state comes. Returns the next free k."""
+        and publishes no state; send pairs until a state comes. Its writers are volatile and
+        may match our readers a little after ours matched them, so the first states can be
+        lost: once one has come, ``~/reset`` the law and answer one more pair, so that
+        ``states[first:]`` start from a fresh law, as :func:`replay` assumes. Returns the next
+        free k."""
         while not self.states:
             nv = len(self.voltages)
             self.setpoint(k, (x_d,))
@@ -216,8 +229,21 @@ class FakeLoop:
             self.probe.spin_until(lambda: len(self.voltages) > nv,
                                   what=f"an answer to sample {k}")
             k += 1
+        self.reset_law()
+        self.sample(k, x, x_d)
+        return k + 1
+
+    def reset_law(self):
+        """``~/reset`` the controller's law once a state has come (so our state reader is
+        matched at both ends); :meth:`fresh_states` are those computed after it."""
+        from std_srvs.srv import Trigger
         self.probe.spin_for(0.2)    # a state still on its way arrives
-        return k
+        assert self.probe.call(Trigger, f"/{CTRL}/reset", Trigger.Request()).success
+        self.first = len(self.states)
+
+    def fresh_states(self) -> list:
+        """The states since :meth:`start_realtime`'s reset (all of them in sim time)."""
+        return self.states[getattr(self, "first", 0):]
 
 
 def replay(states, gains=GAINS, events=None) -> list:
@@ -400,6 +426,7 @@ def test_real_time_repeated_and_backward_stamps_are_ignored_and_counted(node_pro
     k = loop.start_realtime(0)
     last = loop.states[-1]["t_ns"] // PERIOD_NS
     nv = len(loop.voltages)
+    samples = int(fresh_report(diag, CTRL)["samples"])   # every update so far
     for i, bad_k in enumerate((last, last - 1, 0), 1):   # the same stamp, one back, far back
         loop.position(bad_k, (9e-6,))
         diag.wait_count(CTRL, "bad_position", i)
@@ -408,8 +435,9 @@ def test_real_time_repeated_and_backward_stamps_are_ignored_and_counted(node_pro
     loop.wait_state(k + 1)
     assert len(loop.voltages) == nv + 1                  # only the good sample was answered
     # the law never saw dt <= 0 (no law error) and the ignored samples changed nothing
-    assert replay(loop.states) == [s["v_in"] for s in loop.states]
-    diag.wait(CTRL, lambda lv, m, v: v["samples"] == str(len(loop.states)), "samples")
+    fresh = loop.fresh_states()
+    assert replay(fresh) == [s["v_in"] for s in fresh]
+    diag.wait(CTRL, lambda lv, m, v: v["samples"] == str(samples + 1), "samples")
     assert diag.value(CTRL, "law_errors") == "0"
     assert_clean_exit(ctrl)
     assert "position ignored: stamp not increasing" in ctrl.stderr()
@@ -601,8 +629,9 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
     for j in range(2, 6):
         loop.sample(k + 1000 + j, x_d=6e-6)
     assert abs(loop.states[-1]["v_in"] - safe) > 1e-3
-    after_safe = replay_with_safe_states(loop.states, safe)
-    assert before in after_safe and len(after_safe) == entries + 1
+    after_safe = replay_with_safe_states(loop.fresh_states(), safe)
+    # (a safe state the test did not ask for may also have come before the law's reset)
+    assert before - loop.first in after_safe and len(after_safe) <= entries + 1
     diag.wait(CTRL, lambda lv, m, v: lv == 0 and m == "running", "OK again")
     assert_clean_exit(ctrl)
     assert "no position for 1 s: safe state" in ctrl.stderr()
@@ -624,7 +653,7 @@ def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node
         ros_probe.spin_until(lambda: len(loop.voltages) > nv, what=f"an answer to {k}")
         k += 1
     last_sp = (k - 1) * PERIOD_NS       # the last setpoint sent; no more from here on
-    ros_probe.spin_for(0.2)             # (it has arrived by now)
+    loop.reset_law()                    # (it has arrived by now)
     diag.wait(CTRL, lambda lv, m, vals: lv == 0, "OK while setpoints are fresh")
 
     def ref(kk):
@@ -648,7 +677,8 @@ def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node
     assert message == "setpoint stale: holding the last position"
     assert values["stale_setpoint_samples"] == "1"
     assert all(math.isfinite(s["v_in"]) and -20.0 <= s["v_in"] <= 120.0 for s in loop.states)
-    assert replay(loop.states) == [s["v_in"] for s in loop.states]
+    fresh = loop.fresh_states()
+    assert len(fresh) == 3 and replay(fresh) == [s["v_in"] for s in fresh]
     # a new setpoint: fresh again
     loop.setpoint(k + 201, (7e-6,))
     ros_probe.spin_for(0.2)
