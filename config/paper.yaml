@@ -64,7 +64,7 @@
     qos_reliability: reliable  # reliability of the loop topics (position, voltage, setpoint); 'reliable' with depth 1 still gives the newest sample and lets default-QoS tools (echo, bag) connect
     qos_depth: 1  # history depth (KEEP_LAST) of the loop topics; 1 = newest sample only, no backlog
     diagnostics_period: 1.0  # period of /diagnostics [s]
-    controller_type: robust_adaptive  # 'robust_adaptive': the paper's law (eq. 46); 'pid': the control_toolbox-style PID baseline (pid_* parameters), in the in-process loop and the benchmarks (the node refuses it at start: not wired yet)
+    controller_type: robust_adaptive  # 'robust_adaptive': the paper's law (eq. 46); 'pid': the control_toolbox-style PID baseline (pid_* parameters; same topics, ~/state with the PID's terms)
     k_p: 5000.0  # proportional gain, eq. 18/46 [V/m]
     k_v: 200.0  # derivative gain, eq. 18/46 [V s/m]
     K_inv: [650000.0, 650000.0, 650000.0, 650000.0]  # diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13 [V s^4/m^3, V s^2/m^3, V/m^3, V/m]
@@ -107,6 +107,7 @@
     safe_voltage: 0.0  # voltage published when disabled or in the safe state [V]
     sensor_timeout: 0.004  # no position for this long puts the loop in its safe state (default ten sample periods) [s]
     setpoint_timeout: 0.1  # no setpoint for this long holds the last position with zero velocity and acceleration [s]
+    bumpless_start: true  # real time: the first output is safe_voltage (what a plant whose commands stopped ramps to) and the controller continues from it bumplessly, so a restarted controller takes over without a jump; false: the first output is the fresh controller's. Lockstep always starts fresh (it reproduces the in-process loop)
 
 /**/recorder:
   ros__parameters:

@@ -3,9 +3,11 @@
     ros2 run piezo_control robust_adaptive_controller --ros-args --params-file config/paper.yaml
     python -m piezo_control.controller_node --ros-args --params-file config/paper.yaml
 
-A thin shell around :class:`piezo_control.law.RobustAdaptiveController`: it converts messages,
-owns the parameters (``schemas.CONTROLLER``), the timing and the safety rules; no control
-mathematics lives here.
+A thin shell around :class:`piezo_control.law.RobustAdaptiveController` -- or, with
+``controller_type: pid``, the baseline :class:`piezo_control.pid.Pid` (same topics and safety
+rules; ``~/state`` then carries the PID's terms, ``Pid.TERM_NAMES``, before the same extras): it
+converts messages, owns the parameters (``schemas.CONTROLLER``), the timing and the safety
+rules; no control mathematics lives here.
 
 Timing. The law runs on each ``position`` message (no timer: chained timers add latency), at the
 measurement's stamp ``t_k``, with the reference *for that stamp*:
@@ -32,7 +34,9 @@ never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite valu
 overflow), or any arithmetic error, is counted and the last output is published again. No
 ``position`` for ``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state --
 the safe voltage is published, adaptation frozen, ERROR on ``/diagnostics`` -- left bumplessly
-when samples return.
+when samples return. In real time the controller also *starts* that way (``bumpless_start``):
+its first output is ``safe_voltage``, the voltage a plant whose commands stopped ramps to, so a
+controller restarted after a crash takes over without a jump.
 
 Topics: subscribes ``position`` (sensor_msgs/JointState), ``setpoint``
 (trajectory_msgs/JointTrajectory); publishes ``voltage`` (std_msgs/Float64), ``~/state``
@@ -94,15 +98,15 @@ from trajectory_msgs.msg import JointTrajectory
 from piezo_control.law import TERM_NAMES, RobustAdaptiveController, check_stability
 from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
-                                       StartupError,
                                        SchemaParameters, guarded, loop_qos, main as run_main,
                                        observe_qos, stamp_ns, OBSERVE_DEPTH)
-from piezo_control.schemas import CONTROLLER, GAIN_NAMES, gains_from
+from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES,
+                                   controller_gains_from, make_controller)
 from piezo_control.timebase import period_ns, seconds
 
 NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = ("x", "x_d", "x_d_dot", "x_d_ddot", "enabled", "safe_state")
-STATE_NAMES = tuple(TERM_NAMES) + STATE_EXTRA
+STATE_NAMES = tuple(TERM_NAMES) + STATE_EXTRA     # of the law; the PID's: Pid.TERM_NAMES + extra
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
 
@@ -177,17 +181,22 @@ def _check_safe_voltage(values: dict) -> None:
         raise ParamError("safe_voltage", sv, f"must be within [v_min, v_max] = [{lo:g}, {hi:g}]")
 
 
+def gain_names(values: dict) -> tuple:
+    """The parameters that are gains of the controller ``controller_type`` selects."""
+    return PID_GAIN_NAMES if values["controller_type"] == "pid" else GAIN_NAMES
+
+
 def check_gains_transfer(ctrl, old: dict, values: dict) -> None:
     """Node-level rule at run time: new gains must go through the bumpless transfer at the
-    law's last sample (``set_gains`` re-evaluates the law there); gains that overflow it are
-    refused, so the parameters never say what the law does not run. Tried on a copy."""
-    gains = gains_from(values)
+    controller's last sample (``set_gains`` re-evaluates it there); gains that overflow it are
+    refused, so the parameters never say what the controller does not run. Tried on a copy."""
+    gains = controller_gains_from(values)
     if ctrl is None or gains == ctrl.gains:
         return
     try:
         copy.copy(ctrl).set_gains(gains, bumpless=True)
     except (ValueError, ArithmeticError) as exc:
-        changed = [n for n in GAIN_NAMES if values[n] != old.get(n)] or ["(gains)"]
+        changed = [n for n in gain_names(values) if values[n] != old.get(n)] or ["(gains)"]
         raise ParamError(changed[0], values.get(changed[0]),
                          f"the law cannot take it at its last sample ({exc})") from None
 
@@ -200,18 +209,19 @@ class ControllerNode(Node):
         self.ctrl = None
         self.params = SchemaParameters(self, CONTROLLER, apply=self._apply, check=self._check)
         v = self.params.values
-        if v["controller_type"] != "robust_adaptive":
-            # the PID baseline runs in the in-process loop and the benchmarks; this node does
-            # not wire it yet, and running the law instead of what was asked would be a lie
-            raise StartupError(f"invalid parameter controller_type={v['controller_type']!r}: "
-                               f"this node runs only 'robust_adaptive' so far (the PID baseline "
-                               f"runs in python -m piezo_sim.simulate and python -m bench)")
         self.joint = v["joint_name"]
         self.period_ns = period_ns(v["fs"])
         self.horizon_ns = 2 * self.period_ns
-        self.ctrl = RobustAdaptiveController(gains_from(v))
+        self.ctrl = make_controller(v)
+        self.is_law = isinstance(self.ctrl, RobustAdaptiveController)
+        self._gain_names = gain_names(v)
         self._report_stability(v)
         self.sync = bool(self.get_parameter("use_sim_time").value)
+        if v["bumpless_start"] and not self.sync:
+            # as if leaving the safe state: the first output is the safe voltage, which a plant
+            # whose commands stopped has ramped to, and the controller continues from there
+            self.ctrl.set_enabled(False, v["safe_voltage"])
+            self.ctrl.set_enabled(True)
 
         # input state
         self._last_t_ns = None          # stamp of the last sample answered
@@ -245,7 +255,7 @@ class ControllerNode(Node):
             JointState, "~/state", observe_qos(max(OBSERVE_DEPTH, v["qos_depth"]), self.sync))
         self._vmsg = Float64()
         self._smsg = JointState()
-        self._smsg.name = list(STATE_NAMES)
+        self._smsg.name = list(self.ctrl.TERM_NAMES) + list(STATE_EXTRA)
         self.create_subscription(JointState, "position", guarded(self, self._on_position), qos)
         self.create_subscription(JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
                                  qos)
@@ -265,6 +275,8 @@ class ControllerNode(Node):
             check_gains_transfer(self.ctrl, self.params.values, values)
 
     def _report_stability(self, values: dict) -> None:
+        if not self.is_law:    # (32)/(34) are the law's conditions
+            return None
         try:
             rep = check_stability(self.ctrl.gains, values["m_hat"], values["b_hat"],
                                   values["k_hat"])
@@ -278,9 +290,9 @@ class ControllerNode(Node):
         return rep
 
     def _apply(self, values: dict, changed: dict) -> None:
-        gains_changed = any(n in GAIN_NAMES for n in changed)
+        gains_changed = any(n in self._gain_names for n in changed)
         if gains_changed:
-            self.ctrl.set_gains(gains_from(values), bumpless=True)
+            self.ctrl.set_gains(controller_gains_from(values), bumpless=True)
         if gains_changed or any(n in NOMINAL_NAMES for n in changed):
             self._report_stability(values)
         if ("safe_voltage" in changed or gains_changed) and not self.ctrl.enabled:
@@ -509,8 +521,13 @@ class ControllerNode(Node):
             level, message = WARN, "no setpoint received yet"
         else:
             level, message = OK, "running"
-        ph = self.ctrl.phi_hat
+        if self.is_law:
+            ph = self.ctrl.phi_hat
+            state = ("phi_hat", f"[{ph[0]:.6g}, {ph[1]:.6g}, {ph[2]:.6g}, {ph[3]:.6g}]")
+        else:
+            state = ("i_term", f"{self.ctrl.i_term:.6g}")
         return level, message, [
+            ("controller_type", self.params["controller_type"]),
             ("rate_hz", rate), ("samples", self.samples), ("saturated_samples", self.saturated),
             ("enabled", self.ctrl.enabled), ("safe_state", self._safe_state),
             ("safe_state_entries", self.safe_entries),
@@ -521,7 +538,7 @@ class ControllerNode(Node):
             ("repeated_samples", self.duplicates),
             ("stale_setpoint_samples", self.stale_samples),
             ("no_setpoint_samples", self.no_setpoint), ("callback_errors", self.callback_errors),
-            ("phi_hat", f"[{ph[0]:.6g}, {ph[1]:.6g}, {ph[2]:.6g}, {ph[3]:.6g}]"),
+            state,
             ("max_interval_s", self._rate.max_interval), ("late_samples", self._rate.late),
         ]
 

@@ -95,6 +95,16 @@ def _build_controller(values: Mapping[str, Any]) -> Gains:
     return gains_from(values)
 
 
+PID_GAIN_NAMES = tuple(p.name for p in pid_params()) + ("v_min", "v_max")
+
+
+def controller_gains_from(values: Mapping[str, Any]):
+    """The gains of the controller ``controller_type`` selects: ``Gains`` or ``PidGains``."""
+    if values["controller_type"] == "pid":
+        return pid_gains_from(values)
+    return gains_from(values)
+
+
 def make_controller(values: Mapping[str, Any]):
     """The controller object a full set of controller-node values asks for (law or PID).
 
@@ -110,8 +120,8 @@ CONTROLLER = Schema(
     "robust_adaptive_controller",
     common_params() + [
         Param("controller_type", "robust_adaptive", "'robust_adaptive': the paper's law (eq. 46); "
-              "'pid': the control_toolbox-style PID baseline (pid_* parameters), in the in-process "
-              "loop and the benchmarks (the node refuses it at start: not wired yet)", choices=CONTROLLER_TYPES, read_only=True),
+              "'pid': the control_toolbox-style PID baseline (pid_* parameters; same topics, "
+              "~/state with the PID's terms)", choices=CONTROLLER_TYPES, read_only=True),
     ] + _gain_params() + pid_params() + [
         Param("m_hat", 0.105, "nominal mass estimate for the (32)/(34) stability check",
               "V s^2/m", low=0.0, low_open=True),
@@ -125,6 +135,11 @@ CONTROLLER = Schema(
               "state (default ten sample periods)", "s", low=0.0, low_open=True, high=10.0),
         Param("setpoint_timeout", 0.1, "no setpoint for this long holds the last position with "
               "zero velocity and acceleration", "s", low=0.0, low_open=True, high=60.0),
+        Param("bumpless_start", True, "real time: the first output is safe_voltage (what a "
+              "plant whose commands stopped ramps to) and the controller continues from it "
+              "bumplessly, so a restarted controller takes over without a jump; false: the "
+              "first output is the fresh controller's. Lockstep always starts fresh (it "
+              "reproduces the in-process loop)", read_only=True),
     ],
     _build_controller,
     "The paper's robust adaptive law (eq. 46) on each position sample.",

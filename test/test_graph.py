@@ -14,11 +14,12 @@ import signal
 
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("rclpy")
 
 from piezo_control.metrics import meets_paper  # noqa: E402
-from piezo_control.schemas import CONTROLLER, TRAJECTORY  # noqa: E402
+from piezo_control.schemas import CONTROLLER, TRAJECTORY, make_controller  # noqa: E402
 from piezo_sim.graph import Axis, axis_config, run_graph  # noqa: E402
 from piezo_sim.loop import run  # noqa: E402
 from piezo_sim.schema import PLANT  # noqa: E402
@@ -79,6 +80,27 @@ def test_graph_meets_the_paper_figures_and_every_node_exits_0(paper_run):
     assert graph.exit_codes == {"piezo_plant": 0, "trajectory_publisher": 0,
                                 "robust_adaptive_controller": 0}
     print(f"lockstep: {graph.metrics['steps_per_second']:.0f} steps/s")
+
+
+def test_the_pid_baseline_runs_in_the_same_node_and_graph_exactly_as_in_process(
+        config, ros_domain, tmp_path):
+    # controller_type: pid (config/tuned_pid.yaml) in the controller node: the lockstep graph is
+    # the in-process PID loop bit for bit, and its ~/state carries the PID's terms
+    with open(os.path.join(ROOT, "config", "tuned_pid.yaml"), encoding="utf-8") as fh:
+        pid = yaml.safe_load(fh)["/**/robust_adaptive_controller"]["ros__parameters"]
+    assert pid["controller_type"] == "pid"
+    axis = Axis("", {"robust_adaptive_controller": pid})
+    steps = 600   # the first dwell and the whole first move
+    r = run_graph(config, [axis], lockstep=True, steps=steps, progress=False,
+                  env=node_env(ros_domain), log_dir=str(tmp_path))[0]
+    cfg = axis_config(config, axis)
+    assert type(make_controller(cfg.controller_values)).__name__ == "Pid"
+    loop = run(cfg, steps)
+    for name in ("x_true", "x_measured", "v_in", "x_d"):
+        assert np.array_equal(getattr(r, name), getattr(loop, name)), name
+    paper = run(axis_config(config), steps)      # and it is not the law under another name
+    assert not np.array_equal(r.v_in, paper.v_in)
+    assert r.exit_codes["robust_adaptive_controller"] == 0
 
 
 def test_three_axes_in_one_domain_without_cross_talk(config, ros_domain, tmp_path):
@@ -349,7 +371,11 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_left_bumplessly(config, 
         loop.position(k, 5e-6)
         ros_probe.spin_until(lambda: len(loop.voltages) > n, what=f"an answer to sample {k}")
         k += 1
-    assert loop.state("v_in") > 0.0 and loop.state("safe_state") == 0.0
+    # (its first output is the safe voltage too: bumpless_start) the law moves off it
+    for _ in range(5):
+        loop.sample(k, 5e-6, 6e-6)
+        k += 1
+    assert loop.state("v_in") > 1e-3 and loop.state("safe_state") == 0.0
     n = len(loop.voltages)
     ros_probe.spin_until(lambda: len(loop.voltages) > n, what="the safe voltage")
     assert loop.voltages[n] == 0.0                      # no position for 50 ms: safe voltage

@@ -777,24 +777,31 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
     holding[0] = True
     ros_probe.spin_until(lambda: len(states) > n_states, what="the new controller's first sample")
     s0 = states[n_states]
-    # its first output starts from the measured state: a fresh law at that sample ...
-    fresh = RobustAdaptiveController(GAINS)
-    assert s0["v_in"] == fresh.update(seconds(s0["t_ns"]), s0["x"], s0["x_d"], s0["x_d_dot"],
-                                      s0["x_d_ddot"])
-    # ... which, with the stage at rest at 0 V (about 3 um: hysteresis), is a small step:
-    # e_p ~ -27 um gives -k_p e_p = 0.14 V, -k_s sigma = 150 * 0.01 = 1.5 V and
-    # -d sat(sigma/Delta) = 31 * 0.01/0.16 = 1.94 V (sigma = alpha s(e_p) ~ -0.01 m/s: the
-    # velocity estimate is 0 at a first sample, phi_hat(0) = 0): 3.6 V, not the 60 V the old
-    # controller held
+    # its first output is the voltage the plant holds (bumpless_start: the safe voltage, 0 V,
+    # which the plant ramped to), not the 60 V the old controller held, nor the fresh law's
+    # 3.6 V (e_p ~ -27 um: -k_p e_p = 0.14 V, -k_s sigma = 1.5 V, -d sat(sigma/Delta) = 1.94 V)
+    assert abs(s0["v_in"] - 0.0) < 1e-9 and s0["enabled"] == 1.0
     assert s0["x_dot_hat"] == 0.0 and abs(s0["x"] - at_rest["x_measured"]) < 1e-6
-    assert 0.0 < s0["v_in"] < 4.0
+    # ... exactly the law that leaves a safe state at 0 V at that sample, from the measured state
+    law = RobustAdaptiveController(GAINS)
+    law.set_enabled(False, 0.0)
+    law.set_enabled(True)
+    assert s0["v_in"] == law.update(seconds(s0["t_ns"]), s0["x"], s0["x_d"], s0["x_d_dot"],
+                                    s0["x_d_ddot"])
+    fresh = RobustAdaptiveController(GAINS)
+    assert fresh.update(seconds(s0["t_ns"]), s0["x"], s0["x_d"], 0.0, 0.0) > 3.0
     ros_probe.spin_until(lambda: abs(truth[-1]["x"] - x_d) < 0.2e-6, timeout=60,
                          what="the stage back at 30 um")
     # commands are back and the stage is at the setpoint again. (How far it overshoots on the
     # way -- the law's answer to a 27 um step: 0.6 um in process, 1.2 um measured here on a
     # quiet machine -- depends on how many ticks a loaded machine makes the timer miss, so it
     # is printed, not asserted.)
-    print(f"takeover: first output {s0['v_in']:.3f} V, overshoot "
+    # (From 0 V the law ramps up as phi_hat_dc adapts, K_inv * alpha = 6500 V/s while
+    # |e_p| >> epsilon: printed, as a loaded machine stretches the sample intervals.)
+    first = states[n_states:n_states + 20]
+    rate = max(abs(b["v_in"] - a["v_in"]) / seconds(b["t_ns"] - a["t_ns"])
+               for a, b in zip(first, first[1:]))
+    print(f"takeover: first output {s0['v_in']:.3f} V, then at most {rate:.0f} V/s, overshoot "
           f"{(max(g['x'] for g in truth[n_take:]) - x_d) * 1e6:.2f} um")
     diag.wait(PLANT, lambda lv, m, v: lv == 0 and m == "running", "the plant OK again")
     assert_clean_exit(ctrl2, plant)
