@@ -54,7 +54,7 @@
     dwells: [0.1, 0.2, 0.2]  # hold at each waypoint before the move leaving it; the last one after the final move [s]
     velocities: [0.0, 0.0, 0.0]  # velocity at each waypoint [m/s]
     accelerations: [0.0, 0.0, 0.0]  # acceleration at each waypoint [m/s^2]
-    cycles: 1  # times the pattern is run (capped: every cycle is built when the trajectory is set, ~0.2 s per 1000 cycles of the paper pattern)
+    cycles: 1  # times the pattern is run (one cycle is built; 10^9 cycles of the paper pattern are 19 years)
     start_time: 0.0  # time (clock of the node) the trajectory starts at [s]
 
 /**/robust_adaptive_controller:

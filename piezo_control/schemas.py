@@ -166,9 +166,8 @@ TRAJECTORY = Schema(
               "velocity at each waypoint", "m/s", min_length=2),
         Param("accelerations", tuple(float(a) for a in TRAJ["accelerations"]),
               "acceleration at each waypoint", "m/s^2", min_length=2),
-        Param("cycles", int(TRAJ["cycles"]), "times the pattern is run (capped: every cycle is built "
-              "when the trajectory is set, ~0.2 s per 1000 cycles of the paper pattern)",
-              low=1, high=1000),
+        Param("cycles", int(TRAJ["cycles"]), "times the pattern is run (one cycle is built; "
+              "10^9 cycles of the paper pattern are 19 years)", low=1, high=1_000_000_000),
         Param("start_time", 0.0, "time (clock of the node) the trajectory starts at", "s",
               low=0.0),
     ],

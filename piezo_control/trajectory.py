@@ -236,12 +236,16 @@ class Trajectory:
     """
 
     __slots__ = ("waypoints", "move_durations", "dwells", "velocities", "accelerations",
-                 "cycles", "start_time", "end_time", "duration", "segments",
-                 "_bounds", "_curs", "_cur", "_windows")
+                 "cycles", "start_time", "end_time", "duration", "period",
+                 "_pattern", "_offsets", "_cycle_segments", "_before", "_after", "_cycle",
+                 "_cycle_bounds", "_cur")
 
     def __init__(self, waypoints, move_durations, dwells, velocities, accelerations, cycles,
                  start_time):
-        """Internal: arguments already validated floats/tuples (use :meth:`from_waypoints`)."""
+        """Internal: arguments already validated floats/tuples (use :meth:`from_waypoints`).
+
+        Only one cycle is built: cycle c is the same pieces shifted by c·period, computed when
+        a sample falls in it, so a trajectory of a million cycles costs what one costs."""
         self.waypoints = waypoints
         self.move_durations = move_durations
         self.dwells = dwells
@@ -251,64 +255,53 @@ class Trajectory:
         self.start_time = start_time
         n = len(waypoints)
 
-        # Offsets of piece boundaries within one cycle, accumulated once; cycle c is shifted by
-        # c·period so that rounding does not drift across cycles.
-        pattern = []                              # (offset_start, offset_end, kind, i)
+        # Offsets of piece boundaries within one cycle, accumulated once; cycle c starts at
+        # start_time + (c·period + offset), so that rounding does not drift across cycles.
+        pattern = []                              # (offset_start, offset_end, const, horner)
+        segments = []
         off = 0.0
         for i in range(n):
             if dwells[i] > 0.0:
-                pattern.append((off, off + dwells[i], "dwell", i))
+                pattern.append((off, off + dwells[i], (waypoints[i], 0.0, 0.0), None))
                 off += dwells[i]
             if i < n - 1:
-                pattern.append((off, off + move_durations[i], "motion", i))
+                seg = QuinticSegment(start_time + off, move_durations[i],
+                                     waypoints[i], velocities[i], accelerations[i],
+                                     waypoints[i + 1], velocities[i + 1], accelerations[i + 1])
+                segments.append(seg)
+                pattern.append((off, off + move_durations[i], None, seg._horner))
                 off += move_durations[i]
-        period = off
-
-        bounds = []
-        curs = []
-        segments = []
-        kinds = []
-        for c in range(cycles):
-            base = c * period
-            for (o0, o1, kind, i) in pattern:
-                t_a = start_time + (base + o0)
-                t_b = start_time + (base + o1)
-                if kind == "dwell":
-                    curs.append((t_a, t_b, (waypoints[i], 0.0, 0.0), None))
-                else:
-                    seg = QuinticSegment(t_a, move_durations[i],
-                                         waypoints[i], velocities[i], accelerations[i],
-                                         waypoints[i + 1], velocities[i + 1], accelerations[i + 1])
-                    segments.append(seg)
-                    curs.append((t_a, t_b, None, seg._horner))
-                bounds.append(t_a)
-                kinds.append(kind)
-        end = curs[-1][1]                         # N >= 2, so there is at least one move
-        bounds.append(end)
+        self.period = off
+        self._pattern = tuple(pattern)
+        self._offsets = tuple(p[0] for p in pattern)
+        self._cycle_segments = tuple(segments)    # cycle 0's (the coefficients are in tau)
+        end = start_time + ((cycles - 1) * off + pattern[-1][1])   # N >= 2: there is a move
         self.end_time = end
         self.duration = end - start_time
-        self.segments = tuple(segments)
-        self._bounds = bounds
-        # Cursors indexed by bisect_right(bounds, t): 0 = before the start, len(bounds) = after.
-        before = (waypoints[0], velocities[0], accelerations[0])
-        after = (waypoints[-1], velocities[-1], accelerations[-1])
-        self._curs = ([(-math.inf, start_time, before, None)] + curs
-                      + [(end, math.inf, after, None)])
+        self._before = (-math.inf, start_time, (waypoints[0], velocities[0], accelerations[0]),
+                        None)
+        self._after = (end, math.inf, (waypoints[-1], velocities[-1], accelerations[-1]), None)
+        self._cycle = None                        # the cycle whose bounds are cached
+        self._cycle_bounds = ()
         # The current piece as ONE tuple (start, end, constant-or-None, horner-or-None): it is
         # replaced atomically, so concurrent callers never see a start of one piece with the
         # coefficients of another.
-        self._cur = self._curs[0]
+        self._cur = self._before
 
-        # Maximal windows of one kind (adjacent dwells at a cycle joint, or moves through a via
-        # point with zero dwell, are one window).
-        win = []
-        for k, kind in enumerate(kinds):
-            t_a, t_b = bounds[k], bounds[k + 1]
-            if win and win[-1][2] == kind:
-                win[-1] = (win[-1][0], t_b, kind)
-            else:
-                win.append((t_a, t_b, kind))
-        self._windows = win
+    def _cycle_start(self, c: int) -> float:
+        return self.start_time + (c * self.period + 0.0)
+
+    @property
+    def segments(self) -> tuple:
+        """Every move of every cycle as a :class:`QuinticSegment` (built on request)."""
+        out = []
+        for c in range(self.cycles):
+            base = c * self.period
+            for seg, (o0, *_rest) in zip(self._cycle_segments,
+                                         (p for p in self._pattern if p[3] is not None)):
+                out.append(QuinticSegment(self.start_time + (base + o0), seg.duration,
+                                          seg.x0, seg.v0, seg.a0, seg.x1, seg.v1, seg.a1))
+        return tuple(out)
 
     # -- construction --
 
@@ -390,7 +383,26 @@ class Trajectory:
     def _seek(self, t):
         if t != t:
             raise TrajectoryError("t", t, "must not be NaN")
-        cur = self._curs[bisect_right(self._bounds, t)]
+        if t < self.start_time:
+            cur = self._before
+        elif t >= self.end_time:
+            cur = self._after
+        else:
+            # the cycle: the last one whose start is <= t (the division only proposes it)
+            c = min(max(int((t - self.start_time) // self.period), 0), self.cycles - 1)
+            while c > 0 and self._cycle_start(c) > t:
+                c -= 1
+            while c + 1 < self.cycles and self._cycle_start(c + 1) <= t:
+                c += 1
+            if c != self._cycle:
+                base = c * self.period
+                self._cycle_bounds = tuple(self.start_time + (base + o) for o in self._offsets)
+                self._cycle = c
+            bounds = self._cycle_bounds
+            j = bisect_right(bounds, t) - 1
+            o0, o1, const, horner = self._pattern[j]
+            base = c * self.period
+            cur = (bounds[j], self.start_time + (base + o1), const, horner)
         self._cur = cur
         return cur
 
@@ -420,17 +432,30 @@ class Trajectory:
     def windows(self):
         """[(t_start, t_end, "motion"|"dwell"), …] in time order, half-open, covering
         [start_time, end_time]; maximal (adjacent pieces of one kind are merged); zero-length
-        dwells omitted."""
-        return list(self._windows)
+        dwells omitted. Built on request (one entry per window of every cycle)."""
+        win = []
+        for c in range(self.cycles):
+            base = c * self.period
+            for o0, o1, const, _ in self._pattern:
+                kind = "dwell" if const is not None else "motion"
+                t_a = self.start_time + (base + o0)
+                t_b = self.start_time + (base + o1)
+                if win and win[-1][2] == kind:
+                    win[-1] = (win[-1][0], t_b, kind)
+                else:
+                    if win:   # the previous window ends where this one starts
+                        win[-1] = (win[-1][0], t_a, win[-1][2])
+                    win.append((t_a, t_b, kind))
+        return win
 
     def peak_velocity(self) -> float:
         """max |ẋ_d| over the trajectory (analytic, per segment)."""
-        return max([s.peak_velocity() for s in self.segments]
+        return max([s.peak_velocity() for s in self._cycle_segments]
                    + [abs(self.velocities[0]), abs(self.velocities[-1])])
 
     def peak_acceleration(self) -> float:
         """max |ẍ_d| over the trajectory (analytic, per segment)."""
-        return max([s.peak_acceleration() for s in self.segments]
+        return max([s.peak_acceleration() for s in self._cycle_segments]
                    + [abs(self.accelerations[0]), abs(self.accelerations[-1])])
 
     def __repr__(self):

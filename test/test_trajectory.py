@@ -302,6 +302,67 @@ def test_cycles_repeat_the_pattern():
             assert tr.sample(t + 0.2 * c) == pytest.approx(tr.sample(t), rel=1e-9, abs=1e-18)
 
 
+def _materialised(tr):
+    """The pieces of every cycle as one list, bisected: the trajectory as it was built before
+    only one cycle was kept (start_time + (c·period + offset) per piece boundary)."""
+    from bisect import bisect_right
+    starts, pieces = [], []
+    for c in range(tr.cycles):
+        for o0, o1, const, horner in tr._pattern:
+            starts.append(tr.start_time + (c * tr.period + o0))
+            pieces.append((const, horner))
+
+    def sample(t):
+        if t < tr.start_time:
+            return tr.waypoints[0], tr.velocities[0], tr.accelerations[0]
+        if t >= tr.end_time:
+            return tr.waypoints[-1], tr.velocities[-1], tr.accelerations[-1]
+        j = bisect_right(starts, t) - 1
+        const, h = pieces[j]
+        if const is not None:
+            return const
+        tau = t - starts[j]
+        c0, c1, c2, c3, c4, c5, d1, d2, d3, d4, d5, e2, e3, e4, e5 = h
+        return (c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
+                d1 + tau * (d2 + tau * (d3 + tau * (d4 + tau * d5))),
+                e2 + tau * (e3 + tau * (e4 + tau * e5)))
+
+    def moving(t):
+        return (tr.start_time <= t < tr.end_time
+                and pieces[bisect_right(starts, t) - 1][0] is None)
+    return sample, moving, starts
+
+
+@pytest.mark.parametrize("cfg", [CYCLIC, dict(DEFAULTS, cycles=7, start_time=0.3)])
+def test_one_cycle_sampled_per_cycle_equals_every_cycle_built(cfg):
+    # bit for bit, at the 2.5 kHz grid, at every piece boundary and one ulp either side, and
+    # at random times, in time order and at random (the cursor is re-sought either way)
+    tr = Trajectory.from_waypoints(**cfg)
+    ref, moving, starts = _materialised(tr)
+    times = [k * 4e-4 for k in range(int(tr.end_time / 4e-4) + 3)]
+    times += [f(b) for b in starts + [tr.end_time] for f in
+              (lambda b: b, lambda b: math.nextafter(b, -1.0), lambda b: math.nextafter(b, 9.0))]
+    rnd = random.Random(5)
+    times += [rnd.uniform(-0.1, tr.end_time + 0.1) for _ in range(3000)]
+    for order in (sorted(times), times):
+        for t in order:
+            assert tr.sample(t) == ref(t), t
+            assert tr.is_moving(t) == moving(t), t
+
+
+def test_a_billion_cycles_cost_what_one_costs():
+    tr = Trajectory.from_waypoints(**dict(DEFAULTS, cycles=1_000_000_000))
+    assert len(tr._pattern) == 5 and tr.duration == pytest.approx(0.602e9, rel=1e-12)
+    one = Trajectory.paper()
+    # far into the run the pattern is the same to the rounding of t (~1e-7 s at 6e8 s)
+    c = 999_999_998
+    for phase in (0.05, 0.1255, 0.25, 0.3765, 0.5):
+        x, v, a = tr.sample(c * tr.period + phase)
+        x1, v1, a1 = one.sample(phase)
+        assert x == pytest.approx(x1, abs=1e-9) and v == pytest.approx(v1, abs=1e-5)
+    assert tr.sample(tr.end_time) == (5e-6, 0.0, 0.0)
+
+
 # --- windows, is_moving, before/after ----------------------------------------------------------
 
 @pytest.mark.parametrize("cfg", [dict(waypoints=[5e-6, 35e-6, 5e-6], move_durations=[0.051, 0.051],
