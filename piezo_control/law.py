@@ -252,7 +252,72 @@ TERM_NAMES = ('e_p', 'e_p_dot', 'x_dot_hat', 'sigma', 's', 's_dot', 'x_eq_ddot',
 _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)
 
 
-class RobustAdaptiveController:
+class ControllerOutput:
+    """What the law and the PID baseline (``piezo_control.pid``) share: the disable/enable
+    switch with its safe voltage and bumpless re-enable, and the accessors of the last sample.
+    Subclasses hold the slots (``_enabled``, ``_bump``, ``_safe``, ``_vmin``, ``_vmax``,
+    ``_gains``, ``_est`` and one ``_T_<name>`` per entry of ``TERM_NAMES``)."""
+
+    __slots__ = ()
+    TERM_NAMES: tuple = ()
+    _TERM_SLOTS: tuple = ()
+
+    def set_enabled(self, enabled: bool, safe_voltage: float = 0.0) -> None:
+        """Disable (update() returns ``safe_voltage``; the integrating state -- the law's
+        phi_hat, the PID's integral term -- frozen; estimator and terms still evaluated) or
+        re-enable.
+
+        Re-enabling is bumpless: at the first update after it, the integrating state (the
+        law's phi_hat_dc, the PID's integral term) is shifted so that the output equals the
+        last applied output (the safe voltage), and the controller continues from there.
+        """
+        if enabled:
+            if not self._enabled:
+                self._enabled = True
+                self._bump = True
+            return
+        if isinstance(safe_voltage, bool) or not isinstance(safe_voltage, numbers.Real):
+            raise ValueError(f"safe_voltage={safe_voltage!r}: must be a number")
+        sv = float(safe_voltage)
+        if not (math.isfinite(sv) and self._vmin <= sv <= self._vmax):
+            raise ValueError(f"safe_voltage={sv!r}: must be finite and within [v_min, v_max] = "
+                             f"[{self._vmin!r}, {self._vmax!r}]")
+        self._enabled = False
+        self._bump = False
+        self._safe = sv
+        self._T_v_in = sv
+        self._T_saturated = 0
+
+    @property
+    def gains(self):
+        return self._gains
+
+    @property
+    def last_output(self) -> float:
+        """The last returned (applied) voltage."""
+        return self._T_v_in
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    @property
+    def velocity_estimator(self):
+        return self._est
+
+    def terms(self) -> dict:
+        """Every term of the last update, in ``TERM_NAMES`` order (built on request).
+
+        ``v_in_unsat`` is the controller's value before the limits, ``v_in`` the returned
+        voltage (the clamped value, or the safe voltage while disabled), ``saturated`` -1/0/+1
+        for clamped at v_min / not clamped / clamped at v_max. While disabled the other terms
+        are still evaluated (the integrating state frozen).
+        """
+        return {name: getattr(self, slot) for name, slot in zip(self.TERM_NAMES,
+                                                                self._TERM_SLOTS)}
+
+
+class RobustAdaptiveController(ControllerOutput):
     """The paper's law (46) (or (18) with ``switching="sign"``) with adaptation (13), (15).
 
     ``update(t, x, x_d, x_d_dot, x_d_ddot)`` takes the sample instant ``t`` (s, from
@@ -279,6 +344,7 @@ class RobustAdaptiveController:
     """
 
     TERM_NAMES = TERM_NAMES
+    _TERM_SLOTS = _TERM_SLOTS
 
     __slots__ = (
         "_gains", "_est", "_est_settings",
@@ -385,64 +451,12 @@ class RobustAdaptiveController:
         if v is None:
             raise ValueError("set_gains: the new gains overflow at the last state")
 
-    def set_enabled(self, enabled: bool, safe_voltage: float = 0.0) -> None:
-        """Disable (update() returns ``safe_voltage``, adaptation frozen, estimator still
-        tracking, terms still evaluated) or re-enable.
-
-        Re-enabling is bumpless: at the first update after it, phi_hat_dc is shifted so that the
-        output equals the last applied output (the safe voltage), and the law continues from
-        there.
-        """
-        if enabled:
-            if not self._enabled:
-                self._enabled = True
-                self._bump = True
-            return
-        if isinstance(safe_voltage, bool) or not isinstance(safe_voltage, numbers.Real):
-            raise ValueError(f"safe_voltage={safe_voltage!r}: must be a number")
-        sv = float(safe_voltage)
-        if not (math.isfinite(sv) and self._vmin <= sv <= self._vmax):
-            raise ValueError(f"safe_voltage={sv!r}: must be finite and within [v_min, v_max] = "
-                             f"[{self._vmin!r}, {self._vmax!r}]")
-        self._enabled = False
-        self._bump = False
-        self._safe = sv
-        self._T_v_in = sv
-        self._T_saturated = 0
-
-    # ---- accessors -------------------------------------------------------------------------
-
-    @property
-    def gains(self) -> Gains:
-        return self._gains
+    # ---- accessors (the rest: ControllerOutput) ------------------------------------------
 
     @property
     def phi_hat(self) -> tuple:
         """phi_hat = (m*_hat, b_hat, k_hat, v_dc_hat), eq. (12)."""
         return (self._p0, self._p1, self._p2, self._p3)
-
-    @property
-    def last_output(self) -> float:
-        """The last returned (applied) voltage."""
-        return self._T_v_in
-
-    @property
-    def enabled(self) -> bool:
-        return self._enabled
-
-    @property
-    def velocity_estimator(self):
-        return self._est
-
-    def terms(self) -> dict:
-        """Every term of the last update, in ``TERM_NAMES`` order (built on request).
-
-        ``v_in_unsat`` is the law's value (46), ``v_in`` the returned voltage (the clamped
-        value, or the safe voltage while disabled), ``saturated`` -1/0/+1 for clamped at
-        v_min / not clamped / clamped at v_max. While disabled the other terms are still
-        evaluated (phi_hat frozen).
-        """
-        return {name: getattr(self, slot) for name, slot in zip(TERM_NAMES, _TERM_SLOTS)}
 
     # ---- per sample ------------------------------------------------------------------------
 

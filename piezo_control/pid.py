@@ -52,6 +52,7 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 
+from piezo_control.law import ControllerOutput
 from piezo_control.velocity import VELOCITY_ESTIMATORS, make_velocity_estimator
 
 ANTI_WINDUP = ("back_calculation", "conditional", "none")
@@ -222,7 +223,7 @@ TERM_NAMES = ('e_p', 'e_p_dot', 'x_dot_hat', 'v_p', 'v_i', 'v_d', 'v_ff', 'v_in_
 _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)
 
 
-class Pid:
+class Pid(ControllerOutput):
     """The PID of the module docstring, with ``RobustAdaptiveController``'s interface.
 
     Terms (``terms()``, names in ``TERM_NAMES``): ``e_p = x - x_d`` and
@@ -233,6 +234,7 @@ class Pid:
     """
 
     TERM_NAMES = TERM_NAMES
+    _TERM_SLOTS = _TERM_SLOTS
 
     __slots__ = ("_gains", "_est", "_est_settings", "_p", "_i", "_d", "_ffv", "_ffa",
                  "_vmin", "_vmax", "_imin", "_imax", "_aw", "_inv_tt",
@@ -308,53 +310,12 @@ class Pid:
         self._compute(self._x, self._xd, self._xd_dot, self._xd_ddot, self._T_x_dot_hat,
                       0.0, target)
 
-    def set_enabled(self, enabled: bool, safe_voltage: float = 0.0) -> None:
-        """Disable (update() returns ``safe_voltage``; integrator frozen; estimator and terms
-        still evaluated) or re-enable (bumpless: the first update after it shifts the integral
-        term so the output continues from the last applied output)."""
-        if enabled:
-            if not self._enabled:
-                self._enabled = True
-                self._bump = True
-            return
-        if isinstance(safe_voltage, bool) or not isinstance(safe_voltage, numbers.Real):
-            raise ValueError(f"safe_voltage={safe_voltage!r}: must be a number")
-        sv = float(safe_voltage)
-        if not (math.isfinite(sv) and self._vmin <= sv <= self._vmax):
-            raise ValueError(f"safe_voltage={sv!r}: must be finite and within [v_min, v_max] = "
-                             f"[{self._vmin!r}, {self._vmax!r}]")
-        self._enabled = False
-        self._bump = False
-        self._safe = sv
-        self._T_v_in = sv
-        self._T_saturated = 0
-
-    # ---- accessors -------------------------------------------------------------------------
-
-    @property
-    def gains(self) -> PidGains:
-        return self._gains
+    # ---- accessors (the rest: ControllerOutput) ------------------------------------------
 
     @property
     def i_term(self) -> float:
         """The integral term (V)."""
         return self._iterm
-
-    @property
-    def last_output(self) -> float:
-        return self._T_v_in
-
-    @property
-    def enabled(self) -> bool:
-        return self._enabled
-
-    @property
-    def velocity_estimator(self):
-        return self._est
-
-    def terms(self) -> dict:
-        """Every term of the last update, in ``TERM_NAMES`` order (built on request)."""
-        return {name: getattr(self, slot) for name, slot in zip(TERM_NAMES, _TERM_SLOTS)}
 
     # ---- per sample ------------------------------------------------------------------------
 
