@@ -23,7 +23,8 @@ import numbers
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
-from piezo_control.velocity import VELOCITY_ESTIMATORS, make_velocity_estimator
+from piezo_control.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
+                                    make_velocity_estimator)
 
 # --------------------------------------------------------------------------------------------
 # The special positive definite function and the switching function, eqs. (3)-(6), (14), (19)
@@ -225,11 +226,8 @@ class Gains:
 
     def velocity_settings(self) -> tuple:
         """The settings that define the velocity estimator (a change means a new estimator)."""
-        if self.velocity_estimator == "filtered_difference":
-            return (self.velocity_estimator, self.velocity_cutoff_hz)
-        if self.velocity_estimator == "alpha_beta":
-            return (self.velocity_estimator, self.alpha_beta)
-        return (self.velocity_estimator,)
+        return estimator_settings(self.velocity_estimator, self.velocity_cutoff_hz,
+                                  self.alpha_beta)
 
     def make_velocity_estimator(self):
         """A fresh velocity estimator as configured."""

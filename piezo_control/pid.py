@@ -53,7 +53,8 @@ import numbers
 from dataclasses import dataclass, fields
 
 from piezo_control.law import ControllerOutput
-from piezo_control.velocity import VELOCITY_ESTIMATORS, make_velocity_estimator
+from piezo_control.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
+                                    make_velocity_estimator)
 
 ANTI_WINDUP = ("back_calculation", "conditional", "none")
 
@@ -152,11 +153,8 @@ class PidGains:
 
     def velocity_settings(self) -> tuple:
         """The settings that define the velocity estimator (a change means a new estimator)."""
-        if self.velocity_estimator == "filtered_difference":
-            return (self.velocity_estimator, self.velocity_cutoff_hz)
-        if self.velocity_estimator == "alpha_beta":
-            return (self.velocity_estimator, self.alpha_beta)
-        return (self.velocity_estimator,)
+        return estimator_settings(self.velocity_estimator, self.velocity_cutoff_hz,
+                                  self.alpha_beta)
 
     def make_velocity_estimator(self):
         return make_velocity_estimator(self.velocity_estimator,

@@ -239,6 +239,15 @@ class AlphaBeta(_DifferenceState):
         return (self.alpha - 0.5 * self.beta) / (self.beta * fs)
 
 
+def estimator_settings(kind: str, cutoff_hz: float, alpha_beta) -> tuple:
+    """The settings that define an estimator of ``kind`` (a change of them means a new one)."""
+    if kind == "filtered_difference":
+        return (kind, cutoff_hz)
+    if kind == "alpha_beta":
+        return (kind, tuple(alpha_beta))
+    return (kind,)
+
+
 def make_velocity_estimator(name: str, *, cutoff_hz: float = 500.0,
                             alpha_beta: tuple = (0.5, 0.1)):
     """The estimator called ``name`` (one of ``VELOCITY_ESTIMATORS``) with its settings."""
