@@ -49,37 +49,8 @@ law's bumpless transfer cannot take at its last sample are refused too), applied
 (32)/(34) check and logs a warning when it fails or cannot be evaluated (at start too).
 
 ``~/state`` (one message per computed sample, ``header.stamp`` = the measurement's stamp;
-``name[i]`` labels ``position[i]``):
-
-| name | meaning | unit |
-|---|---|---|
-| `e_p` | position error x - x_d | m |
-| `e_p_dot` | velocity error x_dot_hat - x_d_dot | m/s |
-| `x_dot_hat` | estimated velocity | m/s |
-| `sigma` | switching function, eq. 14 | m/s |
-| `s` | s(e_p), eq. 4 | 1 |
-| `s_dot` | time derivative of s, eq. 6 | 1/s |
-| `x_eq_ddot` | equivalent acceleration, eq. 19 | m/s^2 |
-| `phi_hat_m` | estimate of m* (phi_hat[0]) | V s^2/m |
-| `phi_hat_b` | estimate of b (phi_hat[1]) | V s/m |
-| `phi_hat_k` | estimate of k (phi_hat[2]) | V/m |
-| `phi_hat_dc` | estimate of v_dc (phi_hat[3]) | V |
-| `v_p` | proportional term | V |
-| `v_v` | derivative term | V |
-| `v_hat_in` | adaptive feed-forward x_d^T phi_hat, eq. 15 | V |
-| `v_f_e` | known-load term f_e | V |
-| `v_eq` | m_eq x_eq_ddot term | V |
-| `v_s` | k_s sigma term | V |
-| `v_d` | robust term d sat(sigma/Delta) (eq. 46) or d sign(sigma) (eq. 18) | V |
-| `v_in_unsat` | the law's output before the limits | V |
-| `v_in` | published voltage (clamped, or the safe voltage) | V |
-| `saturated` | -1 at v_min, +1 at v_max, 0 inside | 1 |
-| `x` | measured position used | m |
-| `x_d` | desired position used | m |
-| `x_d_dot` | desired velocity used | m/s |
-| `x_d_ddot` | desired acceleration used | m/s^2 |
-| `enabled` | 1 when the law drives the output, 0 when disabled or in the safe state | 1 |
-| `safe_state` | 1 while in the sensor-timeout safe state | 1 |
+``name[i]`` labels ``position[i]``): the controller's ``TERM_DOCS`` (``law.py`` or ``pid.py``),
+then ``schemas.STATE_EXTRA_DOCS``; the README tables them.
 """
 
 from __future__ import annotations
@@ -100,12 +71,12 @@ from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
                                        SchemaParameters, guarded, loop_qos, main as run_main,
                                        observe_qos, stamp_ns, OBSERVE_DEPTH)
-from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES,
+from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    controller_gains_from, make_controller)
 from piezo_control.timebase import period_ns, seconds
 
 NODE_NAME = "robust_adaptive_controller"
-STATE_EXTRA = ("x", "x_d", "x_d_dot", "x_d_ddot", "enabled", "safe_state")
+STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 STATE_NAMES = tuple(TERM_NAMES) + STATE_EXTRA     # of the law; the PID's: Pid.TERM_NAMES + extra
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured

@@ -242,9 +242,31 @@ GAIN_FIELDS = tuple(f.name for f in fields(Gains))
 # The controller
 # --------------------------------------------------------------------------------------------
 
-TERM_NAMES = ('e_p', 'e_p_dot', 'x_dot_hat', 'sigma', 's', 's_dot', 'x_eq_ddot',
-              'phi_hat_m', 'phi_hat_b', 'phi_hat_k', 'phi_hat_dc', 'v_p', 'v_v', 'v_hat_in',
-              'v_f_e', 'v_eq', 'v_s', 'v_d', 'v_in_unsat', 'v_in', 'saturated')
+# every term of an update: (name, meaning, unit); the README's ~/state table is made from it
+TERM_DOCS = (
+    ("e_p", "position error x - x_d", "m"),
+    ("e_p_dot", "velocity error x_dot_hat - x_d_dot", "m/s"),
+    ("x_dot_hat", "estimated velocity", "m/s"),
+    ("sigma", "switching function, eq. 14", "m/s"),
+    ("s", "s(e_p), eq. 4", "1"),
+    ("s_dot", "time derivative of s, eq. 6", "1/s"),
+    ("x_eq_ddot", "equivalent acceleration, eq. 19", "m/s^2"),
+    ("phi_hat_m", "estimate of m* (phi_hat[0])", "V s^2/m"),
+    ("phi_hat_b", "estimate of b (phi_hat[1])", "V s/m"),
+    ("phi_hat_k", "estimate of k (phi_hat[2])", "V/m"),
+    ("phi_hat_dc", "estimate of v_dc (phi_hat[3])", "V"),
+    ("v_p", "proportional term -k_p e_p", "V"),
+    ("v_v", "derivative term -k_v e_p_dot", "V"),
+    ("v_hat_in", "adaptive feed-forward x_d^T phi_hat, eq. 15", "V"),
+    ("v_f_e", "known-load term f_e", "V"),
+    ("v_eq", "m_eq x_eq_ddot term", "V"),
+    ("v_s", "-k_s sigma term", "V"),
+    ("v_d", "robust term -d sat(sigma/Delta) (eq. 46) or -d sign(sigma) (eq. 18)", "V"),
+    ("v_in_unsat", "the law's output before the limits", "V"),
+    ("v_in", "published voltage (clamped, or the safe voltage)", "V"),
+    ("saturated", "-1 at v_min, +1 at v_max, 0 inside", "1"),
+)
+TERM_NAMES = tuple(name for name, _, _ in TERM_DOCS)
 
 # slot of each term, in TERM_NAMES order (terms() reads them; update() writes them)
 _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)

@@ -216,8 +216,20 @@ def pid_params() -> list:
     ]
 
 
-TERM_NAMES = ('e_p', 'e_p_dot', 'x_dot_hat', 'v_p', 'v_i', 'v_d', 'v_ff', 'v_in_unsat',
-              'v_in', 'saturated')
+# every term of an update: (name, meaning, unit); e_p, e_p_dot in the law's convention
+TERM_DOCS = (
+    ("e_p", "position error x - x_d (the PID's own error is -e_p)", "m"),
+    ("e_p_dot", "velocity error x_dot_hat - x_d_dot", "m/s"),
+    ("x_dot_hat", "estimated velocity (pid_velocity_estimator)", "m/s"),
+    ("v_p", "proportional term pid_p (x_d - x)", "V"),
+    ("v_i", "integral term (after anti-windup and clamp)", "V"),
+    ("v_d", "derivative term pid_d (x_d_dot - x_dot_hat)", "V"),
+    ("v_ff", "velocity + acceleration feed-forward", "V"),
+    ("v_in_unsat", "the PID's output before the limits", "V"),
+    ("v_in", "published voltage (clamped, or the safe voltage)", "V"),
+    ("saturated", "-1 at v_min, +1 at v_max, 0 inside", "1"),
+)
+TERM_NAMES = tuple(name for name, _, _ in TERM_DOCS)
 _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)
 
 

@@ -88,6 +88,17 @@ def gains_from(values: Mapping[str, Any]) -> Gains:
 
 CONTROLLER_TYPES = ("robust_adaptive", "pid")
 
+# ~/state of the controller node: the controller's TERM_DOCS, then these (README table)
+STATE_EXTRA_DOCS = (
+    ("x", "measured position used", "m"),
+    ("x_d", "desired position used", "m"),
+    ("x_d_dot", "desired velocity used", "m/s"),
+    ("x_d_ddot", "desired acceleration used", "m/s^2"),
+    ("enabled", "1 when the controller drives the output, 0 when disabled or in the safe "
+                "state", "1"),
+    ("safe_state", "1 while in the sensor-timeout safe state", "1"),
+)
+
 
 def _build_controller(values: Mapping[str, Any]) -> Gains:
     # both parameter sets are validated whichever runs, so a later switch cannot fail

@@ -1,4 +1,4 @@
-"""Generate ``config/paper.yaml`` and the README's parameter tables from the node schemas.
+"""Generate ``config/paper.yaml`` and the README's parameter (and named-vector) tables.
 
     python -m piezo_sim.config --write     # rewrite both
     python -m piezo_sim.config --check     # exit 1 if either is out of date (the test suite runs this)
@@ -14,9 +14,10 @@ import os
 import re
 import sys
 
+from piezo_control import law, pid
 from piezo_control.recorder import RECORDER
-from piezo_control.schemas import CONTROLLER, TRAJECTORY
-from piezo_sim.schema import PLANT
+from piezo_control.schemas import CONTROLLER, STATE_EXTRA_DOCS, TRAJECTORY
+from piezo_sim.schema import GROUND_TRUTH_DOCS, PLANT
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCHEMAS = (PLANT, TRAJECTORY, CONTROLLER, RECORDER)
@@ -33,11 +34,28 @@ def paper_yaml() -> str:
     return HEADER + "\n".join(s.yaml_text() for s in SCHEMAS)
 
 
+# the named vectors the nodes publish: README block -> (name, meaning, unit) rows
+NAMED_VECTORS = {
+    "state_law": law.TERM_DOCS + STATE_EXTRA_DOCS,
+    "state_pid": pid.TERM_DOCS + STATE_EXTRA_DOCS,
+    "ground_truth": GROUND_TRUTH_DOCS,
+}
+
+
+def names_table(rows) -> str:
+    return "".join(["| name | meaning | unit |\n", "|---|---|---|\n"]
+                   + [f"| `{n}` | {meaning} | {unit} |\n" for n, meaning, unit in rows])
+
+
 def readme_tables(text: str) -> str:
-    """README text with every ``<!-- params:NODE -->...<!-- /params -->`` block regenerated."""
+    """README text with every ``<!-- params:NODE -->...<!-- /params -->`` and
+    ``<!-- names:VECTOR -->...<!-- /names -->`` block regenerated."""
     for s in SCHEMAS:
         pattern = re.compile(rf"(<!-- params:{s.node_name} -->\n).*?(<!-- /params -->)", re.S)
         text = pattern.sub(lambda m: m.group(1) + s.markdown_table() + m.group(2), text)
+    for key, rows in NAMED_VECTORS.items():
+        pattern = re.compile(rf"(<!-- names:{key} -->\n).*?(<!-- /names -->)", re.S)
+        text = pattern.sub(lambda m: m.group(1) + names_table(rows) + m.group(2), text)
     return text
 
 

@@ -48,17 +48,7 @@ changed at run time (validated like all parameters) take effect at the next ``~/
 stage's state cannot be carried over to other physics without a jump.
 
 ``~/ground_truth`` (``name[i]`` labels ``position[i]``; same stamp as the ``position`` sample):
-
-| name | meaning | unit |
-|---|---|---|
-| `x` | true position | m |
-| `x_dot` | true velocity | m/s |
-| `v_h` | hysteresis voltage (Bouc-Wen state h) | V |
-| `v_dn` | time-varying disturbance v_dn(t) | V |
-| `v_amp` | stack voltage (amplifier output) | V |
-| `v_cmd` | D/A output held over the interval that ended at this sample | V |
-| `f_e` | external load f_e(t) | V |
-| `x_measured` | the sensor reading published on ``position`` | m |
+the names of ``piezo_sim.schema.GROUND_TRUTH_DOCS``, tabled in the README.
 """
 
 from __future__ import annotations
@@ -78,10 +68,9 @@ from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, 
                                        OBSERVE_DEPTH)
 from piezo_control.timebase import seconds
 from piezo_sim.plant import Stage
-from piezo_sim.schema import PLANT, STAGE_NAMES, stage_from
+from piezo_sim.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
 
 NODE_NAME = "piezo_plant"
-GROUND_TRUTH_NAMES = ("x", "x_dot", "v_h", "v_dn", "v_amp", "v_cmd", "f_e", "x_measured")
 LOCKSTEP_SETTLE_S = 0.5      # after the loop is connected, before sample 0 (endpoint matching)
 GATE_PERIOD_S = 0.02
 RESEND_S = 1.0               # lockstep: sample 0 unanswered this long -> /clock and position again

@@ -103,3 +103,17 @@ PLANT = Schema(
     stage_from,
     "The simulated piezo stage of eq. 2 with amplifier, hysteresis and strain-gauge sensor.",
 )
+
+
+# ~/ground_truth of the plant node: (name, meaning, unit), in message order (README table)
+GROUND_TRUTH_DOCS = (
+    ("x", "true position", "m"),
+    ("x_dot", "true velocity", "m/s"),
+    ("v_h", "hysteresis voltage (Bouc-Wen state h)", "V"),
+    ("v_dn", "time-varying disturbance v_dn(t)", "V"),
+    ("v_amp", "stack voltage (amplifier output)", "V"),
+    ("v_cmd", "D/A output held over the interval that ended at this sample", "V"),
+    ("f_e", "external load f_e(t)", "V"),
+    ("x_measured", "the sensor reading published on `position`", "m"),
+)
+GROUND_TRUTH_NAMES = tuple(name for name, _, _ in GROUND_TRUTH_DOCS)
