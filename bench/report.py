@@ -66,6 +66,15 @@ def goals(res: dict) -> list:
     else:
         out.append({"goal": "lockstep graph >= 1x real time and >= 0.6 of ping-pong",
                     "met": False, "detail": "not measured: " + str(ls.get("reason", "skipped"))})
+    rc = ros.get("recording", {})
+    if rc.get("ok"):
+        out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
+                    "met": bool(rc["cost"] <= 0.10),
+                    "detail": f"{_pct(rc['cost'])} (median of {rc['pairs']} alternating "
+                              f"pair(s), ratios {', '.join(f'{r:.2f}' for r in rc['ratios'])})"})
+    elif ros and not ros.get("lockstep", {}).get("skipped"):
+        out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
+                    "met": False, "detail": "not measured: " + str(rc.get("reason", "skipped"))})
     return out
 
 
@@ -341,6 +350,24 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     elif not ros.get("skipped"):
         w(f"Lockstep not measured: {ls.get('reason', 'unknown')}.")
     w("")
+    rc = ros.get("recording", {})
+    if rc.get("ok"):
+        w("### The cost of recording")
+        w("")
+        w(f"The same lockstep run ({rc['steps']} steps) without and with `piezo_control.recorder` "
+          "(its default topics: position, setpoint, voltage, ~/state, ~/ground_truth, "
+          "/diagnostics; its own process, `nice` 10), in alternating pairs so that a change of "
+          "the machine's load hits both halves of a pair:")
+        w("")
+        w("| pair | without (steps/s) | with (steps/s) | ratio | position messages in the bag |")
+        w("|---|---|---|---|---|")
+        for i, (a, b, r, n) in enumerate(zip(rc["plain_steps_per_s"], rc["recorded_steps_per_s"],
+                                             rc["ratios"], rc["recorded_positions"]), 1):
+            w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} | {n} |")
+        w("")
+        w(f"Cost: **{_pct(rc['cost'])}** (1 - median ratio); the recorder used "
+          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run.")
+        w("")
     # ---------------------------------------------------------------- simulator
     sim = S["simulator"]
     th, ac = sim["throughput"], sim["accuracy"]
@@ -474,4 +501,17 @@ def notes(res: dict) -> str:
             "`~/ground_truth` vectors, diagnostics counters). Both goals (1x real time, 0.6 of "
             "the ping-pong) are missed; the ratio to the slower SingleThreadedExecutor "
             f"ping-pong is {_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')}.")
+        total = sum(v for v in per_step.values() if v is not None)
+        cores = res["machine"].get("cores") or os.cpu_count() or 1
+        if total > 0:
+            lines.append(
+                f"* **The CPU ceiling.** The three nodes need {total:.0f} us of CPU per step "
+                f"together, so {cores} core(s) allow at most {cores * 1e6 / total:.0f} steps/s "
+                "even if every node overlapped perfectly with the others "
+                f"({cores * 1e6 / total / 2500:.2f}x real time); 1x real time needs at most "
+                f"{cores * 400:.0f} us per step on this machine. Most of it is rclpy's per-message "
+                "work (conversion of each message to and from Python, the executor's dispatch), "
+                "which the loop's topics of issue 3 (per-sample setpoints, `~/state`, "
+                "`~/ground_truth`, `/clock`) multiply; a faster graph needs fewer messages per "
+                "step or nodes in a compiled language, not a different executor.")
     return "\n".join(lines)

@@ -42,6 +42,7 @@ NODE_MODULES = {
     "plant": ("piezo_sim", "plant_node"),
     "trajectory": ("piezo_control", "trajectory_node"),
     "controller": ("piezo_control", "controller_node"),
+    "recorder": ("piezo_control", "recorder"),
 }
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
@@ -338,13 +339,18 @@ def _node_cmd(name: str, params: list, params_file: str) -> list:
 
 
 def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
-              params_file: str | None = None) -> dict:
-    """Start monitor + the three nodes; return the monitor's record and CPU per node."""
+              params_file: str | None = None, record: str | None = None,
+              recorder_params: tuple = ()) -> dict:
+    """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
+    ``record``, lockstep only); return the monitor's record and CPU per node."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
     lock = mode == "lockstep"
-    extra = {"plant": [], "trajectory": [], "controller": []}
+    nodes = ("plant", "trajectory", "controller") + (("recorder",) if record else ())
+    extra = {"plant": [], "trajectory": [], "controller": [],
+             "recorder": ["use_sim_time:=true", f"output:={record}",
+                          "nice_middleware:=true", *recorder_params]}   # as piezo_sim.graph
     if lock:
         extra["plant"] = ["lockstep:=true", "use_sim_time:=true", f"steps:={steps}"]
         extra["trajectory"] = ["use_sim_time:=true", "cycles:=1000"]
@@ -360,7 +366,7 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
                                         stderr=subprocess.DEVNULL)
     time.sleep(1.0)
     # the plant last: it starts sampling at once; controller and trajectory must be listening
-    for name in ("controller", "trajectory", "plant"):
+    for name in (("recorder",) if record else ()) + ("controller", "trajectory", "plant"):
         logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
         procs[name] = subprocess.Popen(_node_cmd(name, extra[name], params_file), cwd=REPO,
                                        env=env, stdout=logs[name], stderr=subprocess.STDOUT)
@@ -370,11 +376,9 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     timeout = (duration + 60.0) if not lock else max(60.0, steps / 200.0)
     cpu_trace = []          # (wall ns, {node: cpu s}) every 0.1 s, for the measurement window
     while procs["monitor"].poll() is None and time.perf_counter() - t0 < timeout:
-        cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid)
-                                           for n in ("plant", "trajectory", "controller")}))
+        cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid) for n in nodes}))
         time.sleep(0.1)
-    cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid)
-                                       for n in ("plant", "trajectory", "controller")}))
+    cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid) for n in nodes}))
     wall = time.perf_counter() - t0
     alive = {n: p.poll() is None for n, p in procs.items()}
     codes = _stop(procs)
@@ -487,6 +491,49 @@ def analyse_lockstep(res: dict, steps: int) -> dict:
             "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
 
 
+def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: int,
+                   log=None) -> dict:
+    """Lockstep steps/s without and with the recorder (its default topics, its own process,
+    ``nice_middleware`` on as ``piezo_sim.graph --record`` starts it in lockstep),
+    in alternating pairs so that a change of the machine's load hits both; the first plain
+    run is the lockstep measurement itself. Cost = 1 - median(with / without) over the pairs.
+    The bags are read back: recorded position messages must equal the steps."""
+    import statistics
+    log = log or (lambda s: None)
+    plain, rec, counts = [], [], []
+    for i in range(pairs):
+        if i == 0:
+            p = plain_first
+        else:
+            log(f"[ros] lockstep without the recorder, pair {i + 1}/{pairs}")
+            r = run_graph(tmp, domain, "lockstep", steps=steps)
+            p = analyse_lockstep(r, steps) if r["ok"] else r
+        bag = os.path.join(tmp, f"recording_{i}", "bag")
+        log(f"[ros] lockstep with the recorder, pair {i + 1}/{pairs}")
+        r = run_graph(tmp, domain, "lockstep", steps=steps, record=bag)
+        q = dict(analyse_lockstep(r, steps), exit_codes=r["exit_codes"]) if r["ok"] else r
+        if not (p.get("ok") and q.get("ok")):
+            return {"ok": False, "reason": p.get("reason") or q.get("reason")}
+        plain.append(p["steps_per_s"])
+        rec.append(q["steps_per_s"])
+        counts.append(_bag_count(bag, "/position"))
+    ratios = [b / a for a, b in zip(plain, rec)]
+    ratio = statistics.median(ratios)
+    return {"ok": True, "pairs": pairs, "steps": steps, "plain_steps_per_s": plain,
+            "recorded_steps_per_s": rec, "ratios": ratios, "median_ratio": ratio,
+            "cost": 1.0 - ratio, "recorded_positions": counts,
+            "recorder_cpu_share": q["cpu_share"].get("recorder")}
+
+
+def _bag_count(bag: str, topic: str) -> int | None:
+    try:
+        from rosbags.rosbag2 import Reader
+        with Reader(bag) as r:
+            return sum(c.msgcount for c in r.connections if c.topic == topic)
+    except Exception:  # noqa: BLE001 - reported as missing, the bench goes on
+        return None
+
+
 def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> dict:
     """Everything of the module docstring; graph parts skipped when the nodes are missing."""
     log = log or (lambda s: None)
@@ -513,6 +560,8 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
     ls = run_graph(tmp, dom["lockstep"], "lockstep", steps=steps)
     out["lockstep"] = dict(analyse_lockstep(ls, steps), exit_codes=ls["exit_codes"]) if ls["ok"] \
         else {k: v for k, v in ls.items() if k not in ("record", "cpu_trace")}
+    out["recording"] = recording_cost(tmp, dom["lockstep"], steps, out["lockstep"],
+                                      pairs=1 if quick else 3, log=log)
     for ex in PINGPONG_EXECUTORS:
         pp = out[f"pingpong_{ex}"]
         if out["lockstep"].get("ok") and pp.get("ok"):

@@ -116,5 +116,6 @@
     discovery_period: 0.1  # how often the graph is polled for topics not yet recorded [s]
     qos_depth: 10000  # subscription history depth (KEEP_LAST): the backlog a lagging recorder absorbs without losing a message (4 s of a 2.5 kHz topic)
     nice: 10  # add this to the nice value of the recorder's Python threads (executor, bag writer; not the middleware's receive threads) so that on a busy machine the loop gets the CPU first; the deep queues (qos_depth) absorb the delay and the recorder catches up while the loop waits (0: leave it)
+    nice_middleware: false  # lower the middleware's threads (its receive threads) by 'nice' too: the loop gets the CPU first even for receiving; safe only where the writers keep a deep history (lockstep: 10000 samples), since a receive thread that falls behind a KEEP_LAST 1 writer (real time) loses samples
     poll_period: 0.005  # the recording thread takes the queued messages of every topic and writes them this often [s]
     drain_timeout: 5.0  # on SIGINT/SIGTERM, the longest the recorder keeps taking the messages still on their way (its backlog) before it closes the bag; it stops as soon as nothing came for 0.1 s [s]

@@ -30,13 +30,15 @@ Foxglove open, and that ``analyze`` turns into the paper's figures.
 * Lost messages are counted, not assumed away: on a topic with one publisher a gap in its
   publication sequence numbers is a lost message (``/diagnostics``, the closing line).
 * CPU: about 20-40 us per message here (middleware included), against about 50-60 us for an
-  executor callback per message. On a machine with few cores it still competes with the loop,
-  so the recording thread runs at a lower priority (``nice``, +10) and relies on its deep
-  queues; the middleware's receive threads keep their priority (a message the transport drops
-  is lost for good: the loop's writers keep only their last sample). Measured on the 2-core
-  development machine with other sessions' load (load average 3-20), 3000 lockstep steps,
-  8 alternating runs: median 1456 steps/s without the recorder, 1197 with it (-18 %; median
-  of the paired ratios -14 %), no message lost in any run.
+  executor callback per message. With ``use_sim_time`` rclpy's own time source (a second
+  ``/clock`` subscription with a Python callback per message, a third of the recorder's CPU in
+  lockstep) is detached; the inbox sets the node's clock from the ``/clock`` it follows. On a
+  machine with few cores it still competes with the loop, so the recording thread runs at a
+  lower priority (``nice``, +10) and relies on its deep queues; the middleware's receive threads
+  keep their priority (a message the transport drops is lost for good when the writer keeps
+  only its last sample, as in real time) unless ``nice_middleware`` (``piezo_sim.graph`` sets it
+  in lockstep, where the writers keep 10000 samples). The cost to the loop is measured by
+  ``python -m bench`` (BENCHMARKS.md, "The cost of recording").
 * SIGINT/SIGTERM: stop, take what is still arriving (the backlog of a recorder that lags, until
   nothing came for 0.1 s or ``drain_timeout``), write it, close the bag (MCAP summary +
   ``metadata.yaml``) and exit 0. (Messages already received stay takeable after their
@@ -74,6 +76,7 @@ class RecorderConfig:
     poll_period: float
     drain_timeout: float
     nice: int
+    nice_middleware: bool
 
 
 def _build(values: Mapping[str, Any]) -> RecorderConfig:
@@ -85,7 +88,7 @@ def _build(values: Mapping[str, Any]) -> RecorderConfig:
         raise ParamError("topics", list(topics), "must not repeat a topic")
     return RecorderConfig(topics, values["output"], values["discovery_period"],
                           values["qos_depth"], values["poll_period"], values["drain_timeout"],
-                          values["nice"])
+                          values["nice"], values["nice_middleware"])
 
 
 RECORDER = Schema("recorder", [
@@ -104,6 +107,10 @@ RECORDER = Schema("recorder", [
           "bag writer; not the middleware's receive threads) so that on a busy machine the loop "
           "gets the CPU first; the deep queues (qos_depth) absorb the delay and the recorder "
           "catches up while the loop waits (0: leave it)", low=0, high=19, read_only=True),
+    Param("nice_middleware", False, "lower the middleware's threads (its receive threads) by "
+          "'nice' too: the loop gets the CPU first even for receiving; safe only where the "
+          "writers keep a deep history (lockstep: 10000 samples), since a receive thread that "
+          "falls behind a KEEP_LAST 1 writer (real time) loses samples", read_only=True),
     Param("poll_period", 0.005, "the recording thread takes the queued messages of every topic "
           "and writes them this often", unit="s", low=0.0005, high=1.0, read_only=True),
     Param("drain_timeout", 5.0, "on SIGINT/SIGTERM, the longest the recorder keeps taking the "
@@ -264,8 +271,12 @@ class Inbox:
     is counted (``lost``), so "recorded == published" is checked, not hoped for.
     """
 
-    def __init__(self, sink: BagSink, poll_period: float, use_sim_time: bool):
+    def __init__(self, sink: BagSink, poll_period: float, use_sim_time: bool, clock=None):
         self.sink = sink
+        self.clock = clock         # a ROS clock to set to the simulated time after each batch
+        if clock is not None:
+            from rclpy.time import Time
+            self._time = Time
         self.poll_period = poll_period
         self.use_sim_time = use_sim_time
         self.entries: tuple = ()   # replaced, never mutated: the thread reads it without a lock
@@ -318,6 +329,8 @@ class Inbox:
             out.append((e.conn, stamp, data))
         self.last_stamp = last
         self.sink.write(out)
+        if self.clock is not None and self.sim_now:
+            self.clock.set_ros_time_override(self._time(nanoseconds=self.sim_now))
         return len(out)
 
     def _run(self) -> None:
@@ -348,17 +361,26 @@ class Inbox:
         return taken
 
 
-def lower_priority(increment: int, log=None) -> None:
+def lower_priority(increment: int, log=None, every_thread: bool = False) -> None:
     """Add ``increment`` to the nice value of the calling thread (and of threads it starts).
 
     Linux nice values are per thread. Called after the node exists, this leaves the middleware's
     receive threads (created with the node) at their priority, on purpose: they must keep pace
     with the loop, since a message the transport drops on a full queue is lost for good when its
     writer keeps only the last sample (the loop topics are KEEP_LAST 1). Only the Python side
-    (executor, bag writer) yields; the deep subscription queues absorb its lag.
+    (executor, bag writer) yields; the deep subscription queues absorb its lag. With
+    ``every_thread`` (``nice_middleware``) the threads that exist already get the same value:
+    for lockstep, whose writers keep a deep history.
     """
     try:
         os.nice(increment)
+        if every_thread:   # the threads that exist now: the middleware's, created with the node
+            me = os.getpriority(os.PRIO_PROCESS, 0)
+            for tid in os.listdir("/proc/self/task"):
+                try:
+                    os.setpriority(os.PRIO_PROCESS, int(tid), me)
+                except (OSError, ValueError):
+                    pass
     except OSError as exc:  # not permitted here: record at the normal priority
         if log is not None:
             log.warning(f"nice {increment} refused: {exc}")
@@ -423,11 +445,18 @@ def make_node(**kwargs):
                     raise StartupError(f"invalid parameter topics={list(self.config.topics)!r}: "
                                        f"{name!r} is not a valid topic name ({exc})") from None
             self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
+            ts = getattr(self, "_time_source", None)
+            if self.use_sim_time and ts is not None and hasattr(ts, "detach_node"):
+                # rclpy's time source is a second subscription to every /clock message with a
+                # Python callback in the executor (a third of the recorder's CPU in lockstep);
+                # the inbox follows /clock anyway and sets this node's clock from it
+                ts.detach_node()
             self._clock_topic = self.resolve_topic_name(CLOCK_TOPIC)
             # The sim-time clock is followed on its own subscription (unless recorded anyway).
             self._clock_pending = self.use_sim_time and self._clock_topic not in self._pending
             if self.config.nice:
-                lower_priority(self.config.nice, self.get_logger())
+                lower_priority(self.config.nice, self.get_logger(),
+                               every_thread=self.config.nice_middleware)
             try:
                 self.sink = BagSink(self.config.output or default_output())
             except RecorderError as exc:
@@ -439,7 +468,8 @@ def make_node(**kwargs):
                 f"{self.get_name()}_inbox", namespace=self.get_namespace(),
                 context=self.context, use_global_arguments=False,
                 start_parameter_services=False, enable_rosout=False)
-            self.inbox = Inbox(self.sink, self.config.poll_period, self.use_sim_time)
+            self.inbox = Inbox(self.sink, self.config.poll_period, self.use_sim_time,
+                               clock=self.get_clock() if self.use_sim_time else None)
             self.subs: dict = {}     # topic -> (subscription, reliable?)
             self._warned: set = set()
             self.ready = False

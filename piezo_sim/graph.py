@@ -440,8 +440,10 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
             remaps = [("/clock", f"{a.ns}/clock")] if (lockstep and a.ns) else []
             if record:
                 out = bag_dir(record, a.ns, len(axes))
+                # lockstep writers keep 10000 samples: the recorder's receive threads may yield
+                rec = {"output": out, "nice_middleware": bool(lockstep)}
                 children.append(Child(f"{a.ns}/recorder", node_command(
-                    RECORDER_MODULE, [], a.ns, lockstep, {"output": out}, remaps), env, log_dir))
+                    RECORDER_MODULE, [], a.ns, lockstep, rec, remaps), env, log_dir))
             # All at once: discovery may lag by seconds, but in lockstep the plant resends an
             # unanswered sample 0 and every writer is transient-local, so neither the loop nor
             # this runner can miss a sample (see plant_node and ros_support).
