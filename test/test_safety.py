@@ -873,7 +873,7 @@ START_CASES = [
      lambda t: ["--params-file", _yaml(t, "p1", PLANT, "command_timeout: 0.0")],
      "invalid parameter command_timeout=0.0: must be in (0, 60]"),
     ("trajectory-p-cycles", TRAJECTORY_MOD, TRAJ, lambda t: ["-p", "cycles:=0"],
-     "invalid parameter cycles=0: must be in [1, 1000]"),
+     "invalid parameter cycles=0: must be in [1, 1e+09]"),
     ("trajectory-yaml-waypoints", TRAJECTORY_MOD, TRAJ,
      lambda t: ["--params-file", _yaml(t, "t1", TRAJ, "waypoints: [5.0e-6]")],
      "invalid parameter waypoints=[5e-06]: must have at least 2 elements"),
@@ -1013,12 +1013,6 @@ def param_values(p):
         hi = int(min(p.high, 2**40)) if p.high is not None else 10
         own = st.one_of(st.integers(lo - 2, lo + 3), st.integers(hi - 3, hi + 2),
                         st.integers(*INT64))
-        if p.name == "cycles":
-            # KNOWN DEFECT (reported): Trajectory builds every cycle's segments eagerly, so a
-            # valid cycles near its limit (1e6) takes minutes and gigabytes to validate and
-            # blocks the node; the fuzz stays below 1e3 (0.2 s) and just above the limit
-            own = st.one_of(st.integers(lo - 2, 1000), st.integers(p.high + 1, INT64[1]),
-                            st.integers(INT64[0], lo - 1))
     elif kind == "float":
         own = _float_values(p, abs(p.default) or 1.0)
     elif kind == "str":
