@@ -356,8 +356,9 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
         w("")
         w(f"The same lockstep run ({rc['steps']} steps) without and with `piezo_control.recorder` "
           "(its default topics: position, setpoint, voltage, ~/state, ~/ground_truth, "
-          "/diagnostics; its own process, `nice` 10), in alternating pairs so that a change of "
-          "the machine's load hits both halves of a pair:")
+          "/diagnostics; its own process, all its threads at `nice` 10 -- `nice_middleware`, as "
+          "`piezo_sim.graph --record` runs it in lockstep), in alternating pairs so that a "
+          "change of the machine's load hits both halves of a pair:")
         w("")
         w("| pair | without (steps/s) | with (steps/s) | ratio | position messages in the bag |")
         w("|---|---|---|---|---|")
@@ -366,7 +367,10 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
             w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} | {n} |")
         w("")
         w(f"Cost: **{_pct(rc['cost'])}** (1 - median ratio); the recorder used "
-          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run.")
+          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run. What is "
+          "left is mostly per message: the middleware's receive thread in the recorder and "
+          "each writer's delivery to one more reader (six messages per step with `/clock`), "
+          "on a machine whose two cores the loop already keeps busy.")
         w("")
     # ---------------------------------------------------------------- simulator
     sim = S["simulator"]
