@@ -287,8 +287,12 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "span of the plant's diagnostics reports; rate and late ticks are the plant's own "
           "counters over it. Latency = arrival of the controller's output at the monitor minus "
           "the sample's stamp (plant and monitor read the same system clock; the `voltage` "
-          "message itself has no stamp, and the plant does not report arrival times, so this "
-          "is the closest observable -- it includes the monitor's own reception delay). A "
+          "message itself has no stamp, so the stamped `~/state` published right after it "
+          "pairs every output with its sample -- it includes the monitor's own reception "
+          "delay). The plant times the commands itself too (its `/diagnostics`, whole run): "
+          "arrival of the first command after each sample minus the instant that sample went "
+          "out, exact while the controller keeps up (a late answer to an earlier sample counts "
+          "as the newer sample's). A "
           "sample missed its deadline unless an output for it arrived within one period of its "
           "stamp; samples the controller never computed count as missed (its `position` queue "
           "is KEEP_LAST 1: behind, it takes the newest sample). CPU = utime + stime from "
@@ -305,6 +309,16 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           f"{rt['latency_median_s'] * 1e6:.0f} / {rt['latency_p99_s'] * 1e6:.0f} / "
           f"{rt['latency_max_s'] * 1e6:.0f} us |")
         w(f"| samples whose command missed the next sample | {_pct(rt['missed_share'])} |")
+        pd = rt.get("plant_diagnostics", {})
+        if "command_latency_p50_us" in pd:
+            n_cmd = float(pd["commands_before_next_sample"])
+            n_miss = float(pd["samples_without_command"])
+            w(f"| at the plant: sample out -> first command in, median / p99 / max (whole run) | "
+              f"{float(pd['command_latency_p50_us']):.0f} / "
+              f"{float(pd['command_latency_p99_us']):.0f} / "
+              f"{float(pd['command_latency_max_us']):.0f} us |")
+            w(f"| at the plant: samples with no command before the next sample (whole run) | "
+              f"{_pct(n_miss / (n_cmd + n_miss) if n_cmd + n_miss else math.nan)} |")
         cpu = rt.get("cpu_share", {})
         w("| CPU per node (share of one core) | " + ", ".join(
             f"{k} {_pct(v)}" for k, v in cpu.items()) + " |")

@@ -88,6 +88,7 @@ from piezo_control.timebase import ns_to_stamp, stamp_to_ns
 __all__ = [
     "StartupError", "SchemaParameters", "descriptor_for", "loop_qos", "observe_qos",
     "OBSERVE_DEPTH", "Diagnostics", "OK", "WARN", "ERROR", "Rejects", "guarded",
+    "LatencyHistogram",
     "make_executor", "spin", "main", "steady_clock", "stamp_ns", "set_stamp",
     "ros_arguments", "params_file_values",
 ]
@@ -524,6 +525,37 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
     return str(v)
+
+
+class LatencyHistogram:
+    """Latencies in 10 us bins up to 100 ms (and an overflow bin): percentiles over a whole
+    run in constant memory and O(1) per sample."""
+
+    BIN_NS = 10_000
+    BINS = 10_000
+
+    def __init__(self):
+        self.counts = [0] * (self.BINS + 1)
+        self.n = 0
+        self.max_ns = 0
+
+    def add(self, ns: int) -> None:
+        self.counts[min(max(ns, 0) // self.BIN_NS, self.BINS)] += 1
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def percentile_us(self, q: float) -> float:
+        """The upper edge of the bin holding the q-th percentile (us); nan when empty."""
+        if self.n == 0:
+            return math.nan
+        want = q / 100.0 * self.n
+        run = 0
+        for i, c in enumerate(self.counts):
+            run += c
+            if run >= want and c:
+                return (i + 1) * self.BIN_NS / 1000.0
+        return math.inf
 
 
 class RateMeter:

@@ -40,6 +40,16 @@ A missing answer after ``lockstep_timeout`` (wall time)
 is an ERROR on ``/diagnostics``; the plant keeps waiting (timers and services keep running: no
 blocking wait anywhere). ``steps`` > 0 stops after that many samples and sets ``~/done``.
 
+Command timing (real time, on ``/diagnostics``): the first command that arrives after a sample
+is taken as its answer, and its arrival minus the instant the sample was published (both node
+clock; the stamp is the grid instant the sample is due at, which timer jitter moves up to a
+period either side of it) goes into a histogram (``command_latency_p50_us``/``p99``/``max``
+over the run); a sample after which no
+command came before the next one counts in ``samples_without_command``. Exact while the
+controller keeps up; when it falls behind, a late answer to an earlier sample is counted as
+the newer sample's (``bench/ros_loop.py`` also measures the controller's ``~/state``, which is
+stamped).
+
 Commands: a non-finite voltage is ignored (the previous one holds; in lockstep it still answers
 the sample), counted and warned about; one outside ``[amp_v_min, amp_v_max]`` is counted and
 clamped, as the amplifier would (``Stage.step`` clamps). ``command_delay_samples = 1`` applies
@@ -62,7 +72,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
-from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
+from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
+                                       RateMeter, Rejects,
                                        SchemaParameters, guarded, latched_qos, loop_qos,
                                        main as run_main, observe_qos, set_stamp, steady_clock,
                                        OBSERVE_DEPTH)
@@ -121,6 +132,10 @@ class PlantNode(Node):
         self._grid_ns = 0              # real time: stamp of sample 0 (node clock)
         self._stage_k = 0              # real time: samples since then (grid index)
         self.missed_ticks = 0
+        # real time: arrival of the first command after each sample, minus the sample's stamp
+        self.latency = LatencyHistogram()
+        self.missed_commands = 0      # samples after which no command came before the next
+        self._awaiting = None         # when the sample still waiting for a command went out
 
         qos = loop_qos(v["qos_reliability"], v["qos_depth"])
         self.pub_position = self.create_publisher(
@@ -177,6 +192,10 @@ class PlantNode(Node):
         gt = stage.ground_truth()
         g.position = [gt["x"], gt["x_dot"], gt["v_h"], gt["v_dn"], gt["v_amp"], gt["v_cmd"],
                       gt["f_e"], y]
+        if not self.lockstep:
+            if self._awaiting is not None:    # no command came between the last sample and this
+                self.missed_commands += 1
+            self._awaiting = self.get_clock().now().nanoseconds   # the acquisition instant
         self.pub_position.publish(p)
         self.pub_truth.publish(g)
         self.samples += 1
@@ -210,6 +229,11 @@ class PlantNode(Node):
         if not self.lockstep:
             self._cmd = v
             self._cmd_rx = time.monotonic()
+            if self._awaiting is not None:
+                # the first command since the last sample: taken as its answer (exact while the
+                # controller keeps up; a late answer to an earlier sample counts as this one's)
+                self.latency.add(self.get_clock().now().nanoseconds - self._awaiting)
+                self._awaiting = None
             return
         if self._phase != "wait":
             self.unexpected += 1
@@ -362,6 +386,7 @@ class PlantNode(Node):
     # -- reset --------------------------------------------------------------------------------
     def _do_reset(self) -> None:
         self._reset_requested = False
+        self._awaiting = None
         self._offset_ns += self.stage.t_ns + self.period_ns
         if self._pending_stage is not None:
             self.stage = Stage(self._pending_stage)
@@ -415,6 +440,11 @@ class PlantNode(Node):
             ("commands", self.commands), ("bad_commands", self.bad_command.total),
             ("clamped_commands", self.clamped), ("unexpected_commands", self.unexpected),
             ("command_timeouts", self.timeouts), ("lockstep_wait_s", waiting),
+            ("commands_before_next_sample", self.latency.n),
+            ("samples_without_command", self.missed_commands),
+            ("command_latency_p50_us", self.latency.percentile_us(50)),
+            ("command_latency_p99_us", self.latency.percentile_us(99)),
+            ("command_latency_max_us", self.latency.max_ns / 1000.0),
             ("lockstep_errors", self.lockstep_errors), ("sample0_resends", self.resends),
             ("callback_errors", self.callback_errors),
             ("applied_voltage", self._applied if not self.lockstep else self._v_hold),

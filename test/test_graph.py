@@ -450,6 +450,45 @@ def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
     assert all(b > a for a, b in zip(stamps, stamps[1:]))   # time goes on
 
 
+def test_the_plant_times_the_commands_that_answer_its_samples(config, node_procs, ros_probe):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    node_procs(PLANT_MOD, *ros_args(config, "fs:=100.0", "command_timeout:=60.0",
+                                    "diagnostics_period:=0.1"), name="plant")
+    diag = {}
+
+    def on_diag(m):
+        for st_ in m.status:
+            if st_.name.startswith("piezo_plant"):
+                diag.update({kv.key: kv.value for kv in st_.values})
+    ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    answer = [True]
+    got = []
+
+    def on_position(m):
+        got.append(m)
+        if answer[0]:
+            pub.publish(Float64(data=10.0))      # the answer, at once
+    sub = ros_probe.node.create_subscription(JointState, "/position", on_position, 100)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 1, what="the plant")
+    ros_probe.spin_until(lambda: int(diag.get("commands_before_next_sample", 0)) >= 30,
+                         what="30 answered samples")
+    p50, p99, top = (float(diag[f"command_latency_{k}_us"]) for k in ("p50", "p99", "max"))
+    # (percentiles are the upper edges of 10 us bins: within one bin above the maximum)
+    assert 0.0 < p50 <= p99 <= top + 10.0 and top > 0.0
+    print(f"plant-side command latency at 100 Hz: p50 {p50:.0f} us, p99 {p99:.0f} us, "
+          f"max {top:.0f} us")
+    missed = int(diag["samples_without_command"])
+    answer[0] = False                            # 20 samples nobody answers
+    n = len(got)
+    ros_probe.spin_until(lambda: len(got) >= n + 20, what="20 unanswered samples")
+    ros_probe.spin_until(lambda: int(diag["samples_without_command"]) >= missed + 19,
+                         what="the unanswered samples counted")
+
+
 def test_a_non_finite_voltage_is_ignored_by_the_plant(config, node_procs, ros_probe):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
