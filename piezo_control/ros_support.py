@@ -88,7 +88,7 @@ from piezo_control.timebase import ns_to_stamp, stamp_to_ns
 __all__ = [
     "StartupError", "SchemaParameters", "descriptor_for", "loop_qos", "observe_qos",
     "OBSERVE_DEPTH", "Diagnostics", "OK", "WARN", "ERROR", "Rejects", "guarded",
-    "LatencyHistogram",
+    "LatencyHistogram", "SimClockFeed",
     "make_executor", "spin", "main", "steady_clock", "stamp_ns", "set_stamp",
     "ros_arguments", "params_file_values",
 ]
@@ -116,6 +116,33 @@ class StartupError(Exception):
 def steady_clock() -> Clock:
     """A steady (wall, monotonic) clock for timers that must run while sim time stands still."""
     return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+class SimClockFeed:
+    """Set a ``use_sim_time`` node's clock from the ``/clock`` it already handles itself.
+
+    rclpy's time source subscribes to ``/clock`` with a Python callback per message: in
+    lockstep that is one more message taken and dispatched per step in every node, for a time
+    the plant knows (it publishes ``/clock``) and the trajectory node receives on its own
+    reliable subscription anyway. ``SimClockFeed(node)`` detaches the time source (the clock
+    stays in ROS time) when ``use_sim_time`` is true and ``active`` (the node really is fed every
+    ``/clock``); ``set(t_ns)`` moves the clock. Inactive (``set`` does nothing) otherwise, or
+    when rclpy has no detachable time source.
+    """
+
+    def __init__(self, node, active: bool = True):
+        self.clock = None
+        ts = getattr(node, "_time_source", None)   # rclpy keeps it private; checked, not assumed
+        if (active and bool(node.get_parameter("use_sim_time").value)
+                and hasattr(ts, "detach_node")):
+            ts.detach_node()
+            self.clock = node.get_clock()
+            from rclpy.time import Time
+            self._time = Time
+
+    def set(self, t_ns: int) -> None:
+        if self.clock is not None:
+            self.clock.set_ros_time_override(self._time(nanoseconds=t_ns))
 
 
 def stamp_ns(stamp) -> int:

@@ -11,7 +11,8 @@ Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions`
 * Real time (``use_sim_time: false``): a timer at ``fs`` publishes ``sample(now - origin)``
   stamped ``now``; ``origin`` is the node's start (or the last ``~/restart``).
 * Lockstep (``use_sim_time: true``): on each ``/clock`` message (its own reliable subscription,
-  not the time source's best-effort one) the point for that time is published, stamped with it;
+  not the time source's best-effort one, which is detached: this one sets the node clock) the
+  point for that time is published, stamped with it;
   ``origin`` is 0 so the point for ``t_k`` is ``sample(seconds(t_k))``, bit for bit the value the
   in-process loop uses.
 * ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time.
@@ -28,6 +29,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
+                                       SimClockFeed,
                                        guarded, loop_qos, main as run_main, set_stamp,
                                        stamp_ns, steady_clock)
 from piezo_control.schemas import TRAJECTORY
@@ -67,6 +69,9 @@ class TrajectoryNode(Node):
                                    reliability=ReliabilityPolicy.RELIABLE,
                                    durability=DurabilityPolicy.VOLATILE)
             self.create_subscription(Clock, "/clock", guarded(self, self._on_clock), clock_qos)
+            # this subscription moves the node clock too: rclpy's time source would take every
+            # /clock a second time (best effort, another callback per step)
+            self._sim_clock = SimClockFeed(self)
             self._timer = None
         else:
             self.origin_ns = self.get_clock().now().nanoseconds
@@ -98,6 +103,7 @@ class TrajectoryNode(Node):
 
     def _on_clock(self, msg) -> None:
         t_ns = stamp_ns(msg.clock)
+        self._sim_clock.set(t_ns)
         self._last_clock_ns = t_ns
         self.publish_at(t_ns)
 

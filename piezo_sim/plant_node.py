@@ -73,7 +73,7 @@ from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
-                                       RateMeter, Rejects,
+                                       RateMeter, Rejects, SimClockFeed,
                                        SchemaParameters, guarded, latched_qos, loop_qos,
                                        main as run_main, observe_qos, set_stamp, steady_clock,
                                        OBSERVE_DEPTH)
@@ -146,6 +146,7 @@ class PlantNode(Node):
         self.pub_done = self.create_publisher(Bool, "~/done", latched_qos())
         self.pub_clock = (self.create_publisher(Clock, "/clock", loop_qos("reliable", 10))
                           if self.lockstep else None)
+        self._sim_clock = SimClockFeed(self, active=self.lockstep)   # lockstep: we are the clock
         self._pmsg = JointState()
         self._pmsg.name = [self.joint]
         self._gmsg = JointState()
@@ -181,6 +182,7 @@ class PlantNode(Node):
         """Measure the stage and publish the sample (and, in lockstep, /clock first)."""
         stage = self.stage
         if self.pub_clock is not None:
+            self._sim_clock.set(t_ns)      # this node's own clock, without a /clock round trip
             set_stamp(self._cmsg.clock, t_ns)
             self.pub_clock.publish(self._cmsg)
         y = stage.measure()

@@ -393,7 +393,7 @@ def test_trajectory_restart_starts_again_from_the_current_time(config, node_proc
     sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 10)
     pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
-                         and pub.get_subscription_count() >= 2,   # its time source + its own
+                         and pub.get_subscription_count() >= 1,   # its own (time source detached)
                          what="the trajectory publisher")
 
     def tick(t_ns):

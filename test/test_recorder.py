@@ -347,17 +347,21 @@ def test_graph_run_stamps_are_monotonic_sim_time(graph_run):
     assert len(behind) <= GRAPH_STEPS // 10, behind[:20]
 
 
-def test_the_recorders_own_reports_are_stamped_in_sim_time(graph_run):
-    # rclpy's time source is detached in the recorder (its /clock is followed by the inbox):
-    # the node clock must still read simulated time, not the system clock
+def test_every_nodes_reports_are_stamped_in_sim_time(graph_run):
+    # rclpy's time source is detached in the recorder (its /clock is followed by the inbox), the
+    # plant (it is the clock) and the trajectory node (its own /clock subscription): their node
+    # clocks must still read simulated time, not the system clock
     with Reader(graph_run["bag"]) as r:
         conns = [c for c in r.connections if c.topic == "/diagnostics"]
-        stamps = []
+        stamps = {}
         for c, _, raw in r.messages(connections=conns):
             m = TS.deserialize_cdr(raw, c.msgtype)
-            if any(st.name.startswith("recorder") for st in m.status):
-                stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
-    assert stamps and all(0 <= t <= (GRAPH_STEPS - 1) * 400_000 for t in stamps), stamps
+            for st in m.status:
+                stamps.setdefault(st.name.split(":")[0], []).append(
+                    m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
+    assert {"recorder", "piezo_plant", "trajectory_publisher"} <= set(stamps), stamps
+    for name, ts in stamps.items():
+        assert all(0 <= t <= (GRAPH_STEPS - 1) * 400_000 for t in ts), (name, ts)
 
 
 def test_graph_run_is_readable_by_the_mcap_reader(graph_run):
