@@ -547,6 +547,13 @@ def notes(res: dict) -> str:
                 f"{cores * 400:.0f} us per step on this machine. Most of it is rclpy's per-message "
                 "work (conversion of each message to and from Python, the executor's dispatch), "
                 "which the loop's topics of issue 3 (per-sample setpoints, `~/state`, "
-                "`~/ground_truth`, `/clock`) multiply; a faster graph needs fewer messages per "
-                "step or nodes in a compiled language, not a different executor.")
+                "`~/ground_truth`, `/clock`) multiply"
+                + ("; the CPU alone would allow 1x here, and what is lost on the way to it is "
+                   "the critical path: a step's hops run in sequence, each process waiting for "
+                   "the one before it, so the two cores are busy only "
+                   f"{ls['steps_per_s'] * total / (cores * 1e6):.0%} of the time. "
+                   if cores * 1e6 / total >= 2500.0 else ". ")
+                + "A faster graph needs a shorter critical path (setpoints sent ahead of the "
+                "clock, so that a step is the plant <-> controller round trip only), fewer "
+                "messages per step or nodes in a compiled language, not a different executor.")
     return "\n".join(lines)
