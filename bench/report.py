@@ -459,7 +459,9 @@ def notes(res: dict) -> str:
             "accident of the seed: the same search with seeds 1-4 for each (`python -m "
             "bench.tune --which law --seed N`, and `--which pid`, measured once on "
             "2026-12-14) gives at best 0.0706 um for the law and 0.0690 um for the PID (both "
-            "seed 3): the PID stays about 2 % ahead.")
+            "seed 3), and twice the random candidates with 8 starts each "
+            "(`bench.tune.Tuner(which, n_random=3000, n_starts=8).search()`) 0.0717 um against "
+            "0.0670 um: the PID stays 2-7 % ahead, and gains more from a larger search.")
     plants = R.get("plants", [])
     reach = R.get("reachable", [])
     if TUNED_PID in R.get("per_plant", {}) and plants:
