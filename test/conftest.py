@@ -211,13 +211,26 @@ class Probe:
         self.spin_until(lambda: (name, namespace) in self.node.get_node_names_and_namespaces(),
                         timeout, f"node {namespace.rstrip('/')}/{name}")
 
-    def call(self, srv_type, service: str, request, timeout: float = 20.0):
+    def call(self, srv_type, service: str, request, timeout: float = 20.0,
+             idempotent: bool = False):
+        """Call ``service``. A client is "ready" once it matched the server's request reader,
+        which can be before the server's response writer matched the client: that first
+        answer is lost. ``idempotent`` requests are sent again every 5 s until one is answered
+        (within ``timeout``); others are sent once."""
         client = self.node.create_client(srv_type, service)
         try:
             self.spin_until(client.service_is_ready, timeout, f"service {service}")
-            future = client.call_async(request)
-            self.spin_until(future.done, timeout, f"answer of {service}")
-            return future.result()
+            end = time.monotonic() + timeout
+            while True:
+                future = client.call_async(request)
+                wait = min(5.0, end - time.monotonic()) if idempotent else timeout
+                try:
+                    self.spin_until(future.done, max(wait, 0.0), f"answer of {service}")
+                    return future.result()
+                except AssertionError:
+                    client.remove_pending_request(future)
+                    if not idempotent or time.monotonic() >= end:
+                        raise
         finally:
             self.node.destroy_client(client)
 
@@ -228,13 +241,14 @@ class Probe:
         req = SetParameters.Request()
         req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
         return list(self.call(SetParameters, f"{node_name}/set_parameters", req,
-                              timeout).results)
+                              timeout, idempotent=True).results)
 
     def get_parameters(self, node_name: str, names: list, timeout: float = 20.0) -> dict:
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
         req = GetParameters.Request(names=list(names))
-        res = self.call(GetParameters, f"{node_name}/get_parameters", req, timeout)
+        res = self.call(GetParameters, f"{node_name}/get_parameters", req, timeout,
+                        idempotent=True)
         return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
 
     def close(self) -> None:

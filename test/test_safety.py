@@ -1097,9 +1097,17 @@ class ParamClient:
                          and self.get_client.service_is_ready(), what=f"{node_name} services")
 
     def _call(self, client, req):
-        future = client.call_async(req)
-        self.probe.spin_until(future.done, what="a parameter service answer")
-        return future.result()
+        # parameter requests are idempotent: sent again when an answer is lost (a response
+        # writer that matched after the client was ready; see conftest.Probe.call)
+        for attempt in range(4):
+            future = client.call_async(req)
+            try:
+                self.probe.spin_until(future.done, 5.0, "a parameter service answer")
+                return future.result()
+            except AssertionError:
+                client.remove_pending_request(future)
+                if attempt == 3:
+                    raise
 
     def set(self, items):
         from rcl_interfaces.msg import Parameter as PMsg
