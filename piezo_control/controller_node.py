@@ -189,10 +189,7 @@ class ControllerNode(Node):
         self._report_stability(v)
         self.sync = bool(self.get_parameter("use_sim_time").value)
         if v["bumpless_start"] and not self.sync:
-            # as if leaving the safe state: the first output is the safe voltage, which a plant
-            # whose commands stopped has ramped to, and the controller continues from there
-            self.ctrl.set_enabled(False, v["safe_voltage"])
-            self.ctrl.set_enabled(True)
+            self._start_from_safe_voltage(v["safe_voltage"])
 
         # input state
         self._last_t_ns = None          # stamp of the last sample answered
@@ -268,10 +265,23 @@ class ControllerNode(Node):
             self._report_stability(values)
         if ("safe_voltage" in changed or gains_changed) and not self.ctrl.enabled:
             self.ctrl.set_enabled(False, values["safe_voltage"])
+        elif "safe_voltage" in changed and self._bumpless_start_pending():
+            self._start_from_safe_voltage(values["safe_voltage"])   # the new one is published
         if "sensor_timeout" in changed:
             self._make_watchdog(values["sensor_timeout"])
         self.get_logger().info("parameters applied: " + ", ".join(
             f"{k}={v!r}" for k, v in changed.items()))
+
+    def _start_from_safe_voltage(self, safe: float) -> None:
+        """bumpless_start: as if leaving the safe state, the first output is the safe voltage
+        (which a plant whose commands stopped has ramped to) and the controller continues from
+        there."""
+        self.ctrl.set_enabled(False, safe)
+        self.ctrl.set_enabled(True)
+
+    def _bumpless_start_pending(self) -> bool:
+        return (self.params["bumpless_start"] and not self.sync and self.samples == 0
+                and self.ctrl.enabled)
 
     def _make_watchdog(self, timeout_s: float) -> None:
         if self._watchdog is not None:

@@ -689,6 +689,31 @@ def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node
     assert "no setpoint for more than 0.05 s: holding x_d = 6e-06 m" in ctrl.stderr()
 
 
+def test_a_real_time_controller_starts_from_the_safe_voltage_set_before_its_first_sample(
+        node_procs, ros_probe):
+    # bumpless_start: the first output of the law is the safe voltage, also one set at run time
+    # before the first sample; until a setpoint is there the safe voltage is published
+    ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=60.0", sim=False)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = 0
+    while not loop.voltages:              # no setpoint yet: the (old) safe voltage answers
+        loop.position(k)
+        ros_probe.spin_for(0.05)
+        k += 1
+    assert set(loop.voltages) == {0.0} and not loop.states
+    assert ros_probe.set_parameters(CTRL, {"safe_voltage": 10.0})[0].successful
+    loop.setpoint(k, (30e-6,))            # far from x = 5 um: the fresh law would step off 10 V
+    ros_probe.spin_for(0.3)
+    nv = len(loop.voltages)
+    loop.position(k, (5e-6,))
+    ros_probe.spin_until(lambda: len(loop.voltages) > nv, what="the first law output")
+    assert abs(loop.voltages[nv] - 10.0) < 1e-9
+    fresh = RobustAdaptiveController(GAINS).update(seconds(k * PERIOD_NS), 5e-6, 30e-6, 0.0, 0.0)
+    assert abs(fresh - 10.0) > 1.0
+    assert_clean_exit(ctrl)
+
+
 def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_takes_over(
         node_procs, ros_probe):
     """Real time, 2.5 kHz. The probe holds a setpoint of 30 um (about 60 V); the controller is
