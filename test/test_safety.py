@@ -721,6 +721,7 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
     its command timeout (0.25 s here: a controller slowed down by a loaded machine must not
     trip it before the kill), WARN; a new controller process takes over."""
     from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     ctrl_args = ("sensor_timeout:=1.0", "setpoint_timeout:=60.0")
     plant = node_procs(PLANT_MOD, *ros_args("command_timeout:=0.25", "diagnostics_period:=0.1"),
@@ -751,9 +752,9 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
     node.create_timer(0.02, publish_setpoint)
     ros_probe.spin_until(lambda: truth and abs(truth[-1]["x"] - x_d) < 0.2e-6, timeout=60,
                          what="the stage at 30 um")
-    ros_probe.spin_for(0.3)
-    held = truth[-1]["v_cmd"]
-    assert held > 20.0          # about 60 V (more while a loaded machine makes it oscillate)
+    # about 60 V (more while a loaded machine makes it oscillate; a starved controller may
+    # have let the plant's command timeout ramp it down for a moment: wait for it to hold)
+    ros_probe.spin_until(lambda: truth[-1]["v_cmd"] > 20.0, timeout=60, what="about 60 V held")
     # (a controller slowed down by a loaded machine may have tripped the timeout already)
     timeouts = int(diag.wait(PLANT, lambda lv, m, v: lv == 0, "the plant OK")[2][
         "command_timeouts"])
@@ -794,9 +795,16 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
     at_rest = truth[-1]
 
     # a new controller process takes over
+    voltages = []
+    node.create_subscription(Float64, "/voltage", lambda m: voltages.append(m.data), 10000)
     ctrl2 = controller(node_procs, *ctrl_args, sim=False)
     ros_probe.spin_until(lambda: sub_state.get_publisher_count() >= 1
                          and pub_sp.get_subscription_count() >= 1, what="the new controller")
+    # Its ~/state writer must have matched our reader before its first state, which is lost
+    # otherwise (volatile). It answers the plant with the safe voltage until it has a setpoint:
+    # once those answers reach us, it has seen our endpoints (all announced long ago).
+    ros_probe.spin_until(lambda: len(voltages) >= 20, timeout=60, what="its safe-voltage answers")
+    assert set(voltages) == {0.0}
     ros_probe.spin_for(0.5)     # its reader of setpoint has matched us too
     n_take, n_states = len(truth), len(states)     # (the old controller's are all in)
     holding[0] = True
