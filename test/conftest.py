@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import itertools
 import os
-import signal
-import subprocess
 import sys
-import threading
 import time
 
 import pytest
+
+from piezo_sim.graph import Child
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -78,84 +77,27 @@ def node_env(domain: int) -> dict:
     return env
 
 
-class NodeProcess:
-    """One started node process; ``stop()`` -> (exit code, seconds the exit took)."""
+class NodeProcess(Child):
+    """One started node process (``piezo_sim.graph.Child``, run from the repository root in
+    this test's domain); ``stop()`` -> (exit code, seconds the exit took)."""
 
     def __init__(self, module: str, args: list, domain: int, log_dir, name: str):
-        self.name = name
-        self.cmd = [sys.executable, "-m", module, *args]
-        self.out_path = os.path.join(str(log_dir), f"{name}.out")
-        self.err_path = os.path.join(str(log_dir), f"{name}.err")
-        self._out = open(self.out_path, "wb")
-        self._err = open(self.err_path, "wb")
-        self.proc = subprocess.Popen(self.cmd, env=node_env(domain), cwd=ROOT,
-                                     stdout=self._out, stderr=self._err,
-                                     stdin=subprocess.DEVNULL)
-        self.returncode = None
-        self.exit_seconds = None
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stderr(self) -> str:
-        if not self._err.closed:
-            self._err.flush()
-        with open(self.err_path, encoding="utf-8", errors="replace") as fh:
-            return fh.read()
-
-    def stdout(self) -> str:
-        with open(self.out_path, encoding="utf-8", errors="replace") as fh:
-            return fh.read()
+        super().__init__(name, [sys.executable, "-m", module, *args], node_env(domain),
+                         str(log_dir), cwd=ROOT)
 
     def wait_exit(self, timeout: float = 20.0) -> int:
         """Wait for the process to end by itself (e.g. a start-up error)."""
-        try:
-            self.returncode = self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.returncode = self.proc.wait()
-        self._close()
-        return self.returncode
+        return self.wait(timeout)
 
     def send(self, sig) -> None:
-        """Send ``sig``; a thread notes when the process ends, so that waiting for several
-        processes one after the other does not add one's exit time to the next's."""
-        self._t0 = time.monotonic()
-        self._t_end = None
-        self.proc.send_signal(sig)
-
-        def note_end():
-            self.proc.wait()
-            self._t_end = time.monotonic()
-        self._waiter = threading.Thread(target=note_end, daemon=True)
-        self._waiter.start()
+        self.send_signal(sig)
 
     def wait_stopped(self, timeout: float = 10.0) -> tuple:
-        try:
-            self.returncode = self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.returncode = self.proc.wait()
-        waiter = getattr(self, "_waiter", None)
-        if waiter is not None:
-            waiter.join()
-        end = getattr(self, "_t_end", None) or time.monotonic()
-        self.exit_seconds = end - self._t0
-        self._close()
-        return self.returncode, self.exit_seconds
-
-    def stop(self, sig=signal.SIGINT, timeout: float = 10.0) -> tuple:
-        if self.proc.poll() is not None:
-            self.returncode = self.proc.returncode
-            self._close()
-            return self.returncode, 0.0
-        self.send(sig)
-        return self.wait_stopped(timeout)
+        return self.wait(timeout), self.stop_seconds
 
     def _close(self):
         for fh in (self._out, self._err):
-            if not fh.closed:
-                fh.close()
+            fh.close()
 
 
 @pytest.fixture
