@@ -66,7 +66,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from piezo_control.law import TERM_NAMES, RobustAdaptiveController, check_stability
+from piezo_control.law import RobustAdaptiveController, check_stability
 from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
                                        SchemaParameters, guarded, loop_qos, main as run_main,
@@ -77,7 +77,6 @@ from piezo_control.timebase import period_ns, seconds
 
 NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
-STATE_NAMES = tuple(TERM_NAMES) + STATE_EXTRA     # of the law; the PID's: Pid.TERM_NAMES + extra
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
 

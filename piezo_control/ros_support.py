@@ -534,7 +534,6 @@ class Diagnostics:
         self.name = node.get_fully_qualified_name().lstrip("/") + (f": {task}" if task else "")
         self.pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.timer = node.create_timer(period, guarded(node, self.publish), clock=steady_clock())
-        self.last_level = OK
 
     def publish(self) -> None:
         level, message, values = self._report()
@@ -545,7 +544,6 @@ class Diagnostics:
         msg = DiagnosticArray(status=[st])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self.pub.publish(msg)
-        self.last_level = level
 
 
 def _fmt(v) -> str:
@@ -790,8 +788,3 @@ def _exit_now(node_name: str, code: int) -> None:
     print(f"[WARN] [{node_name}]: shutdown did not finish in {EXIT_GUARD_S:g} s: exiting",
           file=sys.stderr, flush=True)
     os._exit(code)
-
-
-def entry(main_fn: Callable[[Any], int]) -> None:
-    """``if __name__ == '__main__'`` body: exit with ``main_fn``'s code."""
-    sys.exit(main_fn(None))

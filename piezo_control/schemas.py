@@ -15,7 +15,6 @@ from piezo_control.trajectory import DEFAULTS as TRAJ, Trajectory
 from piezo_control.velocity import VELOCITY_ESTIMATORS
 
 _G = Gains()
-INF = float("inf")
 
 QOS_RELIABILITY = ("reliable", "best_effort")
 
@@ -164,9 +163,9 @@ def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
         cycles=values["cycles"], start_time=values["start_time"])
 
 
-TRAJECTORY = Schema(
-    "trajectory_publisher",
-    common_params() + [
+def _trajectory_params() -> list:
+    """The parameters that define the trajectory (a change of one is a new trajectory)."""
+    return [
         Param("waypoints", tuple(TRAJ["waypoints"]), "positions the quintic segments join",
               "m", min_length=2),
         Param("move_durations", tuple(TRAJ["move_durations"]), "duration of each move "
@@ -181,7 +180,14 @@ TRAJECTORY = Schema(
               "10^9 cycles of the paper pattern are 19 years)", low=1, high=1_000_000_000),
         Param("start_time", 0.0, "time (clock of the node) the trajectory starts at", "s",
               low=0.0),
-    ],
+    ]
+
+
+TRAJECTORY_NAMES = tuple(p.name for p in _trajectory_params())
+
+TRAJECTORY = Schema(
+    "trajectory_publisher",
+    common_params() + _trajectory_params(),
     _build_trajectory,
     "Streams (x_d, x_d_dot, x_d_ddot) of the quintic trajectory, one point per sample.",
 )

@@ -32,12 +32,10 @@ from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaP
                                        SimClockFeed,
                                        guarded, loop_qos, main as run_main, set_stamp,
                                        stamp_ns, steady_clock)
-from piezo_control.schemas import TRAJECTORY
+from piezo_control.schemas import TRAJECTORY, TRAJECTORY_NAMES
 from piezo_control.timebase import period_ns, seconds
 
 NODE_NAME = "trajectory_publisher"
-TRAJECTORY_NAMES = ("waypoints", "move_durations", "dwells", "velocities", "accelerations",
-                    "cycles", "start_time")
 
 
 class TrajectoryNode(Node):

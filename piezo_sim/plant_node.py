@@ -82,6 +82,7 @@ from piezo_sim.plant import Stage
 from piezo_sim.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
 
 NODE_NAME = "piezo_plant"
+TRUTH_FROM_STAGE = GROUND_TRUTH_NAMES[:-1]      # Stage.ground_truth() keys; then x_measured
 LOCKSTEP_SETTLE_S = 0.5      # after the loop is connected, before sample 0 (endpoint matching)
 GATE_PERIOD_S = 0.02
 RESEND_S = 1.0               # lockstep: sample 0 unanswered this long -> /clock and position again
@@ -192,8 +193,7 @@ class PlantNode(Node):
         g = self._gmsg
         g.header.stamp = p.header.stamp
         gt = stage.ground_truth()
-        g.position = [gt["x"], gt["x_dot"], gt["v_h"], gt["v_dn"], gt["v_amp"], gt["v_cmd"],
-                      gt["f_e"], y]
+        g.position = [gt[n] for n in TRUTH_FROM_STAGE] + [y]
         if not self.lockstep:
             if self._awaiting is not None:    # no command came between the last sample and this
                 self.missed_commands += 1
