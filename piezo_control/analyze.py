@@ -325,7 +325,7 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
     trajectory at the measurement's stamp) and the samples are exactly those. Real time (or
     a real stage): stamps differ; each sample at or after the first setpoint takes the latest
     setpoint at or before it, evaluated at the sample's stamp the way the controller does
-    (``controller_node.reference_at``: constant acceleration within two sample periods, held
+    (``trajectory.reference_at``: constant acceleration within two sample periods, held
     beyond).
     """
     exact = sorted(set(source) & set(setpoint))
@@ -336,7 +336,7 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
     if exact and len(exact) == len(inside):
         return exact, np.array([setpoint[k] for k in exact], dtype=float)
     try:
-        from piezo_control.controller_node import reference_at  # the controller's own rule
+        from piezo_control.trajectory import reference_at  # the controller's own rule
     except ImportError as exc:  # no rclpy here
         raise AnalysisError("setpoint stamps differ from the sample stamps (a real-time bag): "
                             f"evaluating them needs piezo_control.controller_node ({exc})"

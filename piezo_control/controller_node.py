@@ -73,7 +73,8 @@ from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, 
                                        observe_qos, stamp_ns, OBSERVE_DEPTH)
 from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    controller_gains_from, make_controller)
-from piezo_control.timebase import period_ns, seconds
+from piezo_control.timebase import period_ns, seconds, to_ns
+from piezo_control.trajectory import reference_at
 
 NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
@@ -126,22 +127,8 @@ def parse_setpoint(msg, joint: str) -> tuple:
     a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
     if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
         raise BadInput("non-finite setpoint", f"({x!r}, {v!r}, {a!r})")
-    tfs = p.time_from_start
-    t_ns = stamp_ns(msg.header.stamp) + tfs.sec * 1_000_000_000 + tfs.nanosec
+    t_ns = stamp_ns(msg.header.stamp) + stamp_ns(p.time_from_start)
     return t_ns, x, v, a
-
-
-def reference_at(sp: tuple, t_ns: int, horizon_ns: int) -> tuple:
-    """The reference ``(x_d, x_d_dot, x_d_ddot)`` at ``t_ns`` from setpoint ``sp = (stamp, x, v,
-    a)``: exact at its own stamp, extrapolated (constant acceleration) within ``horizon_ns``,
-    held (position, zero velocity and acceleration) beyond it."""
-    dt_ns = t_ns - sp[0]
-    if dt_ns == 0:
-        return sp[1], sp[2], sp[3]
-    if abs(dt_ns) > horizon_ns:
-        return sp[1], 0.0, 0.0
-    dt = seconds(dt_ns)
-    return sp[1] + dt * (sp[2] + 0.5 * dt * sp[3]), sp[2] + dt * sp[3], sp[3]
 
 
 def _check_safe_voltage(values: dict) -> None:
@@ -182,6 +169,7 @@ class ControllerNode(Node):
         self.joint = v["joint_name"]
         self.period_ns = period_ns(v["fs"])
         self.horizon_ns = 2 * self.period_ns
+        self._setpoint_timeout_ns = to_ns(v["setpoint_timeout"])   # read per sample
         self.ctrl = make_controller(v)
         self.is_law = isinstance(self.ctrl, RobustAdaptiveController)
         self._gain_names = gain_names(v)
@@ -268,6 +256,8 @@ class ControllerNode(Node):
             self._start_from_safe_voltage(values["safe_voltage"])   # the new one is published
         if "sensor_timeout" in changed:
             self._make_watchdog(values["sensor_timeout"])
+        if "setpoint_timeout" in changed:
+            self._setpoint_timeout_ns = to_ns(values["setpoint_timeout"])
         self.get_logger().info("parameters applied: " + ", ".join(
             f"{k}={v!r}" for k, v in changed.items()))
 
@@ -285,7 +275,7 @@ class ControllerNode(Node):
     def _make_watchdog(self, timeout_s: float) -> None:
         if self._watchdog is not None:
             self.destroy_timer(self._watchdog)
-        self._sensor_timeout_ns = int(round(timeout_s * 1e9))
+        self._sensor_timeout_ns = to_ns(timeout_s)
         # node clock: simulated time in lockstep, so a loop waiting for its plant is not stale
         self._watchdog = self.create_timer(max(timeout_s / 2.0, 1e-4),
                                            guarded(self, self._on_watchdog))
@@ -373,7 +363,7 @@ class ControllerNode(Node):
             if sp[0] <= t_ns:
                 best = sp
                 break
-        stale = t_ns - best[0] > self._setpoint_timeout_ns()
+        stale = t_ns - best[0] > self._setpoint_timeout_ns
         if stale:
             self.stale_samples += 1
             if not self._setpoint_stale:
@@ -382,9 +372,6 @@ class ControllerNode(Node):
                     f"x_d = {best[1]:.6g} m with zero velocity and acceleration")
         self._setpoint_stale = stale
         return reference_at(best, t_ns, self.horizon_ns)
-
-    def _setpoint_timeout_ns(self) -> int:
-        return int(round(self.params["setpoint_timeout"] * 1e9))
 
     def _compute_pending_fallback(self) -> None:
         """Sync mode: the pending sample's own setpoint did not come; use the nearest one."""

@@ -18,6 +18,11 @@ def period_ns(fs: float) -> int:
     return int(round(1e9 / fs))
 
 
+def to_ns(t_s: float) -> int:
+    """Integer nanoseconds of a duration in seconds (a timeout parameter)."""
+    return int(round(t_s * 1e9))
+
+
 def stamp_to_ns(sec: int, nanosec: int) -> int:
     """Integer nanoseconds of a ``builtin_interfaces/Time`` (sec, nanosec) pair."""
     return int(sec) * 1_000_000_000 + int(nanosec)

@@ -20,7 +20,9 @@ import numbers
 from bisect import bisect_right
 from dataclasses import dataclass, field
 
-__all__ = ["TrajectoryError", "QuinticSegment", "Trajectory", "DEFAULTS"]
+from piezo_control.timebase import seconds
+
+__all__ = ["TrajectoryError", "QuinticSegment", "Trajectory", "DEFAULTS", "reference_at"]
 
 # --- paper defaults (Fig. 3) -------------------------------------------------------------------
 # Section VII: 30 µm range, peak velocity 1.1 mm/s, peak acceleration ≈0.07 m/s². A rest-to-rest
@@ -462,3 +464,18 @@ class Trajectory:
         return (f"Trajectory(waypoints={list(self.waypoints)}, move_durations="
                 f"{list(self.move_durations)}, dwells={list(self.dwells)}, cycles={self.cycles}, "
                 f"start_time={self.start_time}, duration={self.duration})")
+
+
+# -- the reference at a time between setpoints (the controller's rule in real time) --
+
+def reference_at(sp: tuple, t_ns: int, horizon_ns: int) -> tuple:
+    """The reference ``(x_d, x_d_dot, x_d_ddot)`` at ``t_ns`` from setpoint ``sp = (stamp, x, v,
+    a)``: exact at its own stamp, extrapolated (constant acceleration) within ``horizon_ns``,
+    held (position, zero velocity and acceleration) beyond it."""
+    dt_ns = t_ns - sp[0]
+    if dt_ns == 0:
+        return sp[1], sp[2], sp[3]
+    if abs(dt_ns) > horizon_ns:
+        return sp[1], 0.0, 0.0
+    dt = seconds(dt_ns)
+    return sp[1] + dt * (sp[2] + 0.5 * dt * sp[3]), sp[2] + dt * sp[3], sp[3]

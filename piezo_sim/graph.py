@@ -368,7 +368,7 @@ def _lockstep_result(c: _Collector, axis: Axis, cfg: Config, steps: int) -> Axis
 
 
 def _realtime_result(c: _Collector, axis: Axis, cfg: Config) -> AxisResult:
-    from piezo_control.controller_node import reference_at
+    from piezo_control.trajectory import reference_at
     if not c.truth or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
     horizon = 2 * period_ns(cfg.stage.fs)

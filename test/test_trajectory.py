@@ -569,3 +569,14 @@ if __name__ == "__main__":   # timing print, not a test: PYTHONPATH=. python tes
         f = tr.sample
         per = min(timeit.repeat(lambda: [f(t) for t in seq], number=20, repeat=5)) / 20 / len(seq)
         print(f"sample(): {label:28s} {per * 1e6:.3f} us/call")
+
+
+def test_reference_at_extrapolates_within_the_horizon_and_holds_beyond():
+    from piezo_control.trajectory import reference_at
+    sp = (0, 1e-6, 1e-3, 0.5)               # stamp 0 ns: x, v, a
+    assert reference_at(sp, 0, 800_000) == (1e-6, 1e-3, 0.5)
+    # 0.4 ms later: x + v dt + a dt^2/2 = 1e-6 + 4e-7 + 4e-8, v + a dt = 1.2e-3, a
+    x, v, a = reference_at(sp, 400_000, 800_000)
+    assert x == pytest.approx(1.44e-6, rel=1e-12)
+    assert v == pytest.approx(1.2e-3, rel=1e-12) and a == 0.5
+    assert reference_at(sp, 800_001, 800_000) == (1e-6, 0.0, 0.0)   # beyond: held
