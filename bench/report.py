@@ -356,11 +356,28 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "CPU per node: " + ", ".join(f"{k} {_pct(v)}" for k, v in
                                        ls.get("cpu_share", {}).items()) + ".")
         w("")
-        w("One lockstep step has a longer critical path than one ping-pong round trip: the "
-          "plant publishes `/clock`, the trajectory node answers with the `setpoint` for that "
-          "stamp, the controller waits for both `position` and `setpoint`, and the plant waits "
-          "for `voltage` -- three message hops in sequence instead of two, so about 2/3 of the "
-          "ping-pong rate is the ceiling of this design.")
+        w("A lockstep step is one ping-pong round trip plus the nodes' work: the plant "
+          "publishes `position` first, the controller already holds that stamp's `setpoint` "
+          "(the trajectory node sends its points `lead_samples` = 4 ahead of the clock) and "
+          "takes its time from the sample (`clock_from_position`), so it answers at once; the "
+          "plant's `/clock` and `~/ground_truth`, the trajectory's next point and the "
+          "controller's `~/state` go out while the other side computes "
+          "(`piezo_sim.graph.lockstep_params`).")
+        sa = ros.get("sent_ahead", {})
+        if sa.get("ok"):
+            w("")
+            w("What that buys, against the plain design (a setpoint published on each `/clock`, "
+              "which the controller waits for, and the controller reading `/clock` too), in "
+              "alternating pairs:")
+            w("")
+            w("| pair | as `piezo_sim.graph` runs it (steps/s) | plain design (steps/s) |")
+            w("|---|---|---|")
+            for i, (a, b) in enumerate(zip(sa["plain_steps_per_s"],
+                                           sa["without_steps_per_s"]), 1):
+                w(f"| {i} | {a:.0f} | {b:.0f} |")
+            w("")
+            w(f"Speed-up: **{sa['speedup']:.2f}x** (median over {sa['pairs']} pair(s)); the "
+              "result is the same to the last bit either way (`test/test_graph.py`).")
     elif not ros.get("skipped"):
         w(f"Lockstep not measured: {ls.get('reason', 'unknown')}.")
     w("")
@@ -381,10 +398,10 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
             w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} | {n} |")
         w("")
         w(f"Cost: **{_pct(rc['cost'])}** (1 - median ratio); the recorder used "
-          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run. What is "
-          "left is mostly per message: the middleware's receive thread in the recorder and "
-          "each writer's delivery to one more reader (six messages per step with `/clock`), "
-          "on a machine whose two cores the loop already keeps busy.")
+          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run. Its cost "
+          "is per message: the middleware's receive thread in the recorder and each writer's "
+          "delivery to one more reader (six messages per step with `/clock`), on a machine "
+          "whose two cores the loop keeps busy.")
         w("")
     # ---------------------------------------------------------------- simulator
     sim = S["simulator"]
@@ -532,12 +549,15 @@ def notes(res: dict) -> str:
             f"* **Lockstep throughput.** {ls['steps_per_s']:.0f} steps/s; CPU per step: "
             + ", ".join(f"{k} {v:.0f} us" for k, v in per_step.items() if v is not None)
             + ". The bare ping-pong moves one message each way in "
-            f"{ros['pingpong_events']['us_per_round_trip']:.0f} us; a lockstep step makes "
-            "three hops in sequence (/clock -> setpoint -> voltage, with position alongside) "
-            "and each node does Python work per message (parameters, buffers, the `~/state` and "
-            "`~/ground_truth` vectors, diagnostics counters). Both goals (1x real time, 0.6 of "
-            "the ping-pong) are missed; the ratio to the slower SingleThreadedExecutor "
-            f"ping-pong is {_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')}.")
+            f"{ros['pingpong_events']['us_per_round_trip']:.0f} us; a lockstep step is that "
+            "round trip (position -> voltage) plus each node's Python work per message "
+            "(conversions, buffers, the `~/state` and `~/ground_truth` vectors, counters), and "
+            "the messages off the critical path (`/clock`, the setpoint sent ahead, `~/state`, "
+            "`~/ground_truth`) still take CPU on the same two cores. "
+            + _goals_sentence(ls["steps_per_s"] >= 2500.0,
+                              ls.get("ratio_to_pingpong_events", 0.0) >= 0.6)
+            + " The ratio to the slower SingleThreadedExecutor ping-pong is "
+            f"{_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')}.")
         total = sum(v for v in per_step.values() if v is not None)
         cores = res["machine"].get("cores") or os.cpu_count() or 1
         if total > 0:
@@ -550,12 +570,19 @@ def notes(res: dict) -> str:
                 "work (conversion of each message to and from Python, the executor's dispatch), "
                 "which the loop's topics of issue 3 (per-sample setpoints, `~/state`, "
                 "`~/ground_truth`, `/clock`) multiply"
-                + ("; the CPU alone would allow 1x here, and what is lost on the way to it is "
-                   "the critical path: a step's hops run in sequence, each process waiting for "
-                   "the one before it, so the two cores are busy only "
-                   f"{ls['steps_per_s'] * total / (cores * 1e6):.0%} of the time. "
-                   if cores * 1e6 / total >= 2500.0 else ". ")
-                + "A faster graph needs a shorter critical path (setpoints sent ahead of the "
-                "clock, so that a step is the plant <-> controller round trip only), fewer "
-                "messages per step or nodes in a compiled language, not a different executor.")
+                + f"; the two cores were busy {ls['steps_per_s'] * total / (cores * 1e6):.0%} "
+                "of the time (the rest is the round trip's waiting: plant and controller take "
+                "turns). Beyond this, a faster graph needs fewer messages per step or nodes in "
+                "a compiled language, not a different executor.")
     return "\n".join(lines)
+
+
+def _goals_sentence(real_time: bool, pingpong: bool) -> str:
+    """Which of the two lockstep goals (1x real time, 0.6 of the ping-pong) this run met."""
+    if real_time and pingpong:
+        return "Both goals (1x real time, 0.6 of the ping-pong) are met in this run."
+    if not (real_time or pingpong):
+        return "Both goals (1x real time, 0.6 of the ping-pong) are missed in this run."
+    met, missed = (("1x real time", "0.6 of the ping-pong") if real_time
+                   else ("0.6 of the ping-pong", "1x real time"))
+    return f"The goal of {met} is met in this run, {missed} is missed."

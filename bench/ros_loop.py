@@ -340,9 +340,12 @@ def _node_cmd(name: str, params: list, params_file: str) -> list:
 
 def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
               params_file: str | None = None, record: str | None = None,
-              recorder_params: tuple = ()) -> dict:
+              recorder_params: tuple = (), sent_ahead: bool = True) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
-    ``record``, lockstep only); return the monitor's record and CPU per node."""
+    ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
+    ``piezo_sim.graph.lockstep_params``; ``sent_ahead=False`` leaves out the trajectory's
+    ``lead_samples`` and the controller's ``clock_from_position`` (the plain design, in which
+    the setpoint answers each /clock and the controller reads /clock too)."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
@@ -351,10 +354,14 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     extra = {"plant": [], "trajectory": [], "controller": [],
              "recorder": ["use_sim_time:=true", f"output:={record}",
                           "nice_middleware:=true", *recorder_params]}   # as piezo_sim.graph
-    if lock:
-        extra["plant"] = ["lockstep:=true", "use_sim_time:=true", f"steps:={steps}"]
-        extra["trajectory"] = ["use_sim_time:=true", "cycles:=1000"]
-        extra["controller"] = ["use_sim_time:=true"]
+    if lock:   # exactly as piezo_sim.graph starts a lockstep loop
+        from piezo_sim.graph import lockstep_params, param_assignments
+        lp = {name: param_assignments(p) for name, p in lockstep_params(steps).items()}
+        if not sent_ahead:
+            lp["trajectory_publisher"] = lp["robust_adaptive_controller"] = []
+        extra["plant"] = ["use_sim_time:=true"] + lp["piezo_plant"]
+        extra["trajectory"] = ["use_sim_time:=true", "cycles:=1000"] + lp["trajectory_publisher"]
+        extra["controller"] = ["use_sim_time:=true"] + lp["robust_adaptive_controller"]
     else:
         extra["trajectory"] = ["cycles:=1000"]
     logs = {}
@@ -491,38 +498,69 @@ def analyse_lockstep(res: dict, steps: int) -> dict:
             "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
 
 
-def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: int,
-                   log=None) -> dict:
-    """Lockstep steps/s without and with the recorder (its default topics, its own process,
-    ``nice_middleware`` on as ``piezo_sim.graph --record`` starts it in lockstep),
-    in alternating pairs so that a change of the machine's load hits both; the first plain
-    run is the lockstep measurement itself. Cost = 1 - median(with / without) over the pairs.
-    The bags are read back: recorded position messages must equal the steps."""
+def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, variant,
+                label: str, log=None) -> dict:
+    """Lockstep steps/s of the graph as ``python -m piezo_sim.graph`` runs it and of a variant
+    (``variant(i)`` = ``run_graph`` keyword arguments of pair ``i``), in alternating pairs so
+    that a change of the machine's load hits both halves of a pair; the first plain run is
+    ``first`` (the lockstep measurement itself). ``ratios`` = variant / plain per pair."""
     import statistics
     log = log or (lambda s: None)
-    plain, rec, counts = [], [], []
+    plain, other, last = [], [], None
     for i in range(pairs):
         if i == 0:
-            p = plain_first
+            p = first
         else:
-            log(f"[ros] lockstep without the recorder, pair {i + 1}/{pairs}")
+            log(f"[ros] lockstep, pair {i + 1}/{pairs}: as piezo_sim.graph runs it")
             r = run_graph(tmp, domain, "lockstep", steps=steps)
             p = analyse_lockstep(r, steps) if r["ok"] else r
-        bag = os.path.join(tmp, f"recording_{i}", "bag")
-        log(f"[ros] lockstep with the recorder, pair {i + 1}/{pairs}")
-        r = run_graph(tmp, domain, "lockstep", steps=steps, record=bag)
+        log(f"[ros] lockstep, pair {i + 1}/{pairs}: {label}")
+        r = run_graph(tmp, domain, "lockstep", steps=steps, **variant(i))
         q = dict(analyse_lockstep(r, steps), exit_codes=r["exit_codes"]) if r["ok"] else r
         if not (p.get("ok") and q.get("ok")):
             return {"ok": False, "reason": p.get("reason") or q.get("reason")}
         plain.append(p["steps_per_s"])
-        rec.append(q["steps_per_s"])
-        counts.append(_bag_count(bag, "/position"))
-    ratios = [b / a for a, b in zip(plain, rec)]
-    ratio = statistics.median(ratios)
+        other.append(q["steps_per_s"])
+        last = q
+    ratios = [b / a for a, b in zip(plain, other)]
     return {"ok": True, "pairs": pairs, "steps": steps, "plain_steps_per_s": plain,
-            "recorded_steps_per_s": rec, "ratios": ratios, "median_ratio": ratio,
-            "cost": 1.0 - ratio, "recorded_positions": counts,
-            "recorder_cpu_share": q["cpu_share"].get("recorder")}
+            "variant_steps_per_s": other, "ratios": ratios,
+            "median_ratio": statistics.median(ratios), "last_variant": last}
+
+
+def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: int,
+                   log=None) -> dict:
+    """Lockstep steps/s without and with the recorder (its default topics, its own process,
+    ``nice_middleware`` on as ``piezo_sim.graph --record`` starts it in lockstep), in
+    :func:`alternating` pairs. Cost = 1 - median(with / without) over the pairs. The bags are
+    read back: recorded position messages must equal the steps."""
+    bags = [os.path.join(tmp, f"recording_{i}", "bag") for i in range(pairs)]
+    res = alternating(tmp, domain, steps, plain_first, pairs, lambda i: {"record": bags[i]},
+                      "with the recorder", log)
+    if not res["ok"]:
+        return res
+    last = res.pop("last_variant")
+    res["recorded_steps_per_s"] = res.pop("variant_steps_per_s")
+    res["cost"] = 1.0 - res["median_ratio"]
+    res["recorded_positions"] = [_bag_count(b, "/position") for b in bags]
+    res["recorder_cpu_share"] = last["cpu_share"].get("recorder")
+    return res
+
+
+def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
+                    log=None) -> dict:
+    """What sending the setpoints ahead buys: lockstep steps/s as ``piezo_sim.graph`` runs it
+    and without ``lead_samples``/``clock_from_position``, in :func:`alternating` pairs.
+    ``speedup`` = 1 / median(plain design / as run)."""
+    res = alternating(tmp, domain, steps, first, pairs, lambda i: {"sent_ahead": False},
+                      "setpoints on each /clock, controller reading /clock", log)
+    if not res["ok"]:
+        return res
+    last = res.pop("last_variant")
+    res["without_steps_per_s"] = res.pop("variant_steps_per_s")
+    res["speedup"] = 1.0 / res["median_ratio"]
+    res["without_cpu_share"] = last["cpu_share"]
+    return res
 
 
 def _bag_count(bag: str, topic: str) -> int | None:
@@ -562,6 +600,8 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
         else {k: v for k, v in ls.items() if k not in ("record", "cpu_trace")}
     out["recording"] = recording_cost(tmp, dom["lockstep"], steps, out["lockstep"],
                                       pairs=1 if quick else 3, log=log)
+    out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, out["lockstep"],
+                                        pairs=1 if quick else 3, log=log)
     for ex in PINGPONG_EXECUTORS:
         pp = out[f"pingpong_{ex}"]
         if out["lockstep"].get("ok") and pp.get("ok"):

@@ -56,6 +56,7 @@
     accelerations: [0.0, 0.0, 0.0]  # acceleration at each waypoint [m/s^2]
     cycles: 1  # times the pattern is run (one cycle is built; 10^9 cycles of the paper pattern are 19 years)
     start_time: 0.0  # time (clock of the node) the trajectory starts at [s]
+    lead_samples: 0  # use_sim_time only: on /clock t, publish the points up to t + lead_samples/fs as well, each stamped with its own time, so that a lockstep controller already holds the setpoint when the sample comes and a step is only the plant-controller round trip. Assumes /clock advances by 1/fs per tick; the point of any other tick (first, repeated, earlier, off the grid) is published at once and the lead restarts from it. The reader needs a setpoint backlog (the controller keeps one in sim time); 0: one point per tick, for the tick
 
 /**/robust_adaptive_controller:
   ros__parameters:
@@ -108,6 +109,7 @@
     sensor_timeout: 0.004  # no position for this long puts the loop in its safe state (default ten sample periods) [s]
     setpoint_timeout: 0.1  # no setpoint for this long holds the last position with zero velocity and acceleration [s]
     bumpless_start: true  # real time: the first output is safe_voltage (what a plant whose commands stopped ramps to) and the controller continues from it bumplessly, so a restarted controller takes over without a jump; false: the first output is the fresh controller's. Lockstep always starts fresh (it reproduces the in-process loop)
+    clock_from_position: false  # use_sim_time only: the node clock follows the stamp of each accepted position sample instead of /clock. A lockstep plant publishes /clock = the stamp of the sample it sends, so the time is the same and the step has one message fewer; the sensor_timeout watchdog then sees time pass only while samples come (in lockstep the plant's lockstep_timeout reports a stalled loop). Off: rclpy's /clock time source
 
 /**/recorder:
   ros__parameters:

@@ -7,7 +7,9 @@
 
 Arguments: ``namespace`` (default: none), ``use_sim_time`` (default: follows ``lockstep``),
 ``lockstep`` (default false), ``steps`` (lockstep: stop after that many samples, 0 = forever),
-``params_file`` (default: the installed ``config/paper.yaml``). In lockstep a namespaced axis
+``params_file`` (default: the installed ``config/paper.yaml``). Lockstep sets the parameters of
+``piezo_sim.graph.lockstep_params`` (the trajectory's ``lead_samples``, the controller's
+``clock_from_position``, the plant's ``lockstep`` and ``steps``). In lockstep a namespaced axis
 gets its own clock (``/clock`` remapped to ``<namespace>/clock``), as ``python -m piezo_sim.graph``
 does, so several axes can run side by side in one domain.
 """
@@ -42,11 +44,14 @@ def _nodes(context, *args, **kwargs):
                     parameters=[params_file, dict(common, **(extra or {}))],
                     remappings=remappings, output="screen", emulate_tty=True)
 
-    return [
-        node("piezo_plant", {"lockstep": lockstep, "steps": steps}),
-        node("trajectory_publisher"),
-        node("robust_adaptive_controller"),
-    ]
+    if lockstep:   # the parameters python -m piezo_sim.graph starts a lockstep loop with
+        from piezo_sim.graph import lockstep_params
+        extra = lockstep_params(steps)
+    else:
+        extra = {"piezo_plant": {"lockstep": False, "steps": steps}}
+    return [node(executable, extra.get(executable))
+            for executable in ("piezo_plant", "trajectory_publisher",
+                               "robust_adaptive_controller")]
 
 
 def generate_launch_description():

@@ -19,7 +19,10 @@ measurement's stamp ``t_k``, with the reference *for that stamp*:
   them by count); a copy of the last answered sample (the plant sends sample 0 again when its
   answer did not come) is answered again with the same voltage, without a new update. If the
   matching setpoint never comes (a bag without it), the pending sample is computed as in real
-  time as soon as a later setpoint or position shows it will not.
+  time as soon as a later setpoint or position shows it will not. The setpoint reader keeps
+  :data:`SETPOINT_READER_DEPTH` messages, so a trajectory publisher that sends its points
+  ahead of the clock (``lead_samples``) loses none. ``clock_from_position``: the node clock
+  follows the stamps of the accepted samples instead of ``/clock`` (see the parameter).
 * real time: the newest setpoint with stamp <= ``t_k``, extrapolated to ``t_k`` with its velocity
   and acceleration (``x + v dt + a dt^2/2``) over at most two sample periods; an older one is
   held (its position, zero velocity and acceleration). Older than ``setpoint_timeout``: the same
@@ -69,8 +72,8 @@ from trajectory_msgs.msg import JointTrajectory
 from piezo_control.law import RobustAdaptiveController, check_stability
 from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
-                                       SchemaParameters, guarded, loop_qos, main as run_main,
-                                       observe_qos, stamp_ns, OBSERVE_DEPTH)
+                                       SchemaParameters, SimClockFeed, guarded, loop_qos,
+                                       main as run_main, observe_qos, stamp_ns, OBSERVE_DEPTH)
 from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    controller_gains_from, make_controller)
 from piezo_control.timebase import period_ns, seconds, to_ns
@@ -80,6 +83,7 @@ NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
+SETPOINT_READER_DEPTH = 1024   # sync mode: > the trajectory's largest lead_samples burst (1001)
 
 
 class BadInput(ValueError):
@@ -212,8 +216,13 @@ class ControllerNode(Node):
         self._smsg = JointState()
         self._smsg.name = list(self.ctrl.TERM_NAMES) + list(STATE_EXTRA)
         self.create_subscription(JointState, "position", guarded(self, self._on_position), qos)
+        # sync mode: points sent ahead of the clock arrive in bursts; none may be dropped
+        sp_qos = loop_qos(v["qos_reliability"], max(v["qos_depth"], SETPOINT_READER_DEPTH)) \
+            if self.sync else qos
         self.create_subscription(JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
-                                 qos)
+                                 sp_qos)
+        # clock_from_position: the samples' stamps are the time; rclpy's /clock reader goes
+        self._sim_clock = SimClockFeed(self, active=self.sync and v["clock_from_position"])
         self.create_service(Trigger, "~/reset", guarded(self, self._srv_reset))
         self.create_service(SetBool, "~/enable", guarded(self, self._srv_enable))
         self._watchdog = None
@@ -305,6 +314,7 @@ class ControllerNode(Node):
                 return
             self.bad_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
             return
+        self._sim_clock.set(t_ns)
         self._last_rx_ns = self.get_clock().now().nanoseconds
         if self._safe_state:
             self._leave_safe_state()

@@ -150,6 +150,12 @@ CONTROLLER = Schema(
               "bumplessly, so a restarted controller takes over without a jump; false: the "
               "first output is the fresh controller's. Lockstep always starts fresh (it "
               "reproduces the in-process loop)", read_only=True),
+        Param("clock_from_position", False, "use_sim_time only: the node clock follows the "
+              "stamp of each accepted position sample instead of /clock. A lockstep plant "
+              "publishes /clock = the stamp of the sample it sends, so the time is the same and "
+              "the step has one message fewer; the sensor_timeout watchdog then sees time pass "
+              "only while samples come (in lockstep the plant's lockstep_timeout reports a "
+              "stalled loop). Off: rclpy's /clock time source", read_only=True),
     ],
     _build_controller,
     "The paper's robust adaptive law (eq. 46) on each position sample.",
@@ -187,7 +193,16 @@ TRAJECTORY_NAMES = tuple(p.name for p in _trajectory_params())
 
 TRAJECTORY = Schema(
     "trajectory_publisher",
-    common_params() + _trajectory_params(),
+    common_params() + _trajectory_params() + [
+        Param("lead_samples", 0, "use_sim_time only: on /clock t, publish the points up to "
+              "t + lead_samples/fs as well, each stamped with its own time, so that a lockstep "
+              "controller already holds the setpoint when the sample comes and a step is only "
+              "the plant-controller round trip. Assumes /clock advances by 1/fs per tick; the "
+              "point of any other tick (first, repeated, earlier, off the grid) is published "
+              "at once and the lead restarts from it. The reader needs a setpoint backlog "
+              "(the controller keeps one in sim time); 0: one point per tick, for the tick",
+              low=0, high=1000, read_only=True),
+    ],
     _build_trajectory,
     "Streams (x_d, x_d_dot, x_d_ddot) of the quintic trajectory, one point per sample.",
 )

@@ -14,8 +14,16 @@ Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions`
   not the time source's best-effort one, which is detached: this one sets the node clock) the
   point for that time is published, stamped with it;
   ``origin`` is 0 so the point for ``t_k`` is ``sample(seconds(t_k))``, bit for bit the value the
-  in-process loop uses.
-* ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time.
+  in-process loop uses. With ``lead_samples = L`` > 0 the points for ``t_k + T .. t_k + L T``
+  (``T = 1/fs``) are out too: on the first tick all of them, on each following tick of the
+  ``T`` grid the one new point ``t_k + L T``. The controller then holds sample ``k``'s setpoint
+  before the sample comes, and the step is only the plant-controller round trip (1.6x the
+  steps per second here, BENCHMARKS.md). A tick off that grid, repeated (the plant's resent
+  sample 0: a late reader may have missed the points) or going back publishes its own point and
+  the next ``L`` again. The last ``L`` points of a run are for samples that never come.
+* ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time (lockstep
+  with a lead: from the first point not yet published, ``L`` periods on; those already out
+  stay).
 * Parameter changes are validated like every node's; a new trajectory takes effect at the next
   ``~/restart`` (switching in the middle of a move would make the setpoint jump).
 """
@@ -52,7 +60,9 @@ class TrajectoryNode(Node):
         self.period_ns = period_ns(v["fs"])
         self._rate = RateMeter(seconds(self.period_ns))
         self.published = 0
-        self._last_clock_ns = 0
+        self._last_clock_ns = None
+        self.lead = v["lead_samples"]
+        self._next_ns = None           # lockstep: stamp of the first point not yet published
 
         self.pub = self.create_publisher(
             JointTrajectory, "setpoint",
@@ -102,8 +112,18 @@ class TrajectoryNode(Node):
     def _on_clock(self, msg) -> None:
         t_ns = stamp_ns(msg.clock)
         self._sim_clock.set(t_ns)
-        self._last_clock_ns = t_ns
-        self.publish_at(t_ns)
+        last, self._last_clock_ns = self._last_clock_ns, t_ns
+        period = self.period_ns
+        nxt = self._next_ns
+        if nxt is None or t_ns <= last or t_ns >= nxt or (nxt - t_ns) % period:
+            # first tick, repeated or earlier, beyond the points out, or off the 1/fs grid
+            self.publish_at(t_ns)
+            nxt = t_ns + period
+        end = t_ns + self.lead * period
+        while nxt <= end:
+            self.publish_at(nxt)
+            nxt += period
+        self._next_ns = nxt
 
     def _on_tick(self) -> None:
         self.publish_at(self.get_clock().now().nanoseconds)
@@ -111,7 +131,12 @@ class TrajectoryNode(Node):
     def _srv_restart(self, request, response):
         if self._next_traj is not None:
             self.traj, self._next_traj = self._next_traj, None
-        now = self._last_clock_ns if self.sync else self.get_clock().now().nanoseconds
+        if self.sync:
+            now = self._last_clock_ns or 0
+            if self._next_ns is not None:   # points already out for later ticks stay
+                now = max(now, self._next_ns - self.period_ns)
+        else:
+            now = self.get_clock().now().nanoseconds
         self.origin_ns = now
         response.success = True
         response.message = f"restarted at t = {seconds(now):.9f} s ({self.traj.duration:g} s)"
@@ -127,6 +152,7 @@ class TrajectoryNode(Node):
             ("rate_hz", rate), ("published", self.published),
             ("max_interval_s", self._rate.max_interval), ("late_ticks", self._rate.late),
             ("pending_new_trajectory", self._next_traj is not None),
+            ("lead_samples", self.lead),
             ("callback_errors", self.callback_errors),
         ]
 

@@ -8,7 +8,9 @@ closed_loop.launch.py`` (launch is not installable here).
     python -m piezo_sim.graph --config config/paper.yaml --json --record runs/paper
 
 Each node is started as ``sys.executable -m <module> --ros-args --params-file CONFIG -r
-__ns:=NS -p use_sim_time:=... [-p lockstep:=true -p steps:=N]``, with
+__ns:=NS -p use_sim_time:=...`` and, in lockstep, the parameters of :func:`lockstep_params`
+(plant ``lockstep:=true steps:=N``, trajectory ``lead_samples:=4``, controller
+``clock_from_position:=true``), with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the environment says otherwise. In lockstep a
 namespaced axis gets its own clock (``-r /clock:=/NS/clock``): ``/clock`` is one global topic, and
 three plants ticking it would drive each other's trajectories.
@@ -130,6 +132,19 @@ def _overrides_file(axis: Axis, directory: str) -> str | None:
     return path
 
 
+LOCKSTEP_LEAD = 4   # lockstep: trajectory points sent ahead of the clock (lead_samples)
+
+
+def lockstep_params(steps: int = 0) -> dict:
+    """Node name -> the parameters, besides ``use_sim_time: true``, of a lockstep loop: the plant
+    steps on each answer (``steps`` samples, 0 = forever) and is the clock; the trajectory sends
+    its points :data:`LOCKSTEP_LEAD` samples ahead and the controller takes the time from the
+    samples, so that a step is only the plant-controller round trip (BENCHMARKS.md)."""
+    return {"piezo_plant": {"lockstep": True, "steps": int(steps)},
+            "trajectory_publisher": {"lead_samples": LOCKSTEP_LEAD},
+            "robust_adaptive_controller": {"clock_from_position": True}}
+
+
 def node_command(module: str, params_files: Sequence[str], namespace: str, use_sim_time: bool,
                  params: Mapping[str, Any] | None = None,
                  remaps: Sequence[tuple] = ()) -> list:
@@ -141,12 +156,15 @@ def node_command(module: str, params_files: Sequence[str], namespace: str, use_s
         cmd += ["-r", f"__ns:={namespace}"]
     for a, b in remaps:
         cmd += ["-r", f"{a}:={b}"]
-    cmd += ["-p", f"use_sim_time:={'true' if use_sim_time else 'false'}"]
-    for k, v in (params or {}).items():
-        if isinstance(v, bool):
-            v = "true" if v else "false"
-        cmd += ["-p", f"{k}:={v}"]
+    for a in param_assignments(dict({"use_sim_time": use_sim_time}, **(params or {}))):
+        cmd += ["-p", a]
     return cmd
+
+
+def param_assignments(params: Mapping[str, Any]) -> list:
+    """``name:=value`` for each parameter, as ``-p`` takes it (booleans as true/false)."""
+    return [f"{k}:={('true' if v else 'false') if isinstance(v, bool) else v}"
+            for k, v in params.items()]
 
 
 def child_env(base: Mapping[str, str] | None = None) -> dict:
@@ -320,7 +338,7 @@ class _Collector:
 
     def complete(self, steps: int) -> bool:
         return (self.done and len(self.truth) >= steps and len(self.position) >= steps
-                and len(self.setpoint) >= steps and len(self.state) >= steps
+                and len(self.setpoint) >= steps + LOCKSTEP_LEAD and len(self.state) >= steps
                 and len(self.voltage) >= steps)
 
     def counts(self) -> dict:
@@ -337,12 +355,14 @@ def _lockstep_result(c: _Collector, axis: Axis, cfg: Config, steps: int) -> Axis
     name = axis.ns or "/"
     counts = c.counts()
     extra = counts.pop("voltage") - steps    # answers to sample 0 sent again (plant_node)
-    if counts != {k: steps for k in counts} or extra < 0:
-        raise GraphError(f"axis '{name}': expected {steps} samples per topic, got "
+    # the trajectory's last LOCKSTEP_LEAD points are for samples that never come
+    expected = dict({k: steps for k in counts}, setpoint=steps + LOCKSTEP_LEAD)
+    if counts != expected or extra < 0:
+        raise GraphError(f"axis '{name}': expected {expected} distinct stamps per topic, got "
                          f"{c.counts()} (lost or extra messages)")
     t_ns = np.array([k for k, _ in c.truth], dtype=np.int64)
     stamps = t_ns.tolist()
-    if not (stamps == sorted(c.position) == sorted(c.setpoint) == sorted(c.state)):
+    if not (stamps == sorted(c.position) == sorted(c.setpoint)[:steps] == sorted(c.state)):
         raise GraphError(f"axis '{name}': ground_truth, position, setpoint and state stamps "
                          "differ")
     names = c.truth_names
@@ -471,8 +491,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
             # unanswered sample 0 and every writer is transient-local, so neither the loop nor
             # this runner can miss a sample (see plant_node and ros_support).
             for name, module in NODES:
-                params = {"lockstep": lockstep, "steps": steps if lockstep else 0} \
-                    if name == "piezo_plant" else {}
+                params = lockstep_params(steps)[name] if lockstep else {}
                 children.append(Child(f"{a.ns}/{name}", node_command(
                     module, files, a.ns, lockstep, params, remaps), env, log_dir))
         last_progress = 0.0

@@ -22,8 +22,10 @@ stage at a stale voltage), WARN on ``/diagnostics``; it follows the commands aga
 return.
 
 Lockstep (``lockstep: true``, ``use_sim_time: true`` on every node): the plant is the clock.
-For sample ``k`` it publishes ``/clock`` = ``t_k`` and then ``position``/``~/ground_truth`` at
-``t_k``; the controller answers each position with exactly one ``voltage``, so *the first voltage
+For sample ``k`` it publishes ``position`` at ``t_k``, then ``/clock`` = ``t_k`` and
+``~/ground_truth``: the sample first, as it is the one the controller waits for (the trajectory
+node has sent its setpoint ahead, ``lead_samples``, or sends it on this ``/clock``: the
+controller matches the two by stamp, whichever comes first); the controller answers each position with exactly one ``voltage``, so *the first voltage
 received after publishing sample k is the answer to sample k* (one message in flight per topic,
 reliable QoS: nothing can overtake or be lost once the endpoints are matched). Only then does
 the stage step and sample ``k+1`` go out: the run is the in-process loop
@@ -180,25 +182,28 @@ class PlantNode(Node):
 
     # -- publishing ---------------------------------------------------------------------------
     def _publish_sample(self, t_ns: int) -> None:
-        """Measure the stage and publish the sample (and, in lockstep, /clock first)."""
+        """Measure the stage and publish the sample (then, in lockstep, /clock), then the
+        ground truth: the controller's input first, the rest while it computes."""
         stage = self.stage
-        if self.pub_clock is not None:
+        clock = self.pub_clock
+        if clock is not None:
             self._sim_clock.set(t_ns)      # this node's own clock, without a /clock round trip
             set_stamp(self._cmsg.clock, t_ns)
-            self.pub_clock.publish(self._cmsg)
         y = stage.measure()
         p = self._pmsg
         set_stamp(p.header.stamp, t_ns)
         p.position = [y]
-        g = self._gmsg
-        g.header.stamp = p.header.stamp
-        gt = stage.ground_truth()
-        g.position = [gt[n] for n in TRUTH_FROM_STAGE] + [y]
         if not self.lockstep:
             if self._awaiting is not None:    # no command came between the last sample and this
                 self.missed_commands += 1
             self._awaiting = self.get_clock().now().nanoseconds   # the acquisition instant
         self.pub_position.publish(p)
+        if clock is not None:
+            clock.publish(self._cmsg)
+        g = self._gmsg
+        g.header.stamp = p.header.stamp
+        gt = stage.ground_truth()
+        g.position = [gt[n] for n in TRUTH_FROM_STAGE] + [y]
         self.pub_truth.publish(g)
         self.samples += 1
         self._k += 1

@@ -21,7 +21,7 @@ import time
 
 import pytest
 
-from piezo_sim.graph import Child
+from piezo_sim.graph import Child, lockstep_params, param_assignments
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -75,6 +75,12 @@ def node_env(domain: int) -> dict:
                PYTHONUNBUFFERED="1")
     env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
+
+
+def lockstep_args(node_name: str, steps: int = 0) -> list:
+    """``-p`` values (``name:=value``) that put one node of the loop into lockstep, exactly as
+    ``piezo_sim.graph`` starts it (``lockstep_params``); ``use_sim_time`` not included."""
+    return param_assignments(lockstep_params(steps)[node_name])
 
 
 class NodeProcess(Child):

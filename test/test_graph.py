@@ -20,7 +20,8 @@ pytest.importorskip("rclpy")
 
 from piezo_control.metrics import meets_paper  # noqa: E402
 from piezo_control.schemas import CONTROLLER, TRAJECTORY, make_controller  # noqa: E402
-from piezo_sim.graph import Axis, axis_config, run_graph  # noqa: E402
+from piezo_control.timebase import seconds  # noqa: E402
+from piezo_sim.graph import LOCKSTEP_LEAD, Axis, axis_config, run_graph  # noqa: E402
 from piezo_sim.loop import run  # noqa: E402
 from piezo_sim.schema import PLANT  # noqa: E402
 
@@ -76,7 +77,9 @@ def test_graph_meets_the_paper_figures_and_every_node_exits_0(paper_run):
     assert meets_paper(graph.metrics), graph.metrics
     counts = dict(graph.counts)
     assert counts.pop("voltage") >= 1506     # more only if the plant had to resend sample 0
-    assert counts == {"ground_truth": 1506, "position": 1506, "setpoint": 1506, "state": 1506}
+    # the trajectory sends its points LOCKSTEP_LEAD samples ahead: the last ones have no sample
+    assert counts == {"ground_truth": 1506, "position": 1506, "setpoint": 1506 + LOCKSTEP_LEAD,
+                      "state": 1506}
     assert graph.exit_codes == {"piezo_plant": 0, "trajectory_publisher": 0,
                                 "robust_adaptive_controller": 0}
     print(f"lockstep: {graph.metrics['steps_per_second']:.0f} steps/s")
@@ -414,6 +417,90 @@ def test_trajectory_restart_starts_again_from_the_current_time(config, node_proc
     assert tick(300_400_000) == (5e-6, 0.0)           # 0.4 ms into the restarted trajectory
     stamp = got[-1].header.stamp
     assert (stamp.sec, stamp.nanosec) == (0, 300_400_000)   # stamped with the clock
+
+
+def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, node_procs,
+                                                                   ros_probe):
+    """lead_samples = 3: the first tick sends its point and the next three; a tick on the 1/fs
+    grid sends the one new point; a repeated tick (the plant's resent sample 0) sends the
+    window again; an off-grid tick its own point and a new window; ~/restart starts the new
+    trajectory at the first point not yet out. Each point is Trajectory.sample at its stamp."""
+    from rosgraph_msgs.msg import Clock
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory
+    node_procs(TRAJECTORY_MOD, *ros_args(config, "lead_samples:=3", sim=True), name="trajectory")
+    got = []
+    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
+    pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 1, what="the trajectory publisher")
+    traj = TRAJECTORY.build(TRAJECTORY.section_of(yaml.safe_load(open(config))))
+    T = PERIOD_NS
+
+    def clock(t_ns):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
+        pub.publish(m)
+
+    def stamp(p):
+        return p.header.stamp.sec * 1_000_000_000 + p.header.stamp.nanosec
+
+    def stamps_after(t_ns, n):
+        """/clock = t_ns; the stamps of the points that came (n expected, and no more)."""
+        start = len(got)
+        clock(t_ns)
+        ros_probe.spin_until(lambda: len(got) >= start + n, timeout=5.0,
+                             what=f"{n} points after /clock = {t_ns} ns")
+        ros_probe.spin_for(0.1)
+        return [stamp(p) for p in got[start:]], got[start:]
+
+    t0 = 120_000_000      # in the first move (0.1 .. 0.151 s): every point differs
+
+    def first_window():   # the first tick may be lost while the reader matches: sent again,
+        clock(t0)         # it is a repeated tick, which sends the same window
+        ros_probe.spin_for(0.1)
+        return len(got) >= 4
+    ros_probe.spin_until(first_window, what="the first window")
+    assert [stamp(p) for p in got] in ([t0, t0 + T, t0 + 2 * T, t0 + 3 * T] * r
+                                       for r in range(1, 100))
+    assert stamps_after(t0 + T, 1)[0] == [t0 + 4 * T]            # on the grid: one new point
+    assert stamps_after(t0 + T, 4)[0] == [t0 + T + j * T for j in range(4)]   # repeated
+    off = t0 + 2 * T + 123
+    assert stamps_after(off, 4)[0] == [off + j * T for j in range(4)]         # off the grid
+    for p in got:
+        pt = p.points[0]
+        assert (pt.positions[0], pt.velocities[0], pt.accelerations[0]) == \
+            traj.sample(seconds(stamp(p)))
+    # ~/restart: the points already out stay; the new trajectory starts at the first one not
+    # out yet (off + 4T), so that point is sample(0) and the next one sample(T)
+    assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
+    stamps, new = stamps_after(off + T, 1)
+    assert stamps == [off + 4 * T]
+    assert new[0].points[0].positions[0] == traj.sample(seconds(T))[0] == 5e-6
+
+
+def test_clock_from_position_the_controller_takes_its_time_from_the_samples(config, node_procs,
+                                                                          ros_probe):
+    """No /clock reader; the node clock (its /diagnostics stamp) is the last sample's stamp."""
+    node_procs(CONTROLLER_MOD, *ros_args(config, "clock_from_position:=true",
+                                         "diagnostics_period:=0.05", sim=True),
+               name="controller")
+    from diagnostic_msgs.msg import DiagnosticArray
+    stamps = []
+
+    def on(msg):
+        if any(st.name.endswith("robust_adaptive_controller") for st in msg.status):
+            stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+    ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
+    loop = FakeLoop(ros_probe)
+    loop.connect()
+    readers = [i.node_name for i in ros_probe.node.get_subscriptions_info_by_topic("/clock")]
+    assert "robust_adaptive_controller" not in readers, readers
+    for k in (2500, 2501):                   # 1.0 s and 1.0004 s of simulated time
+        loop.sample(k, 5e-6, 6e-6)
+    n = len(stamps)
+    ros_probe.spin_until(lambda: len(stamps) > n, what="a report after the samples")
+    assert stamps[-1] == 2501 * PERIOD_NS
 
 
 def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):

@@ -13,7 +13,8 @@ pytest.importorskip("rosbags")
 from rosbags.rosbag2 import Reader  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from conftest import NodeProcess, node_env  # noqa: E402  (the shared ROS test helpers)
+from conftest import NodeProcess, lockstep_args, node_env  # noqa: E402  (shared ROS helpers)
+from piezo_sim.graph import LOCKSTEP_LEAD  # noqa: E402
 from piezo_control import recorder  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -265,6 +266,9 @@ sys.exit(plant_node.main())
 GRAPH_STEPS = 400   # 0.16 s: the initial dwell and the start of the first move
 GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controller/state",
                 "/piezo_plant/ground_truth")
+# what the lockstep nodes publish in GRAPH_STEPS samples (see test_graph_run_records_...)
+GRAPH_COUNTS = dict({t: GRAPH_STEPS for t in GRAPH_TOPICS},
+                    **{"/setpoint": GRAPH_STEPS + LOCKSTEP_LEAD})
 
 
 def _node_args(*params):
@@ -289,15 +293,15 @@ def graph_run(tmp_path_factory, domain_allocator):
     procs = {}
     try:
         wait_for_text(rec, "recording into")
-        procs["controller"] = NodeProcess("piezo_control.controller_node", _node_args(), domain,
-                                          tmp, "controller")
-        procs["trajectory"] = NodeProcess("piezo_control.trajectory_node", _node_args(), domain,
-                                          tmp, "trajectory")
+        procs["controller"] = NodeProcess("piezo_control.controller_node", _node_args(
+            *lockstep_args("robust_adaptive_controller")), domain, tmp, "controller")
+        procs["trajectory"] = NodeProcess("piezo_control.trajectory_node", _node_args(
+            *lockstep_args("trajectory_publisher")), domain, tmp, "trajectory")
         with pytest.MonkeyPatch.context() as mp:   # the plant process gets the gate
             mp.setenv("PYTHONPATH", str(tmp) + os.pathsep + os.environ.get("PYTHONPATH", ""))
             mp.setenv("PIEZO_TEST_GATE", str(gate))
             procs["plant"] = NodeProcess("gated_plant", _node_args(
-                "lockstep:=true", f"steps:={GRAPH_STEPS}"), domain, tmp, "plant")
+                *lockstep_args("piezo_plant", GRAPH_STEPS)), domain, tmp, "plant")
         wait_for_text(rec, "ready: every topic subscribed and matched", timeout=40)
         gate.write_text("go")
         wait_for_text(procs["plant"], f"{GRAPH_STEPS} samples done", timeout=60)
@@ -321,10 +325,11 @@ def test_graph_run_every_node_exits_0(graph_run):
 
 def test_graph_run_records_every_published_message(graph_run):
     # in lockstep the plant publishes exactly `steps` samples; the controller answers each with
-    # one voltage and one state, the trajectory publishes one setpoint per /clock tick
+    # one voltage and one state; the trajectory publishes one setpoint per sample and, as it
+    # sends them LOCKSTEP_LEAD samples ahead, that many for samples that never come
     with Reader(graph_run["bag"]) as r:
         counts = {t: info.msgcount for t, info in r.topics.items()}
-    assert {t: counts.get(t) for t in GRAPH_TOPICS} == {t: GRAPH_STEPS for t in GRAPH_TOPICS}
+    assert {t: counts.get(t) for t in GRAPH_TOPICS} == GRAPH_COUNTS
     assert counts.get("/diagnostics", 0) >= 1
 
 
@@ -338,10 +343,11 @@ def test_graph_run_stamps_are_monotonic_sim_time(graph_run):
             stamps.append(h.sec * 10**9 + h.nanosec)
     assert stamps == [k * 400_000 for k in range(GRAPH_STEPS)]
     assert bag_t == sorted(bag_t)
-    # The plant publishes /clock = t_k, then the sample stamped t_k: the recorder's clock reads
-    # t_k when the sample arrives, less if its time source (another reader, another topic) is
-    # behind on a loaded machine, more if the sample had to be repaired (reliable resend). Sim
-    # time, never past the run's end; behind by more than one tick only now and then.
+    # The plant publishes the sample stamped t_k, then /clock = t_k: the recorder's clock reads
+    # t_(k-1) or t_k when the sample arrives (two topics, no order between them), less if its
+    # /clock reader is behind on a loaded machine, more if the sample had to be repaired
+    # (reliable resend). Sim time, never past the run's end; behind by more than one tick only
+    # now and then.
     assert all(0 <= t <= (GRAPH_STEPS - 1) * 400_000 for t in bag_t)
     behind = [s - t for s, t in zip(stamps, bag_t) if s - t > 400_000]
     assert len(behind) <= GRAPH_STEPS // 10, behind[:20]
@@ -372,7 +378,7 @@ def test_graph_run_is_readable_by_the_mcap_reader(graph_run):
         for _, channel, _ in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
         stats = reader.get_summary().statistics
-    assert {t: counts.get(t) for t in GRAPH_TOPICS} == {t: GRAPH_STEPS for t in GRAPH_TOPICS}
+    assert {t: counts.get(t) for t in GRAPH_TOPICS} == GRAPH_COUNTS
     assert stats.message_count == sum(counts.values())
 
 

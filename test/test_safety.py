@@ -40,12 +40,13 @@ pytest.importorskip("rclpy")
 
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st  # noqa: E402
 
-from conftest import ROOT  # noqa: E402
+from conftest import ROOT, lockstep_args  # noqa: E402
 from piezo_control.law import Gains, RobustAdaptiveController  # noqa: E402
 from piezo_control.params import ParamError  # noqa: E402
 from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
 from piezo_control.timebase import seconds  # noqa: E402
 from piezo_control.trajectory import Trajectory  # noqa: E402
+from piezo_sim.graph import LOCKSTEP_LEAD  # noqa: E402
 from piezo_sim.loop import Config, run  # noqa: E402
 from piezo_sim.plant import StageParams  # noqa: E402
 from piezo_sim.schema import PLANT as PLANT_SCHEMA  # noqa: E402
@@ -1428,15 +1429,15 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
         procs[f"{ns}/recorder"] = node_procs(
             RECORDER_MOD, *ros_args(f"output:={tmp_path / ('bag_' + ns)}", sim=True, config=None,
                                     remaps=remaps), name=f"recorder_{ns}")
-        procs[f"{ns}/{CTRL}"] = node_procs(CONTROLLER_MOD, *ros_args(sim=True, remaps=remaps),
-                                           name=f"controller_{ns}")
-        procs[f"{ns}/{TRAJ}"] = node_procs(TRAJECTORY_MOD, *ros_args(sim=True, remaps=remaps),
-                                           name=f"trajectory_{ns}")
+        procs[f"{ns}/{CTRL}"] = node_procs(CONTROLLER_MOD, *ros_args(
+            *lockstep_args(CTRL), sim=True, remaps=remaps), name=f"controller_{ns}")
+        procs[f"{ns}/{TRAJ}"] = node_procs(TRAJECTORY_MOD, *ros_args(
+            *lockstep_args(TRAJ), sim=True, remaps=remaps), name=f"trajectory_{ns}")
         with pytest.MonkeyPatch.context() as mp:   # only the plant gets the gate
             mp.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
             mp.setenv("PIEZO_TEST_GATE", str(gate))
             procs[f"{ns}/{PLANT}"] = node_procs("gated_plant", *ros_args(
-                "lockstep:=true", f"steps:={steps}", sim=True, remaps=remaps),
+                *lockstep_args(PLANT, steps), sim=True, remaps=remaps),
                 name=f"plant_{ns}")
         ros_probe.node.create_subscription(Bool, f"/{ns}/recorder/ready",
                                            lambda m, ns=ns: ready.__setitem__(ns, m.data),
@@ -1505,11 +1506,12 @@ def check_load(result, tmp_path, steps, bound_kib):
         # the trajectory's setpoints, one state per computed sample, >= one voltage per sample
         assert got["position"] == steps + resends
         assert got[f"{PLANT}/ground_truth"] == steps
-        assert got["setpoint"] == int(pub["trajectory"]["published"]) >= steps
+        # the trajectory sends its points LOCKSTEP_LEAD ahead: the last ones have no sample
+        assert got["setpoint"] == int(pub["trajectory"]["published"]) >= steps + LOCKSTEP_LEAD
         assert got[f"{CTRL}/state"] == int(pub["controller"]["samples"]) == steps
         assert got["voltage"] >= steps
         if resends == 0:
-            assert got["voltage"] == got["setpoint"] == steps
+            assert got["voltage"] == got["setpoint"] - LOCKSTEP_LEAD == steps
         rec = procs[f"{ns}/recorder"].stderr()
         assert "none lost" in rec and "LOST" not in rec, rec[-2000:]
 
