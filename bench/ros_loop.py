@@ -36,6 +36,7 @@ import sys
 import time
 
 from bench.common import REPO
+from piezo_control.timebase import set_stamp, stamp_ns
 
 PY = sys.executable
 NODE_MODULES = {
@@ -168,7 +169,7 @@ def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int 
 
     def send():
         t_ns = time.time_ns()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        set_stamp(msg.header.stamp, t_ns)
         msg.position[0] = float(state["k"])
         pub.publish(msg)
 
@@ -258,11 +259,11 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
 
     def on_pos(msg):
         pos_arrival.append(time.time_ns())
-        pos_stamp.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+        pos_stamp.append(stamp_ns(msg.header.stamp))
 
     def on_state(msg):
         st_arrival.append(time.time_ns())
-        st_stamp.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+        st_stamp.append(stamp_ns(msg.header.stamp))
 
     def on_diag(msg):
         t = time.time_ns()

@@ -44,7 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from piezo_control.metrics import format_table, tracking_metrics
-from piezo_control.timebase import seconds, stamp_to_ns
+from piezo_control.messages import BadInput, parse_position, parse_setpoint
+from piezo_control.timebase import seconds, stamp_ns
 
 PAPER_BOUNDARY_LAYER = 0.16  # Delta (m/s), Section VI
 DEFAULT_V_MIN = -20.0        # amplifier output range (V), Section VI
@@ -189,10 +190,6 @@ def _check_needed(topics: Topics, path: str, topic_types: dict) -> None:
                             + "; ".join(missing) + f" (it has: {have})")
 
 
-def _stamp(header) -> int:
-    return stamp_to_ns(header.stamp.sec, header.stamp.nanosec)
-
-
 def load_bag(path: str, namespace: str | None = None) -> BagData:
     """Read ``path`` and rebuild the per-sample arrays; raise :class:`AnalysisError` if it can't."""
     from rosbags.typesys import Stores, get_typestore
@@ -220,37 +217,38 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
         truth: dict = {}        # stamp -> (x, x_dot)
         voltage: list = []      # (bag time, volts)
         duplicates = 0
+        ignored = 0             # position/setpoint messages the controller would ignore
+
+        def parse(role, msg):
+            return (parse_position if role == "position" else parse_setpoint)(msg, None)
         for conn, bag_t, raw in reader.messages(connections=conns):
             role = roles[conn.topic]
             msg = deser(raw, conn.msgtype)
-            if role == "position":
-                if not len(msg.position):
+            if role in ("position", "setpoint"):
+                try:     # the controller's rules: what it ignored is no sample here either
+                    got = parse(role, msg)
+                except BadInput:
+                    ignored += 1
                     continue
-                k = _stamp(msg.header)
-                duplicates += k in position
-                position.setdefault(k, float(msg.position[0]))
-                position_order.append((bag_t, k))
-            elif role == "setpoint":
-                if not msg.points:
-                    continue
-                p = msg.points[0]
-                k = _stamp(msg.header) + stamp_to_ns(p.time_from_start.sec,
-                                                     p.time_from_start.nanosec)
-                v = float(p.velocities[0]) if len(p.velocities) else 0.0
-                a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
-                setpoint.setdefault(k, (float(p.positions[0]), v, a))
+                if role == "position":
+                    k = got[0]
+                    duplicates += k in position
+                    position.setdefault(k, got[1])
+                    position_order.append((bag_t, k))
+                else:
+                    setpoint.setdefault(got[0], got[1:])
             elif role == "state":
                 names = tuple(msg.name)
                 if not state_names:
                     state_names = names
                 if names == state_names:
-                    state.setdefault(_stamp(msg.header), np.array(msg.position, dtype=float))
+                    state.setdefault(stamp_ns(msg.header.stamp), np.array(msg.position, dtype=float))
             elif role == "ground_truth":
                 names = list(msg.name)
                 if "x" in names:
                     i = names.index("x")
                     j = names.index("x_dot") if "x_dot" in names else None
-                    k = _stamp(msg.header)
+                    k = stamp_ns(msg.header.stamp)
                     truth.setdefault(k, (float(msg.position[i]),
                                          float(msg.position[j]) if j is not None else math.nan))
                     truth_order.append((bag_t, k))
@@ -259,11 +257,11 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
     finally:
         reader.close()
     return _assemble(path, topics, position, position_order or truth_order, setpoint, state,
-                     state_names, truth, voltage, duplicates)
+                     state_names, truth, voltage, duplicates, ignored)
 
 
 def _assemble(path, topics, position, position_order, setpoint, state, state_names, truth,
-              voltage, duplicates) -> BagData:
+              voltage, duplicates, ignored) -> BagData:
     notes = []
     source = truth if truth else position
     x_source = "ground_truth" if truth else "measured"
@@ -277,6 +275,9 @@ def _assemble(path, topics, position, position_order, setpoint, state, state_nam
             f"{len(setpoint)} setpoints)")
     if duplicates:
         notes.append(f"{duplicates} position messages repeat an earlier stamp (first one kept)")
+    if ignored:
+        notes.append(f"{ignored} position/setpoint messages ignored (empty, non-finite, several "
+                     "joints: the controller ignores them too)")
     t_ns = np.array(stamps, dtype=np.int64)
     # Time from the first sample (lockstep starts at 0, so this is the runner's own time base;
     # a real-time bag's stamps are epoch times, which make unreadable axes).

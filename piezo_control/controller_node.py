@@ -59,7 +59,6 @@ then ``schemas.STATE_EXTRA_DOCS``; the README tables them.
 from __future__ import annotations
 
 import copy
-import math
 from array import array
 from collections import deque
 
@@ -70,10 +69,11 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from piezo_control.law import RobustAdaptiveController, check_stability
+from piezo_control.messages import BadInput, parse_position, parse_setpoint
 from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
                                        SchemaParameters, SimClockFeed, guarded, loop_qos,
-                                       main as run_main, observe_qos, stamp_ns, OBSERVE_DEPTH)
+                                       main as run_main, observe_qos, OBSERVE_DEPTH)
 from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    controller_gains_from, make_controller)
 from piezo_control.timebase import period_ns, seconds, to_ns
@@ -84,55 +84,6 @@ STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
 SETPOINT_READER_DEPTH = 1024   # sync mode: > the trajectory's largest lead_samples burst (1001)
-
-
-class BadInput(ValueError):
-    """A message that is ignored: ``reason`` (the counter key) and ``detail``."""
-
-    def __init__(self, reason: str, detail: str = ""):
-        self.reason = reason
-        self.detail = detail
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-
-
-def parse_position(msg, joint: str) -> tuple:
-    """``(t_ns, x)`` of a ``position`` JointState, or :class:`BadInput`."""
-    pos = msg.position
-    names = msg.name
-    if len(pos) == 0:
-        raise BadInput("empty position array")
-    if len(pos) > 1 or len(names) > 1:
-        raise BadInput("several joints", f"names={list(names)}, {len(pos)} positions")
-    if len(names) == 0:
-        raise BadInput("missing joint name", f"expected '{joint}'")
-    if names[0] != joint:
-        raise BadInput("another joint", f"'{names[0]}' (expected '{joint}')")
-    x = float(pos[0])
-    if not math.isfinite(x):
-        raise BadInput("non-finite position", repr(x))
-    return stamp_ns(msg.header.stamp), x
-
-
-def parse_setpoint(msg, joint: str) -> tuple:
-    """``(t_ns, x_d, x_d_dot, x_d_ddot)`` of a ``setpoint`` JointTrajectory, or BadInput.
-
-    The point is for ``header.stamp + time_from_start``; missing velocities/accelerations are 0.
-    """
-    names = msg.joint_names
-    if len(names) != 1 or names[0] != joint:
-        raise BadInput("joint mismatch", f"joint_names={list(names)} (expected ['{joint}'])")
-    if len(msg.points) == 0:
-        raise BadInput("no points")
-    p = msg.points[0]
-    if len(p.positions) != 1:
-        raise BadInput("positions must hold one value", f"{len(p.positions)} values")
-    x = float(p.positions[0])
-    v = float(p.velocities[0]) if len(p.velocities) else 0.0
-    a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
-    if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
-        raise BadInput("non-finite setpoint", f"({x!r}, {v!r}, {a!r})")
-    t_ns = stamp_ns(msg.header.stamp) + stamp_ns(p.time_from_start)
-    return t_ns, x, v, a
 
 
 def _check_safe_voltage(values: dict) -> None:

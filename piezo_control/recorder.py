@@ -60,6 +60,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from piezo_control.params import Param, ParamError, Schema
+from piezo_control.timebase import stamp_to_ns
 
 DEFAULT_TOPICS = ("position", "setpoint", "voltage", "robust_adaptive_controller/state",
                   "piezo_plant/ground_truth", "/diagnostics")
@@ -238,8 +239,7 @@ class BagSink:
 def clock_ns(cdr: bytes) -> int:
     """Nanoseconds of a serialised ``rosgraph_msgs/msg/Clock`` (4-byte CDR header, then
     ``int32 sec``, ``uint32 nanosec``), read without deserialising the message."""
-    sec, nsec = struct.unpack_from("<iI" if cdr[1] == 1 else ">iI", cdr, 4)
-    return sec * 1_000_000_000 + nsec
+    return stamp_to_ns(*struct.unpack_from("<iI" if cdr[1] == 1 else ">iI", cdr, 4))
 
 
 class _Entry:

@@ -83,7 +83,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from piezo_control.params import Param, ParamError, Schema
-from piezo_control.timebase import ns_to_stamp, stamp_to_ns
+from piezo_control.timebase import set_stamp, stamp_ns  # noqa: F401  (re-exported)
 
 __all__ = [
     "StartupError", "SchemaParameters", "descriptor_for", "loop_qos", "observe_qos",
@@ -143,16 +143,6 @@ class SimClockFeed:
     def set(self, t_ns: int) -> None:
         if self.clock is not None:
             self.clock.set_ros_time_override(self._time(nanoseconds=t_ns))
-
-
-def stamp_ns(stamp) -> int:
-    """Integer nanoseconds of a ``builtin_interfaces/Time``."""
-    return stamp_to_ns(stamp.sec, stamp.nanosec)
-
-
-def set_stamp(stamp, t_ns: int) -> None:
-    """Fill a ``builtin_interfaces/Time`` from integer nanoseconds."""
-    stamp.sec, stamp.nanosec = ns_to_stamp(t_ns)
 
 
 # --- parameters ------------------------------------------------------------------------------

@@ -31,3 +31,13 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
 def ns_to_stamp(t_ns: int) -> tuple:
     """(sec, nanosec) of an integer-nanosecond instant, for filling a ROS header."""
     return divmod(int(t_ns), 1_000_000_000)
+
+
+def stamp_ns(stamp) -> int:
+    """Integer nanoseconds of a ``builtin_interfaces/Time`` (rclpy's or a rosbags message)."""
+    return stamp_to_ns(stamp.sec, stamp.nanosec)
+
+
+def set_stamp(stamp, t_ns: int) -> None:
+    """Fill a ``builtin_interfaces/Time`` from integer nanoseconds."""
+    stamp.sec, stamp.nanosec = ns_to_stamp(t_ns)

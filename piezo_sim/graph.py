@@ -53,7 +53,8 @@ import piezo_sim
 from piezo_control.metrics import format_table, tracking_metrics
 from piezo_control.params import ParamError
 from piezo_control.schemas import CONTROLLER, TRAJECTORY
-from piezo_control.timebase import period_ns, seconds
+from piezo_control.messages import BadInput, parse_position, parse_setpoint
+from piezo_control.timebase import period_ns, seconds, stamp_ns
 from piezo_sim.loop import Config
 from piezo_sim.schema import PLANT
 
@@ -303,29 +304,26 @@ class _Collector:
         if self.first_wall is None:
             self.first_wall = time.monotonic()
             self.truth_names = tuple(msg.name)
-        s = msg.header.stamp
-        self.truth.append((s.sec * 1_000_000_000 + s.nanosec, msg.position.tolist()))
+        self.truth.append((stamp_ns(msg.header.stamp), msg.position.tolist()))
 
     def _on_position(self, msg):
-        s = msg.header.stamp
-        if len(msg.position):
-            self.position.setdefault(s.sec * 1_000_000_000 + s.nanosec, float(msg.position[0]))
+        try:     # the controller's rules: what it ignores is no sample here either
+            t_ns, x = parse_position(msg, None)
+        except BadInput:
+            return
+        self.position.setdefault(t_ns, x)
 
     def _on_setpoint(self, msg):
-        if not msg.points:
+        try:
+            t_ns, x, v, a = parse_setpoint(msg, None)
+        except BadInput:
             return
-        p = msg.points[0]
-        s = msg.header.stamp
-        self.setpoint.setdefault(s.sec * 1_000_000_000 + s.nanosec, (
-            float(p.positions[0]), float(p.velocities[0]) if len(p.velocities) else 0.0,
-            float(p.accelerations[0]) if len(p.accelerations) else 0.0))
+        self.setpoint.setdefault(t_ns, (x, v, a))
 
     def _on_state(self, msg):
         if self._v_in_index is None:
             self._v_in_index = list(msg.name).index("v_in")
-        s = msg.header.stamp
-        self.state.setdefault(s.sec * 1_000_000_000 + s.nanosec,
-                              float(msg.position[self._v_in_index]))
+        self.state.setdefault(stamp_ns(msg.header.stamp), float(msg.position[self._v_in_index]))
 
     def _on_voltage(self, msg):
         self.voltage.append(float(msg.data))

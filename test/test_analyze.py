@@ -194,6 +194,27 @@ def test_setpoint_time_is_stamp_plus_time_from_start(tmp_path):
     assert data.error.tolist() == pytest.approx([0.5e-6], abs=1e-18)
 
 
+def test_messages_the_controller_ignores_are_ignored_and_noted(tmp_path):
+    # the analysis decodes with the controller's rules (piezo_control.messages): a NaN setpoint
+    # and a sample of two joints are no data, and the notes say so
+    with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
+        cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
+        for k, (x_d, names, xs) in enumerate([(1e-6, ["x"], [1e-6]),
+                                              (math.nan, ["x"], [1e-6]),
+                                              (2e-6, ["x", "y"], [1e-6, 0.0]),
+                                              (2e-6, ["x"], [2.5e-6])]):
+            t = k * PERIOD_NS
+            w.write(cs, 2 * k, TS.serialize_cdr(_setpoint(t, x_d, 0.0, 0.0), cs.msgtype))
+            w.write(cp, 2 * k + 1, TS.serialize_cdr(_joint_state(t, names, xs), cp.msgtype))
+    data = analyze.load_bag(str(tmp_path / "b"))
+    # sample 1 keeps its position but has no setpoint of its stamp: with stamps that differ the
+    # analysis extrapolates as in real time; samples 0 and 3 have both; sample 2 is gone
+    assert 2 * PERIOD_NS not in data.t_ns.tolist()
+    assert data.t_ns.tolist()[0] == 0 and data.t_ns.tolist()[-1] == 3 * PERIOD_NS
+    assert any("2 position/setpoint messages ignored" in n for n in data.notes), data.notes
+
+
 def test_real_time_stamps_take_the_latest_setpoint_extrapolated(tmp_path):
     # Setpoints at 0 and 0.4 ms; samples at 0.1, 0.5 and 0.9 ms (another clock, real time).
     # Horizon = 2 sample periods = 0.8 ms. Constant-acceleration extrapolation (reference_at):

@@ -355,6 +355,75 @@ def test_a_burst_of_bad_positions_is_counted_in_full_and_warned_about_once_a_sec
     assert warnings[0].endswith("position ignored: non-finite position: nan (1 so far)")
 
 
+# --- the decoding rules themselves (piezo_control.messages, no ROS) ----------------------------
+
+class _Obj:
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def _stamp(t_ns):
+    return _Obj(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+
+
+def _sp_msg(names=("piezo",), points=1, positions=(6e-6,), velocities=(1e-3,),
+            accelerations=(0.5,), stamp_ns=1_000_000_000, from_start_ns=0):
+    pt = _Obj(positions=list(positions), velocities=list(velocities),
+              accelerations=list(accelerations), time_from_start=_stamp(from_start_ns))
+    return _Obj(header=_Obj(stamp=_stamp(stamp_ns)), joint_names=list(names),
+                points=[pt] * points)
+
+
+def test_parse_setpoint_is_for_stamp_plus_time_from_start_with_missing_terms_zero():
+    from piezo_control.messages import parse_setpoint
+    # 1 s + 0.5 ms, hand-checked; duck-typed: any object with the message's fields
+    assert parse_setpoint(_sp_msg(from_start_ns=500_000), "piezo") == \
+        (1_000_500_000, 6e-6, 1e-3, 0.5)
+    assert parse_setpoint(_sp_msg(velocities=(), accelerations=()), "piezo") == \
+        (1_000_000_000, 6e-6, 0.0, 0.0)
+    assert parse_setpoint(_sp_msg(names=("x",)), None)[1] == 6e-6     # None: any one joint
+
+
+@pytest.mark.parametrize("kwargs, joint, reason", [
+    (dict(names=("x",)), "piezo", "joint mismatch"),
+    (dict(names=("piezo", "x")), None, "joint mismatch"),
+    (dict(points=0), "piezo", "no points"),
+    (dict(positions=(1e-6, 2e-6)), "piezo", "positions must hold one value"),
+    (dict(positions=(math.nan,)), "piezo", "non-finite setpoint"),
+    (dict(accelerations=(math.inf,)), "piezo", "non-finite setpoint"),
+])
+def test_parse_setpoint_refuses_with_the_reason(kwargs, joint, reason):
+    from piezo_control.messages import BadInput, parse_setpoint
+    with pytest.raises(BadInput) as exc:
+        parse_setpoint(_sp_msg(**kwargs), joint)
+    assert exc.value.reason == reason
+
+
+@pytest.mark.parametrize("names, position, joint, reason", [
+    (["piezo"], [], "piezo", "empty position array"),
+    (["piezo", "b"], [1.0, 2.0], None, "several joints"),
+    ([], [1.0], "piezo", "missing joint name"),
+    (["x"], [1.0], "piezo", "another joint"),
+    (["piezo"], [math.nan], "piezo", "non-finite position"),
+])
+def test_parse_position_refuses_with_the_reason(names, position, joint, reason):
+    from piezo_control.messages import BadInput, parse_position
+    msg = _Obj(header=_Obj(stamp=_stamp(400_000)), name=names, position=position)
+    with pytest.raises(BadInput) as exc:
+        parse_position(msg, joint)
+    assert exc.value.reason == reason
+    msg.name, msg.position = ["x"], [2e-6]
+    assert parse_position(msg, None) == (400_000, 2e-6)
+
+
+def test_one_set_of_decoding_rules_for_controller_graph_and_analysis():
+    from piezo_control import analyze, controller_node, messages
+    from piezo_sim import graph
+    for mod in (controller_node, analyze, graph):
+        assert mod.parse_setpoint is messages.parse_setpoint, mod.__name__
+        assert mod.parse_position is messages.parse_position, mod.__name__
+
+
 # --- bad setpoint messages --------------------------------------------------------------------
 
 BAD_SETPOINTS = [   # (reason counted, setpoint() keyword arguments)

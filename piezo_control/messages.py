@@ -1,0 +1,66 @@
+"""The loop's messages as numbers: ``position`` and ``setpoint`` decoded and checked (issue 5).
+
+One set of rules for everything that reads them -- the controller node, the graph runner's
+collector and the bag analysis -- so that what the analysis counts as a sample or a setpoint is
+what the controller took. Duck-typed: rclpy messages and the rosbags library's deserialised
+ones have the same fields. No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+
+from piezo_control.timebase import stamp_ns
+
+
+class BadInput(ValueError):
+    """A message that is ignored: ``reason`` (the counter key) and ``detail``."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+def parse_position(msg, joint: str | None) -> tuple:
+    """``(t_ns, x)`` of a ``position`` sensor_msgs/JointState, or :class:`BadInput`.
+
+    One joint, named ``joint`` (``None``: any one name), one finite position."""
+    pos = msg.position
+    names = msg.name
+    if len(pos) == 0:
+        raise BadInput("empty position array")
+    if len(pos) > 1 or len(names) > 1:
+        raise BadInput("several joints", f"names={list(names)}, {len(pos)} positions")
+    if len(names) == 0:
+        raise BadInput("missing joint name", f"expected '{joint}'")
+    if joint is not None and names[0] != joint:
+        raise BadInput("another joint", f"'{names[0]}' (expected '{joint}')")
+    x = float(pos[0])
+    if not math.isfinite(x):
+        raise BadInput("non-finite position", repr(x))
+    return stamp_ns(msg.header.stamp), x
+
+
+def parse_setpoint(msg, joint: str | None) -> tuple:
+    """``(t_ns, x_d, x_d_dot, x_d_ddot)`` of a ``setpoint`` trajectory_msgs/JointTrajectory, or
+    :class:`BadInput`.
+
+    The first point, for ``header.stamp + time_from_start``; one joint, named ``joint``
+    (``None``: any one name); missing velocities/accelerations are 0; all values finite.
+    """
+    names = msg.joint_names
+    if len(names) != 1 or (joint is not None and names[0] != joint):
+        raise BadInput("joint mismatch", f"joint_names={list(names)} (expected ['{joint}'])")
+    if len(msg.points) == 0:
+        raise BadInput("no points")
+    p = msg.points[0]
+    if len(p.positions) != 1:
+        raise BadInput("positions must hold one value", f"{len(p.positions)} values")
+    x = float(p.positions[0])
+    v = float(p.velocities[0]) if len(p.velocities) else 0.0
+    a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
+    if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
+        raise BadInput("non-finite setpoint", f"({x!r}, {v!r}, {a!r})")
+    t_ns = stamp_ns(msg.header.stamp) + stamp_ns(p.time_from_start)
+    return t_ns, x, v, a
