@@ -17,7 +17,7 @@ Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions`
   in-process loop uses. With ``lead_samples = L`` > 0 the points for ``t_k + T .. t_k + L T``
   (``T = 1/fs``) are out too: on the first tick all of them, on each following tick of the
   ``T`` grid the one new point ``t_k + L T``. The controller then holds sample ``k``'s setpoint
-  before the sample comes, and the step is only the plant-controller round trip (1.6x the
+  before the sample comes, and the step is only the plant-controller round trip (1.5x the
   steps per second here, BENCHMARKS.md). A tick off that grid, repeated (the plant's resent
   sample 0: a late reader may have missed the points) or going back publishes its own point and
   the next ``L`` again. The last ``L`` points of a run are for samples that never come.

@@ -276,7 +276,6 @@ class _Collector:
         self.voltage: list = []    # in order of arrival (no stamp)
         self._v_in_index = None
         self.done = False
-        self.plant_seen = False    # the latched ~/done arrived: the plant's writers know us
         self.truth_names: tuple = ()
         self.first_wall = None
         self.done_wall = None
@@ -329,7 +328,6 @@ class _Collector:
         self.voltage.append(float(msg.data))
 
     def _on_done(self, msg):
-        self.plant_seen = True
         if msg.data and not self.done:
             self.done = True
             self.done_wall = time.monotonic()
