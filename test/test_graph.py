@@ -458,9 +458,10 @@ def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, nod
 
     def first_window():   # the first tick may be lost while the reader matches: sent again,
         clock(t0)         # it is a repeated tick, which sends the same window
-        ros_probe.spin_for(0.1)
+        ros_probe.spin_for(0.5)
         return len(got) >= 4
     ros_probe.spin_until(first_window, what="the first window")
+    ros_probe.spin_for(0.5)   # the windows of ticks still in flight, before the next tick
     assert [stamp(p) for p in got] in ([t0, t0 + T, t0 + 2 * T, t0 + 3 * T] * r
                                        for r in range(1, 100))
     assert stamps_after(t0 + T, 1)[0] == [t0 + 4 * T]            # on the grid: one new point
