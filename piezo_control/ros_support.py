@@ -83,13 +83,12 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from piezo_control.params import Param, ParamError, Schema
-from piezo_control.timebase import set_stamp, stamp_ns  # noqa: F401  (re-exported)
 
 __all__ = [
     "StartupError", "SchemaParameters", "descriptor_for", "loop_qos", "observe_qos",
     "OBSERVE_DEPTH", "Diagnostics", "OK", "WARN", "ERROR", "Rejects", "guarded",
     "LatencyHistogram", "SimClockFeed",
-    "make_executor", "spin", "main", "steady_clock", "stamp_ns", "set_stamp",
+    "make_executor", "spin", "main", "steady_clock",
     "ros_arguments", "params_file_values",
 ]
 

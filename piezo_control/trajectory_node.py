@@ -37,11 +37,10 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
-                                       SimClockFeed,
-                                       guarded, loop_qos, main as run_main, set_stamp,
-                                       stamp_ns, steady_clock)
+                                       SimClockFeed, guarded, loop_qos, main as run_main,
+                                       steady_clock)
 from piezo_control.schemas import TRAJECTORY, TRAJECTORY_NAMES
-from piezo_control.timebase import period_ns, seconds
+from piezo_control.timebase import period_ns, seconds, set_stamp, stamp_ns
 
 NODE_NAME = "trajectory_publisher"
 

@@ -77,9 +77,9 @@ from std_srvs.srv import Trigger
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
                                        RateMeter, Rejects, SimClockFeed,
                                        SchemaParameters, guarded, latched_qos, loop_qos,
-                                       main as run_main, observe_qos, set_stamp, steady_clock,
+                                       main as run_main, observe_qos, steady_clock,
                                        OBSERVE_DEPTH)
-from piezo_control.timebase import seconds
+from piezo_control.timebase import seconds, set_stamp
 from piezo_sim.plant import Stage
 from piezo_sim.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
 
