@@ -75,7 +75,7 @@ from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, 
                                        SchemaParameters, SimClockFeed, guarded, loop_qos,
                                        main as run_main, observe_qos, OBSERVE_DEPTH)
 from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
-                                   controller_gains_from, make_controller)
+                                   TRAJECTORY, controller_gains_from, make_controller)
 from piezo_control.timebase import period_ns, seconds, to_ns
 from piezo_control.trajectory import reference_at
 
@@ -83,7 +83,9 @@ NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
-SETPOINT_READER_DEPTH = 1024   # sync mode: > the trajectory's largest lead_samples burst (1001)
+# sync mode: room for two of the trajectory node's largest bursts (a window of lead_samples + 1
+# points, and the same window again on a repeated tick), from the bound of its schema
+SETPOINT_READER_DEPTH = 2 * (int(TRAJECTORY.by_name["lead_samples"].high) + 1)
 
 
 def _check_safe_voltage(values: dict) -> None:

@@ -41,3 +41,23 @@ def stamp_ns(stamp) -> int:
 def set_stamp(stamp, t_ns: int) -> None:
     """Fill a ``builtin_interfaces/Time`` from integer nanoseconds."""
     stamp.sec, stamp.nanosec = ns_to_stamp(t_ns)
+
+
+def lead_stamps(t_ns: int, last_ns: int | None, next_ns: int | None, period: int,
+                lead: int) -> tuple:
+    """The points a publisher sending ``lead`` samples ahead of a clock owes at the tick
+    ``t_ns``: ``(stamps, next_ns)``, ``next_ns`` being the first stamp not yet sent (``None``
+    before the first tick; ``last_ns`` the previous tick).
+
+    On a tick of the ``period`` grid the points out so far continue: the one new point
+    ``t + lead * period`` (``lead = 0``: the tick's own). The first tick, a repeated or earlier
+    one (a resent sample: a late reader may have missed the points), one beyond the points out
+    or one off the grid sends its own point and the ``lead`` after it. After any tick
+    ``next_ns = t + (lead + 1) * period``.
+    """
+    if (next_ns is None or last_ns is None or t_ns <= last_ns or t_ns >= next_ns
+            or (next_ns - t_ns) % period):
+        next_ns = t_ns
+    end = t_ns + lead * period
+    stamps = list(range(next_ns, end + 1, period))
+    return stamps, (stamps[-1] + period if stamps else next_ns)

@@ -20,7 +20,8 @@ Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions`
   before the sample comes, and the step is only the plant-controller round trip (1.5x the
   steps per second here, BENCHMARKS.md). A tick off that grid, repeated (the plant's resent
   sample 0: a late reader may have missed the points) or going back publishes its own point and
-  the next ``L`` again. The last ``L`` points of a run are for samples that never come.
+  the next ``L`` again (``timebase.lead_stamps``). The last ``L`` points of a run are for
+  samples that never come.
 * ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time (lockstep
   with a lead: from the first point not yet published, ``L`` periods on; those already out
   stay).
@@ -40,7 +41,7 @@ from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaP
                                        SimClockFeed, guarded, loop_qos, main as run_main,
                                        steady_clock)
 from piezo_control.schemas import TRAJECTORY, TRAJECTORY_NAMES
-from piezo_control.timebase import period_ns, seconds, set_stamp, stamp_ns
+from piezo_control.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
 
 NODE_NAME = "trajectory_publisher"
 
@@ -111,18 +112,11 @@ class TrajectoryNode(Node):
     def _on_clock(self, msg) -> None:
         t_ns = stamp_ns(msg.clock)
         self._sim_clock.set(t_ns)
-        last, self._last_clock_ns = self._last_clock_ns, t_ns
-        period = self.period_ns
-        nxt = self._next_ns
-        if nxt is None or t_ns <= last or t_ns >= nxt or (nxt - t_ns) % period:
-            # first tick, repeated or earlier, beyond the points out, or off the 1/fs grid
-            self.publish_at(t_ns)
-            nxt = t_ns + period
-        end = t_ns + self.lead * period
-        while nxt <= end:
-            self.publish_at(nxt)
-            nxt += period
-        self._next_ns = nxt
+        stamps, self._next_ns = lead_stamps(t_ns, self._last_clock_ns, self._next_ns,
+                                            self.period_ns, self.lead)
+        self._last_clock_ns = t_ns
+        for t in stamps:
+            self.publish_at(t)
 
     def _on_tick(self) -> None:
         self.publish_at(self.get_clock().now().nanoseconds)
@@ -130,10 +124,8 @@ class TrajectoryNode(Node):
     def _srv_restart(self, request, response):
         if self._next_traj is not None:
             self.traj, self._next_traj = self._next_traj, None
-        if self.sync:
-            now = self._last_clock_ns or 0
-            if self._next_ns is not None:   # points already out for later ticks stay
-                now = max(now, self._next_ns - self.period_ns)
+        if self.sync:   # points already out for later ticks stay: start after them
+            now = 0 if self._next_ns is None else self._next_ns - self.period_ns
         else:
             now = self.get_clock().now().nanoseconds
         self.origin_ns = now

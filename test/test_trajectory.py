@@ -580,3 +580,22 @@ def test_reference_at_extrapolates_within_the_horizon_and_holds_beyond():
     assert x == pytest.approx(1.44e-6, rel=1e-12)
     assert v == pytest.approx(1.2e-3, rel=1e-12) and a == 0.5
     assert reference_at(sp, 800_001, 800_000) == (1e-6, 0.0, 0.0)   # beyond: held
+
+
+def test_lead_stamps_sends_the_window_once_then_one_point_per_tick():
+    from piezo_control.timebase import lead_stamps
+    T = 400
+    # first tick at 1000, lead 3: its own point and the next three; next = 1000 + 4 T
+    assert lead_stamps(1000, None, None, T, 3) == ([1000, 1400, 1800, 2200], 2600)
+    # a tick on the grid: only the new point t + 3 T = 2600
+    assert lead_stamps(1400, 1000, 2600, T, 3) == ([2600], 3000)
+    # repeated (the plant's resent sample), earlier, beyond the points out, off the grid: the
+    # tick's own point and the three after it, whatever was sent before
+    assert lead_stamps(1400, 1400, 3000, T, 3) == ([1400, 1800, 2200, 2600], 3000)
+    assert lead_stamps(600, 1400, 3000, T, 3) == ([600, 1000, 1400, 1800], 2200)
+    assert lead_stamps(9000, 1400, 3000, T, 3) == ([9000, 9400, 9800, 10200], 10600)
+    assert lead_stamps(1523, 1400, 3000, T, 3) == ([1523, 1923, 2323, 2723], 3123)
+    # lead 0: exactly one point per tick, for the tick, as without a lead
+    assert lead_stamps(1000, None, None, T, 0) == ([1000], 1400)
+    assert lead_stamps(1400, 1000, 1400, T, 0) == ([1400], 1800)
+    assert lead_stamps(1400, 1400, 1800, T, 0) == ([1400], 1800)
