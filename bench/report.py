@@ -52,14 +52,15 @@ def goals(res: dict) -> list:
     ros = S.get("ros", {})
     ls = ros.get("lockstep", {})
     if ls.get("ok"):
+        real_time, pingpong = _lockstep_goals_met(ls)
         out.append({"goal": "lockstep graph >= 1x real time at 2.5 kHz",
-                    "met": bool(ls["steps_per_s"] >= 2500.0),
+                    "met": real_time,
                     "detail": f"{ls['steps_per_s']:.0f} steps/s "
                               f"({ls['real_time_factor_2500hz']:.2f}x)"})
         if "ratio_to_pingpong_events" in ls:
             out.append({"goal": "lockstep graph >= 0.6 of the bare rclpy ping-pong (same "
                                 "executor as the nodes: EventsExecutor)",
-                        "met": bool(ls["ratio_to_pingpong_events"] >= 0.6),
+                        "met": pingpong,
                         "detail": f"ratio {ls['ratio_to_pingpong_events']:.2f} (against the "
                                   "SingleThreadedExecutor ping-pong: "
                                   f"{_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')})"})
@@ -554,8 +555,7 @@ def notes(res: dict) -> str:
             "(conversions, buffers, the `~/state` and `~/ground_truth` vectors, counters), and "
             "the messages off the critical path (`/clock`, the setpoint sent ahead, `~/state`, "
             "`~/ground_truth`) still take CPU on the same two cores. "
-            + _goals_sentence(ls["steps_per_s"] >= 2500.0,
-                              ls.get("ratio_to_pingpong_events", 0.0) >= 0.6)
+            + _goals_sentence(*_lockstep_goals_met(ls))
             + " The ratio to the slower SingleThreadedExecutor ping-pong is "
             f"{_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')}.")
         total = sum(v for v in per_step.values() if v is not None)
@@ -575,6 +575,12 @@ def notes(res: dict) -> str:
                 "turns). Beyond this, a faster graph needs fewer messages per step or nodes in "
                 "a compiled language, not a different executor.")
     return "\n".join(lines)
+
+
+def _lockstep_goals_met(ls: dict) -> tuple:
+    """(>= 1x real time at 2.5 kHz, >= 0.6 of the EventsExecutor ping-pong) of a lockstep run."""
+    return (bool(ls["steps_per_s"] >= 2500.0),
+            bool(ls.get("ratio_to_pingpong_events", 0.0) >= 0.6))
 
 
 def _goals_sentence(real_time: bool, pingpong: bool) -> str:

@@ -218,15 +218,13 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
         voltage: list = []      # (bag time, volts)
         duplicates = 0
         ignored = 0             # position/setpoint messages the controller would ignore
-
-        def parse(role, msg):
-            return (parse_position if role == "position" else parse_setpoint)(msg, None)
+        parsers = {"position": parse_position, "setpoint": parse_setpoint}
         for conn, bag_t, raw in reader.messages(connections=conns):
             role = roles[conn.topic]
             msg = deser(raw, conn.msgtype)
-            if role in ("position", "setpoint"):
+            if role in parsers:
                 try:     # the controller's rules: what it ignored is no sample here either
-                    got = parse(role, msg)
+                    got = parsers[role](msg, None)
                 except BadInput:
                     ignored += 1
                     continue
@@ -242,7 +240,8 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
                 if not state_names:
                     state_names = names
                 if names == state_names:
-                    state.setdefault(stamp_ns(msg.header.stamp), np.array(msg.position, dtype=float))
+                    state.setdefault(stamp_ns(msg.header.stamp),
+                                     np.array(msg.position, dtype=float))
             elif role == "ground_truth":
                 names = list(msg.name)
                 if "x" in names:

@@ -25,7 +25,8 @@ Lockstep (``lockstep: true``, ``use_sim_time: true`` on every node): the plant i
 For sample ``k`` it publishes ``position`` at ``t_k``, then ``/clock`` = ``t_k`` and
 ``~/ground_truth``: the sample first, as it is the one the controller waits for (the trajectory
 node has sent its setpoint ahead, ``lead_samples``, or sends it on this ``/clock``: the
-controller matches the two by stamp, whichever comes first); the controller answers each position with exactly one ``voltage``, so *the first voltage
+controller matches the two by stamp, whichever comes first). The controller answers each
+position with exactly one ``voltage``, so *the first voltage
 received after publishing sample k is the answer to sample k* (one message in flight per topic,
 reliable QoS: nothing can overtake or be lost once the endpoints are matched). Only then does
 the stage step and sample ``k+1`` go out: the run is the in-process loop
