@@ -495,13 +495,16 @@ def test_clock_from_position_the_controller_takes_its_time_from_the_samples(conf
     ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
     loop = FakeLoop(ros_probe)
     loop.connect()
-    readers = [i.node_name for i in ros_probe.node.get_subscriptions_info_by_topic("/clock")]
-    assert "robust_adaptive_controller" not in readers, readers
+    # the controller is the only node here and its other endpoints are matched: a /clock
+    # reader would be its time source's (node names may not be discovered yet: count them)
+    assert ros_probe.node.count_subscribers("/clock") == 0
     for k in (2500, 2501):                   # 1.0 s and 1.0004 s of simulated time
         loop.sample(k, 5e-6, 6e-6)
-    n = len(stamps)
-    ros_probe.spin_until(lambda: len(stamps) > n, what="a report after the samples")
-    assert stamps[-1] == 2501 * PERIOD_NS
+    # a report sent before sample 2501 may still arrive after its answer (another topic):
+    # wait for one stamped with sample 2501, and no report may carry any other time
+    ros_probe.spin_until(lambda: 2501 * PERIOD_NS in stamps,
+                         what="a report stamped with the last sample")
+    assert set(stamps) <= {0, 2500 * PERIOD_NS, 2501 * PERIOD_NS}, stamps
 
 
 def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
