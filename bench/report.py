@@ -359,10 +359,11 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
         w("")
         w("A lockstep step is one ping-pong round trip plus the nodes' work: the plant "
           "publishes `position` first, the controller already holds that stamp's `setpoint` "
-          "(the trajectory node sends its points `lead_samples` = 4 ahead of the clock) and "
-          "takes its time from the sample (`clock_from_position`), so it answers at once; the "
-          "plant's `/clock` and `~/ground_truth`, the trajectory's next point and the "
-          "controller's `~/state` go out while the other side computes "
+          "(the trajectory node sends its points up to `lead_samples` = 16 ahead of the clock, "
+          "`points_per_message` = 8 to a message, so the controller takes a setpoint message "
+          "only every 8 samples) and takes its time from the sample (`clock_from_position`), so "
+          "it answers at once; the plant's `/clock` and `~/ground_truth`, the trajectory's next "
+          "points and the controller's `~/state` go out while the other side computes "
           "(`piezo_sim.graph.lockstep_params`).")
         sa = ros.get("sent_ahead", {})
         if sa.get("ok"):

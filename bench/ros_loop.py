@@ -345,8 +345,9 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
     ``piezo_sim.graph.lockstep_params``; ``sent_ahead=False`` leaves out the trajectory's
-    ``lead_samples`` and the controller's ``clock_from_position`` (the plain design, in which
-    the setpoint answers each /clock and the controller reads /clock too)."""
+    ``lead_samples``/``points_per_message`` and the controller's ``clock_from_position`` (the
+    plain design, in which the setpoint answers each /clock and the controller reads /clock
+    too)."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
@@ -551,8 +552,8 @@ def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: 
 def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
                     log=None) -> dict:
     """What sending the setpoints ahead buys: lockstep steps/s as ``piezo_sim.graph`` runs it
-    and without ``lead_samples``/``clock_from_position``, in :func:`alternating` pairs.
-    ``speedup`` = 1 / median(plain design / as run)."""
+    and without ``lead_samples``/``points_per_message``/``clock_from_position``, in
+    :func:`alternating` pairs. ``speedup`` = 1 / median(plain design / as run)."""
     res = alternating(tmp, domain, steps, first, pairs, lambda i: {"sent_ahead": False},
                       "setpoints on each /clock, controller reading /clock", log)
     if not res["ok"]:

@@ -8,10 +8,11 @@
 Arguments: ``namespace`` (default: none), ``use_sim_time`` (default: follows ``lockstep``),
 ``lockstep`` (default false), ``steps`` (lockstep: stop after that many samples, 0 = forever),
 ``params_file`` (default: the installed ``config/paper.yaml``). Lockstep sets the parameters of
-``piezo_sim.graph.lockstep_params`` (the trajectory's ``lead_samples``, the controller's
-``clock_from_position``, the plant's ``lockstep`` and ``steps``). In lockstep a namespaced axis
-gets its own clock (``/clock`` remapped to ``<namespace>/clock``), as ``python -m piezo_sim.graph``
-does, so several axes can run side by side in one domain.
+``piezo_sim.graph.lockstep_params`` (the trajectory's ``lead_samples`` and
+``points_per_message``, the controller's ``clock_from_position``, the plant's ``lockstep`` and
+``steps``). In lockstep a namespaced axis gets its own clock (``/clock`` remapped to
+``<namespace>/clock``), as ``python -m piezo_sim.graph`` does, so several axes can run side by
+side in one domain.
 """
 
 import os

@@ -6,7 +6,7 @@
 ``BAG`` is a rosbag2 folder (or its ``.mcap`` file) written by the ``recorder`` node or by
 ``ros2 bag record``. The samples are rebuilt from the message stamps:
 
-* desired motion ``x_d, dx_d, ddx_d``: the one point of each ``setpoint`` message, at the
+* desired motion ``x_d, dx_d, ddx_d``: every point of the ``setpoint`` messages, at the
   stamp ``header.stamp + time_from_start`` (the time the point is for); in real time, where
   setpoint and sample stamps differ, the latest setpoint extrapolated to the sample's stamp
   as the controller does;
@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_control.metrics import format_table, tracking_metrics
-from piezo_control.messages import BadInput, parse_position, parse_setpoint
+from piezo_control.messages import BadInput, parse_position, parse_setpoints
 from piezo_control.timebase import seconds, stamp_ns
 
 PAPER_BOUNDARY_LAYER = 0.16  # Delta (m/s), Section VI
@@ -218,7 +218,7 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
         voltage: list = []      # (bag time, volts)
         duplicates = 0
         ignored = 0             # position/setpoint messages the controller would ignore
-        parsers = {"position": parse_position, "setpoint": parse_setpoint}
+        parsers = {"position": parse_position, "setpoint": parse_setpoints}
         for conn, bag_t, raw in reader.messages(connections=conns):
             role = roles[conn.topic]
             msg = deser(raw, conn.msgtype)
@@ -233,8 +233,9 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
                     duplicates += k in position
                     position.setdefault(k, got[1])
                     position_order.append((bag_t, k))
-                else:
-                    setpoint.setdefault(got[0], got[1:])
+                else:    # every point of the message (several when sent ahead)
+                    for sp in got:
+                        setpoint.setdefault(sp[0], sp[1:])
             elif role == "state":
                 names = tuple(msg.name)
                 if not state_names:

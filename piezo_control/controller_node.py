@@ -19,18 +19,23 @@ measurement's stamp ``t_k``, with the reference *for that stamp*:
   them by count); a copy of the last answered sample (the plant sends sample 0 again when its
   answer did not come) is answered again with the same voltage, without a new update. If the
   matching setpoint never comes (a bag without it), the pending sample is computed as in real
-  time as soon as a later setpoint or position shows it will not. The setpoint reader keeps
-  :data:`SETPOINT_READER_DEPTH` messages, so a trajectory publisher that sends its points
-  ahead of the clock (``lead_samples``) loses none. ``clock_from_position``: the node clock
-  follows the stamps of the accepted samples instead of ``/clock`` (see the parameter).
-* real time: the newest setpoint with stamp <= ``t_k``, extrapolated to ``t_k`` with its velocity
-  and acceleration (``x + v dt + a dt^2/2``) over at most two sample periods; an older one is
-  held (its position, zero velocity and acceleration). Older than ``setpoint_timeout``: the same
-  hold, reported as WARN. Before the first setpoint the safe voltage is published and the law
+  time as soon as a later setpoint or position shows it will not. Every point of a message
+  counts (point ``i`` is for ``header.stamp + time_from_start``), so a trajectory publisher may
+  send its points ahead of the clock (``lead_samples``) and several in one message
+  (``points_per_message``); the reader keeps :data:`SETPOINT_READER_DEPTH` messages.
+  ``clock_from_position``: the node clock follows the stamps of the accepted samples instead
+  of ``/clock`` (see the parameter).
+* real time: the newest setpoint point with time <= ``t_k`` (of all the points received; a
+  message whose first point is earlier than the last one held is refused, one at the same
+  time replaces it), extrapolated to ``t_k`` with its velocity and acceleration
+  (``x + v dt + a dt^2/2``) over at most two sample periods; an older one is held (its
+  position, zero velocity and acceleration). Older than ``setpoint_timeout``: the same hold,
+  reported as WARN. Before the first setpoint the safe voltage is published and the law
   is not run.
 
 Safety (issue 5). Bad ``position`` (non-finite, empty, several joints, another or no joint name)
-and bad ``setpoint`` messages (non-finite, no point, no position, joint mismatch; missing
+and bad ``setpoint`` messages (non-finite, no point, no position, joint mismatch, points not
+in time order; missing
 velocities/accelerations are taken as 0) are ignored, counted and warned about at most once a
 second per reason; a measurement stamp that repeats or goes back is ignored and counted (the law
 never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
@@ -69,7 +74,7 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from piezo_control.law import RobustAdaptiveController, check_stability
-from piezo_control.messages import BadInput, parse_position, parse_setpoint
+from piezo_control.messages import BadInput, parse_position, parse_setpoints
 from piezo_control.params import ParamError
 from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
                                        SchemaParameters, SimClockFeed, guarded, loop_qos,
@@ -83,8 +88,8 @@ NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
 SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
-# sync mode: room for two of the trajectory node's largest bursts (a window of lead_samples + 1
-# points, and the same window again on a repeated tick), from the bound of its schema
+# sync mode: room for two of the largest bursts of a publisher that sends each point of its
+# window (lead_samples + 1, and the same again on a repeated tick) as a message of its own
 SETPOINT_READER_DEPTH = 2 * (int(TRAJECTORY.by_name["lead_samples"].high) + 1)
 
 
@@ -140,7 +145,7 @@ class ControllerNode(Node):
         self._pending = None            # sync mode: (t_ns, x, stamp msg) waiting for its setpoint
         self._sp_buf: dict = {}         # sync mode: stamp -> setpoint
         self._sp_order: deque = deque()
-        self._sp_recent: deque = deque(maxlen=8)   # real time: newest setpoints, by stamp
+        self._sp_recent: deque = deque(maxlen=SETPOINT_BUFFER)   # real time: by stamp
         self._last_rx_ns = None         # node-clock time of the last good position
         self._user_enabled = True
         self._safe_state = False
@@ -268,7 +273,9 @@ class ControllerNode(Node):
             self.bad_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
             return
         self._sim_clock.set(t_ns)
-        self._last_rx_ns = self.get_clock().now().nanoseconds
+        # fed from the samples, the node clock is t_ns now: no clock read per sample
+        self._last_rx_ns = (t_ns if self._sim_clock.clock is not None
+                            else self.get_clock().now().nanoseconds)
         if self._safe_state:
             self._leave_safe_state()
         if self.sync:
@@ -288,44 +295,45 @@ class ControllerNode(Node):
 
     def _on_setpoint(self, msg) -> None:
         try:
-            sp = parse_setpoint(msg, self.joint)
+            points = parse_setpoints(msg, self.joint)
         except BadInput as exc:
             self.bad_setpoint(exc.reason, exc.detail)
             return
         self._waiting_setpoint = False
         if self.sync:
-            t = sp[0]
-            if t not in self._sp_buf:
-                self._sp_order.append(t)
-                if len(self._sp_order) > SETPOINT_BUFFER:
-                    self._sp_buf.pop(self._sp_order.popleft(), None)
-            self._sp_buf[t] = sp
+            order, buf = self._sp_order, self._sp_buf
+            for sp in points:
+                t = sp[0]
+                if t not in buf:
+                    order.append(t)
+                    if len(order) > SETPOINT_BUFFER:
+                        buf.pop(order.popleft(), None)
+                buf[t] = sp
             pend = self._pending
             if pend is not None:
-                if t == pend[0]:
+                sp = buf.get(pend[0])
+                if sp is not None:
                     self._pending = None
                     self._compute(pend[0], pend[1], pend[2], (sp[1], sp[2], sp[3]))
-                elif t > pend[0]:
+                elif points[-1][0] > pend[0]:
                     self._compute_pending_fallback()
             return
         recent = self._sp_recent
-        if recent and sp[0] <= recent[-1][0]:
-            if sp[0] == recent[-1][0]:
-                recent[-1] = sp
+        first = points[0][0]
+        if recent and first <= recent[-1][0]:
+            if first != recent[-1][0]:
+                self.bad_setpoint("stamp not increasing", f"{first} ns <= {recent[-1][0]} ns")
                 return
-            self.bad_setpoint("stamp not increasing", f"{sp[0]} ns <= {recent[-1][0]} ns")
-            return
-        recent.append(sp)
+            recent.pop()                     # the same instant again: the newer one counts
+        recent.extend(points)
 
     def _reference_realtime(self, t_ns: int):
         recent = self._sp_recent
         if not recent:
             return None
+        while len(recent) > 1 and recent[1][0] <= t_ns:   # the newest at or before t_k stays
+            recent.popleft()
         best = recent[0]
-        for sp in reversed(recent):
-            if sp[0] <= t_ns:
-                best = sp
-                break
         stale = t_ns - best[0] > self._setpoint_timeout_ns
         if stale:
             self.stale_samples += 1

@@ -42,25 +42,32 @@ def parse_position(msg, joint: str | None) -> tuple:
     return stamp_ns(msg.header.stamp), x
 
 
-def parse_setpoint(msg, joint: str | None) -> tuple:
-    """``(t_ns, x_d, x_d_dot, x_d_ddot)`` of a ``setpoint`` trajectory_msgs/JointTrajectory, or
-    :class:`BadInput`.
+def parse_setpoints(msg, joint: str | None) -> list:
+    """``[(t_ns, x_d, x_d_dot, x_d_ddot), ...]`` of a ``setpoint`` trajectory_msgs/JointTrajectory,
+    one per point, or :class:`BadInput` (the whole message is refused).
 
-    The first point, for ``header.stamp + time_from_start``; one joint, named ``joint``
-    (``None``: any one name); missing velocities/accelerations are 0; all values finite.
+    Point ``i`` is for ``header.stamp + points[i].time_from_start``, strictly later than point
+    ``i - 1``; one joint, named ``joint`` (``None``: any one name); missing
+    velocities/accelerations are 0; all values finite.
     """
     names = msg.joint_names
     if len(names) != 1 or (joint is not None and names[0] != joint):
         raise BadInput("joint mismatch", f"joint_names={list(names)} (expected ['{joint}'])")
     if len(msg.points) == 0:
         raise BadInput("no points")
-    p = msg.points[0]
-    if len(p.positions) != 1:
-        raise BadInput("positions must hold one value", f"{len(p.positions)} values")
-    x = float(p.positions[0])
-    v = float(p.velocities[0]) if len(p.velocities) else 0.0
-    a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
-    if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
-        raise BadInput("non-finite setpoint", f"({x!r}, {v!r}, {a!r})")
-    t_ns = stamp_ns(msg.header.stamp) + stamp_ns(p.time_from_start)
-    return t_ns, x, v, a
+    t0 = stamp_ns(msg.header.stamp)
+    out = []
+    for i, p in enumerate(msg.points):
+        if len(p.positions) != 1:
+            raise BadInput("positions must hold one value", f"point {i}: {len(p.positions)} values")
+        x = float(p.positions[0])
+        v = float(p.velocities[0]) if len(p.velocities) else 0.0
+        a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
+        if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
+            raise BadInput("non-finite setpoint", f"point {i}: ({x!r}, {v!r}, {a!r})")
+        t_ns = t0 + stamp_ns(p.time_from_start)
+        if out and t_ns <= out[-1][0]:
+            raise BadInput("points not in time order",
+                           f"point {i} at {t_ns} ns <= point {i - 1} at {out[-1][0]} ns")
+        out.append((t_ns, x, v, a))
+    return out

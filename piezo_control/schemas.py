@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from piezo_control.law import Gains, RobustAdaptiveController
-from piezo_control.params import Param, Schema
+from piezo_control.params import Param, ParamError, Schema
 from piezo_control.pid import Pid, pid_gains_from, pid_params
 from piezo_control.trajectory import DEFAULTS as TRAJ, Trajectory
 from piezo_control.velocity import VELOCITY_ESTIMATORS
@@ -163,6 +163,10 @@ CONTROLLER = Schema(
 
 
 def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
+    batch, lead = values.get("points_per_message", 1), values.get("lead_samples", 0)
+    if batch > lead + 1:   # a tick must still see its own point out (timebase.lead_stamps)
+        raise ParamError("points_per_message", batch,
+                         f"at most lead_samples + 1 = {lead + 1}")
     return Trajectory.from_waypoints(
         values["waypoints"], values["move_durations"], values["dwells"],
         velocities=values["velocities"], accelerations=values["accelerations"],
@@ -202,6 +206,13 @@ TRAJECTORY = Schema(
               "at once and the lead restarts from it. The reader needs a setpoint backlog "
               "(the controller keeps one in sim time); 0: one point per tick, for the tick",
               low=0, high=1000, read_only=True),
+        Param("points_per_message", 1, "use_sim_time only: the points sent ahead go out "
+              "once this many are owed, together in one message (point i at header.stamp + "
+              "time_from_start), so the controller takes one message per that many samples "
+              "instead of one per sample; at most lead_samples + 1, and the points up to "
+              "t + (lead_samples - points_per_message + 1)/fs are out after each tick. The "
+              "points of a first, repeated or off-grid tick are always one message",
+              low=1, high=1001, read_only=True),
     ],
     _build_trajectory,
     "Streams (x_d, x_d_dot, x_d_ddot) of the quintic trajectory, one point per sample.",

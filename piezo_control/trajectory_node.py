@@ -1,11 +1,12 @@
-"""``trajectory_publisher``: streams the quintic trajectory's setpoints, one point per sample.
+"""``trajectory_publisher``: streams the quintic trajectory's setpoints, a point per sample.
 
     ros2 run piezo_control trajectory_publisher --ros-args --params-file config/paper.yaml
     python -m piezo_control.trajectory_node --ros-args --params-file config/paper.yaml
 
-Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions``,
-``velocities``, ``accelerations`` = x_d, x_d_dot, x_d_ddot, ``time_from_start`` 0, so
-``header.stamp`` is the time the point is for) and ``/diagnostics``. The values come from
+Publishes ``setpoint`` (trajectory_msgs/JointTrajectory; each point's ``positions``,
+``velocities``, ``accelerations`` = x_d, x_d_dot, x_d_ddot, for the time ``header.stamp +
+time_from_start``: one point with ``time_from_start`` 0 in real time, several in lockstep when
+they are sent ahead) and ``/diagnostics``. The values come from
 :meth:`piezo_control.trajectory.Trajectory.sample`; no trajectory mathematics lives here.
 
 * Real time (``use_sim_time: false``): a timer at ``fs`` publishes ``sample(now - origin)``
@@ -15,16 +16,17 @@ Publishes ``setpoint`` (trajectory_msgs/JointTrajectory, one point: ``positions`
   point for that time is published, stamped with it;
   ``origin`` is 0 so the point for ``t_k`` is ``sample(seconds(t_k))``, bit for bit the value the
   in-process loop uses. With ``lead_samples = L`` > 0 the points for ``t_k + T .. t_k + L T``
-  (``T = 1/fs``) are out too: on the first tick all of them, on each following tick of the
-  ``T`` grid the one new point ``t_k + L T``. The controller then holds sample ``k``'s setpoint
-  before the sample comes, and the step is only the plant-controller round trip (1.5x the
-  steps per second here, BENCHMARKS.md). A tick off that grid, repeated (the plant's resent
-  sample 0: a late reader may have missed the points) or going back publishes its own point and
-  the next ``L`` again (``timebase.lead_stamps``). The last ``L`` points of a run are for
-  samples that never come.
+  (``T = 1/fs``) are out too: on the first tick all of them, then on ticks of the ``T`` grid
+  the new ones, ``points_per_message = N`` at a time in one message (every ``N`` ticks; N = 1:
+  the one point ``t_k + L T`` on each tick). The controller then holds sample ``k``'s setpoint
+  before the sample comes, the step is only the plant-controller round trip, and with ``N``
+  > 1 the controller takes a setpoint message only every ``N`` samples (BENCHMARKS.md, "What
+  that buys"). A tick off that grid, repeated (the plant's resent sample 0: a late reader may
+  have missed the points) or going back publishes its own point and the next ``L`` again, in
+  one message (``timebase.lead_stamps``). The last points of a run (``L`` to ``L - N + 1``,
+  ``timebase.lead_points_out``) are for samples that never come.
 * ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time (lockstep
-  with a lead: from the first point not yet published, ``L`` periods on; those already out
-  stay).
+  with a lead: from the first point not yet published; those already out stay).
 * Parameter changes are validated like every node's; a new trajectory takes effect at the next
   ``~/restart`` (switching in the middle of a move would make the setpoint jump).
 """
@@ -59,9 +61,11 @@ class TrajectoryNode(Node):
         self.sync = bool(self.get_parameter("use_sim_time").value)
         self.period_ns = period_ns(v["fs"])
         self._rate = RateMeter(seconds(self.period_ns))
-        self.published = 0
+        self.published = 0             # points
+        self.messages = 0
         self._last_clock_ns = None
         self.lead = v["lead_samples"]
+        self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
 
         self.pub = self.create_publisher(
@@ -105,18 +109,40 @@ class TrajectoryNode(Node):
         p.positions = [x]
         p.velocities = [v]
         p.accelerations = [a]
+        self._msg.points = [p]
+        self._send(1)
+
+    def publish_points(self, stamps: list) -> None:
+        """Publish the points for ``stamps`` in one message, stamped with the first: point ``i``
+        has ``time_from_start = stamps[i] - stamps[0]``."""
+        if len(stamps) == 1:
+            self.publish_at(stamps[0])
+            return
+        t0 = stamps[0]
+        set_stamp(self._msg.header.stamp, t0)
+        points = []
+        for t in stamps:
+            x, v, a = self.traj.sample(seconds(t - self.origin_ns))
+            p = JointTrajectoryPoint(positions=[x], velocities=[v], accelerations=[a])
+            set_stamp(p.time_from_start, t - t0)
+            points.append(p)
+        self._msg.points = points
+        self._send(len(points))
+
+    def _send(self, n: int) -> None:
         self.pub.publish(self._msg)
-        self.published += 1
+        self.published += n
+        self.messages += 1
         self._rate.tick()
 
     def _on_clock(self, msg) -> None:
         t_ns = stamp_ns(msg.clock)
         self._sim_clock.set(t_ns)
         stamps, self._next_ns = lead_stamps(t_ns, self._last_clock_ns, self._next_ns,
-                                            self.period_ns, self.lead)
+                                            self.period_ns, self.lead, self.batch)
         self._last_clock_ns = t_ns
-        for t in stamps:
-            self.publish_at(t)
+        if stamps:
+            self.publish_points(stamps)
 
     def _on_tick(self) -> None:
         self.publish_at(self.get_clock().now().nanoseconds)
@@ -143,7 +169,8 @@ class TrajectoryNode(Node):
             ("rate_hz", rate), ("published", self.published),
             ("max_interval_s", self._rate.max_interval), ("late_ticks", self._rate.late),
             ("pending_new_trajectory", self._next_traj is not None),
-            ("lead_samples", self.lead),
+            ("messages", self.messages), ("lead_samples", self.lead),
+            ("points_per_message", self.batch),
             ("callback_errors", self.callback_errors),
         ]
 

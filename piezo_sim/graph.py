@@ -9,8 +9,8 @@ closed_loop.launch.py`` (launch is not installable here).
 
 Each node is started as ``sys.executable -m <module> --ros-args --params-file CONFIG -r
 __ns:=NS -p use_sim_time:=...`` and, in lockstep, the parameters of :func:`lockstep_params`
-(plant ``lockstep:=true steps:=N``, trajectory ``lead_samples:=4``, controller
-``clock_from_position:=true``), with
+(plant ``lockstep:=true steps:=N``, trajectory ``lead_samples:=16 points_per_message:=8``,
+controller ``clock_from_position:=true``), with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the environment says otherwise. In lockstep a
 namespaced axis gets its own clock (``-r /clock:=/NS/clock``): ``/clock`` is one global topic, and
 three plants ticking it would drive each other's trajectories.
@@ -53,8 +53,8 @@ import piezo_sim
 from piezo_control.metrics import format_table, tracking_metrics
 from piezo_control.params import ParamError
 from piezo_control.schemas import CONTROLLER, TRAJECTORY
-from piezo_control.messages import BadInput, parse_position, parse_setpoint
-from piezo_control.timebase import period_ns, seconds, stamp_ns
+from piezo_control.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.timebase import lead_points_out, period_ns, seconds, stamp_ns
 from piezo_sim.loop import Config
 from piezo_sim.schema import PLANT
 
@@ -133,16 +133,25 @@ def _overrides_file(axis: Axis, directory: str) -> str | None:
     return path
 
 
-LOCKSTEP_LEAD = 4   # lockstep: trajectory points sent ahead of the clock (lead_samples)
+LOCKSTEP_LEAD = 16   # lockstep: trajectory points sent ahead of the clock (lead_samples)
+LOCKSTEP_BATCH = 8   # ... in messages of this many (points_per_message): at least 9 ahead
+
+
+def lockstep_setpoints(steps: int) -> tuple:
+    """``(messages, points)`` the trajectory publisher of a lockstep run of ``steps`` samples
+    sends (``timebase.lead_points_out``); the points beyond ``steps`` have no sample."""
+    return lead_points_out(steps, LOCKSTEP_LEAD, LOCKSTEP_BATCH)
 
 
 def lockstep_params(steps: int = 0) -> dict:
     """Node name -> the parameters, besides ``use_sim_time: true``, of a lockstep loop: the plant
     steps on each answer (``steps`` samples, 0 = forever) and is the clock; the trajectory sends
-    its points :data:`LOCKSTEP_LEAD` samples ahead and the controller takes the time from the
-    samples, so that a step is only the plant-controller round trip (BENCHMARKS.md)."""
+    its points :data:`LOCKSTEP_LEAD` samples ahead, :data:`LOCKSTEP_BATCH` to a message, and the
+    controller takes the time from the samples, so that a step is only the plant-controller
+    round trip and the controller takes a setpoint message every 8 steps (BENCHMARKS.md)."""
     return {"piezo_plant": {"lockstep": True, "steps": int(steps)},
-            "trajectory_publisher": {"lead_samples": LOCKSTEP_LEAD},
+            "trajectory_publisher": {"lead_samples": LOCKSTEP_LEAD,
+                                     "points_per_message": LOCKSTEP_BATCH},
             "robust_adaptive_controller": {"clock_from_position": True}}
 
 
@@ -314,10 +323,11 @@ class _Collector:
 
     def _on_setpoint(self, msg):
         try:
-            t_ns, x, v, a = parse_setpoint(msg, None)
+            points = parse_setpoints(msg, None)
         except BadInput:
             return
-        self.setpoint.setdefault(t_ns, (x, v, a))
+        for t_ns, x, v, a in points:
+            self.setpoint.setdefault(t_ns, (x, v, a))
 
     def _on_state(self, msg):
         if self._v_in_index is None:
@@ -334,7 +344,7 @@ class _Collector:
 
     def complete(self, steps: int) -> bool:
         return (self.done and len(self.truth) >= steps and len(self.position) >= steps
-                and len(self.setpoint) >= steps + LOCKSTEP_LEAD and len(self.state) >= steps
+                and len(self.setpoint) >= lockstep_setpoints(steps)[1] and len(self.state) >= steps
                 and len(self.voltage) >= steps)
 
     def counts(self) -> dict:
@@ -351,8 +361,8 @@ def _lockstep_result(c: _Collector, axis: Axis, cfg: Config, steps: int) -> Axis
     name = axis.ns or "/"
     counts = c.counts()
     extra = counts.pop("voltage") - steps    # answers to sample 0 sent again (plant_node)
-    # the trajectory's last LOCKSTEP_LEAD points are for samples that never come
-    expected = dict({k: steps for k in counts}, setpoint=steps + LOCKSTEP_LEAD)
+    # the trajectory's last points are for samples that never come
+    expected = dict({k: steps for k in counts}, setpoint=lockstep_setpoints(steps)[1])
     if counts != expected or extra < 0:
         raise GraphError(f"axis '{name}': expected {expected} distinct stamps per topic, got "
                          f"{c.counts()} (lost or extra messages)")

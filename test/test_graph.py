@@ -21,7 +21,7 @@ pytest.importorskip("rclpy")
 from piezo_control.metrics import meets_paper  # noqa: E402
 from piezo_control.schemas import CONTROLLER, TRAJECTORY, make_controller  # noqa: E402
 from piezo_control.timebase import seconds  # noqa: E402
-from piezo_sim.graph import LOCKSTEP_LEAD, Axis, axis_config, run_graph  # noqa: E402
+from piezo_sim.graph import Axis, axis_config, run_graph  # noqa: E402
 from piezo_sim.loop import run  # noqa: E402
 from piezo_sim.schema import PLANT  # noqa: E402
 
@@ -77,9 +77,9 @@ def test_graph_meets_the_paper_figures_and_every_node_exits_0(paper_run):
     assert meets_paper(graph.metrics), graph.metrics
     counts = dict(graph.counts)
     assert counts.pop("voltage") >= 1506     # more only if the plant had to resend sample 0
-    # the trajectory sends its points LOCKSTEP_LEAD samples ahead: the last ones have no sample
-    assert counts == {"ground_truth": 1506, "position": 1506, "setpoint": 1506 + LOCKSTEP_LEAD,
-                      "state": 1506}
+    # the trajectory sends its points ahead (16, in messages of 8): 17 + 8 * (1505 // 8) = 1521
+    # points, the last 15 for samples that never come
+    assert counts == {"ground_truth": 1506, "position": 1506, "setpoint": 1521, "state": 1506}
     assert graph.exit_codes == {"piezo_plant": 0, "trajectory_publisher": 0,
                                 "robust_adaptive_controller": 0}
     print(f"lockstep: {graph.metrics['steps_per_second']:.0f} steps/s")
@@ -264,6 +264,17 @@ class FakeLoop:
         m.points = [JointTrajectoryPoint(positions=[x_d], velocities=[v], accelerations=[a])]
         self.pub_sp.publish(m)
 
+    def setpoints(self, k, xs):
+        """One message: a point for each of samples k, k + 1, ... at x_d = xs[i] (at rest)."""
+        from trajectory_msgs.msg import JointTrajectoryPoint
+        m = self.JointTrajectory(joint_names=["piezo"])
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
+        for i, x_d in enumerate(xs):
+            p = JointTrajectoryPoint(positions=[x_d], velocities=[0.0], accelerations=[0.0])
+            p.time_from_start.nanosec = i * PERIOD_NS
+            m.points.append(p)
+        self.pub_sp.publish(m)
+
     def position(self, k, x, names=("piezo",)):
         m = self.JointState(name=list(names), position=[x] if not isinstance(x, list) else x)
         m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
@@ -281,6 +292,25 @@ class FakeLoop:
     def state(self, name):
         m = self.states[-1]
         return m.position[list(m.name).index(name)]
+
+
+@pytest.mark.parametrize("sim", [True, False], ids=["sim_time", "real_time"])
+def test_the_controller_takes_every_point_of_a_setpoint_message(config, node_procs, ros_probe,
+                                                                 sim):
+    """One message with the points of samples 2500..2502 (1, 2, 3 um at rest): each sample's
+    ~/state shows its own point's x_d (real time: the newest point at or before the sample)."""
+    node_procs(CONTROLLER_MOD, *ros_args(config, sim=sim), name="controller")
+    loop = FakeLoop(ros_probe, sim=sim)
+    loop.connect()
+    loop.setpoints(2500, [1e-6, 2e-6, 3e-6])
+    ros_probe.spin_for(0.3)      # the setpoints before the samples (real time needs them first)
+    seen = []
+    for k in (2500, 2501, 2502):
+        n = len(loop.states)
+        loop.position(k, 0.5e-6)
+        ros_probe.spin_until(lambda: len(loop.states) > n, what=f"the answer to sample {k}")
+        seen.append(loop.state("x_d"))
+    assert seen == [1e-6, 2e-6, 3e-6]
 
 
 def test_enable_false_publishes_the_safe_voltage_and_enabling_is_bumpless(config, node_procs,
@@ -421,15 +451,17 @@ def test_trajectory_restart_starts_again_from_the_current_time(config, node_proc
 
 def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, node_procs,
                                                                    ros_probe):
-    """lead_samples = 3: the first tick sends its point and the next three; a tick on the 1/fs
-    grid sends the one new point; a repeated tick (the plant's resent sample 0) sends the
-    window again; an off-grid tick its own point and a new window; ~/restart starts the new
-    trajectory at the first point not yet out. Each point is Trajectory.sample at its stamp."""
+    """lead_samples = 3: the first tick sends its point and the next three, in one message; a
+    tick on the 1/fs grid sends the one new point; a repeated tick (the plant's resent sample 0)
+    sends the window again; an off-grid tick its own point and a new window; ~/restart starts
+    the new trajectory at the first point not yet out. Each point is Trajectory.sample at its
+    time (header.stamp + time_from_start)."""
     from rosgraph_msgs.msg import Clock
     from std_srvs.srv import Trigger
     from trajectory_msgs.msg import JointTrajectory
     node_procs(TRAJECTORY_MOD, *ros_args(config, "lead_samples:=3", sim=True), name="trajectory")
-    got = []
+    got = []       # messages
+
     sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
     pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
@@ -442,42 +474,88 @@ def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, nod
         m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
         pub.publish(m)
 
-    def stamp(p):
-        return p.header.stamp.sec * 1_000_000_000 + p.header.stamp.nanosec
+    def ns(t):
+        return t.sec * 1_000_000_000 + t.nanosec
+
+    def points(msgs):
+        return [(ns(m.header.stamp) + ns(p.time_from_start), p) for m in msgs for p in m.points]
 
     def stamps_after(t_ns, n):
-        """/clock = t_ns; the stamps of the points that came (n expected, and no more)."""
+        """/clock = t_ns; the times of the points that came (n expected, in one message)."""
         start = len(got)
         clock(t_ns)
-        ros_probe.spin_until(lambda: len(got) >= start + n, timeout=5.0,
-                             what=f"{n} points after /clock = {t_ns} ns")
+        ros_probe.spin_until(lambda: len(got) >= start + 1, timeout=5.0,
+                             what=f"the message after /clock = {t_ns} ns")
         ros_probe.spin_for(0.1)
-        return [stamp(p) for p in got[start:]], got[start:]
+        assert len(got) == start + 1 and len(got[start].points) == n
+        return [t for t, _ in points(got[start:])], got[start].points
 
     t0 = 120_000_000      # in the first move (0.1 .. 0.151 s): every point differs
 
     def first_window():   # the first tick may be lost while the reader matches: sent again,
         clock(t0)         # it is a repeated tick, which sends the same window
         ros_probe.spin_for(0.5)
-        return len(got) >= 4
+        return len(got) >= 1
     ros_probe.spin_until(first_window, what="the first window")
     ros_probe.spin_for(0.5)   # the windows of ticks still in flight, before the next tick
-    assert [stamp(p) for p in got] in ([t0, t0 + T, t0 + 2 * T, t0 + 3 * T] * r
-                                       for r in range(1, 100))
+    assert all([t for t, _ in points([m])] == [t0, t0 + T, t0 + 2 * T, t0 + 3 * T]
+               for m in got)
     assert stamps_after(t0 + T, 1)[0] == [t0 + 4 * T]            # on the grid: one new point
     assert stamps_after(t0 + T, 4)[0] == [t0 + T + j * T for j in range(4)]   # repeated
     off = t0 + 2 * T + 123
     assert stamps_after(off, 4)[0] == [off + j * T for j in range(4)]         # off the grid
-    for p in got:
-        pt = p.points[0]
+    for t, pt in points(got):
         assert (pt.positions[0], pt.velocities[0], pt.accelerations[0]) == \
-            traj.sample(seconds(stamp(p)))
+            traj.sample(seconds(t))
     # ~/restart: the points already out stay; the new trajectory starts at the first one not
     # out yet (off + 4T), so that point is sample(0) and the next one sample(T)
     assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
     stamps, new = stamps_after(off + T, 1)
     assert stamps == [off + 4 * T]
-    assert new[0].points[0].positions[0] == traj.sample(seconds(T))[0] == 5e-6
+    assert new[0].positions[0] == traj.sample(seconds(T))[0] == 5e-6
+
+
+def test_trajectory_points_per_message_sends_the_lead_in_batches(config, node_procs,
+                                                                  ros_probe):
+    """lead_samples = 4, points_per_message = 3: the first tick's five points in one message;
+    then nothing for two ticks and the three new points on the third (timebase.lead_stamps)."""
+    from rosgraph_msgs.msg import Clock
+    from trajectory_msgs.msg import JointTrajectory
+    node_procs(TRAJECTORY_MOD, *ros_args(config, "lead_samples:=4", "points_per_message:=3",
+                                         sim=True), name="trajectory")
+    got = []
+    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
+    pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub.get_subscription_count() >= 1, what="the trajectory publisher")
+    T = PERIOD_NS
+    t0 = 120_000_000
+
+    def clock(t_ns):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
+        pub.publish(m)
+
+    def times(m):
+        t = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        return [t + p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec
+                for p in m.points]
+
+    def first_window():
+        clock(t0)
+        ros_probe.spin_for(0.5)
+        return len(got) >= 1
+    ros_probe.spin_until(first_window, what="the first window")
+    ros_probe.spin_for(0.5)
+    assert all(times(m) == [t0 + j * T for j in range(5)] for m in got)
+    n = len(got)
+    for k in (1, 2):
+        clock(t0 + k * T)
+    ros_probe.spin_for(0.3)
+    assert len(got) == n                               # two ticks: only 5 T, 6 T owed
+    clock(t0 + 3 * T)
+    ros_probe.spin_until(lambda: len(got) > n, what="the batch")
+    assert times(got[n]) == [t0 + 5 * T, t0 + 6 * T, t0 + 7 * T]
 
 
 def test_clock_from_position_the_controller_takes_its_time_from_the_samples(config, node_procs,

@@ -14,7 +14,6 @@ from rosbags.rosbag2 import Reader  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from conftest import NodeProcess, lockstep_args, node_env  # noqa: E402  (shared ROS helpers)
-from piezo_sim.graph import LOCKSTEP_LEAD  # noqa: E402
 from piezo_control import recorder  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -266,9 +265,10 @@ sys.exit(plant_node.main())
 GRAPH_STEPS = 400   # 0.16 s: the initial dwell and the start of the first move
 GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controller/state",
                 "/piezo_plant/ground_truth")
-# what the lockstep nodes publish in GRAPH_STEPS samples (see test_graph_run_records_...)
-GRAPH_COUNTS = dict({t: GRAPH_STEPS for t in GRAPH_TOPICS},
-                    **{"/setpoint": GRAPH_STEPS + LOCKSTEP_LEAD})
+# what the lockstep nodes publish in GRAPH_STEPS samples (see test_graph_run_records_...): the
+# setpoint messages are lockstep_setpoints(400)[0] = 1 + (400 - 1) // 8 = 50 (8 points each,
+# the first 17)
+GRAPH_COUNTS = dict({t: GRAPH_STEPS for t in GRAPH_TOPICS}, **{"/setpoint": 50})
 
 
 def _node_args(*params):
@@ -325,8 +325,8 @@ def test_graph_run_every_node_exits_0(graph_run):
 
 def test_graph_run_records_every_published_message(graph_run):
     # in lockstep the plant publishes exactly `steps` samples; the controller answers each with
-    # one voltage and one state; the trajectory publishes one setpoint per sample and, as it
-    # sends them LOCKSTEP_LEAD samples ahead, that many for samples that never come
+    # one voltage and one state; the trajectory sends its points ahead, 8 to a message: the
+    # 409 points of 50 messages, of which 9 for samples that never come
     with Reader(graph_run["bag"]) as r:
         counts = {t: info.msgcount for t, info in r.topics.items()}
     assert {t: counts.get(t) for t in GRAPH_TOPICS} == GRAPH_COUNTS

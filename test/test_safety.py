@@ -46,7 +46,7 @@ from piezo_control.params import ParamError  # noqa: E402
 from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
 from piezo_control.timebase import seconds  # noqa: E402
 from piezo_control.trajectory import Trajectory  # noqa: E402
-from piezo_sim.graph import LOCKSTEP_LEAD  # noqa: E402
+from piezo_sim.graph import lockstep_setpoints  # noqa: E402
 from piezo_sim.loop import Config, run  # noqa: E402
 from piezo_sim.plant import StageParams  # noqa: E402
 from piezo_sim.schema import PLANT as PLANT_SCHEMA  # noqa: E402
@@ -374,14 +374,28 @@ def _sp_msg(names=("piezo",), points=1, positions=(6e-6,), velocities=(1e-3,),
                 points=[pt] * points)
 
 
-def test_parse_setpoint_is_for_stamp_plus_time_from_start_with_missing_terms_zero():
-    from piezo_control.messages import parse_setpoint
+def test_parse_setpoints_is_for_stamp_plus_time_from_start_with_missing_terms_zero():
+    from piezo_control.messages import parse_setpoints
     # 1 s + 0.5 ms, hand-checked; duck-typed: any object with the message's fields
-    assert parse_setpoint(_sp_msg(from_start_ns=500_000), "piezo") == \
-        (1_000_500_000, 6e-6, 1e-3, 0.5)
-    assert parse_setpoint(_sp_msg(velocities=(), accelerations=()), "piezo") == \
-        (1_000_000_000, 6e-6, 0.0, 0.0)
-    assert parse_setpoint(_sp_msg(names=("x",)), None)[1] == 6e-6     # None: any one joint
+    assert parse_setpoints(_sp_msg(from_start_ns=500_000), "piezo") == \
+        [(1_000_500_000, 6e-6, 1e-3, 0.5)]
+    assert parse_setpoints(_sp_msg(velocities=(), accelerations=()), "piezo") == \
+        [(1_000_000_000, 6e-6, 0.0, 0.0)]
+    assert parse_setpoints(_sp_msg(names=("x",)), None)[0][1] == 6e-6     # None: any one joint
+
+
+def test_parse_setpoints_takes_every_point_at_its_own_time():
+    from piezo_control.messages import parse_setpoints
+    msg = _sp_msg(stamp_ns=2_000_000_000)
+    pts = []
+    for i, (dt, x) in enumerate(((0, 1e-6), (400_000, 2e-6), (800_000, 3e-6))):
+        pts.append(_Obj(positions=[x], velocities=[float(i)], accelerations=[],
+                        time_from_start=_stamp(dt)))
+    msg.points = pts
+    # 2 s, 2.0004 s, 2.0008 s; velocities 0, 1, 2; no accelerations: 0
+    assert parse_setpoints(msg, "piezo") == [(2_000_000_000, 1e-6, 0.0, 0.0),
+                                             (2_000_400_000, 2e-6, 1.0, 0.0),
+                                             (2_000_800_000, 3e-6, 2.0, 0.0)]
 
 
 @pytest.mark.parametrize("kwargs, joint, reason", [
@@ -391,11 +405,12 @@ def test_parse_setpoint_is_for_stamp_plus_time_from_start_with_missing_terms_zer
     (dict(positions=(1e-6, 2e-6)), "piezo", "positions must hold one value"),
     (dict(positions=(math.nan,)), "piezo", "non-finite setpoint"),
     (dict(accelerations=(math.inf,)), "piezo", "non-finite setpoint"),
+    (dict(points=2), "piezo", "points not in time order"),   # two points for the same time
 ])
-def test_parse_setpoint_refuses_with_the_reason(kwargs, joint, reason):
-    from piezo_control.messages import BadInput, parse_setpoint
+def test_parse_setpoints_refuses_with_the_reason(kwargs, joint, reason):
+    from piezo_control.messages import BadInput, parse_setpoints
     with pytest.raises(BadInput) as exc:
-        parse_setpoint(_sp_msg(**kwargs), joint)
+        parse_setpoints(_sp_msg(**kwargs), joint)
     assert exc.value.reason == reason
 
 
@@ -420,7 +435,7 @@ def test_one_set_of_decoding_rules_for_controller_graph_and_analysis():
     from piezo_control import analyze, controller_node, messages
     from piezo_sim import graph
     for mod in (controller_node, analyze, graph):
-        assert mod.parse_setpoint is messages.parse_setpoint, mod.__name__
+        assert mod.parse_setpoints is messages.parse_setpoints, mod.__name__
         assert mod.parse_position is messages.parse_position, mod.__name__
 
 
@@ -1575,12 +1590,14 @@ def check_load(result, tmp_path, steps, bound_kib):
         # the trajectory's setpoints, one state per computed sample, >= one voltage per sample
         assert got["position"] == steps + resends
         assert got[f"{PLANT}/ground_truth"] == steps
-        # the trajectory sends its points LOCKSTEP_LEAD ahead: the last ones have no sample
-        assert got["setpoint"] == int(pub["trajectory"]["published"]) >= steps + LOCKSTEP_LEAD
+        # the trajectory sends its points ahead, several to a message: the last have no sample
+        messages, points = lockstep_setpoints(steps)
+        assert got["setpoint"] == int(pub["trajectory"]["messages"]) >= messages
+        assert int(pub["trajectory"]["published"]) >= points
         assert got[f"{CTRL}/state"] == int(pub["controller"]["samples"]) == steps
         assert got["voltage"] >= steps
         if resends == 0:
-            assert got["voltage"] == got["setpoint"] - LOCKSTEP_LEAD == steps
+            assert got["voltage"] == steps and got["setpoint"] == messages
         rec = procs[f"{ns}/recorder"].stderr()
         assert "none lost" in rec and "LOST" not in rec, rec[-2000:]
 

@@ -599,3 +599,47 @@ def test_lead_stamps_sends_the_window_once_then_one_point_per_tick():
     assert lead_stamps(1000, None, None, T, 0) == ([1000], 1400)
     assert lead_stamps(1400, 1000, 1400, T, 0) == ([1400], 1800)
     assert lead_stamps(1400, 1400, 1800, T, 0) == ([1400], 1800)
+
+
+def test_lead_stamps_in_batches_sends_the_new_points_once_there_are_batch_of_them():
+    from piezo_control.timebase import lead_stamps
+    T = 400
+    # lead 4, batch 3: the first tick 0 T .. 4 T; next = 5 T
+    assert lead_stamps(0, None, None, T, 4, 3) == ([0, 400, 800, 1200, 1600], 2000)
+    # tick T owes 5 T only (< 3): nothing; tick 2 T owes 5 T, 6 T: nothing; tick 3 T: 5..7 T
+    assert lead_stamps(400, 0, 2000, T, 4, 3) == ([], 2000)
+    assert lead_stamps(800, 400, 2000, T, 4, 3) == ([], 2000)
+    assert lead_stamps(1200, 800, 2000, T, 4, 3) == ([2000, 2400, 2800], 3200)
+    # a repeated tick still sends its whole window at once
+    assert lead_stamps(1200, 1200, 3200, T, 4, 3) == ([1200, 1600, 2000, 2400, 2800], 3200)
+    # batch = lead + 1 is the most: the tick's own point is always out; more is refused
+    assert lead_stamps(400, 0, 800, T, 1, 2) == ([], 800)
+    assert lead_stamps(800, 400, 800, T, 1, 2) == ([800, 1200], 1600)
+    with pytest.raises(ValueError, match="batch"):
+        lead_stamps(0, None, None, T, 1, 3)
+
+
+def test_points_per_message_is_at_most_lead_samples_plus_one():
+    from piezo_control.params import ParamError
+    from piezo_control.schemas import TRAJECTORY
+    ok = TRAJECTORY.validate({"lead_samples": 2, "points_per_message": 3})
+    assert ok["points_per_message"] == 3
+    with pytest.raises(ParamError, match="points_per_message.*lead_samples \\+ 1 = 3"):
+        TRAJECTORY.validate({"lead_samples": 2, "points_per_message": 4})
+
+
+@pytest.mark.parametrize("lead, batch", [(0, 1), (4, 1), (16, 8), (3, 4), (5, 3)])
+def test_lead_points_out_counts_what_lead_stamps_sends(lead, batch):
+    from piezo_control.timebase import lead_points_out, lead_stamps
+    last = nxt = None
+    messages, points = 0, set()
+    for k in range(60):
+        stamps, nxt = lead_stamps(k, last, nxt, 1, lead, batch)
+        last = k
+        messages += bool(stamps)
+        points.update(stamps)
+        assert max(points) >= k + lead - batch + 1       # the promised minimum lead
+        assert lead_points_out(k + 1, lead, batch) == (messages, len(points))
+    # the lockstep settings (piezo_sim.graph) by hand: 17 points, then 8 every 8 ticks
+    assert lead_points_out(400, 16, 8) == (1 + 399 // 8, 17 + 8 * 49) == (50, 409)
+    assert lead_points_out(1506, 16, 8) == (189, 1521)
