@@ -58,12 +58,17 @@ def goals(res: dict) -> list:
                     "detail": f"{ls['steps_per_s']:.0f} steps/s "
                               f"({ls['real_time_factor_2500hz']:.2f}x)"})
         if "ratio_to_pingpong_events" in ls:
+            near = ls.get("beside", {})
             out.append({"goal": "lockstep graph >= 0.6 of the bare rclpy ping-pong (same "
                                 "executor as the nodes: EventsExecutor)",
                         "met": pingpong,
-                        "detail": f"ratio {ls['ratio_to_pingpong_events']:.2f} (against the "
-                                  "SingleThreadedExecutor ping-pong: "
-                                  f"{_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')})"})
+                        "detail": (f"median ratio {_f(near.get('median_ratio'), '{:.2f}')} over "
+                                   f"{len(near.get('ratios', []))} run(s), each with a ping-pong "
+                                   "right after it ("
+                                   + ", ".join(f"{r:.2f}" for r in near.get("ratios", []))
+                                   + "); against the ping-pong at the start: "
+                                   f"{ls['ratio_to_pingpong_events']:.2f} (SingleThreadedExecutor: "
+                                   f"{_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')})")})
     else:
         out.append({"goal": "lockstep graph >= 1x real time and >= 0.6 of ping-pong",
                     "met": False, "detail": "not measured: " + str(ls.get("reason", "skipped"))})
@@ -72,7 +77,9 @@ def goals(res: dict) -> list:
         out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
                     "met": bool(rc["cost"] <= 0.10),
                     "detail": f"{_pct(rc['cost'])} (median of {rc['pairs']} alternating "
-                              f"pair(s), ratios {', '.join(f'{r:.2f}' for r in rc['ratios'])})"})
+                              f"pair(s), ratios {', '.join(f'{r:.2f}' for r in rc['ratios'])}); "
+                              "subscribers that take nothing alone cost "
+                              f"{_pct(rc['null_cost'])}"})
     elif ros and not ros.get("lockstep", {}).get("skipped"):
         out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
                     "met": False, "detail": "not measured: " + str(rc.get("reason", "skipped"))})
@@ -356,6 +363,21 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           f"SingleThreadedExecutor one {_f(ls.get('ratio_to_pingpong_single'), '{:.2f}')}. "
           "CPU per node: " + ", ".join(f"{k} {_pct(v)}" for k, v in
                                        ls.get("cpu_share", {}).items()) + ".")
+        near = ls.get("beside", {})
+        if near.get("ratios"):
+            w("")
+            w("The machine's speed changes within minutes (the ping-pong at the start and the "
+              "lockstep run are minutes apart), so each lockstep run as `piezo_sim.graph` runs "
+              "it is also compared with a ping-pong measured right after it:")
+            w("")
+            w("| run | lockstep (steps/s) | ping-pong right after (round trips/s) | ratio |")
+            w("|---|---|---|---|")
+            for i, (a, b, r) in enumerate(zip(near["lockstep_steps_per_s"],
+                                              near["pingpong_round_trips_per_s"],
+                                              near["ratios"]), 1):
+                w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} |")
+            w("")
+            w(f"Median ratio: **{near['median_ratio']:.2f}**.")
         w("")
         w("A lockstep step is one ping-pong round trip plus the nodes' work: the plant "
           "publishes `position` first, the controller already holds that stamp's `setpoint` "
@@ -393,17 +415,23 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "`piezo_sim.graph --record` runs it in lockstep), in alternating pairs so that a "
           "change of the machine's load hits both halves of a pair:")
         w("")
-        w("| pair | without (steps/s) | with (steps/s) | ratio | position messages in the bag |")
-        w("|---|---|---|---|---|")
-        for i, (a, b, r, n) in enumerate(zip(rc["plain_steps_per_s"], rc["recorded_steps_per_s"],
-                                             rc["ratios"], rc["recorded_positions"]), 1):
-            w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} | {n} |")
+        w("| pair | without (steps/s) | with (steps/s) | ratio | position messages in the bag "
+          "| with subscribers that take nothing (steps/s) | ratio |")
+        w("|---|---|---|---|---|---|---|")
+        for i, (a, b, r, n, c, q) in enumerate(zip(
+                rc["plain_steps_per_s"], rc["recorded_steps_per_s"], rc["ratios"],
+                rc["recorded_positions"], rc["null_steps_per_s"], rc["null_ratios"]), 1):
+            w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} | {n} | {c:.0f} | {q:.2f} |")
         w("")
         w(f"Cost: **{_pct(rc['cost'])}** (1 - median ratio); the recorder used "
-          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run. Its cost "
-          "is per message: the middleware's receive thread in the recorder and each writer's "
-          "delivery to one more reader (six messages per step with `/clock`), on a machine "
-          "whose two cores the loop keeps busy.")
+          f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run. The last "
+          "two columns measure what any recorder pays before it does anything: a process "
+          "whose subscriptions to the same topics (and `/clock`) are matched and never taken "
+          "(KEEP_LAST 1, no executor, `python -m bench.ros_loop null-subscribers`) costs the "
+          f"loop **{_pct(rc['null_cost'])}**. That part is the middleware delivering about "
+          "five more messages per step to another process, on the writers' side and in that "
+          "process's receive threads, on a machine whose two cores the loop keeps busy; what "
+          "the recorder itself adds (taking and writing) is the difference.")
         w("")
     # ---------------------------------------------------------------- simulator
     sim = S["simulator"]
@@ -579,9 +607,14 @@ def notes(res: dict) -> str:
 
 
 def _lockstep_goals_met(ls: dict) -> tuple:
-    """(>= 1x real time at 2.5 kHz, >= 0.6 of the EventsExecutor ping-pong) of a lockstep run."""
-    return (bool(ls["steps_per_s"] >= 2500.0),
-            bool(ls.get("ratio_to_pingpong_events", 0.0) >= 0.6))
+    """(>= 1x real time at 2.5 kHz, >= 0.6 of the EventsExecutor ping-pong) of a lockstep run:
+    the ratio is the median over the runs each measured next to a ping-pong (``beside``), as
+    this machine's speed changes within minutes; the ratio to the ping-pong at the start only
+    where there is none."""
+    ratio = ls.get("beside", {}).get("median_ratio")
+    if ratio is None:
+        ratio = ls.get("ratio_to_pingpong_events", 0.0)
+    return bool(ls["steps_per_s"] >= 2500.0), bool(ratio >= 0.6)
 
 
 def _goals_sentence(real_time: bool, pingpong: bool) -> str:

@@ -236,6 +236,44 @@ def pingpong(n: int, tmp: str, executor: str = "single", domain: int = DOMAIN_BA
     return res
 
 
+def null_subscribers(topics: str) -> int:
+    """Subscriptions to ``topics`` (the recorder's defaults and ``/clock``) that are matched and
+    never taken: no executor, KEEP_LAST 1, raw. What the loop pays for delivering its messages
+    to one more process, whatever that process then does with them (the floor of any
+    recorder's cost)."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    rclpy.init()
+    node = rclpy.create_node("bench_null_subscribers")
+    qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    types = _null_types()
+    subs = [node.create_subscription(types[t], t, lambda _m: None, qos, raw=True)
+            for t in topics.split(",")]
+    try:
+        while rclpy.ok():
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        del subs
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _null_types() -> dict:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    from trajectory_msgs.msg import JointTrajectory
+    return {"/position": JointState, "/setpoint": JointTrajectory, "/voltage": Float64,
+            "/robust_adaptive_controller/state": JointState,
+            "/piezo_plant/ground_truth": JointState, "/diagnostics": DiagnosticArray,
+            "/clock": Clock}
+
+
 # =============================================================================================
 # the graph: monitor process + the three nodes
 # =============================================================================================
@@ -341,13 +379,15 @@ def _node_cmd(name: str, params: list, params_file: str) -> list:
 
 def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
               params_file: str | None = None, record: str | None = None,
-              recorder_params: tuple = (), sent_ahead: bool = True) -> dict:
+              recorder_params: tuple = (), sent_ahead: bool = True,
+              null_subs: bool = False) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
     ``piezo_sim.graph.lockstep_params``; ``sent_ahead=False`` leaves out the trajectory's
     ``lead_samples``/``points_per_message`` and the controller's ``clock_from_position`` (the
     plain design, in which the setpoint answers each /clock and the controller reads /clock
-    too)."""
+    too). ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of
+    their own (lockstep)."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
@@ -361,7 +401,8 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
         lp = {name: param_assignments(p) for name, p in lockstep_params(steps).items()}
         if not sent_ahead:
             lp["trajectory_publisher"] = lp["robust_adaptive_controller"] = []
-        extra["plant"] = ["use_sim_time:=true"] + lp["piezo_plant"]
+        # reports 4x a second: a short (--quick) run that goes fast still has two to time
+        extra["plant"] = ["use_sim_time:=true", "diagnostics_period:=0.25"] + lp["piezo_plant"]
         extra["trajectory"] = ["use_sim_time:=true", "cycles:=1000"] + lp["trajectory_publisher"]
         extra["controller"] = ["use_sim_time:=true"] + lp["robust_adaptive_controller"]
     else:
@@ -373,6 +414,11 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
                "--topics", "diagnostics,done" if lock else "state,diagnostics"]
     procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                                         stderr=subprocess.DEVNULL)
+    if null_subs:
+        procs["null_subscribers"] = subprocess.Popen(
+            [PY, "-m", "bench.ros_loop", "null-subscribers", "--topics",
+             ",".join(_null_types())], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL)
     time.sleep(1.0)
     # the plant last: it starts sampling at once; controller and trajectory must be listening
     for name in (("recorder",) if record else ()) + ("controller", "trajectory", "plant"):
@@ -500,68 +546,93 @@ def analyse_lockstep(res: dict, steps: int) -> dict:
             "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
 
 
-def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, variant,
-                label: str, log=None) -> dict:
-    """Lockstep steps/s of the graph as ``python -m piezo_sim.graph`` runs it and of a variant
-    (``variant(i)`` = ``run_graph`` keyword arguments of pair ``i``), in alternating pairs so
-    that a change of the machine's load hits both halves of a pair; the first plain run is
-    ``first`` (the lockstep measurement itself). ``ratios`` = variant / plain per pair."""
+def pingpong_beside(tmp: str, domain: int, n: int = 5000) -> float | None:
+    """EventsExecutor ping-pong round trips/s, measured next to a lockstep run (the
+    middleware's limit at that moment: the load of this machine changes within minutes)."""
+    pp = pingpong(n, tmp, executor="events", domain=domain)
+    return pp["round_trips_per_s"] if pp.get("ok") else None
+
+
+def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, variants: dict,
+                log=None, beside=None) -> dict:
+    """Lockstep steps/s of the graph as ``python -m piezo_sim.graph`` runs it and of each
+    variant (label -> ``variant(i)`` = ``run_graph`` keyword arguments of pair ``i``), in
+    alternating rounds so that a change of the machine's load hits every run of a round; the
+    first plain run is ``first`` (the lockstep measurement itself). ``ratios`` = variant /
+    plain per round. ``beside()`` (if given) runs after each new plain run; its results are
+    ``beside``."""
     import statistics
     log = log or (lambda s: None)
-    plain, other, last = [], [], None
+    plain, other, last, near = [], {k: [] for k in variants}, {}, []
     for i in range(pairs):
         if i == 0:
             p = first
         else:
-            log(f"[ros] lockstep, pair {i + 1}/{pairs}: as piezo_sim.graph runs it")
+            log(f"[ros] lockstep, round {i + 1}/{pairs}: as piezo_sim.graph runs it")
             r = run_graph(tmp, domain, "lockstep", steps=steps)
             p = analyse_lockstep(r, steps) if r["ok"] else r
-        log(f"[ros] lockstep, pair {i + 1}/{pairs}: {label}")
-        r = run_graph(tmp, domain, "lockstep", steps=steps, **variant(i))
-        q = dict(analyse_lockstep(r, steps), exit_codes=r["exit_codes"]) if r["ok"] else r
-        if not (p.get("ok") and q.get("ok")):
-            return {"ok": False, "reason": p.get("reason") or q.get("reason")}
+            if beside is not None and p.get("ok"):
+                near.append(beside())
+        if not p.get("ok"):
+            return {"ok": False, "reason": p.get("reason")}
         plain.append(p["steps_per_s"])
-        other.append(q["steps_per_s"])
-        last = q
-    ratios = [b / a for a, b in zip(plain, other)]
-    return {"ok": True, "pairs": pairs, "steps": steps, "plain_steps_per_s": plain,
-            "variant_steps_per_s": other, "ratios": ratios,
-            "median_ratio": statistics.median(ratios), "last_variant": last}
+        for label, variant in variants.items():
+            log(f"[ros] lockstep, round {i + 1}/{pairs}: {label}")
+            r = run_graph(tmp, domain, "lockstep", steps=steps, **variant(i))
+            q = dict(analyse_lockstep(r, steps), exit_codes=r["exit_codes"]) if r["ok"] else r
+            if not q.get("ok"):
+                return {"ok": False, "reason": q.get("reason")}
+            other[label].append(q["steps_per_s"])
+            last[label] = q
+    out = {"ok": True, "pairs": pairs, "steps": steps, "plain_steps_per_s": plain,
+           "beside": near, "variants": {}}
+    for label, v in other.items():
+        ratios = [b / a for a, b in zip(plain, v)]
+        out["variants"][label] = {"steps_per_s": v, "ratios": ratios,
+                                  "median_ratio": statistics.median(ratios),
+                                  "last": last[label]}
+    return out
 
 
 def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: int,
-                   log=None) -> dict:
+                   log=None, beside=None) -> dict:
     """Lockstep steps/s without and with the recorder (its default topics, its own process,
-    ``nice_middleware`` on as ``piezo_sim.graph --record`` starts it in lockstep), in
-    :func:`alternating` pairs. Cost = 1 - median(with / without) over the pairs. The bags are
-    read back: recorded position messages must equal the steps."""
+    ``nice_middleware`` on as ``piezo_sim.graph --record`` starts it in lockstep) and with
+    :func:`null_subscribers` instead (the middleware's share), in :func:`alternating` rounds.
+    Cost = 1 - median(with / without) over the rounds. The bags are read back: recorded
+    position messages must equal the steps."""
     bags = [os.path.join(tmp, f"recording_{i}", "bag") for i in range(pairs)]
-    res = alternating(tmp, domain, steps, plain_first, pairs, lambda i: {"record": bags[i]},
-                      "with the recorder", log)
+    res = alternating(tmp, domain, steps, plain_first, pairs,
+                      {"with the recorder": lambda i: {"record": bags[i]},
+                       "with subscribers that take nothing": lambda i: {"null_subs": True}},
+                      log, beside)
     if not res["ok"]:
         return res
-    last = res.pop("last_variant")
-    res["recorded_steps_per_s"] = res.pop("variant_steps_per_s")
-    res["cost"] = 1.0 - res["median_ratio"]
-    res["recorded_positions"] = [_bag_count(b, "/position") for b in bags]
-    res["recorder_cpu_share"] = last["cpu_share"].get("recorder")
+    rec = res["variants"].pop("with the recorder")
+    null = res.pop("variants").pop("with subscribers that take nothing")
+    res.update(recorded_steps_per_s=rec["steps_per_s"], ratios=rec["ratios"],
+               median_ratio=rec["median_ratio"], cost=1.0 - rec["median_ratio"],
+               null_steps_per_s=null["steps_per_s"], null_ratios=null["ratios"],
+               null_cost=1.0 - null["median_ratio"],
+               recorded_positions=[_bag_count(b, "/position") for b in bags],
+               recorder_cpu_share=rec["last"]["cpu_share"].get("recorder"))
     return res
 
 
 def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
-                    log=None) -> dict:
+                    log=None, beside=None) -> dict:
     """What sending the setpoints ahead buys: lockstep steps/s as ``piezo_sim.graph`` runs it
     and without ``lead_samples``/``points_per_message``/``clock_from_position``, in
     :func:`alternating` pairs. ``speedup`` = 1 / median(plain design / as run)."""
-    res = alternating(tmp, domain, steps, first, pairs, lambda i: {"sent_ahead": False},
-                      "setpoints on each /clock, controller reading /clock", log)
+    label = "setpoints on each /clock, controller reading /clock"
+    res = alternating(tmp, domain, steps, first, pairs, {label: lambda i: {"sent_ahead": False}},
+                      log, beside)
     if not res["ok"]:
         return res
-    last = res.pop("last_variant")
-    res["without_steps_per_s"] = res.pop("variant_steps_per_s")
-    res["speedup"] = 1.0 / res["median_ratio"]
-    res["without_cpu_share"] = last["cpu_share"]
+    v = res.pop("variants")[label]
+    res.update(without_steps_per_s=v["steps_per_s"], ratios=v["ratios"],
+               median_ratio=v["median_ratio"], speedup=1.0 / v["median_ratio"],
+               without_cpu_share=v["last"]["cpu_share"])
     return res
 
 
@@ -600,16 +671,38 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
     ls = run_graph(tmp, dom["lockstep"], "lockstep", steps=steps)
     out["lockstep"] = dict(analyse_lockstep(ls, steps), exit_codes=ls["exit_codes"]) if ls["ok"] \
         else {k: v for k, v in ls.items() if k not in ("record", "cpu_trace")}
-    out["recording"] = recording_cost(tmp, dom["lockstep"], steps, out["lockstep"],
-                                      pairs=1 if quick else 3, log=log)
-    out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, out["lockstep"],
-                                        pairs=1 if quick else 3, log=log)
+    lso = out["lockstep"]
+    n_near = 2000 if quick else 5000
+
+    def beside():
+        log(f"[ros] ping-pong (events executor) beside it, {n_near} round trips")
+        return pingpong_beside(tmp, dom["pingpong_events"], n_near)
+    near = [beside()] if lso.get("ok") else []
+    out["recording"] = recording_cost(tmp, dom["lockstep"], steps, lso,
+                                      pairs=1 if quick else 3, log=log, beside=beside)
+    out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, lso,
+                                        pairs=1 if quick else 3, log=log, beside=beside)
     for ex in PINGPONG_EXECUTORS:
         pp = out[f"pingpong_{ex}"]
-        if out["lockstep"].get("ok") and pp.get("ok"):
-            out["lockstep"][f"ratio_to_pingpong_{ex}"] = (out["lockstep"]["steps_per_s"]
-                                                          / pp["round_trips_per_s"])
+        if lso.get("ok") and pp.get("ok"):
+            lso[f"ratio_to_pingpong_{ex}"] = lso["steps_per_s"] / pp["round_trips_per_s"]
+    if lso.get("ok"):
+        lso["beside"] = pingpong_pairs(
+            [lso["steps_per_s"]] + [x for k in ("recording", "sent_ahead")
+                                    for x in out[k].get("plain_steps_per_s", [])[1:]],
+            near + [x for k in ("recording", "sent_ahead") for x in out[k].get("beside", [])])
     return out
+
+
+def pingpong_pairs(lockstep: list, pingpong: list) -> dict:
+    """Each plain lockstep run (steps/s) with the ping-pong measured right after it (round
+    trips/s; None if that failed): the ratios, and their median."""
+    import statistics
+    pairs = [(a, b) for a, b in zip(lockstep, pingpong) if b]
+    ratios = [a / b for a, b in pairs]
+    return {"lockstep_steps_per_s": [a for a, _ in pairs],
+            "pingpong_round_trips_per_s": [b for _, b in pairs], "ratios": ratios,
+            "median_ratio": statistics.median(ratios) if ratios else None}
 
 
 def main(argv=None) -> int:
@@ -626,7 +719,11 @@ def main(argv=None) -> int:
     m.add_argument("--duration", type=float, default=10.0)
     m.add_argument("--max-samples", type=int, default=0)
     m.add_argument("--topics", default="state,diagnostics")
+    z = sub.add_parser("null-subscribers")
+    z.add_argument("--topics", required=True)
     args = ap.parse_args(argv)
+    if args.cmd == "null-subscribers":
+        return null_subscribers(args.topics)
     if args.cmd == "pingpong-echo":
         return pingpong_echo(args.executor)
     if args.cmd == "pingpong-drive":

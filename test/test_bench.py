@@ -76,3 +76,20 @@ def test_markdown_is_written_with_its_sections(quick_run):
     for heading in ("## Goals of issue 6", "## 1. Tracking", "## 2. Robustness",
                     "## 3. The ROS loop", "## 4. Lockstep", "## 5. The in-process simulator"):
         assert heading in text
+
+
+def test_lockstep_has_a_pingpong_beside_it_and_recording_its_floor(quick_run):
+    _, md, r = quick_run
+    ros = r["sections"]["ros"]
+    if not ros["lockstep"].get("ok"):
+        pytest.skip(f"lockstep not measured: {ros['lockstep'].get('reason')}")
+    near = ros["lockstep"]["beside"]
+    assert len(near["ratios"]) == len(near["pingpong_round_trips_per_s"]) >= 1
+    assert min(near["ratios"]) <= near["median_ratio"] <= max(near["ratios"])
+    rc = ros["recording"]
+    assert rc["ok"], rc
+    assert len(rc["null_ratios"]) == len(rc["ratios"]) == rc["pairs"]
+    # nothing lost (more: the plant sent sample 0 again, which the bag holds too)
+    assert all(n is not None and n >= rc["steps"] for n in rc["recorded_positions"]), rc
+    text = md.read_text(encoding="utf-8")
+    assert "subscribers that take nothing" in text and "ping-pong right after" in text
