@@ -11,6 +11,7 @@ import math
 import os
 import py_compile
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -297,20 +298,28 @@ class FakeLoop:
 @pytest.mark.parametrize("sim", [True, False], ids=["sim_time", "real_time"])
 def test_the_controller_takes_every_point_of_a_setpoint_message(config, node_procs, ros_probe,
                                                                  sim):
-    """One message with the points of samples 2500..2502 (1, 2, 3 um at rest): each sample's
-    ~/state shows its own point's x_d (real time: the newest point at or before the sample)."""
+    """One message with the points of samples 2500..2599 (1, 2, 3, ... um at rest): each
+    sample's ~/state shows its own point's x_d (real time: the newest point at or before the
+    sample, here the one at its stamp)."""
     node_procs(CONTROLLER_MOD, *ros_args(config, sim=sim), name="controller")
     loop = FakeLoop(ros_probe, sim=sim)
     loop.connect()
-    loop.setpoints(2500, [1e-6, 2e-6, 3e-6])
-    ros_probe.spin_for(0.3)      # the setpoints before the samples (real time needs them first)
-    seen = []
-    for k in (2500, 2501, 2502):
-        n = len(loop.states)
+    xs = [(i + 1) * 1e-6 for i in range(100)]
+    k = 2500
+    deadline = time.monotonic() + 30.0
+    # a reader that matched late may miss the first messages (volatile): the setpoints go
+    # again until a state shows they are in (an accepted copy is refused as a repeat), and
+    # the samples go on until three states came
+    while len(loop.states) < 3 and time.monotonic() < deadline and k < 2600:
+        if not loop.states:
+            loop.setpoints(2500, xs)
         loop.position(k, 0.5e-6)
-        ros_probe.spin_until(lambda: len(loop.states) > n, what=f"the answer to sample {k}")
-        seen.append(loop.state("x_d"))
-    assert seen == [1e-6, 2e-6, 3e-6]
+        k += 1
+        ros_probe.spin_for(0.1)
+    assert len(loop.states) >= 3, "no answers from the controller"
+    for m in loop.states:
+        j = (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec) // PERIOD_NS - 2500
+        assert m.position[list(m.name).index("x_d")] == xs[j]
 
 
 def test_enable_false_publishes_the_safe_voltage_and_enabling_is_bumpless(config, node_procs,
@@ -449,6 +458,54 @@ def test_trajectory_restart_starts_again_from_the_current_time(config, node_proc
     assert (stamp.sec, stamp.nanosec) == (0, 300_400_000)   # stamped with the clock
 
 
+class ClockDriver:
+    """Drives a sim-time trajectory publisher: publishes /clock, collects its setpoint
+    messages (``got``)."""
+
+    def __init__(self, probe):
+        from rosgraph_msgs.msg import Clock
+        from trajectory_msgs.msg import JointTrajectory
+        self.probe, self.Clock, self.got = probe, Clock, []
+        sub = probe.node.create_subscription(JointTrajectory, "/setpoint", self.got.append, 100)
+        self.pub = probe.node.create_publisher(Clock, "/clock", 10)
+        probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and self.pub.get_subscription_count() >= 1,
+                         what="the trajectory publisher")
+
+    def clock(self, t_ns):
+        m = self.Clock()
+        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
+        self.pub.publish(m)
+
+    @staticmethod
+    def points(msgs):
+        """(time, point) of every point: header.stamp + time_from_start."""
+        def ns(t):
+            return t.sec * 1_000_000_000 + t.nanosec
+        return [(ns(m.header.stamp) + ns(p.time_from_start), p) for m in msgs for p in m.points]
+
+    def first_window(self, t0):
+        """/clock = t0 until a window came (the first tick may be lost while the reader
+        matches: sent again, it is a repeated tick, which sends the same window); then the
+        windows of ticks still in flight."""
+        def came():
+            self.clock(t0)
+            self.probe.spin_for(0.5)
+            return len(self.got) >= 1
+        self.probe.spin_until(came, what="the first window")
+        self.probe.spin_for(0.5)
+
+    def after(self, t_ns, n):
+        """/clock = t_ns; the times and points of the one message it sends (n points)."""
+        got, start = self.got, len(self.got)
+        self.clock(t_ns)
+        self.probe.spin_until(lambda: len(got) >= start + 1, timeout=5.0,
+                              what=f"the message after /clock = {t_ns} ns")
+        self.probe.spin_for(0.1)
+        assert len(got) == start + 1 and len(got[start].points) == n
+        return [t for t, _ in self.points(got[start:])], got[start].points
+
+
 def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, node_procs,
                                                                    ros_probe):
     """lead_samples = 3: the first tick sends its point and the next three, in one message; a
@@ -456,61 +513,26 @@ def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, nod
     sends the window again; an off-grid tick its own point and a new window; ~/restart starts
     the new trajectory at the first point not yet out. Each point is Trajectory.sample at its
     time (header.stamp + time_from_start)."""
-    from rosgraph_msgs.msg import Clock
     from std_srvs.srv import Trigger
-    from trajectory_msgs.msg import JointTrajectory
     node_procs(TRAJECTORY_MOD, *ros_args(config, "lead_samples:=3", sim=True), name="trajectory")
-    got = []       # messages
-
-    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
-    pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
-    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
-                         and pub.get_subscription_count() >= 1, what="the trajectory publisher")
+    drv = ClockDriver(ros_probe)
     traj = TRAJECTORY.build(TRAJECTORY.section_of(yaml.safe_load(open(config))))
     T = PERIOD_NS
-
-    def clock(t_ns):
-        m = Clock()
-        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
-        pub.publish(m)
-
-    def ns(t):
-        return t.sec * 1_000_000_000 + t.nanosec
-
-    def points(msgs):
-        return [(ns(m.header.stamp) + ns(p.time_from_start), p) for m in msgs for p in m.points]
-
-    def stamps_after(t_ns, n):
-        """/clock = t_ns; the times of the points that came (n expected, in one message)."""
-        start = len(got)
-        clock(t_ns)
-        ros_probe.spin_until(lambda: len(got) >= start + 1, timeout=5.0,
-                             what=f"the message after /clock = {t_ns} ns")
-        ros_probe.spin_for(0.1)
-        assert len(got) == start + 1 and len(got[start].points) == n
-        return [t for t, _ in points(got[start:])], got[start].points
-
     t0 = 120_000_000      # in the first move (0.1 .. 0.151 s): every point differs
-
-    def first_window():   # the first tick may be lost while the reader matches: sent again,
-        clock(t0)         # it is a repeated tick, which sends the same window
-        ros_probe.spin_for(0.5)
-        return len(got) >= 1
-    ros_probe.spin_until(first_window, what="the first window")
-    ros_probe.spin_for(0.5)   # the windows of ticks still in flight, before the next tick
-    assert all([t for t, _ in points([m])] == [t0, t0 + T, t0 + 2 * T, t0 + 3 * T]
-               for m in got)
-    assert stamps_after(t0 + T, 1)[0] == [t0 + 4 * T]            # on the grid: one new point
-    assert stamps_after(t0 + T, 4)[0] == [t0 + T + j * T for j in range(4)]   # repeated
+    drv.first_window(t0)
+    assert all([t for t, _ in drv.points([m])] == [t0, t0 + T, t0 + 2 * T, t0 + 3 * T]
+               for m in drv.got)
+    assert drv.after(t0 + T, 1)[0] == [t0 + 4 * T]               # on the grid: one new point
+    assert drv.after(t0 + T, 4)[0] == [t0 + T + j * T for j in range(4)]      # repeated
     off = t0 + 2 * T + 123
-    assert stamps_after(off, 4)[0] == [off + j * T for j in range(4)]         # off the grid
-    for t, pt in points(got):
+    assert drv.after(off, 4)[0] == [off + j * T for j in range(4)]            # off the grid
+    for t, pt in drv.points(drv.got):
         assert (pt.positions[0], pt.velocities[0], pt.accelerations[0]) == \
             traj.sample(seconds(t))
     # ~/restart: the points already out stay; the new trajectory starts at the first one not
     # out yet (off + 4T), so that point is sample(0) and the next one sample(T)
     assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
-    stamps, new = stamps_after(off + T, 1)
+    stamps, new = drv.after(off + T, 1)
     assert stamps == [off + 4 * T]
     assert new[0].positions[0] == traj.sample(seconds(T))[0] == 5e-6
 
@@ -519,43 +541,20 @@ def test_trajectory_points_per_message_sends_the_lead_in_batches(config, node_pr
                                                                   ros_probe):
     """lead_samples = 4, points_per_message = 3: the first tick's five points in one message;
     then nothing for two ticks and the three new points on the third (timebase.lead_stamps)."""
-    from rosgraph_msgs.msg import Clock
-    from trajectory_msgs.msg import JointTrajectory
     node_procs(TRAJECTORY_MOD, *ros_args(config, "lead_samples:=4", "points_per_message:=3",
                                          sim=True), name="trajectory")
-    got = []
-    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
-    pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
-    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
-                         and pub.get_subscription_count() >= 1, what="the trajectory publisher")
+    drv = ClockDriver(ros_probe)
     T = PERIOD_NS
     t0 = 120_000_000
-
-    def clock(t_ns):
-        m = Clock()
-        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
-        pub.publish(m)
-
-    def times(m):
-        t = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-        return [t + p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec
-                for p in m.points]
-
-    def first_window():
-        clock(t0)
-        ros_probe.spin_for(0.5)
-        return len(got) >= 1
-    ros_probe.spin_until(first_window, what="the first window")
-    ros_probe.spin_for(0.5)
-    assert all(times(m) == [t0 + j * T for j in range(5)] for m in got)
-    n = len(got)
+    drv.first_window(t0)
+    assert all([t for t, _ in drv.points([m])] == [t0 + j * T for j in range(5)]
+               for m in drv.got)
+    n = len(drv.got)
     for k in (1, 2):
-        clock(t0 + k * T)
+        drv.clock(t0 + k * T)
     ros_probe.spin_for(0.3)
-    assert len(got) == n                               # two ticks: only 5 T, 6 T owed
-    clock(t0 + 3 * T)
-    ros_probe.spin_until(lambda: len(got) > n, what="the batch")
-    assert times(got[n]) == [t0 + 5 * T, t0 + 6 * T, t0 + 7 * T]
+    assert len(drv.got) == n                           # two ticks: only 5 T, 6 T owed
+    assert drv.after(t0 + 3 * T, 3)[0] == [t0 + 5 * T, t0 + 6 * T, t0 + 7 * T]
 
 
 def test_clock_from_position_the_controller_takes_its_time_from_the_samples(config, node_procs,
