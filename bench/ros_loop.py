@@ -37,14 +37,14 @@ import time
 
 from bench.common import REPO
 from piezo_control.timebase import set_stamp, stamp_ns
+from piezo_sim.graph import NODES, RECORDER_MODULE, lockstep_params, param_assignments
 
 PY = sys.executable
-NODE_MODULES = {
-    "plant": ("piezo_sim", "plant_node"),
-    "trajectory": ("piezo_control", "trajectory_node"),
-    "controller": ("piezo_control", "controller_node"),
-    "recorder": ("piezo_control", "recorder"),
-}
+# the bench's short names for the graph's nodes (piezo_sim.graph.NODES: node name, module)
+NODE_NAMES = {"plant": "piezo_plant", "trajectory": "trajectory_publisher",
+              "controller": "robust_adaptive_controller"}
+NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.items()},
+                    recorder=RECORDER_MODULE)
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
 # rclpy's SingleThreadedExecutor and its EventsExecutor (the nodes' default, see
@@ -65,8 +65,8 @@ def ros_env(domain: int) -> dict:
 
 def nodes_available() -> tuple:
     """(True, "") when the three node modules exist, else (False, what is missing)."""
-    missing = [f"{pkg}/{mod}.py" for pkg, mod in NODE_MODULES.values()
-               if not os.path.exists(os.path.join(REPO, pkg, mod + ".py"))]
+    files = [os.path.join(*module.split(".")) + ".py" for module in NODE_MODULES.values()]
+    missing = [f for f in files if not os.path.exists(os.path.join(REPO, f))]
     return (not missing, ", ".join(missing))
 
 
@@ -263,15 +263,18 @@ def null_subscribers(topics: str) -> int:
 
 
 def _null_types() -> dict:
+    """Topic -> message class: the recorder's default topics (at the root) and ``/clock``."""
     from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
     from trajectory_msgs.msg import JointTrajectory
-    return {"/position": JointState, "/setpoint": JointTrajectory, "/voltage": Float64,
-            "/robust_adaptive_controller/state": JointState,
-            "/piezo_plant/ground_truth": JointState, "/diagnostics": DiagnosticArray,
-            "/clock": Clock}
+    from piezo_control.recorder import DEFAULT_TOPICS
+    by_last = {"position": JointState, "setpoint": JointTrajectory, "voltage": Float64,
+               "state": JointState, "ground_truth": JointState, "diagnostics": DiagnosticArray}
+    out = {"/" + t.lstrip("/"): by_last[t.rsplit("/", 1)[-1]] for t in DEFAULT_TOPICS}
+    out["/clock"] = Clock
+    return out
 
 
 # =============================================================================================
@@ -370,8 +373,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
 
 
 def _node_cmd(name: str, params: list, params_file: str) -> list:
-    pkg, mod = NODE_MODULES[name]
-    cmd = [PY, "-m", f"{pkg}.{mod}", "--ros-args", "--params-file", params_file]
+    cmd = [PY, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file]
     for p in params:
         cmd += ["-p", p]
     return cmd
@@ -383,11 +385,9 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
               null_subs: bool = False) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
-    ``piezo_sim.graph.lockstep_params``; ``sent_ahead=False`` leaves out the trajectory's
-    ``lead_samples``/``points_per_message`` and the controller's ``clock_from_position`` (the
-    plain design, in which the setpoint answers each /clock and the controller reads /clock
-    too). ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of
-    their own (lockstep)."""
+    ``piezo_sim.graph.lockstep_params`` (``sent_ahead=False``: its plain design).
+    ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of their own
+    (lockstep)."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
@@ -397,14 +397,12 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
              "recorder": ["use_sim_time:=true", f"output:={record}",
                           "nice_middleware:=true", *recorder_params]}   # as piezo_sim.graph
     if lock:   # exactly as piezo_sim.graph starts a lockstep loop
-        from piezo_sim.graph import lockstep_params, param_assignments
-        lp = {name: param_assignments(p) for name, p in lockstep_params(steps).items()}
-        if not sent_ahead:
-            lp["trajectory_publisher"] = lp["robust_adaptive_controller"] = []
+        lp = lockstep_params(steps, sent_ahead=sent_ahead)
+        for short, name in NODE_NAMES.items():
+            extra[short] = ["use_sim_time:=true"] + param_assignments(lp[name])
         # reports 4x a second: a short (--quick) run that goes fast still has two to time
-        extra["plant"] = ["use_sim_time:=true", "diagnostics_period:=0.25"] + lp["piezo_plant"]
-        extra["trajectory"] = ["use_sim_time:=true", "cycles:=1000"] + lp["trajectory_publisher"]
-        extra["controller"] = ["use_sim_time:=true"] + lp["robust_adaptive_controller"]
+        extra["plant"].append("diagnostics_period:=0.25")
+        extra["trajectory"].append("cycles:=1000")
     else:
         extra["trajectory"] = ["cycles:=1000"]
     logs = {}

@@ -143,8 +143,9 @@ class ControllerNode(Node):
         # input state
         self._last_t_ns = None          # stamp of the last sample answered
         self._pending = None            # sync mode: (t_ns, x, stamp msg) waiting for its setpoint
-        self._sp_buf: dict = {}         # sync mode: stamp -> setpoint
-        self._sp_order: deque = deque()
+        # sync mode: stamp -> setpoint, oldest first (a dict keeps the order stamps came in;
+        # a stamp sent again keeps its place)
+        self._sp_buf: dict = {}
         self._sp_recent: deque = deque(maxlen=SETPOINT_BUFFER)   # real time: by stamp
         self._last_rx_ns = None         # node-clock time of the last good position
         self._user_enabled = True
@@ -301,14 +302,11 @@ class ControllerNode(Node):
             return
         self._waiting_setpoint = False
         if self.sync:
-            order, buf = self._sp_order, self._sp_buf
+            buf = self._sp_buf
             for sp in points:
-                t = sp[0]
-                if t not in buf:
-                    order.append(t)
-                    if len(order) > SETPOINT_BUFFER:
-                        buf.pop(order.popleft(), None)
-                buf[t] = sp
+                buf[sp[0]] = sp
+            while len(buf) > SETPOINT_BUFFER:      # the oldest go first
+                del buf[next(iter(buf))]
             pend = self._pending
             if pend is not None:
                 sp = buf.get(pend[0])
@@ -348,13 +346,10 @@ class ControllerNode(Node):
         """Sync mode: the pending sample's own setpoint did not come; use the nearest one."""
         pend, self._pending = self._pending, None
         t_ns = pend[0]
-        best = None
-        for t in reversed(self._sp_order):
-            if t <= t_ns:
-                best = self._sp_buf[t]
-                break
-        if best is None and self._sp_order:
-            best = self._sp_buf[self._sp_order[0]]
+        buf = self._sp_buf
+        best = next((buf[t] for t in reversed(buf) if t <= t_ns), None)
+        if best is None and buf:
+            best = buf[next(iter(buf))]
         self.unmatched += 1
         if best is None:
             self.no_setpoint += 1
@@ -376,9 +371,9 @@ class ControllerNode(Node):
             v = self.ctrl.last_output
         self._last_t_ns = t_ns
         if self.sync:   # setpoints for this stamp and before are used up
-            order, buf = self._sp_order, self._sp_buf
-            while order and order[0] <= t_ns:
-                del buf[order.popleft()]
+            buf = self._sp_buf
+            while buf and (t := next(iter(buf))) <= t_ns:
+                del buf[t]
         self._vmsg.data = v
         self._last_answer = v
         self.pub_voltage.publish(self._vmsg)

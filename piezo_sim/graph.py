@@ -143,16 +143,19 @@ def lockstep_setpoints(steps: int) -> tuple:
     return lead_points_out(steps, LOCKSTEP_LEAD, LOCKSTEP_BATCH)
 
 
-def lockstep_params(steps: int = 0) -> dict:
+def lockstep_params(steps: int = 0, sent_ahead: bool = True) -> dict:
     """Node name -> the parameters, besides ``use_sim_time: true``, of a lockstep loop: the plant
     steps on each answer (``steps`` samples, 0 = forever) and is the clock; the trajectory sends
     its points :data:`LOCKSTEP_LEAD` samples ahead, :data:`LOCKSTEP_BATCH` to a message, and the
     controller takes the time from the samples, so that a step is only the plant-controller
-    round trip and the controller takes a setpoint message every 8 steps (BENCHMARKS.md)."""
+    round trip and the controller takes a setpoint message every 8 steps (BENCHMARKS.md).
+    ``sent_ahead=False``: the plain design the bench compares with (a setpoint published on
+    each ``/clock``, the controller reading ``/clock``; the nodes' defaults)."""
     return {"piezo_plant": {"lockstep": True, "steps": int(steps)},
-            "trajectory_publisher": {"lead_samples": LOCKSTEP_LEAD,
-                                     "points_per_message": LOCKSTEP_BATCH},
-            "robust_adaptive_controller": {"clock_from_position": True}}
+            "trajectory_publisher": ({"lead_samples": LOCKSTEP_LEAD,
+                                      "points_per_message": LOCKSTEP_BATCH}
+                                     if sent_ahead else {}),
+            "robust_adaptive_controller": ({"clock_from_position": True} if sent_ahead else {})}
 
 
 def node_command(module: str, params_files: Sequence[str], namespace: str, use_sim_time: bool,

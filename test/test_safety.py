@@ -1551,7 +1551,9 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
         diag.wait(f"{ns}/{PLANT}", lambda lv, m, v: m.startswith("done"), f"{ns} plant done")
         diag.wait(f"{ns}/{CTRL}", lambda lv, m, v: v["samples"] == str(steps),
                   f"{ns} controller")
-        diag.wait(f"{ns}/{TRAJ}", lambda lv, m, v: int(v["published"]) >= steps,
+        # all the points of the run: a report from before the last batch would count short
+        diag.wait(f"{ns}/{TRAJ}",
+                  lambda lv, m, v: int(v["published"]) >= lockstep_setpoints(steps)[1],
                   f"{ns} trajectory")
     published = {ns: {k: diag.latest[f"{ns}/{n}"][2] for k, n in (
         ("plant", PLANT), ("controller", CTRL), ("trajectory", TRAJ))} for ns in AXES}
