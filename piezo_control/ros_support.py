@@ -38,7 +38,8 @@ In lockstep (sim time) the *writers* of all these topics are TRANSIENT_LOCAL, re
 loop stay VOLATILE (so a bag replay or any volatile publisher still matches them). Discovery on
 a loaded machine can lag by seconds, and an observer whose reader matched after the run started
 would otherwise miss its first samples for good; with transient-local writers it receives the
-last :data:`LOCKSTEP_HISTORY` samples (at least ``qos_depth``) on matching; the graph runner asks
+last :data:`LOCKSTEP_HISTORY` samples (at least ``qos_depth``) on matching (the trajectory's
+setpoints: that many points, in messages of ``points_per_message``); the graph runner asks
 for transient-local, so it loses nothing unless its discovery lags by that many samples.
 Volatile readers (``ros2 topic echo``, the loop itself) are unaffected: they never get history.
 

@@ -39,9 +39,9 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
-                                       SimClockFeed, guarded, loop_qos, main as run_main,
-                                       steady_clock)
+from piezo_control.ros_support import (LOCKSTEP_HISTORY, OK, WARN, Diagnostics, RateMeter,
+                                       SchemaParameters, SimClockFeed, guarded, loop_qos,
+                                       main as run_main, steady_clock)
 from piezo_control.schemas import TRAJECTORY, TRAJECTORY_NAMES
 from piezo_control.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
 
@@ -68,9 +68,12 @@ class TrajectoryNode(Node):
         self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
 
-        self.pub = self.create_publisher(
-            JointTrajectory, "setpoint",
-            loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync))
+        qos = loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync)
+        if self.sync and self.batch > 1:
+            # the lockstep history is LOCKSTEP_HISTORY samples for every writer: in messages
+            # of batch points that is fewer messages (10000 of 8 points would be 8x the memory)
+            qos.depth = max(int(v["qos_depth"]), -(-LOCKSTEP_HISTORY // self.batch))
+        self.pub = self.create_publisher(JointTrajectory, "setpoint", qos)
         self._msg = JointTrajectory()
         self._msg.joint_names = [self.joint]
         self._point = JointTrajectoryPoint()
