@@ -215,5 +215,6 @@ TRAJECTORY = Schema(
               low=1, high=1001, read_only=True),
     ],
     _build_trajectory,
-    "Streams (x_d, x_d_dot, x_d_ddot) of the quintic trajectory, one point per sample.",
+    "Streams (x_d, x_d_dot, x_d_ddot) of the quintic trajectory, a point per sample (several "
+    "to a message when sent ahead in lockstep).",
 )
