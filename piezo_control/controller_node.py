@@ -275,7 +275,7 @@ class ControllerNode(Node):
             return
         self._sim_clock.set(t_ns)
         # fed from the samples, the node clock is t_ns now: no clock read per sample
-        self._last_rx_ns = (t_ns if self._sim_clock.clock is not None
+        self._last_rx_ns = (t_ns if self._sim_clock.active
                             else self.get_clock().now().nanoseconds)
         if self._safe_state:
             self._leave_safe_state()

@@ -140,6 +140,11 @@ class SimClockFeed:
             from rclpy.time import Time
             self._time = Time
 
+    @property
+    def active(self) -> bool:
+        """True when this feed, not rclpy's time source, moves the node clock."""
+        return self.clock is not None
+
     def set(self, t_ns: int) -> None:
         if self.clock is not None:
             self.clock.set_ros_time_override(self._time(nanoseconds=t_ns))
@@ -435,13 +440,16 @@ def _durability(durable: bool):
     return DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE
 
 
-def loop_qos(reliability: str = "reliable", depth: int = 1, durable: bool = False) -> QoSProfile:
+def loop_qos(reliability: str = "reliable", depth: int = 1, durable: bool = False,
+             samples_per_message: int = 1) -> QoSProfile:
     """Profile of the loop topics: KEEP_LAST ``depth``, reliable or best effort; VOLATILE, or
-    TRANSIENT_LOCAL for a lockstep writer (``durable``, see the module docstring)."""
+    TRANSIENT_LOCAL for a lockstep writer (``durable``, see the module docstring), whose history
+    holds :data:`LOCKSTEP_HISTORY` samples: fewer messages when each carries
+    ``samples_per_message`` (the trajectory's batches of points)."""
     rel = {"reliable": ReliabilityPolicy.RELIABLE,
            "best_effort": ReliabilityPolicy.BEST_EFFORT}[reliability]
     if durable:
-        depth = max(int(depth), LOCKSTEP_HISTORY)
+        depth = max(int(depth), -(-LOCKSTEP_HISTORY // int(samples_per_message)))
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=rel,
                       durability=_durability(durable))
 

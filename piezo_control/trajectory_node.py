@@ -39,9 +39,9 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezo_control.ros_support import (LOCKSTEP_HISTORY, OK, WARN, Diagnostics, RateMeter,
-                                       SchemaParameters, SimClockFeed, guarded, loop_qos,
-                                       main as run_main, steady_clock)
+from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
+                                       SimClockFeed, guarded, loop_qos, main as run_main,
+                                       steady_clock)
 from piezo_control.schemas import TRAJECTORY, TRAJECTORY_NAMES
 from piezo_control.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
 
@@ -68,16 +68,16 @@ class TrajectoryNode(Node):
         self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
 
-        qos = loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync)
-        if self.sync and self.batch > 1:
-            # the lockstep history is LOCKSTEP_HISTORY samples for every writer: in messages
-            # of batch points that is fewer messages (10000 of 8 points would be 8x the memory)
-            qos.depth = max(int(v["qos_depth"]), -(-LOCKSTEP_HISTORY // self.batch))
-        self.pub = self.create_publisher(JointTrajectory, "setpoint", qos)
-        self._msg = JointTrajectory()
+        self.pub = self.create_publisher(
+            JointTrajectory, "setpoint",
+            loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync,
+                     samples_per_message=self.batch))
+        self._msg = JointTrajectory()          # one point (real time, and single points)
         self._msg.joint_names = [self.joint]
         self._point = JointTrajectoryPoint()
         self._msg.points = [self._point]
+        self._batch_msg = JointTrajectory()    # several points sent ahead (lockstep)
+        self._batch_msg.joint_names = [self.joint]
         if self.sync:
             self.origin_ns = 0
             clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -104,16 +104,18 @@ class TrajectoryNode(Node):
             self._next_traj = TRAJECTORY.build(values)
             self.get_logger().info("new trajectory accepted: it takes effect at ~/restart")
 
-    def publish_at(self, t_ns: int) -> None:
-        """Publish the point for ``t_ns`` (trajectory time ``t_ns - origin``), stamped ``t_ns``."""
+    def _fill(self, p, t_ns: int) -> None:
+        """Point ``p`` = the trajectory at ``t_ns`` (trajectory time ``t_ns - origin``)."""
         x, v, a = self.traj.sample(seconds(t_ns - self.origin_ns))
-        set_stamp(self._msg.header.stamp, t_ns)
-        p = self._point
         p.positions = [x]
         p.velocities = [v]
         p.accelerations = [a]
-        self._msg.points = [p]
-        self._send(1)
+
+    def publish_at(self, t_ns: int) -> None:
+        """Publish the point for ``t_ns``, stamped ``t_ns`` (one message, one point, reused)."""
+        set_stamp(self._msg.header.stamp, t_ns)
+        self._fill(self._point, t_ns)
+        self._send(self._msg, 1)
 
     def publish_points(self, stamps: list) -> None:
         """Publish the points for ``stamps`` in one message, stamped with the first: point ``i``
@@ -121,19 +123,17 @@ class TrajectoryNode(Node):
         if len(stamps) == 1:
             self.publish_at(stamps[0])
             return
-        t0 = stamps[0]
-        set_stamp(self._msg.header.stamp, t0)
-        points = []
-        for t in stamps:
-            x, v, a = self.traj.sample(seconds(t - self.origin_ns))
-            p = JointTrajectoryPoint(positions=[x], velocities=[v], accelerations=[a])
+        m, t0 = self._batch_msg, stamps[0]
+        set_stamp(m.header.stamp, t0)
+        points = [JointTrajectoryPoint() for _ in stamps]
+        for p, t in zip(points, stamps):
+            self._fill(p, t)
             set_stamp(p.time_from_start, t - t0)
-            points.append(p)
-        self._msg.points = points
-        self._send(len(points))
+        m.points = points
+        self._send(m, len(points))
 
-    def _send(self, n: int) -> None:
-        self.pub.publish(self._msg)
+    def _send(self, msg, n: int) -> None:
+        self.pub.publish(msg)
         self.published += n
         self.messages += 1
         self._rate.tick()
