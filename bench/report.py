@@ -7,6 +7,7 @@ import os
 
 from bench import robustness, tune
 from bench.common import um
+from piezo_sim.graph import LOCKSTEP_BATCH, LOCKSTEP_LEAD
 
 TUNED_LAW = "tuned law"
 TUNED_PID = "tuned PID"
@@ -25,6 +26,16 @@ def _f(v, fmt="{:.3g}"):
 
 def _pct(v):
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f} %"
+
+
+def _numbered_rows(w, head: str, columns: list, fmts: str) -> None:
+    """A table of runs numbered from 1: ``head`` names the columns after the number, each of
+    ``columns`` a list of values, formatted by the ``|``-separated ``fmts``."""
+    fmt = fmts.split("|")
+    w(f"| {head} |")
+    w("|---" * (len(fmt) + 1) + "|")
+    for i, row in enumerate(zip(*columns), 1):
+        w(f"| {i} | " + " | ".join(f.format(v) for f, v in zip(fmt, row)) + " |")
 
 
 def goals(res: dict) -> list:
@@ -370,20 +381,18 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
               "lockstep run are minutes apart), so each lockstep run as `piezo_sim.graph` runs "
               "it is also compared with a ping-pong measured right after it:")
             w("")
-            w("| run | lockstep (steps/s) | ping-pong right after (round trips/s) | ratio |")
-            w("|---|---|---|---|")
-            for i, (a, b, r) in enumerate(zip(near["lockstep_steps_per_s"],
-                                              near["pingpong_round_trips_per_s"],
-                                              near["ratios"]), 1):
-                w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} |")
+            _numbered_rows(w, "run | lockstep (steps/s) | ping-pong right after (round trips/s) "
+                           "| ratio", [near["lockstep_steps_per_s"],
+                                       near["pingpong_round_trips_per_s"], near["ratios"]],
+                           "{:.0f}|{:.0f}|{:.2f}")
             w("")
             w(f"Median ratio: **{near['median_ratio']:.2f}**.")
         w("")
         w("A lockstep step is one ping-pong round trip plus the nodes' work: the plant "
           "publishes `position` first, the controller already holds that stamp's `setpoint` "
-          "(the trajectory node sends its points up to `lead_samples` = 16 ahead of the clock, "
-          "`points_per_message` = 8 to a message, so the controller takes a setpoint message "
-          "only every 8 samples) and takes its time from the sample (`clock_from_position`), so "
+          f"(the trajectory node sends its points up to `lead_samples` = {LOCKSTEP_LEAD} ahead "
+          f"of the clock, `points_per_message` = {LOCKSTEP_BATCH} to a message, so the "
+          f"controller takes a setpoint message only every {LOCKSTEP_BATCH} samples) and takes its time from the sample (`clock_from_position`), so "
           "it answers at once; the plant's `/clock` and `~/ground_truth`, the trajectory's next "
           "points and the controller's `~/state` go out while the other side computes "
           "(`piezo_sim.graph.lockstep_params`).")
@@ -394,11 +403,9 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
               "which the controller waits for, and the controller reading `/clock` too), in "
               "alternating pairs:")
             w("")
-            w("| pair | as `piezo_sim.graph` runs it (steps/s) | plain design (steps/s) |")
-            w("|---|---|---|")
-            for i, (a, b) in enumerate(zip(sa["plain_steps_per_s"],
-                                           sa["without_steps_per_s"]), 1):
-                w(f"| {i} | {a:.0f} | {b:.0f} |")
+            _numbered_rows(w, "pair | as `piezo_sim.graph` runs it (steps/s) | plain design "
+                           "(steps/s)", [sa["plain_steps_per_s"], sa["without_steps_per_s"]],
+                           "{:.0f}|{:.0f}")
             w("")
             w(f"Speed-up: **{sa['speedup']:.2f}x** (median over {sa['pairs']} pair(s)); the "
               "result is the same to the last bit either way (`test/test_graph.py`).")
@@ -415,13 +422,11 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "`piezo_sim.graph --record` runs it in lockstep), in alternating pairs so that a "
           "change of the machine's load hits both halves of a pair:")
         w("")
-        w("| pair | without (steps/s) | with (steps/s) | ratio | position messages in the bag "
-          "| with subscribers that take nothing (steps/s) | ratio |")
-        w("|---|---|---|---|---|---|---|")
-        for i, (a, b, r, n, c, q) in enumerate(zip(
-                rc["plain_steps_per_s"], rc["recorded_steps_per_s"], rc["ratios"],
-                rc["recorded_positions"], rc["null_steps_per_s"], rc["null_ratios"]), 1):
-            w(f"| {i} | {a:.0f} | {b:.0f} | {r:.2f} | {n} | {c:.0f} | {q:.2f} |")
+        _numbered_rows(w, "pair | without (steps/s) | with (steps/s) | ratio | position messages "
+                       "in the bag | with subscribers that take nothing (steps/s) | ratio",
+                       [rc["plain_steps_per_s"], rc["recorded_steps_per_s"], rc["ratios"],
+                        rc["recorded_positions"], rc["null_steps_per_s"], rc["null_ratios"]],
+                       "{:.0f}|{:.0f}|{:.2f}|{}|{:.0f}|{:.2f}")
         w("")
         w(f"Cost: **{_pct(rc['cost'])}** (1 - median ratio); the recorder used "
           f"{_pct(rc.get('recorder_cpu_share'))} of a core in the last recorded run. The last "
@@ -598,7 +603,8 @@ def notes(res: dict) -> str:
                 f"{cores * 400:.0f} us per step on this machine. Most of it is rclpy's per-message "
                 "work (conversion of each message to and from Python, the executor's dispatch), "
                 "which the loop's topics of issue 3 (`position`, `voltage`, `~/state`, "
-                "`~/ground_truth` and `/clock` every sample; the setpoints once every 8) "
+                f"`~/ground_truth` and `/clock` every sample; the setpoints once every "
+                f"{LOCKSTEP_BATCH}) "
                 "multiply"
                 + f"; the two cores were busy {ls['steps_per_s'] * total / (cores * 1e6):.0%} "
                 "of the time (the rest is the round trip's waiting: plant and controller take "

@@ -557,8 +557,8 @@ def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, vari
     variant (label -> ``variant(i)`` = ``run_graph`` keyword arguments of pair ``i``), in
     alternating rounds so that a change of the machine's load hits every run of a round; the
     first plain run is ``first`` (the lockstep measurement itself). ``ratios`` = variant /
-    plain per round. ``beside()`` (if given) runs after each new plain run; its results are
-    ``beside``."""
+    plain per round. ``beside()`` (if given) runs after each new plain run; ``beside`` holds
+    ``(plain steps/s, its result)`` pairs."""
     import statistics
     log = log or (lambda s: None)
     plain, other, last, near = [], {k: [] for k in variants}, {}, []
@@ -570,7 +570,7 @@ def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, vari
             r = run_graph(tmp, domain, "lockstep", steps=steps)
             p = analyse_lockstep(r, steps) if r["ok"] else r
             if beside is not None and p.get("ok"):
-                near.append(beside())
+                near.append((p["steps_per_s"], beside()))
         if not p.get("ok"):
             return {"ok": False, "reason": p.get("reason")}
         plain.append(p["steps_per_s"])
@@ -675,7 +675,7 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
     def beside():
         log(f"[ros] ping-pong (events executor) beside it, {n_near} round trips")
         return pingpong_beside(tmp, dom["pingpong_events"], n_near)
-    near = [beside()] if lso.get("ok") else []
+    near = [(lso["steps_per_s"], beside())] if lso.get("ok") else []
     out["recording"] = recording_cost(tmp, dom["lockstep"], steps, lso,
                                       pairs=1 if quick else 3, log=log, beside=beside)
     out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, lso,
@@ -686,17 +686,15 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
             lso[f"ratio_to_pingpong_{ex}"] = lso["steps_per_s"] / pp["round_trips_per_s"]
     if lso.get("ok"):
         lso["beside"] = pingpong_pairs(
-            [lso["steps_per_s"]] + [x for k in ("recording", "sent_ahead")
-                                    for x in out[k].get("plain_steps_per_s", [])[1:]],
             near + [x for k in ("recording", "sent_ahead") for x in out[k].get("beside", [])])
     return out
 
 
-def pingpong_pairs(lockstep: list, pingpong: list) -> dict:
-    """Each plain lockstep run (steps/s) with the ping-pong measured right after it (round
-    trips/s; None if that failed): the ratios, and their median."""
+def pingpong_pairs(runs: list) -> dict:
+    """``(lockstep steps/s, round trips/s of the ping-pong right after it or None)`` pairs: the
+    ratios, and their median."""
     import statistics
-    pairs = [(a, b) for a, b in zip(lockstep, pingpong) if b]
+    pairs = [(a, b) for a, b in runs if b]
     ratios = [a / b for a, b in pairs]
     return {"lockstep_steps_per_s": [a for a, _ in pairs],
             "pingpong_round_trips_per_s": [b for _, b in pairs], "ratios": ratios,

@@ -148,7 +148,8 @@ def lockstep_params(steps: int = 0, sent_ahead: bool = True) -> dict:
     steps on each answer (``steps`` samples, 0 = forever) and is the clock; the trajectory sends
     its points :data:`LOCKSTEP_LEAD` samples ahead, :data:`LOCKSTEP_BATCH` to a message, and the
     controller takes the time from the samples, so that a step is only the plant-controller
-    round trip and the controller takes a setpoint message every 8 steps (BENCHMARKS.md).
+    round trip and the controller takes a setpoint message every LOCKSTEP_BATCH steps
+    (BENCHMARKS.md).
     ``sent_ahead=False``: the plain design the bench compares with (a setpoint published on
     each ``/clock``, the controller reading ``/clock``; the nodes' defaults)."""
     return {"piezo_plant": {"lockstep": True, "steps": int(steps)},
