@@ -392,10 +392,10 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "publishes `position` first, the controller already holds that stamp's `setpoint` "
           f"(the trajectory node sends its points up to `lead_samples` = {LOCKSTEP_LEAD} ahead "
           f"of the clock, `points_per_message` = {LOCKSTEP_BATCH} to a message, so the "
-          f"controller takes a setpoint message only every {LOCKSTEP_BATCH} samples) and takes its time from the sample (`clock_from_position`), so "
-          "it answers at once; the plant's `/clock` and `~/ground_truth`, the trajectory's next "
-          "points and the controller's `~/state` go out while the other side computes "
-          "(`piezo_sim.graph.lockstep_params`).")
+          f"controller takes a setpoint message only every {LOCKSTEP_BATCH} samples) and takes "
+          "its time from the sample (`clock_from_position`), so it answers at once; the plant's "
+          "`/clock` and `~/ground_truth`, the trajectory's next points and the controller's "
+          "`~/state` go out while the other side computes (`piezo_sim.graph.lockstep_params`).")
         sa = ros.get("sent_ahead", {})
         if sa.get("ok"):
             w("")
