@@ -40,6 +40,7 @@ setup(
             "analyze = piezo_control.analyze:main",
             "piezo_graph = piezo_sim.graph:main",
             "piezo_simulate = piezo_sim.simulate:main",
+            "piezo_loop = piezo_sim.composed:main",
         ],
     },
 )

@@ -4,6 +4,7 @@
     ros2 launch piezo_control closed_loop.launch.py lockstep:=true        # deterministic
     ros2 launch piezo_control closed_loop.launch.py namespace:=x lockstep:=true steps:=1506
     ros2 launch piezo_control closed_loop.launch.py params_file:=/path/to/my.yaml
+    ros2 launch piezo_control closed_loop.launch.py lockstep:=true composed:=true  # 1 process
 
 Arguments: ``namespace`` (default: none), ``use_sim_time`` (default: follows ``lockstep``),
 ``lockstep`` (default false), ``steps`` (lockstep: stop after that many samples, 0 = forever),
@@ -12,10 +13,13 @@ Arguments: ``namespace`` (default: none), ``use_sim_time`` (default: follows ``l
 ``points_per_message``, the controller's ``clock_from_position``, the plant's ``lockstep`` and
 ``steps``). In lockstep a namespaced axis gets its own clock (``/clock`` remapped to
 ``<namespace>/clock``), as ``python -m piezo_sim.graph`` does, so several axes can run side by
-side in one domain.
+side in one domain. ``composed`` (default false) runs the three nodes in one process
+(``piezo_loop``, ``piezo_sim.composed``), each node's own parameters in a section of a
+generated params file, as ``python -m piezo_sim.graph --composed`` does.
 """
 
 import os
+import tempfile
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
@@ -50,6 +54,16 @@ def _nodes(context, *args, **kwargs):
         extra = lockstep_params(steps)
     else:
         extra = {"piezo_plant": {"lockstep": False, "steps": steps}}
+    if _truthy(LaunchConfiguration("composed").perform(context)):
+        # one process: a dict would reach all three nodes, so each gets a section of a file
+        import yaml
+        fd, own = tempfile.mkstemp(prefix="piezo_loop_", suffix=".yaml")
+        with os.fdopen(fd, "w") as fh:
+            yaml.safe_dump({f"/**/{n}": {"ros__parameters": p} for n, p in extra.items() if p},
+                           fh)
+        return [Node(package=PACKAGE, executable="piezo_loop", namespace=namespace or None,
+                     parameters=[params_file, own, common], remappings=remappings,
+                     output="screen", emulate_tty=True)]
     return [node(executable, extra.get(executable))
             for executable in ("piezo_plant", "trajectory_publisher",
                                "robust_adaptive_controller")]
@@ -69,5 +83,7 @@ def generate_launch_description():
                               description="lockstep: stop after this many samples (0 = forever)"),
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="ROS parameter file of the three nodes"),
+        DeclareLaunchArgument("composed", default_value="false",
+                              description="the three nodes in one process (piezo_loop)"),
         OpaqueFunction(function=_nodes),
     ])

@@ -639,8 +639,9 @@ def spin(executor, context=None, until: Callable[[], bool] | None = None) -> Non
 
 def main(node_factory: Callable[[], Any], node_name: str, args=None,
          hard_exit: bool = True) -> int:
-    """Run one node: init, build (a :class:`StartupError` -> one line on stderr, exit 2), spin
-    until SIGINT/SIGTERM, then end the process with code 0. Arguments rcl cannot parse: one
+    """Run one node (or the sequence of nodes ``node_factory`` returns, on one executor: see
+    ``piezo_sim.composed``): init, build (a :class:`StartupError` -> one line on stderr, exit
+    2), spin until SIGINT/SIGTERM, then end the process with code 0. Arguments rcl cannot parse: one
     line, exit 2. Any other exception while building or spinning is a bug: its traceback,
     exit code 1.
 
@@ -671,7 +672,7 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
             os._exit(2)
         return 2
     stop = threading.Event()
-    node = None
+    nodes: list = []
     executor = None
 
     def on_signal(signum, frame):
@@ -681,21 +682,23 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
         # The EventsExecutor does not end a spin slice while events keep coming (a 2.5 kHz
         # timer on a starved machine kept it in one for seconds): the next callback ends the
         # process instead, at a callback boundary, as the spin loop would have.
-        _STOP_HOOK[:] = [lambda: _end_process(node, node_name, 0)]
+        _STOP_HOOK[:] = [lambda: _end_process(nodes, node_name, 0)]
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1: stacks to stderr
     code = 0
     try:
         try:
-            node = node_factory()
+            built = node_factory()
+            nodes = list(built) if isinstance(built, (list, tuple)) else [built]
         except StartupError as exc:
             print(f"{node_name}: {exc}", file=sys.stderr, flush=True)
             code = 2
-        if node is not None and not stop.is_set():
+        if nodes and not stop.is_set():
             executor = make_executor()
             _KEEP.append(executor)   # never freed before the process ends (see above)
-            executor.add_node(node)
+            for node in nodes:
+                executor.add_node(node)
             spin(executor, until=stop.is_set)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -706,13 +709,13 @@ def main(node_factory: Callable[[], Any], node_name: str, args=None,
     finally:
         _STOP_HOOK.clear()
         events = executor is not None and not isinstance(executor, SingleThreadedExecutor)
-        if hard_exit and (events or node is None):
-            _end_process(node, node_name, code)
-        _print_exit_report(node, node_name)
+        if hard_exit and (events or not nodes):
+            _end_process(nodes, node_name, code)
+        _print_exit_report(nodes, node_name)
         guard = threading.Timer(EXIT_GUARD_S, _exit_now, args=(node_name, code))
         guard.daemon = True
         guard.start()
-        if node is not None:
+        for node in nodes:
             if executor is not None:
                 try:
                     executor.remove_node(node)
@@ -734,21 +737,22 @@ _KEEP: list = []   # executors of main(): alive until the process ends
 _STOP_HOOK: list = []   # [callable] once a stop signal came (see main's on_signal)
 
 
-def _print_exit_report(node, node_name: str) -> None:
-    if node is None:
-        return
-    try:   # plain stderr: the logger may need the context, and this is the last word
-        report = getattr(node, "exit_report", None)
-        text = report() if report is not None else None
-        if text:
-            print(f"[INFO] [{node_name}]: {text}", file=sys.stderr, flush=True)
-    except Exception:  # pragma: no cover - never block the exit
-        pass
+def _print_exit_report(nodes: Sequence, node_name: str) -> None:
+    """Each node's exit report, under its own name when the process runs several."""
+    for node in nodes:
+        try:   # plain stderr: the logger may need the context, and this is the last word
+            report = getattr(node, "exit_report", None)
+            text = report() if report is not None else None
+            if text:
+                name = node_name if len(nodes) == 1 else node.get_name()
+                print(f"[INFO] [{name}]: {text}", file=sys.stderr, flush=True)
+        except Exception:  # pragma: no cover - never block the exit
+            pass
 
 
-def _end_process(node, node_name: str, code: int) -> None:
-    """The EventsExecutor's end (see :func:`main`): the exit report, flush, ``os._exit``."""
-    _print_exit_report(node, node_name)
+def _end_process(nodes: Sequence, node_name: str, code: int) -> None:
+    """The EventsExecutor's end (see :func:`main`): the exit reports, flush, ``os._exit``."""
+    _print_exit_report(nodes, node_name)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -6,12 +6,16 @@ closed_loop.launch.py`` (launch is not installable here).
     python -m piezo_sim.graph --config config/paper.yaml --namespace x --namespace y --namespace z
     python -m piezo_sim.graph --config config/paper.yaml --realtime --duration 1.0
     python -m piezo_sim.graph --config config/paper.yaml --json --record runs/paper
+    python -m piezo_sim.graph --config config/paper.yaml --composed      # 3 nodes, 1 process
 
 Each node is started as ``sys.executable -m <module> --ros-args --params-file CONFIG -r
 __ns:=NS -p use_sim_time:=...`` and, in lockstep, the parameters of :func:`lockstep_params`
 (plant ``lockstep:=true steps:=N``, trajectory ``lead_samples:=16 points_per_message:=8``,
 controller ``clock_from_position:=true``), with
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the environment says otherwise. In lockstep a
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the environment says otherwise.
+``--composed`` starts one ``python -m piezo_sim.composed`` process per axis instead, holding
+the three nodes, with the same files and the lockstep parameters in a generated params file
+(a section per node). In lockstep a
 namespaced axis gets its own clock (``-r /clock:=/NS/clock``): ``/clock`` is one global topic, and
 three plants ticking it would drive each other's trajectories.
 
@@ -64,6 +68,7 @@ NODES = (
     ("trajectory_publisher", "piezo_control.trajectory_node"),
 )
 RECORDER_MODULE = "piezo_control.recorder"
+COMPOSED_MODULE, COMPOSED_NAME = "piezo_sim.composed", "piezo_loop"   # --composed: NODES in one
 SCHEMAS = {"piezo_plant": PLANT, "trajectory_publisher": TRAJECTORY,
            "robust_adaptive_controller": CONTROLLER}
 STOP_TIMEOUT_S = 10.0   # generous: a node exits in ~0.2 s, but a loaded machine can starve it
@@ -121,16 +126,24 @@ def axis_config(config_path: str, axis: Axis = Axis()) -> Config:
                               values["trajectory_publisher"])
 
 
-def _overrides_file(axis: Axis, directory: str) -> str | None:
-    if not axis.overrides:
-        return None
+def _params_file(params: Mapping[str, Mapping], path: str) -> str:
+    """A ROS params file giving each node (in any namespace) its own parameters."""
     doc = {f"/**/{node}": {"ros__parameters": {k: list(v) if isinstance(v, tuple) else v
-                                               for k, v in params.items()}}
-           for node, params in axis.overrides.items()}
-    path = os.path.join(directory, f"overrides{axis.ns.replace('/', '_') or '_root'}.yaml")
+                                               for k, v in values.items()}}
+           for node, values in params.items() if values}
     with open(path, "w", encoding="utf-8") as fh:
         yaml.safe_dump(doc, fh)
     return path
+
+
+def _axis_file(axis: Axis, directory: str, what: str) -> str:
+    return os.path.join(directory, f"{what}{axis.ns.replace('/', '_') or '_root'}.yaml")
+
+
+def _overrides_file(axis: Axis, directory: str) -> str | None:
+    if not axis.overrides:
+        return None
+    return _params_file(axis.overrides, _axis_file(axis, directory, "overrides"))
 
 
 LOCKSTEP_LEAD = 16   # lockstep: trajectory points sent ahead of the clock (lead_samples)
@@ -430,9 +443,10 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
               steps: int | None = None, duration: float | None = None,
               record: str | None = None, timeout: float | None = None, progress: bool = True,
               log_dir: str | None = None, env: Mapping[str, str] | None = None,
-              qos_depth: int = 100_000) -> list:
+              qos_depth: int = 100_000, composed: bool = False) -> list:
     """Start the graph for ``axes``, run it to completion, stop it; one :class:`AxisResult` per
-    axis (``exit_codes`` filled). Raises :class:`GraphError` when the run cannot complete."""
+    axis (``exit_codes`` filled). Raises :class:`GraphError` when the run cannot complete.
+    ``composed``: each axis's three nodes in one process (``piezo_sim.composed``)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
@@ -500,7 +514,14 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
             # All at once: discovery may lag by seconds, but in lockstep the plant resends an
             # unanswered sample 0 and every writer is transient-local, so neither the loop nor
             # this runner can miss a sample (see plant_node and ros_support).
-            for name, module in NODES:
+            if composed:   # one process: each node's own parameters in a file section
+                # (rcl matches a -p node:name:=value rule only in the root namespace)
+                own = files + ([_params_file(lockstep_params(steps),
+                                             _axis_file(a, log_dir, "lockstep"))]
+                               if lockstep else [])
+                children.append(Child(f"{a.ns}/{COMPOSED_NAME}", node_command(
+                    COMPOSED_MODULE, own, a.ns, lockstep, {}, remaps), env, log_dir))
+            for name, module in () if composed else NODES:
                 params = lockstep_params(steps)[name] if lockstep else {}
                 children.append(Child(f"{a.ns}/{name}", node_command(
                     module, files, a.ns, lockstep, params, remaps), env, log_dir))
@@ -664,6 +685,9 @@ def main(argv=None) -> int:
                     help="also record each axis with piezo_control.recorder into DIR/bag "
                          "(DIR/<ns>/bag with several axes) and analyse it into DIR/analysis")
     ap.add_argument("--timeout", type=float, default=None, help="give up after this many s")
+    ap.add_argument("--composed", action="store_true",
+                    help="run each axis's three nodes in one process (piezo_loop, "
+                         "piezo_sim.composed) instead of one process each")
     args = ap.parse_args(argv)
     axes = [Axis(ns) for ns in (args.namespace or [""])]
     if args.record and os.path.exists(args.record):
@@ -673,7 +697,8 @@ def main(argv=None) -> int:
     try:
         results = run_graph(args.config, axes, lockstep=args.lockstep, steps=args.steps,
                             duration=args.duration, record=args.record, timeout=args.timeout,
-                            progress=not args.json or sys.stderr.isatty())
+                            progress=not args.json or sys.stderr.isatty(),
+                            composed=args.composed)
     except (ParamError, OSError) as exc:
         print(f"graph: invalid config: {exc}", file=sys.stderr)
         return 2

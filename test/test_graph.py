@@ -31,6 +31,7 @@ from conftest import ROOT, node_env  # noqa: E402
 CONTROLLER_MOD = "piezo_control.controller_node"
 TRAJECTORY_MOD = "piezo_control.trajectory_node"
 PLANT_MOD = "piezo_sim.plant_node"
+COMPOSED_MOD = "piezo_sim.composed"
 CTRL = "/robust_adaptive_controller"
 PERIOD_NS = 400_000   # 2.5 kHz
 
@@ -107,23 +108,42 @@ def test_the_pid_baseline_runs_in_the_same_node_and_graph_exactly_as_in_process(
     assert r.exit_codes["robust_adaptive_controller"] == 0
 
 
-def test_three_axes_in_one_domain_without_cross_talk(config, ros_domain, tmp_path):
+@pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
+def test_three_axes_in_one_domain_without_cross_talk(config, ros_domain, tmp_path, composed):
     # Different seeds and strokes per axis: a message of one axis reaching another would make
-    # that axis differ from its own in-process run.
+    # that axis differ from its own in-process run. Composed: each axis's three nodes share a
+    # process (piezo_loop), the remapped clock and the namespace apply to all three.
     axes = [Axis(ns, {"piezo_plant": {"seed": seed},
                       "trajectory_publisher": {"waypoints": [5e-6, top, 5e-6]}})
             for ns, seed, top in (("x", 1, 35e-6), ("y", 2, 30e-6), ("z", 3, 25e-6))]
     axes[2].overrides["piezo_plant"]["command_delay_samples"] = 1   # the delayed loop too
     steps = 400   # 0.16 s: the first dwell and the start of the first move
     results = run_graph(config, axes, lockstep=True, steps=steps, progress=False,
-                        env=node_env(ros_domain), log_dir=str(tmp_path))
+                        env=node_env(ros_domain), log_dir=str(tmp_path), composed=composed)
     for axis, r in zip(axes, results):
         loop = run(axis_config(config, axis), steps)
         assert np.array_equal(r.x_true, loop.x_true), axis.ns
         assert np.array_equal(r.v_in, loop.v_in), axis.ns
         assert set(r.exit_codes.values()) == {0}, (axis.ns, r.exit_codes)
+        assert list(r.exit_codes) == (["piezo_loop"] if composed else
+                                      ["piezo_plant", "robust_adaptive_controller",
+                                       "trajectory_publisher"]), r.exit_codes
     assert not np.array_equal(results[0].x_true, results[1].x_true)
     assert not np.array_equal(results[1].v_in, results[2].v_in)
+
+
+def test_the_composed_lockstep_graph_is_the_in_process_loop_exactly(config, ros_domain,
+                                                                   tmp_path):
+    # piezo_loop: the same three nodes in one process, on one executor
+    r = run_graph(config, [Axis()], lockstep=True, progress=False, env=node_env(ros_domain),
+                  log_dir=str(tmp_path), composed=True)[0]
+    loop = run(axis_config(config))
+    assert r.metrics["samples"] == loop.steps == 1506
+    for name in ("t", "x_true", "x_measured", "v_in", "x_d", "x_d_dot", "x_d_ddot"):
+        assert np.array_equal(getattr(r, name), getattr(loop, name)), name
+    assert r.exit_codes == {"piezo_loop": 0}
+    assert r.diagnostics["piezo_plant"]["samples"] == "1506"   # each node still reports
+    assert {"robust_adaptive_controller", "trajectory_publisher"} <= set(r.diagnostics)
 
 
 # --- parameters --------------------------------------------------------------------------------
@@ -184,12 +204,19 @@ def test_a_failed_stability_check_is_a_warning_at_run_time(config, node_procs, r
     (TRAJECTORY_MOD, "move_durations:=[0.051]",
      "trajectory_publisher: invalid parameter move_durations=[0.051]: has 1 entries, must have "
      "len(waypoints) - 1 = 2"),
+    # three nodes in one process: -p is for all of them, node:name:=value for one
+    (COMPOSED_MOD, "steps:=3", "piezo_loop: robust_adaptive_controller: invalid parameter "
+                               "steps=3: unknown parameter of this node"),
+    (COMPOSED_MOD, "piezo_plant:safe_voltage:=500.0",
+     "piezo_loop: piezo_plant: invalid parameter safe_voltage=500.0: must be in [-20, 120]"),
 ])
 def test_an_invalid_start_parameter_is_one_line_and_exit_code_2(config, node_procs, module,
                                                                  param, expected):
     p = node_procs(module, *ros_args(config, param))
     assert p.wait_exit() == 2
     lines = [line for line in p.stderr().splitlines() if line.strip()]
+    if module == COMPOSED_MOD:   # the nodes built before the refused one said "ready"
+        lines = [line for line in lines if not line.startswith("[INFO]")]
     assert lines == [expected]
 
 
@@ -217,6 +244,20 @@ def test_every_executable_exits_0_within_2_s_of_the_signal(config, node_procs, r
         assert code == 0, (p.name, p.stderr())
         assert seconds <= 2.0, (p.name, seconds)
         assert "Traceback" not in p.stderr(), p.name
+
+
+def test_the_composed_process_exits_0_within_2_s_of_the_signal(config, node_procs, ros_probe):
+    p = node_procs(COMPOSED_MOD, *ros_args(config), name="piezo_loop")   # real time: timers run
+    for name in ("robust_adaptive_controller", "trajectory_publisher", "piezo_plant"):
+        ros_probe.wait_for_node(name)
+        ros_probe.get_parameters(f"/{name}", ["use_sim_time"])
+    p.send(signal.SIGINT)
+    code, seconds = p.wait_stopped()
+    assert code == 0, p.stderr()
+    assert seconds <= 2.0, seconds
+    assert "Traceback" not in p.stderr()
+    # the plant's exit report under its own name: the process holds three nodes
+    assert "[piezo_plant]: timer:" in p.stderr()
 
 
 def test_the_launch_file_compiles(tmp_path):
