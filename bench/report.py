@@ -83,6 +83,22 @@ def goals(res: dict) -> list:
     else:
         out.append({"goal": "lockstep graph >= 1x real time and >= 0.6 of ping-pong",
                     "met": False, "detail": "not measured: " + str(ls.get("reason", "skipped"))})
+    cp = ros.get("composed", {})
+    if cp.get("ok"):
+        out.append({"goal": "composed lockstep graph (the three nodes in one process, "
+                            "piezo_loop) >= 1x real time at 2.5 kHz",
+                    "met": bool(cp["median_steps_per_s"] >= 2500.0),
+                    "detail": f"median {cp['median_steps_per_s']:.0f} steps/s "
+                              f"({cp['real_time_factor_2500hz']:.2f}x) over "
+                              f"{len(cp['runs'])} run(s)"})
+        r2 = cp.get("median_ratio_to_pingpong_two_processes")
+        out.append({"goal": "composed lockstep graph >= 0.6 of the bare rclpy ping-pong "
+                            "between two processes",
+                    "met": bool(r2 is not None and r2 >= 0.6),
+                    "detail": f"median ratio {_f(r2, '{:.2f}')}; it does not cross processes, "
+                              "so against a ping-pong between two nodes of one process (its "
+                              "own limit) it is "
+                              f"{_f(cp.get('median_ratio_to_pingpong_one_process'), '{:.2f}')}"})
     rc = ros.get("recording", {})
     if rc.get("ok"):
         out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
@@ -412,6 +428,42 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     elif not ros.get("skipped"):
         w(f"Lockstep not measured: {ls.get('reason', 'unknown')}.")
     w("")
+    cp = ros.get("composed", {})
+    if cp.get("ok"):
+        w("### The three nodes in one process")
+        w("")
+        w("The same lockstep graph with its three nodes in one process on one EventsExecutor "
+          "(`piezo_loop`, `piezo_sim.composed`; `python -m piezo_sim.graph --composed`; the "
+          "same nodes, topics and parameters, and the same result to the last bit, "
+          "`test/test_graph.py`). Each run is followed by the two-process ping-pong and by the "
+          "same ping-pong between two nodes of one process (`python -m bench.ros_loop "
+          "pingpong-inprocess`):")
+        w("")
+        runs = cp["runs"]
+        _numbered_rows(w, "run | composed (steps/s) | ping-pong, two processes (round trips/s) "
+                       "| ratio | ping-pong, one process (round trips/s) | ratio",
+                       [[r["steps_per_s"] for r in runs],
+                        [r["pingpong_two_processes"] or math.nan for r in runs],
+                        [r["steps_per_s"] / r["pingpong_two_processes"]
+                         if r["pingpong_two_processes"] else math.nan for r in runs],
+                        [r["pingpong_one_process"] or math.nan for r in runs],
+                        [r["steps_per_s"] / r["pingpong_one_process"]
+                         if r["pingpong_one_process"] else math.nan for r in runs]],
+                       "{:.0f}|{:.0f}|{:.2f}|{:.0f}|{:.2f}")
+        w("")
+        cpu = [r["cpu_share"] for r in runs if r.get("cpu_share") is not None]
+        w(f"Median **{cp['median_steps_per_s']:.0f} steps/s** = "
+          f"{cp['real_time_factor_2500hz']:.2f}x real time, "
+          f"{_f(cp.get('ratio_to_three_processes'), '{:.2f}')}x the three-process graph's first "
+          "run above"
+          + (f"; the process used {_pct(cpu[-1])} of a core (one executor thread plus the "
+             "middleware's)" if cpu else "")
+          + ". Within one process a message goes between endpoints of one DDS participant "
+          "without a second process's threads to wake, so the step is one thread's work: the "
+          "plant's integration, the law, and rclpy's conversion of each message. That work, "
+          "not the middleware, is now the limit: the in-process ping-pong is several times "
+          "faster than the loop.")
+        w("")
     rc = ros.get("recording", {})
     if rc.get("ok"):
         w("### The cost of recording")

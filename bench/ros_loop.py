@@ -37,7 +37,10 @@ import time
 
 from bench.common import REPO
 from piezo_control.timebase import set_stamp, stamp_ns
-from piezo_sim.graph import NODES, RECORDER_MODULE, lockstep_params, param_assignments
+import yaml
+
+from piezo_sim.graph import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
+                             param_assignments)
 
 PY = sys.executable
 # the bench's short names for the graph's nodes (piezo_sim.graph.NODES: node name, module)
@@ -205,6 +208,77 @@ def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int 
     node.destroy_node()
     rclpy.try_shutdown()
     return 0 if res["ok"] else 1
+
+
+def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float = 60.0) -> int:
+    """The same ping-pong between two nodes of one process on one EventsExecutor (as
+    ``piezo_sim.composed`` runs the loop): the reference for the composed lockstep graph."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    rclpy.init()
+    ping, pong = rclpy.create_node("bench_ping"), rclpy.create_node("bench_pong")
+    pub_ping = ping.create_publisher(JointState, "ping", _qos())
+    pub_pong = pong.create_publisher(Float64, "pong", _qos())
+    msg, out = JointState(name=["piezo"], position=[0.0]), Float64()
+    state = {"k": 0, "t0": None, "t_end": None}
+    done = Future()
+
+    def send():
+        set_stamp(msg.header.stamp, time.time_ns())
+        msg.position[0] = float(state["k"])
+        pub_ping.publish(msg)
+
+    def on_ping(m):
+        out.data = m.position[0]
+        pub_pong.publish(out)
+
+    def on_pong(_m):
+        state["k"] += 1
+        if state["k"] == warmup:
+            state["t0"] = time.perf_counter()
+        if state["k"] >= n + warmup:
+            if state["t_end"] is None:
+                state["t_end"] = time.perf_counter()
+                done.set_result(True)
+            return
+        send()
+
+    pong.create_subscription(JointState, "ping", on_ping, _qos())
+    ping.create_subscription(Float64, "pong", on_pong, _qos())
+    ex = EventsExecutor()
+    ex.add_node(ping)
+    ex.add_node(pong)
+    t_start = time.monotonic()
+    while (pub_ping.get_subscription_count() < 1 or pub_pong.get_subscription_count() < 1) \
+            and time.monotonic() - t_start < timeout:
+        ex.spin_once(timeout_sec=0.05)
+    send()
+    ex.spin_until_future_complete(done, timeout_sec=timeout)
+    res = {"round_trips": n, "executor": "events", "in_process": True,
+           "ok": state["t_end"] is not None}
+    if res["ok"]:
+        dt = state["t_end"] - state["t0"]
+        res.update({"seconds": dt, "round_trips_per_s": n / dt, "us_per_round_trip": 1e6 * dt / n})
+    with open(out_path, "w", encoding="utf-8") as fh:
+        json.dump(res, fh)
+    sys.stdout.flush()
+    os._exit(0 if res["ok"] else 1)   # the EventsExecutor's teardown (see ros_support.main)
+
+
+def pingpong_one_process(n: int, tmp: str, domain: int) -> dict:
+    """:func:`pingpong_inprocess` in a process of its own; its result."""
+    out = os.path.join(tmp, "pingpong_inprocess.json")
+    r = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-inprocess", "--n", str(n),
+                        "--out", out], cwd=REPO, env=ros_env(domain), capture_output=True,
+                       text=True, timeout=180)
+    if r.returncode != 0 or not os.path.exists(out):
+        return {"ok": False, "reason": f"in-process ping-pong failed (rc {r.returncode}): "
+                f"{r.stderr[-400:]}"}
+    with open(out, encoding="utf-8") as fh:
+        return dict(json.load(fh), domain=domain)
 
 
 def pingpong(n: int, tmp: str, executor: str = "single", domain: int = DOMAIN_BASE) -> dict:
@@ -382,17 +456,19 @@ def _node_cmd(name: str, params: list, params_file: str) -> list:
 def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
               params_file: str | None = None, record: str | None = None,
               recorder_params: tuple = (), sent_ahead: bool = True,
-              null_subs: bool = False) -> dict:
+              null_subs: bool = False, composed: bool = False) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
     ``piezo_sim.graph.lockstep_params`` (``sent_ahead=False``: its plain design).
     ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of their own
-    (lockstep)."""
+    (lockstep). ``composed``: the three nodes in one process (``piezo_sim.composed``, as
+    ``piezo_sim.graph --composed`` starts it: their parameters in a file, a section each)."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
     lock = mode == "lockstep"
-    nodes = ("plant", "trajectory", "controller") + (("recorder",) if record else ())
+    nodes = (("composed",) if composed else ("plant", "trajectory", "controller")) \
+        + (("recorder",) if record else ())
     extra = {"plant": [], "trajectory": [], "controller": [],
              "recorder": ["use_sim_time:=true", f"output:={record}",
                           "nice_middleware:=true", *recorder_params]}   # as piezo_sim.graph
@@ -418,8 +494,24 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
              ",".join(_null_types())], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL)
     time.sleep(1.0)
+    if composed:
+        sections = {NODE_NAMES[short]: dict(kv.split(":=", 1) for kv in extra[short]
+                                            if not kv.startswith("use_sim_time:="))
+                    for short in NODE_NAMES}
+        own = os.path.join(tmp, f"{mode}_composed.yaml")
+        with open(own, "w", encoding="utf-8") as fh:   # -p would reach all three nodes
+            yaml.safe_dump({f"/**/{n}": {"ros__parameters": {k: yaml.safe_load(v)
+                                                             for k, v in p.items()}}
+                            for n, p in sections.items() if p}, fh)
+        logs["composed"] = open(os.path.join(tmp, f"{mode}_composed.log"), "w",
+                                encoding="utf-8")
+        procs["composed"] = subprocess.Popen(
+            [PY, "-m", COMPOSED_MODULE, "--ros-args", "--params-file", params_file,
+             "--params-file", own, "-p", f"use_sim_time:={'true' if lock else 'false'}"],
+            cwd=REPO, env=env, stdout=logs["composed"], stderr=subprocess.STDOUT)
     # the plant last: it starts sampling at once; controller and trajectory must be listening
-    for name in (("recorder",) if record else ()) + ("controller", "trajectory", "plant"):
+    for name in (("recorder",) if record else ()) + (
+            () if composed else ("controller", "trajectory", "plant")):
         logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
         procs[name] = subprocess.Popen(_node_cmd(name, extra[name], params_file), cwd=REPO,
                                        env=env, stdout=logs[name], stderr=subprocess.STDOUT)
@@ -449,7 +541,7 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     res["ok"] = (len(r_["state_stamp"]) > 10) if not lock else bool(r_["diagnostics"])
     if not res["ok"]:
         tails = {}
-        for name in ("plant", "trajectory", "controller"):
+        for name in ("composed",) if composed else ("plant", "trajectory", "controller"):
             try:
                 with open(os.path.join(tmp, f"{mode}_{name}.log"), encoding="utf-8") as fh:
                     tails[name] = fh.read()[-600:]
@@ -634,6 +726,40 @@ def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
     return res
 
 
+def composed_lockstep(tmp: str, domain: int, pp_domain: int, steps: int, pairs: int,
+                      log=None) -> dict:
+    """The lockstep graph with its three nodes in one process (``piezo_sim.composed``),
+    ``pairs`` runs, each followed by the two-process and the in-process ping-pong."""
+    import statistics
+    log = log or (lambda s: None)
+    runs = []
+    for i in range(pairs):
+        log(f"[ros] lockstep, composed, run {i + 1}/{pairs}: the three nodes in one process")
+        r = run_graph(tmp, domain, "lockstep", steps=steps, composed=True)
+        q = dict(analyse_lockstep(r, steps), exit_codes=r["exit_codes"]) if r["ok"] else r
+        if not q.get("ok"):
+            return {"ok": False, "reason": q.get("reason")}
+        log("[ros] ping-pong beside it: two processes, then one")
+        two = pingpong_beside(tmp, pp_domain)
+        one = pingpong_one_process(5000, tmp, pp_domain)
+        runs.append({"steps_per_s": q["steps_per_s"], "pingpong_two_processes": two,
+                     "pingpong_one_process": one.get("round_trips_per_s"),
+                     "cpu_share": q["cpu_share"].get("composed"),
+                     "exit_codes": q["exit_codes"]})
+    sps = [r["steps_per_s"] for r in runs]
+    r2 = [r["steps_per_s"] / r["pingpong_two_processes"] for r in runs
+          if r["pingpong_two_processes"]]
+    r1 = [r["steps_per_s"] / r["pingpong_one_process"] for r in runs
+          if r["pingpong_one_process"]]
+    return {"ok": True, "steps": steps, "runs": runs,
+            "median_steps_per_s": statistics.median(sps),
+            "real_time_factor_2500hz": statistics.median(sps) / 2500.0,
+            "ratios_to_pingpong_two_processes": r2,
+            "median_ratio_to_pingpong_two_processes": statistics.median(r2) if r2 else None,
+            "ratios_to_pingpong_one_process": r1,
+            "median_ratio_to_pingpong_one_process": statistics.median(r1) if r1 else None}
+
+
 def _bag_count(bag: str, topic: str) -> int | None:
     try:
         from rosbags.rosbag2 import Reader
@@ -680,6 +806,11 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
                                       pairs=1 if quick else 3, log=log, beside=beside)
     out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, lso,
                                         pairs=1 if quick else 3, log=log, beside=beside)
+    out["composed"] = composed_lockstep(tmp, dom["lockstep"], dom["pingpong_events"], steps,
+                                        pairs=1 if quick else 3, log=log)
+    if out["composed"].get("ok") and lso.get("ok"):
+        out["composed"]["ratio_to_three_processes"] = (out["composed"]["median_steps_per_s"]
+                                                       / lso["steps_per_s"])
     for ex in PINGPONG_EXECUTORS:
         pp = out[f"pingpong_{ex}"]
         if lso.get("ok") and pp.get("ok"):
@@ -717,7 +848,12 @@ def main(argv=None) -> int:
     m.add_argument("--topics", default="state,diagnostics")
     z = sub.add_parser("null-subscribers")
     z.add_argument("--topics", required=True)
+    q = sub.add_parser("pingpong-inprocess")
+    q.add_argument("--n", type=int, default=10000)
+    q.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    if args.cmd == "pingpong-inprocess":
+        return pingpong_inprocess(args.n, args.out)
     if args.cmd == "null-subscribers":
         return null_subscribers(args.topics)
     if args.cmd == "pingpong-echo":

@@ -93,3 +93,18 @@ def test_lockstep_has_a_pingpong_beside_it_and_recording_its_floor(quick_run):
     assert all(n is not None and n >= rc["steps"] for n in rc["recorded_positions"]), rc
     text = md.read_text(encoding="utf-8")
     assert "subscribers that take nothing" in text and "ping-pong right after" in text
+
+
+def test_the_composed_graph_is_measured_against_both_ping_pongs(quick_run):
+    _, md, r = quick_run
+    ros = r["sections"]["ros"]
+    if not ros["lockstep"].get("ok"):
+        pytest.skip(f"lockstep not measured: {ros['lockstep'].get('reason')}")
+    cp = ros["composed"]
+    assert cp["ok"], cp
+    assert all(run["exit_codes"]["composed"] == 0 for run in cp["runs"])
+    assert len(cp["ratios_to_pingpong_two_processes"]) == len(cp["runs"]) >= 1
+    assert len(cp["ratios_to_pingpong_one_process"]) == len(cp["runs"])
+    goals = [g["goal"] for g in r["goals"]]
+    assert sum("composed lockstep graph" in g for g in goals) == 2
+    assert "### The three nodes in one process" in md.read_text(encoding="utf-8")
