@@ -1,6 +1,7 @@
 """Reproducible gain tuning in the in-process simulator (the PID and a "tuned" set of the law).
 
     python -m bench.tune [--which law|pid|pid_ff|all] [--seed 1] [--quick] [--write]
+                         [--n-random 1500] [--n-starts 3]
 
 Procedure (the same for every controller; everything seeded, so the same command gives the same
 gains on any machine whose floating point is IEEE-754):
@@ -356,13 +357,14 @@ def yaml_text(which: str, result: dict, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def tune(which: str, seed: int = 1, quick: bool = False, log=None) -> dict:
+def tune(which: str, seed: int = 1, quick: bool = False, log=None, n_random: int = 1500,
+         n_starts: int = 3) -> dict:
     """Run the tuning of one controller kind (quick: a small budget, for the harness test)."""
     if quick:
         t = Tuner(which, seed=seed, n_random=12, n_starts=1, factors=(2.0,), max_sweeps=1,
                   log=log)
     else:
-        t = Tuner(which, seed=seed, log=log)
+        t = Tuner(which, seed=seed, n_random=n_random, n_starts=n_starts, log=log)
     return t.search()
 
 
@@ -375,12 +377,18 @@ def main(argv=None) -> int:
                     help="write config/tuned_law.yaml, config/tuned_pid.yaml and "
                     "bench/tuned_pid_ff.yaml")
     ap.add_argument("--json", default=None, help="write all results to this JSON file")
+    ap.add_argument("--n-random", type=int, default=1500,
+                    help="phase 1 candidates (a larger budget: does a result depend on it?)")
+    ap.add_argument("--n-starts", type=int, default=3, help="phase 2 start points")
     args = ap.parse_args(argv)
+    if args.n_random < 1 or args.n_starts < 1:
+        ap.error("--n-random and --n-starts must be >= 1")
     which = ("law", "pid", "pid_ff") if args.which == "all" else (args.which,)
     cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     results = {}
     for w in which:
-        res = tune(w, seed=args.seed, quick=args.quick, log=lambda s: print(s, flush=True))
+        res = tune(w, seed=args.seed, quick=args.quick, log=lambda s: print(s, flush=True),
+                   n_random=args.n_random, n_starts=args.n_starts)
         results[w] = res
         if res.get("ok"):
             print(f"{w}: objective {res['objective_m'] * 1e6:.4f} um, worst margin "
