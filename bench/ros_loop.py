@@ -154,55 +154,64 @@ def pingpong_echo(executor: str = "single") -> int:
     return 0
 
 
+class _PingDriver:
+    """The driving side of a ping-pong: one ``ping`` in flight, the next sent on each ``pong``;
+    ``warmup`` round trips first, then ``n`` timed ones (``done`` completes)."""
+
+    def __init__(self, pub, n: int, warmup: int):
+        from rclpy.task import Future
+        from sensor_msgs.msg import JointState
+        self.pub, self.n, self.warmup = pub, n, warmup
+        self.msg = JointState(name=["piezo"], position=[0.0])
+        self.k, self.t0, self.t_end = 0, None, None
+        self.done = Future()
+
+    def send(self):
+        set_stamp(self.msg.header.stamp, time.time_ns())
+        self.msg.position[0] = float(self.k)
+        self.pub.publish(self.msg)
+
+    def on_pong(self, _msg):
+        self.k += 1
+        if self.k == self.warmup:
+            self.t0 = time.perf_counter()
+        if self.k >= self.n + self.warmup:
+            if self.t_end is None:
+                self.t_end = time.perf_counter()
+                self.done.set_result(True)
+            return
+        self.send()
+
+    def result(self, **extra) -> dict:
+        res = dict({"round_trips": self.n, "ok": self.t_end is not None}, **extra)
+        if res["ok"]:
+            dt = self.t_end - self.t0
+            res.update({"seconds": dt, "round_trips_per_s": self.n / dt,
+                        "us_per_round_trip": 1e6 * dt / self.n})
+        return res
+
+
 def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int = 200,
                    timeout: float = 30.0) -> int:
     import rclpy
-    from rclpy.task import Future
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
     rclpy.init()
     node = rclpy.create_node("bench_ping")
-    pub = node.create_publisher(JointState, "ping", _qos())
-    msg = JointState()
-    msg.name = ["piezo"]
-    msg.position = [0.0]
-    state = {"k": 0, "t0": None, "t_end": None}
-    total = n + warmup
-    done = Future()
-
-    def send():
-        t_ns = time.time_ns()
-        set_stamp(msg.header.stamp, t_ns)
-        msg.position[0] = float(state["k"])
-        pub.publish(msg)
-
-    def on_pong(_msg):
-        state["k"] += 1
-        if state["k"] == warmup:
-            state["t0"] = time.perf_counter()
-        if state["k"] >= total:
-            if state["t_end"] is None:
-                state["t_end"] = time.perf_counter()
-                done.set_result(True)
-            return
-        send()
-
-    node.create_subscription(Float64, "pong", on_pong, _qos())
+    driver = _PingDriver(node.create_publisher(JointState, "ping", _qos()), n, warmup)
+    node.create_subscription(Float64, "pong", driver.on_pong, _qos())
     ex = _executor(executor)
     ex.add_node(node)
     # wait until the echo is matched both ways, then start
     t_start = time.monotonic()
-    while pub.get_subscription_count() < 1 or node.count_publishers("pong") < 1:
+    while driver.pub.get_subscription_count() < 1 or node.count_publishers("pong") < 1:
         time.sleep(0.05)
         if time.monotonic() - t_start > timeout:
             break
     time.sleep(0.5)
-    send()
-    ex.spin_until_future_complete(done, timeout_sec=timeout)
-    res = {"round_trips": n, "executor": executor, "ok": state["t_end"] is not None}
-    if res["ok"]:
-        dt = state["t_end"] - state["t0"]
-        res.update({"seconds": dt, "round_trips_per_s": n / dt, "us_per_round_trip": 1e6 * dt / n})
+    driver.send()
+    ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
+    res = driver.result(executor=executor)
     with open(out_path, "w", encoding="utf-8") as fh:
         json.dump(res, fh)
     node.destroy_node()
@@ -215,53 +224,30 @@ def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float 
     ``piezo_sim.composed`` runs the loop): the reference for the composed lockstep graph."""
     import rclpy
     from rclpy.experimental import EventsExecutor
-    from rclpy.task import Future
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
     rclpy.init()
     ping, pong = rclpy.create_node("bench_ping"), rclpy.create_node("bench_pong")
-    pub_ping = ping.create_publisher(JointState, "ping", _qos())
+    driver = _PingDriver(ping.create_publisher(JointState, "ping", _qos()), n, warmup)
     pub_pong = pong.create_publisher(Float64, "pong", _qos())
-    msg, out = JointState(name=["piezo"], position=[0.0]), Float64()
-    state = {"k": 0, "t0": None, "t_end": None}
-    done = Future()
-
-    def send():
-        set_stamp(msg.header.stamp, time.time_ns())
-        msg.position[0] = float(state["k"])
-        pub_ping.publish(msg)
+    out = Float64()
 
     def on_ping(m):
         out.data = m.position[0]
         pub_pong.publish(out)
 
-    def on_pong(_m):
-        state["k"] += 1
-        if state["k"] == warmup:
-            state["t0"] = time.perf_counter()
-        if state["k"] >= n + warmup:
-            if state["t_end"] is None:
-                state["t_end"] = time.perf_counter()
-                done.set_result(True)
-            return
-        send()
-
     pong.create_subscription(JointState, "ping", on_ping, _qos())
-    ping.create_subscription(Float64, "pong", on_pong, _qos())
+    ping.create_subscription(Float64, "pong", driver.on_pong, _qos())
     ex = EventsExecutor()
     ex.add_node(ping)
     ex.add_node(pong)
     t_start = time.monotonic()
-    while (pub_ping.get_subscription_count() < 1 or pub_pong.get_subscription_count() < 1) \
+    while (driver.pub.get_subscription_count() < 1 or pub_pong.get_subscription_count() < 1) \
             and time.monotonic() - t_start < timeout:
         ex.spin_once(timeout_sec=0.05)
-    send()
-    ex.spin_until_future_complete(done, timeout_sec=timeout)
-    res = {"round_trips": n, "executor": "events", "in_process": True,
-           "ok": state["t_end"] is not None}
-    if res["ok"]:
-        dt = state["t_end"] - state["t0"]
-        res.update({"seconds": dt, "round_trips_per_s": n / dt, "us_per_round_trip": 1e6 * dt / n})
+    driver.send()
+    ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
+    res = driver.result(executor="events", in_process=True)
     with open(out_path, "w", encoding="utf-8") as fh:
         json.dump(res, fh)
     sys.stdout.flush()
