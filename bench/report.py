@@ -458,11 +458,10 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "run above"
           + (f"; the process used {_pct(cpu[-1])} of a core (one executor thread plus the "
              "middleware's)" if cpu else "")
-          + ". Within one process a message goes between endpoints of one DDS participant "
-          "without a second process's threads to wake, so the step is one thread's work: the "
-          "plant's integration, the law, and rclpy's conversion of each message. That work, "
-          "not the middleware, is now the limit: the in-process ping-pong is several times "
-          "faster than the loop.")
+          + ". In one process no message has to wake another process, and the step is "
+          "mostly one executor thread's work: the plant's integration, the law, and rclpy's "
+          "conversion of each message. That work, not the middleware, is now the limit: the "
+          "ping-pong between two nodes of one process is several times faster than the loop.")
         w("")
     rc = ros.get("recording", {})
     if rc.get("ok"):
@@ -563,9 +562,11 @@ def notes(res: dict) -> str:
             "accident of the seed: the same search with seeds 1-4 for each (`python -m "
             "bench.tune --which law --seed N`, and `--which pid`, measured once on "
             "2026-12-14) gives at best 0.0706 um for the law and 0.0690 um for the PID (both "
-            "seed 3), and twice the random candidates with 8 starts each "
-            "(`bench.tune.Tuner(which, n_random=3000, n_starts=8).search()`) 0.0717 um against "
-            "0.0670 um: the PID stays 2-7 % ahead, and gains more from a larger search.")
+            "seed 3), and four times the random candidates with 10 starts each (`python -m "
+            "bench.tune --which law --n-random 6000 --n-starts 10`, and `--which pid`, "
+            "measured on 2026-12-15; twice the candidates with 8 starts gave the same) "
+            "0.0717 um against 0.0670 um: the PID stays 2-7 % ahead, and gains more from a "
+            "larger search.")
     plants = R.get("plants", [])
     reach = R.get("reachable", [])
     if TUNED_PID in R.get("per_plant", {}) and plants:
@@ -660,8 +661,9 @@ def notes(res: dict) -> str:
                 "multiply"
                 + f"; the two cores were busy {ls['steps_per_s'] * total / (cores * 1e6):.0%} "
                 "of the time (the rest is the round trip's waiting: plant and controller take "
-                "turns). Beyond this, a faster graph needs fewer messages per step or nodes in "
-                "a compiled language, not a different executor.")
+                "turns). Beyond this, a faster graph needs fewer messages per step, fewer "
+                "processes (the three nodes in one, section 4: no step crosses a process) or "
+                "nodes in a compiled language, not a different executor.")
     return "\n".join(lines)
 
 
