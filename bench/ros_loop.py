@@ -792,8 +792,9 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
                                       pairs=1 if quick else 3, log=log, beside=beside)
     out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, lso,
                                         pairs=1 if quick else 3, log=log, beside=beside)
-    out["composed"] = composed_lockstep(tmp, dom["lockstep"], dom["pingpong_events"], steps,
-                                        pairs=1 if quick else 3, log=log)
+    # at least 20000 steps: a quick run at 5000 steps/s must still span two plant reports
+    out["composed"] = composed_lockstep(tmp, dom["lockstep"], dom["pingpong_events"],
+                                        max(steps, 20000), pairs=1 if quick else 3, log=log)
     if out["composed"].get("ok") and lso.get("ok"):
         out["composed"]["ratio_to_three_processes"] = (out["composed"]["median_steps_per_s"]
                                                        / lso["steps_per_s"])

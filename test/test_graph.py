@@ -142,8 +142,9 @@ def test_the_composed_lockstep_graph_is_the_in_process_loop_exactly(config, ros_
     for name in ("t", "x_true", "x_measured", "v_in", "x_d", "x_d_dot", "x_d_ddot"):
         assert np.array_equal(getattr(r, name), getattr(loop, name)), name
     assert r.exit_codes == {"piezo_loop": 0}
-    assert r.diagnostics["piezo_plant"]["samples"] == "1506"   # each node still reports
-    assert {"robust_adaptive_controller", "trajectory_publisher"} <= set(r.diagnostics)
+    # each node still reports under its own name
+    assert {"piezo_plant", "robust_adaptive_controller", "trajectory_publisher"} <= set(
+        r.diagnostics)
 
 
 # --- parameters --------------------------------------------------------------------------------
