@@ -342,10 +342,13 @@ def _null_types() -> dict:
 # =============================================================================================
 
 def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: float = 10.0,
-            executor: str = "events", topics: str = "state,diagnostics") -> int:
+            executor: str = "events", topics: str = "state,diagnostics",
+            wait_recorded: int = 0) -> int:
     """Record arrival times of ``position`` and ``robust_adaptive_controller/state``, and the
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
-    monitor does not drop what it falls behind on; it never publishes."""
+    monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
+    the end, wait (at most 30 s) until the recorder reports that many positions, so that the
+    writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits)."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -424,6 +427,13 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     t_end = time.monotonic() + 1.2
     while time.monotonic() < t_end:
         ex.spin_until_future_complete(never, timeout_sec=0.1)
+
+    def recorded() -> int:
+        return max((int(h[-1]["values"].get("count /position", 0))
+                    for name, h in diags.items() if name.startswith("recorder")), default=0)
+    t_end = time.monotonic() + 30.0
+    while wait_recorded and recorded() < wait_recorded and time.monotonic() < t_end:
+        ex.spin_until_future_complete(never, timeout_sec=0.1)
     with open(out_path, "w", encoding="utf-8") as fh:
         json.dump({"pos_stamp": pos_stamp, "pos_arrival": pos_arrival, "state_stamp": st_stamp,
                    "state_arrival": st_arrival, "diagnostics": diags, "done": done}, fh)
@@ -471,7 +481,8 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     procs = {}
     mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
                "--duration", str(0 if lock else duration),
-               "--topics", "diagnostics,done" if lock else "state,diagnostics"]
+               "--topics", "diagnostics,done" if lock else "state,diagnostics",
+               "--wait-recorded", str(steps if (lock and record) else 0)]
     procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                                         stderr=subprocess.DEVNULL)
     if null_subs:
@@ -833,6 +844,7 @@ def main(argv=None) -> int:
     m.add_argument("--duration", type=float, default=10.0)
     m.add_argument("--max-samples", type=int, default=0)
     m.add_argument("--topics", default="state,diagnostics")
+    m.add_argument("--wait-recorded", type=int, default=0)
     z = sub.add_parser("null-subscribers")
     z.add_argument("--topics", required=True)
     q = sub.add_parser("pingpong-inprocess")
@@ -847,7 +859,8 @@ def main(argv=None) -> int:
         return pingpong_echo(args.executor)
     if args.cmd == "pingpong-drive":
         return pingpong_drive(args.n, args.out, args.executor)
-    return monitor(args.duration, args.out, args.max_samples, topics=args.topics)
+    return monitor(args.duration, args.out, args.max_samples, topics=args.topics,
+                   wait_recorded=args.wait_recorded)
 
 
 if __name__ == "__main__":

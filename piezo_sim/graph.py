@@ -71,6 +71,7 @@ RECORDER_MODULE = "piezo_control.recorder"
 COMPOSED_MODULE, COMPOSED_NAME = "piezo_sim.composed", "piezo_loop"   # --composed: NODES in one
 SCHEMAS = {"piezo_plant": PLANT, "trajectory_publisher": TRAJECTORY,
            "robust_adaptive_controller": CONTROLLER}
+RECORD_SETTLE_S = 30.0   # lockstep --record: how long the recorder may take to hold every message
 STOP_TIMEOUT_S = 10.0   # generous: a node exits in ~0.2 s, but a loaded machine can starve it
 
 
@@ -560,6 +561,21 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
                     diagnostics.get(f"{a.ns.strip('/') + '/' if a.ns else ''}piezo_plant",
                                     (0, ""))[1].startswith("done") for a in axes):
                 executor.spin_until_future_complete(never, timeout_sec=0.05)
+        if lockstep and record:
+            # The loop idles now, but a recorder may still be behind or waiting for a reliable
+            # repair of what it missed: stopping the writers now would lose that tail for good
+            # (seen under load: the last 312 of 5000 samples). Wait until it holds all of it.
+            settle = time.monotonic() + RECORD_SETTLE_S
+            short = {}
+            while time.monotonic() < settle:
+                short = {a.ns or "/": m for a, c in zip(axes, collectors)
+                         if (m := _unrecorded(c, a, steps, diagnostics))}
+                if not short:
+                    break
+                executor.spin_until_future_complete(never, timeout_sec=0.1)
+            if short:
+                print(f"[graph] after {RECORD_SETTLE_S:g} s the recorder still lacks "
+                      f"messages (topic: recorded / expected): {short}", file=sys.stderr)
         else:
             executor.spin_until_future_complete(never, timeout_sec=0.05)
         if progress:
@@ -600,6 +616,20 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
                 print(f"[graph] {ch.name} exited {ch.returncode}:\n{_tail(ch.stderr())}",
                       file=sys.stderr)
     return results
+
+
+def _unrecorded(c: _Collector, axis: Axis, steps: int, diagnostics: Mapping) -> dict:
+    """Topic -> (recorded, expected) of what the axis's recorder (its last ``/diagnostics``)
+    does not hold yet of what this runner received; ``{}`` when it holds everything."""
+    name = f"{axis.ns.strip('/')}/recorder" if axis.ns else "recorder"   # "<name>: <task>"
+    values = next((v for st, (_, _, v) in diagnostics.items()
+                   if st == name or st.startswith(name + ":")), {})
+    expected = {"position": len(c.position), "voltage": len(c.voltage),
+                "robust_adaptive_controller/state": len(c.state),
+                "piezo_plant/ground_truth": len(c.truth),
+                "setpoint": lockstep_setpoints(steps)[0]}   # messages, several points each
+    got = {t: int(values.get(f"count {axis.ns}/{t}", 0)) for t in expected}
+    return {t: (got[t], n) for t, n in expected.items() if got[t] < n}
 
 
 def _restart_when_connected(node, executor, never, collectors, children, deadline) -> None:

@@ -147,6 +147,30 @@ def test_the_composed_lockstep_graph_is_the_in_process_loop_exactly(config, ros_
         r.diagnostics)
 
 
+def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet():
+    # piezo_sim.graph --record stops the writers only once _unrecorded(...) is empty
+    from types import SimpleNamespace
+    from piezo_sim.graph import _unrecorded, lockstep_setpoints
+    steps = 400
+    c = SimpleNamespace(position=dict.fromkeys(range(steps)), voltage=[0.0] * (steps + 1),
+                        state=dict.fromkeys(range(steps)), truth=[None] * steps)
+    counts = {"position": steps, "voltage": steps + 1, "robust_adaptive_controller/state": steps,
+              "piezo_plant/ground_truth": steps, "setpoint": lockstep_setpoints(steps)[0]}
+    assert counts["setpoint"] == 50      # timebase: 400 steps in messages of 8 points
+
+    def diag(name, **fewer):
+        values = {f"count /x/{t}": str(n - fewer.get(t.split("/")[-1], 0))
+                  for t, n in counts.items()}
+        return {name: (0, "recording 6 topics", values)}
+    assert _unrecorded(c, Axis("x"), steps, diag("x/recorder: recording")) == {}
+    assert _unrecorded(c, Axis("x"), steps, diag("x/recorder: recording", ground_truth=312)) \
+        == {"piezo_plant/ground_truth": (88, 400)}
+    assert _unrecorded(c, Axis("x"), steps, diag("x/recorder: recording", voltage=2)) \
+        == {"voltage": (399, 401)}
+    # another axis's recorder, or none yet: everything is missing
+    assert len(_unrecorded(c, Axis("x"), steps, diag("y/recorder: recording"))) == 5
+
+
 # --- parameters --------------------------------------------------------------------------------
 
 def test_bad_parameters_are_refused_and_the_node_keeps_running(config, node_procs, ros_probe):

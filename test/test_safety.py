@@ -1557,6 +1557,18 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
                   f"{ns} trajectory")
     published = {ns: {k: diag.latest[f"{ns}/{n}"][2] for k, n in (
         ("plant", PLANT), ("controller", CTRL), ("trajectory", TRAJ))} for ns in AXES}
+    # Stop the writers only once each recorder holds everything, as piezo_sim.graph --record
+    # does: a recorder behind under this load (or awaiting a reliable repair) would otherwise
+    # lose the tail for good (seen: the last 312 of 5000 samples of three topics).
+    for ns in AXES:
+        pub = published[ns]
+        want = {"position": steps + int(pub["plant"]["sample0_resends"]),
+                f"{PLANT}/ground_truth": steps, f"{CTRL}/state": steps, "voltage": steps,
+                "setpoint": int(pub["trajectory"]["messages"])}
+        diag.wait(f"{ns}/recorder: recording",
+                  lambda lv, m, v, ns=ns, want=want: all(
+                      int(v.get(f"count /{ns}/{t}", 0)) >= n for t, n in want.items()),
+                  f"{ns} recorder holding every message", timeout=60.0)
     codes = {}
     for group in ([n for n in procs if not n.endswith("recorder")],
                   [n for n in procs if n.endswith("recorder")]):
