@@ -290,6 +290,58 @@ def test_the_launch_file_compiles(tmp_path):
                        cfile=str(tmp_path / "launch.pyc"), doraise=True)
 
 
+def _launch_nodes(monkeypatch, **arguments):
+    """The Node actions closed_loop.launch.py makes for ``arguments``, with stand-ins for the
+    launch packages (not installable here): each Node is the dict of its keyword arguments."""
+    import importlib.util
+    import sys
+    import types
+    fake = {"launch": types.ModuleType("launch"),
+            "launch.actions": types.ModuleType("launch.actions"),
+            "launch.substitutions": types.ModuleType("launch.substitutions"),
+            "launch_ros": types.ModuleType("launch_ros"),
+            "launch_ros.actions": types.ModuleType("launch_ros.actions"),
+            "ament_index_python": types.ModuleType("ament_index_python"),
+            "ament_index_python.packages": types.ModuleType("ament_index_python.packages")}
+    fake["launch"].LaunchDescription = list
+    fake["launch.actions"].DeclareLaunchArgument = lambda name, **kw: (name, kw)
+    fake["launch.actions"].OpaqueFunction = lambda function: function
+    fake["launch.substitutions"].LaunchConfiguration = lambda name: types.SimpleNamespace(
+        perform=lambda context: context[name])
+    fake["launch_ros.actions"].Node = lambda **kw: kw
+    fake["ament_index_python.packages"].get_package_share_directory = lambda pkg: ROOT
+    for name, mod in fake.items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    spec = importlib.util.spec_from_file_location(
+        "closed_loop_launch", os.path.join(ROOT, "launch", "closed_loop.launch.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    declared = mod.generate_launch_description()
+    context = {name: kw["default_value"] for name, kw in declared[:-1]}
+    context.update(arguments)
+    return declared[-1](context)
+
+
+def test_the_launch_file_starts_the_three_nodes_or_one_composed_process(monkeypatch):
+    from piezo_sim.graph import lockstep_params
+    nodes = _launch_nodes(monkeypatch, namespace="x", lockstep="true", steps="1506")
+    assert [n["executable"] for n in nodes] == ["piezo_plant", "trajectory_publisher",
+                                               "robust_adaptive_controller"]
+    lp = lockstep_params(1506)
+    for n in nodes:
+        assert n["namespace"] == "x" and n["remappings"] == [("/clock", "/x/clock")]
+        assert n["parameters"][1] == dict({"use_sim_time": True}, **lp[n["executable"]])
+    (one,) = _launch_nodes(monkeypatch, namespace="x", lockstep="true", steps="1506",
+                           composed="true")
+    assert one["executable"] == "piezo_loop" and one["remappings"] == [("/clock", "/x/clock")]
+    params_file, own, common = one["parameters"]
+    assert common == {"use_sim_time": True}
+    with open(own, encoding="utf-8") as fh:   # each node's own section
+        assert yaml.safe_load(fh) == {f"/**/{name}": {"ros__parameters": values}
+                                      for name, values in lp.items()}
+    os.unlink(own)
+
+
 # --- a probe that stands in for the plant and the trajectory -----------------------------------
 
 class FakeLoop:
