@@ -59,7 +59,7 @@ def _tune_check(stored: dict, log) -> dict:
         out[which] = {"objective_m": nom.get("J_raw"), "feasible": feas[0],
                       "worst_margin_ratio": feas[1], "reason": feas[2],
                       "check_stability_ok": None}
-        if which == "law":
+        if which in tune.LAWS:
             from piezo_control.law import check_stability
             rep = check_stability(gains, 0.105, 3000.0, 2e6)
             out[which]["check_stability_ok"] = rep.ok
@@ -70,7 +70,7 @@ def _tune_check(stored: dict, log) -> dict:
 
 
 def _point_of(which: str, g) -> dict:
-    if which == "law":
+    if which in tune.LAWS:
         return {"k_p": g.k_p, "k_v": g.k_v, "k_s": g.k_s, "K_inv0": g.K_inv[0],
                 "K_inv1": g.K_inv[1], "K_inv2": g.K_inv[2], "K_inv3": g.K_inv[3],
                 "alpha": g.alpha, "boundary_layer": g.boundary_layer, "m_eq": g.m_eq, "d": g.d,
@@ -122,15 +122,18 @@ def main(argv=None) -> int:
     S = res["sections"]
 
     # --- controllers -------------------------------------------------------------------------
-    stored = {"law": None, "pid": None, "pid_ff": None}
+    stored = {"law": None, "law_proof": None, "pid": None, "pid_ff": None}
     for which, loader, path in (("law", common.load_tuned_law, common.TUNED_LAW_YAML),
+                                ("law_proof", common.load_tuned_law,
+                                 common.TUNED_LAW_PROOF_YAML),
                                 ("pid", common.load_tuned_pid, common.TUNED_PID_YAML),
                                 ("pid_ff", common.load_tuned_pid, common.TUNED_PID_FF_YAML)):
         if os.path.exists(path):
             stored[which] = loader(path)
         else:
             log(f"missing {path}: run `python -m bench.tune --write` first")
-    cands = common.candidates(stored["law"], stored["pid"], stored["pid_ff"])
+    cands = common.candidates(stored["law"], stored["pid"], stored["pid_ff"],
+                              stored["law_proof"])
     res["controllers"] = {c.name: {"kind": c.kind, "gains": _clean(vars(c.gains)
                                                                    if hasattr(c.gains, "__dict__")
                                                                    else {})}
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
         S["tuning"]["quick_search"] = {w: tune.tune(w, quick=True) for w in ("law", "pid")}
     elif not args.no_retune:
         rerun = {}
-        for w in ("law", "pid", "pid_ff"):
+        for w in ("law", "law_proof", "pid", "pid_ff"):
             r = tune.tune(w, log=log)
             same = (stored[w] is not None and r.get("ok")
                     and _point_of(w, tune.to_gains(w, r["x"])) == _point_of(w, stored[w]))

@@ -27,6 +27,8 @@ from piezo_sim.plant import StageParams
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TUNED_LAW_YAML = os.path.join(REPO, "config", "tuned_law.yaml")
+TUNED_LAW_PROOF_YAML = os.path.join(REPO, "config", "tuned_law_proof.yaml")
+TUNED_LAW_PROOF = "tuned law within (32)/(34)"   # its name in the tables
 TUNED_PID_YAML = os.path.join(REPO, "config", "tuned_pid.yaml")
 TUNED_PID_FF_YAML = os.path.join(REPO, "bench", "tuned_pid_ff.yaml")
 SECTION = "/**/robust_adaptive_controller"
@@ -111,11 +113,14 @@ def ablations(base: Gains, label: str = "paper") -> list:
 
 
 def candidates(tuned_law: Gains | None, tuned_pid: PidGains | None,
-               tuned_pid_ff: PidGains | None = None) -> list:
+               tuned_pid_ff: PidGains | None = None,
+               tuned_law_proof: Gains | None = None) -> list:
     """Every controller of the tracking table, in table order."""
     out = [Candidate("paper law (Section VI gains)", "law", Gains())]
     if tuned_law is not None:
         out.append(Candidate("tuned law", "law", tuned_law))
+    if tuned_law_proof is not None:
+        out.append(Candidate(TUNED_LAW_PROOF, "law", tuned_law_proof))
     if tuned_pid is not None:
         out.append(Candidate("tuned PID", "pid", tuned_pid))
     if tuned_pid_ff is not None:

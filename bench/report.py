@@ -6,7 +6,7 @@ import math
 import os
 
 from bench import robustness, tune
-from bench.common import um
+from bench.common import TUNED_LAW_PROOF, um
 from piezo_sim.graph import LOCKSTEP_BATCH, LOCKSTEP_LEAD
 
 TUNED_LAW = "tuned law"
@@ -52,7 +52,7 @@ def goals(res: dict) -> list:
     rob = S.get("robustness", {}).get("controllers", {})
     if TUNED_PID in rob:
         pid_p95 = rob[TUNED_PID]["max_error_motion_m"]["p95"]
-        for name in (PAPER_LAW, TUNED_LAW):
+        for name in (PAPER_LAW, TUNED_LAW, TUNED_LAW_PROOF):
             if name in rob:
                 p95 = rob[name]["max_error_motion_m"]["p95"]
                 out.append({"goal": f"robustness sweep: {name}'s p95 max error during motion "
@@ -165,8 +165,8 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     w("## Tuning (`bench/tune.py`)")
     w("")
     w("`python -m bench.tune --which all --write` (seed 1) produced `config/tuned_law.yaml`, "
-      "`config/tuned_pid.yaml` and `bench/tuned_pid_ff.yaml`. The same procedure and budget for "
-      "every controller:")
+      "`config/tuned_law_proof.yaml`, `config/tuned_pid.yaml` and `bench/tuned_pid_ff.yaml`. "
+      "The same procedure and budget for every controller:")
     w("")
     w("* scenario: the paper trajectory on the nominal stage; **objective**: max |x - x_d| "
       "during motion, minimised;")
@@ -174,8 +174,10 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
       f"{tune.STEADY_MAX_M * 1e6:g} um; **stability margin**: the same gains on the 8 plants "
       f"with m, b, k at {1 - tune.MARGIN_SCALE:g}x / {1 + tune.MARGIN_SCALE:g}x nominal (every "
       f"corner of the +-30 % box) stable, never saturating, and within {tune.MARGIN_RATIO:g}x "
-      "of the nominal error; the law additionally must satisfy the paper's (32), (34) and "
-      "m* > 0 at the nominal plant (`law.check_stability`);")
+      f"of the nominal error; `{TUNED_LAW_PROOF}` (`law_proof`) must also satisfy the paper's "
+      "(32), (34) and m* > 0 at the nominal plant (`law.check_stability`); `tuned law`, the "
+      "set compared with the PID, is held to the PID's constraints only (the PID has no such "
+      "condition, and the proof's are sufficient, far from necessary: see section 2);")
     w("* **search**: log-uniform random search (1500 candidates, `numpy.random.default_rng(1)`, "
       "values rounded to 3 significant digits before evaluation so the stored numbers are the "
       "evaluated ones), then a coordinate search (factors 4, 2, 1.41, 1.19, 1.09) from the 3 "
@@ -220,6 +222,9 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
             v = getattr(p, k)
             return list(v) if isinstance(v, tuple) else v
         w("* law: " + ", ".join(f"{k} = {g[k]} ({paper(k)})" for k in keys))
+        gp = ctrl.get(TUNED_LAW_PROOF, {}).get("gains", {})
+        if gp:
+            w(f"* {TUNED_LAW_PROOF}: " + ", ".join(f"{k} = {gp[k]} ({paper(k)})" for k in keys))
     for name in (TUNED_PID, "tuned PID + velocity/acceleration feed-forward"):
         g = ctrl.get(name, {}).get("gains", {})
         if g:
@@ -233,7 +238,9 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
         p = Gains()
         w(f"How the tuned law differs from the paper's: k_p = {g['k_p']:g} V/m "
           f"({g['k_p'] / p.k_p:.0f}x the paper's; the stiffness is 2e6 V/m), m_eq = "
-          f"{g['m_eq']:g} (so m* = m - m_eq > 0 for every m the sweep draws, >= 0.0525), and "
+          f"{g['m_eq']:g}"
+          + (" (so m* = m - m_eq > 0 for every m the sweep draws, >= 0.0525)"
+             if g["m_eq"] < 0.0525 else "") + ", and "
           f"a {g['velocity_estimator']} velocity estimate. The phi_hat_dc adaptation "
           "(K_inv[3]) integrates sigma = e_p_dot + alpha s(e_p), i.e. acts as an integral "
           "action; the tuned law is a high-gain PID-like loop plus the adaptive feed-forward "
@@ -546,27 +553,34 @@ def notes(res: dict) -> str:
     if PAPER_LAW in tr and TUNED_PID in tr and TUNED_LAW in tr:
         a = tr[TUNED_LAW]["max_abs_error_motion_m"]
         b = tr[TUNED_PID]["max_abs_error_motion_m"]
-        verdict = (f"the law is {100 * (a / b - 1):.0f} % worse" if a > b
-                   else "the law is ahead")
-        lines.append(
+
+        def against_pid(x):
+            return (f"{100 * (x / b - 1):.0f} % behind the PID" if x > b
+                    else f"{100 * (1 - x / b):.0f} % ahead of the PID")
+        text = (
             f"* **Nominal plant.** The paper's gains give "
             f"{um(tr[PAPER_LAW]['max_abs_error_motion_m'], 3)} um during motion and "
             f"{um(tr[PAPER_LAW]['max_abs_error_steady_m'], 3)} um at rest (paper: 0.5 / 0.03 um). "
-            f"Tuned by the same procedure and budget, the law reaches {um(a, 4)} um and the PID "
-            f"{um(b, 4)} um: {verdict}"
-            " -- a tie for practical purposes, but the goal \"at least matches\" is not met. The "
-            "simulated stage is overdamped and almost linear along the trajectory, sampled at "
-            "2.5 kHz with 2 nm noise: a high-gain PI(D) (integral gain ~4e10 V/(m s), i.e. a "
-            "closed-loop bandwidth near the sampling limit) is all it takes, and the law's "
-            "adaptive feed-forward has little left to add on the plant it was tuned on. Not an "
-            "accident of the seed: the same search with seeds 1-4 for each (`python -m "
-            "bench.tune --which law --seed N`, and `--which pid`, measured once on "
-            "2026-12-14) gives at best 0.0706 um for the law and 0.0690 um for the PID (both "
-            "seed 3), and four times the random candidates with 10 starts each (`python -m "
-            "bench.tune --which law --n-random 6000 --n-starts 10`, and `--which pid`, "
-            "measured on 2026-12-15; twice the candidates with 8 starts gave the same) "
-            "0.0717 um against 0.0670 um: the PID stays 2-7 % ahead, and gains more from a "
-            "larger search.")
+            f"Tuned by the same procedure, constraints and budget, the law reaches {um(a, 4)} um "
+            f"and the PID {um(b, 4)} um: the law is {against_pid(a)}.")
+        if TUNED_LAW_PROOF in tr:
+            c = tr[TUNED_LAW_PROOF]["max_abs_error_motion_m"]
+            text += (f" Held also to the proof's conditions (32), (34) and m* > 0 at the nominal "
+                     f"plant, which the PID has no counterpart of, it reaches {um(c, 4)} um, "
+                     f"{against_pid(c)}.")
+        text += (
+            " Neither is an accident of the seed or the budget (measured on 2026-12-15 with "
+            "`python -m bench.tune --which law|pid --seed N` and `--n-random 6000 --n-starts "
+            "10`): seeds 1-4 give 0.0705, 0.0570, 0.0701 and 0.0656 um for the law against "
+            "0.0715, 0.0712, 0.0690 and 0.0747 um for the PID, and four times the candidates "
+            "with 10 starts 0.0566 um against 0.0670 um; within (32)/(34) the law's best over "
+            "seeds 1-4 was 0.0706 um (2026-12-14) and 0.0717 um with the larger budget, behind "
+            "the PID. The simulated stage is overdamped and almost linear along the trajectory, "
+            "sampled at 2.5 kHz with 2 nm noise: a high-gain PI(D) (integral gain ~4e10 "
+            "V/(m s), a closed-loop bandwidth near the sampling limit) already does well, and "
+            "what the law adds on the plant it was tuned on is its adaptive feed-forward of "
+            "x_d -- a few per cent, and only where the proof's conditions do not hold it back.")
+        lines.append(text)
     plants = R.get("plants", [])
     reach = R.get("reachable", [])
     if TUNED_PID in R.get("per_plant", {}) and plants:

@@ -1,6 +1,6 @@
 """Reproducible gain tuning in the in-process simulator (the PID and a "tuned" set of the law).
 
-    python -m bench.tune [--which law|pid|pid_ff|all] [--seed 1] [--quick] [--write]
+    python -m bench.tune [--which law|law_proof|pid|pid_ff|all] [--seed 1] [--quick] [--write]
                          [--n-random 1500] [--n-starts 3]
 
 Procedure (the same for every controller; everything seeded, so the same command gives the same
@@ -15,8 +15,12 @@ gains on any machine whose floating point is IEEE-754):
   2. stability margin: the same gains on the 8 plants with m, b, k each at 0.7x or 1.3x nominal
      (every corner of the +-30 % box) must each be stable, never saturate, and keep their max
      error during motion within ``MARGIN_RATIO`` (2x) of the nominal one;
-  3. the law only: the paper's own gain conditions (32), (34) and m* > 0 hold at the nominal
-     plant (``law.check_stability``).
+  3. ``law_proof`` only: the paper's own gain conditions (32), (34) and m* > 0 hold at the
+     nominal plant (``law.check_stability``). ``law``, the tuned law the bench compares with
+     the PID, is held to constraints 1 and 2 only, as the PID is: the PID has no such
+     condition to meet, and the proof's are sufficient, far from necessary (BENCHMARKS.md:
+     with the paper's gains they hold on 10 % of the sweep's plants, the law is stable on
+     98 %). ``law_proof`` is the set for a user who wants them to hold.
 * **Search**: numbers are searched on a log scale inside the box of :data:`SPACES` (the
   velocity estimator is a choice of two), and every candidate is rounded to 3 significant
   digits *before* it is evaluated (so the stored numbers are exactly the evaluated ones).
@@ -30,10 +34,10 @@ gains on any machine whose floating point is IEEE-754):
   is repeated while its sweep improved (at most 3 sweeps). The best end point wins.
 * ``d`` of the law is searched with ``delta_v_hd = d - epsilon_robust`` (eq. 20 with equality).
 
-``--write`` stores the result in ``config/tuned_law.yaml`` / ``config/tuned_pid.yaml`` (ROS
-parameter files holding only the overridden ``/**/robust_adaptive_controller`` parameters);
-``pid_ff`` (the PID with feed-forward, an extra baseline of the bench) goes to
-``bench/tuned_pid_ff.yaml``.
+``--write`` stores the result in ``config/tuned_law.yaml`` / ``config/tuned_law_proof.yaml``
+/ ``config/tuned_pid.yaml`` (ROS parameter files holding only the overridden
+``/**/robust_adaptive_controller`` parameters); ``pid_ff`` (the PID with feed-forward, an extra
+baseline of the bench) goes to ``bench/tuned_pid_ff.yaml``.
 """
 
 from __future__ import annotations
@@ -47,8 +51,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.common import (TUNED_LAW_YAML, TUNED_PID_FF_YAML, TUNED_PID_YAML, Candidate,
-                          evaluate, machine)
+from bench.common import (TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML, TUNED_PID_FF_YAML,
+                          TUNED_PID_YAML, Candidate, evaluate, machine)
 from piezo_control.law import Gains, check_stability
 from piezo_control.pid import PidGains
 from piezo_sim.plant import StageParams
@@ -76,6 +80,8 @@ SPACES = {
                "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
                "ff_velocity": (10.0, 1e4), "ff_acceleration": (1e-3, 1.0)},
 }
+SPACES["law_proof"] = SPACES["law"]
+LAWS = ("law", "law_proof")   # the two tuned sets of the law (constraint 3: law_proof only)
 _G = Gains()
 START = {
     "law": {"k_p": _G.k_p, "k_v": _G.k_v, "k_s": _G.k_s, "K_inv0": _G.K_inv[0],
@@ -88,6 +94,7 @@ START = {
     "pid_ff": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
                "velocity_cutoff_hz": 500.0, "ff_velocity": 3000.0, "ff_acceleration": 0.1},
 }
+START["law_proof"] = START["law"]
 
 
 def round_sig(v: float, sig: int = 3) -> float:
@@ -99,7 +106,7 @@ def round_sig(v: float, sig: int = 3) -> float:
 
 def to_gains(which: str, x: dict):
     """The Gains / PidGains of a point of the search space."""
-    if which == "law":
+    if which in LAWS:
         eps_r = _G.epsilon_robust
         return Gains(k_p=x["k_p"], k_v=x["k_v"], k_s=x["k_s"],
                      K_inv=(x["K_inv0"], x["K_inv1"], x["K_inv2"], x["K_inv3"]),
@@ -127,7 +134,7 @@ class Tuner:
     def __init__(self, which: str, seed: int = 1, n_random: int = 1500, n_starts: int = 3,
                  factors=FACTORS, max_sweeps: int = 3, log=None):
         self.which = which
-        self.kind = "law" if which == "law" else "pid"
+        self.kind = "law" if which in LAWS else "pid"
         self.space = SPACES[which]
         self.names = list(self.space)
         self.seed = seed
@@ -166,7 +173,7 @@ class Tuner:
             res = {"J": math.inf, "ok": False, "why": f"invalid: {exc}"}
             self._nominal_cache[key] = res
             return res
-        if self.kind == "law":
+        if self.which == "law_proof":   # constraint 3
             rep = check_stability(gains, NOMINAL.m, NOMINAL.b, NOMINAL.k)
             if not rep.ok:
                 res = {"J": math.inf, "ok": False, "why": "check_stability fails at nominal"}
@@ -305,8 +312,8 @@ def _jsonable(d: dict) -> dict:
 
 def overrides(which: str, x: dict) -> dict:
     """The controller-node parameters a result overrides (the content of the tuned YAML)."""
-    if which == "law":
-        g = to_gains("law", x)
+    if which in LAWS:
+        g = to_gains(which, x)
         return {"k_p": g.k_p, "k_v": g.k_v, "K_inv": list(g.K_inv), "alpha": g.alpha,
                 "m_eq": g.m_eq, "boundary_layer": g.boundary_layer,
                 "delta_v_hd": g.delta_v_hd, "d": g.d, "k_s": g.k_s,
@@ -322,8 +329,12 @@ def overrides(which: str, x: dict) -> dict:
     return out
 
 
-_FILES = {"law": "config/tuned_law.yaml", "pid": "config/tuned_pid.yaml",
-          "pid_ff": "bench/tuned_pid_ff.yaml"}
+_FILES = {"law": "config/tuned_law.yaml", "law_proof": "config/tuned_law_proof.yaml",
+          "pid": "config/tuned_pid.yaml", "pid_ff": "bench/tuned_pid_ff.yaml"}
+_WHAT = {"law": "the paper's law (eq. 46)",
+         "law_proof": "the paper's law (eq. 46) within its proof's conditions",
+         "pid": "the PID baseline (piezo_control.pid)",
+         "pid_ff": "the PID baseline (piezo_control.pid)"}
 
 
 def yaml_text(which: str, result: dict, command: str) -> str:
@@ -331,7 +342,7 @@ def yaml_text(which: str, result: dict, command: str) -> str:
     import yaml
     ov = overrides(which, result["x"])
     m = result["nominal_metrics"]
-    what = "the paper's law (eq. 46)" if which == "law" else "the PID baseline (piezo_control.pid)"
+    what = _WHAT[which]
     lines = [
         f"# Tuned gains of {what} for the simulated stage: GENERATED by",
         f"#   {command}",
@@ -345,7 +356,14 @@ def yaml_text(which: str, result: dict, command: str) -> str:
         "# Use it on top of config/paper.yaml: --params-file config/paper.yaml --params-file "
         + _FILES[which],
     ]
-    if which != "law":
+    if which in LAWS:
+        proof = check_stability(to_gains(which, result["x"]), NOMINAL.m, NOMINAL.b, NOMINAL.k)
+        lines.append("# The proof's conditions (32), (34), m* > 0 at the nominal plant: "
+                     + ("hold" if proof.ok else "do not hold")
+                     + (" (required of this set)." if which == "law_proof" else
+                        " (not required: the same constraints as the PID; "
+                        "config/tuned_law_proof.yaml requires them)."))
+    else:
         lines.append("# controller_type and the pid_* parameters are read by the controller node "
                      "(controller_type: pid selects piezo_control.pid.Pid).")
     lines += ["/**/robust_adaptive_controller:", "  ros__parameters:"]
@@ -370,11 +388,12 @@ def tune(which: str, seed: int = 1, quick: bool = False, log=None, n_random: int
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--which", default="all", choices=("law", "pid", "pid_ff", "all"))
+    ap.add_argument("--which", default="all", choices=_FILES.keys() | {"all"})
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="tiny budget (harness check only)")
     ap.add_argument("--write", action="store_true",
-                    help="write config/tuned_law.yaml, config/tuned_pid.yaml and "
+                    help="write config/tuned_law.yaml, config/tuned_law_proof.yaml, "
+                    "config/tuned_pid.yaml and "
                     "bench/tuned_pid_ff.yaml")
     ap.add_argument("--json", default=None, help="write all results to this JSON file")
     ap.add_argument("--n-random", type=int, default=1500,
@@ -383,7 +402,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.n_random < 1 or args.n_starts < 1:
         ap.error("--n-random and --n-starts must be >= 1")
-    which = ("law", "pid", "pid_ff") if args.which == "all" else (args.which,)
+    which = tuple(_FILES) if args.which == "all" else (args.which,)
     cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     results = {}
     for w in which:
@@ -397,7 +416,8 @@ def main(argv=None) -> int:
         else:
             print(f"{w}: no feasible set ({res.get('reason')})")
         if args.write and res.get("ok"):
-            path = {"law": TUNED_LAW_YAML, "pid": TUNED_PID_YAML, "pid_ff": TUNED_PID_FF_YAML}[w]
+            path = {"law": TUNED_LAW_YAML, "law_proof": TUNED_LAW_PROOF_YAML,
+                    "pid": TUNED_PID_YAML, "pid_ff": TUNED_PID_FF_YAML}[w]
             with open(path, "w", encoding="utf-8") as fh:
                 fh.write(yaml_text(w, res, cmd.strip()))
             print(f"wrote {path}")

@@ -108,3 +108,25 @@ def test_the_composed_graph_is_measured_against_both_ping_pongs(quick_run):
     goals = [g["goal"] for g in r["goals"]]
     assert sum("composed lockstep graph" in g for g in goals) == 2
     assert "### The three nodes in one process" in md.read_text(encoding="utf-8")
+
+
+def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
+    # bench.tune: constraint 3 ((32)/(34), m* > 0 at the nominal plant) is law_proof's only
+    sys.path.insert(0, REPO)
+    from bench import common, tune
+    from piezo_control.law import check_stability
+    law = common.load_tuned_law(common.TUNED_LAW_YAML)
+    proof = common.load_tuned_law(common.TUNED_LAW_PROOF_YAML)
+    assert not check_stability(law, 0.105, 3000.0, 2e6).ok       # the stored sets as stated
+    assert check_stability(proof, 0.105, 3000.0, 2e6).ok
+    x = {"k_p": law.k_p, "k_v": law.k_v, "k_s": law.k_s, "K_inv0": law.K_inv[0],
+         "K_inv1": law.K_inv[1], "K_inv2": law.K_inv[2], "K_inv3": law.K_inv[3],
+         "alpha": law.alpha, "boundary_layer": law.boundary_layer, "m_eq": law.m_eq, "d": law.d,
+         "velocity_estimator": law.velocity_estimator,
+         "velocity_cutoff_hz": law.velocity_cutoff_hz}
+    ok = tune.Tuner("law").nominal(x)
+    assert ok["ok"] and ok["J"] < 0.1e-6, ok.get("why")
+    refused = tune.Tuner("law_proof").nominal(x)
+    assert not refused["ok"] and refused["why"] == "check_stability fails at nominal"
+    assert tune.SPACES["law_proof"] == tune.SPACES["law"]
+    assert tune.START["law_proof"] == tune.START["law"]
