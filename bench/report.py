@@ -569,17 +569,18 @@ def notes(res: dict) -> str:
                      f"plant, which the PID has no counterpart of, it reaches {um(c, 4)} um, "
                      f"{against_pid(c)}.")
         text += (
-            " Neither is an accident of the seed or the budget (measured on 2026-12-15 with "
-            "`python -m bench.tune --which law|pid --seed N` and `--n-random 6000 --n-starts "
-            "10`): seeds 1-4 give 0.0705, 0.0570, 0.0701 and 0.0656 um for the law against "
-            "0.0715, 0.0712, 0.0690 and 0.0747 um for the PID, and four times the candidates "
-            "with 10 starts 0.0566 um against 0.0670 um; within (32)/(34) the law's best over "
-            "seeds 1-4 was 0.0706 um (2026-12-14) and 0.0717 um with the larger budget, behind "
-            "the PID. The simulated stage is overdamped and almost linear along the trajectory, "
-            "sampled at 2.5 kHz with 2 nm noise: a high-gain PI(D) (integral gain ~4e10 "
-            "V/(m s), a closed-loop bandwidth near the sampling limit) already does well, and "
-            "what the law adds on the plant it was tuned on is its adaptive feed-forward of "
-            "x_d -- a few per cent, and only where the proof's conditions do not hold it back.")
+            " How much depends on the search (measured on 2026-12-15 with `python -m "
+            "bench.tune --which law|pid --seed N` and `--n-random 6000 --n-starts 10`): seeds "
+            "1-4 give 0.0705, 0.0570, 0.0701 and 0.0656 um for the law against 0.0715, 0.0712, "
+            "0.0690 and 0.0747 um for the PID -- the law ahead by 1, 20 and 12 % at seeds 1, 2 "
+            "and 4, behind by 2 % at seed 3 -- and four times the candidates with 10 starts "
+            "give 0.0566 um against 0.0670 um (16 % ahead); within (32)/(34) the law's best "
+            "over seeds 1-4 was 0.0706 um (2026-12-14) and 0.0717 um with the larger budget, "
+            "behind the PID. The simulated stage is overdamped and almost linear along the "
+            "trajectory, sampled at 2.5 kHz with 2 nm noise: a high-gain PI(D) (integral gain "
+            "~4e10 V/(m s), a closed-loop bandwidth near the sampling limit) already does well, "
+            "and what the law adds on the plant it was tuned on is its adaptive feed-forward of "
+            "x_d, when the proof's conditions do not hold its gains back.")
         lines.append(text)
     plants = R.get("plants", [])
     reach = R.get("reachable", [])
