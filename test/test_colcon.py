@@ -5,6 +5,7 @@ temporary directory so the work tree stays clean.
 """
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -16,7 +17,10 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
 COLCON = shutil.which("colcon", path=BIN) or shutil.which("colcon")
-EXECUTABLES = ("piezo_plant", "trajectory_publisher", "robust_adaptive_controller")
+# every console script of setup.py (its entry_points are the one list of executables)
+EXECUTABLES = tuple(re.findall(r'"(\w+) = [\w.]+:main"', open(
+    os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "setup.py"),
+    encoding="utf-8").read()))
 
 pytestmark = pytest.mark.skipif(COLCON is None, reason="colcon-common-extensions not installed")
 
@@ -47,6 +51,8 @@ def test_colcon_lists_an_ament_python_package(workspace):
 
 def test_install_layout(workspace):
     ws, _ = workspace
+    assert {"piezo_plant", "trajectory_publisher", "robust_adaptive_controller",
+            "piezo_loop"} <= set(EXECUTABLES)
     lib = ws / "install" / "piezo_control" / "lib" / "piezo_control"
     for exe in EXECUTABLES:
         assert os.access(lib / exe, os.X_OK), f"{exe} missing from {lib}"
