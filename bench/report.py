@@ -314,7 +314,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     w("")
     # ---------------------------------------------------------------- ROS
     ros = S.get("ros", {})
-    w("## 3. The ROS loop in real time at 2.5 kHz (three processes)")
+    w("## 3. The ROS loop in real time at 2.5 kHz (three processes; and in one)")
     w("")
     rt = ros.get("realtime", {})
     if ros.get("skipped"):
@@ -340,34 +340,22 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           "is KEEP_LAST 1: behind, it takes the newest sample). CPU = utime + stime from "
           "/proc/<pid>/stat over the window, as a share of one core.")
         w("")
-        w("| quantity | value |")
-        w("|---|---|")
-        w(f"| window, plant samples | {rt['span_s']:.1f} s, {rt['samples']} |")
-        w(f"| achieved sample rate | {rt['achieved_rate_hz']:.0f} Hz (target 2500) |")
-        w(f"| late ticks (interval > 1.5 periods) / longest interval | "
-          f"{_pct(rt['late_ticks_share'])} / {rt['plant_max_interval_s'] * 1e3:.1f} ms |")
-        w(f"| samples the controller computed | {_pct(rt['controller_computed_share'])} |")
-        w(f"| latency stamp -> controller output, median / p99 / max | "
-          f"{rt['latency_median_s'] * 1e6:.0f} / {rt['latency_p99_s'] * 1e6:.0f} / "
-          f"{rt['latency_max_s'] * 1e6:.0f} us |")
-        w(f"| samples whose command missed the next sample | {_pct(rt['missed_share'])} |")
-        pd = rt.get("plant_diagnostics", {})
-        if "command_latency_p50_us" in pd:
-            n_cmd = float(pd["commands_before_next_sample"])
-            n_miss = float(pd["samples_without_command"])
-            w(f"| at the plant: sample out -> first command in, median / p99 / max (whole run) | "
-              f"{float(pd['command_latency_p50_us']):.0f} / "
-              f"{float(pd['command_latency_p99_us']):.0f} / "
-              f"{float(pd['command_latency_max_us']):.0f} us |")
-            w(f"| at the plant: samples with no command before the next sample (whole run) | "
-              f"{_pct(n_miss / (n_cmd + n_miss) if n_cmd + n_miss else math.nan)} |")
-        cpu = rt.get("cpu_share", {})
-        w("| CPU per node (share of one core) | " + ", ".join(
-            f"{k} {_pct(v)}" for k, v in cpu.items()) + " |")
-        cd = rt.get("controller_diagnostics", {})
-        if cd:
-            w(f"| controller: safe-state entries (sensor timeout) | "
-              f"{cd.get('safe_state_entries', 'n/a')} |")
+        rc = ros.get("realtime_composed", {})
+        cols = [_realtime_rows(rt)] + ([_realtime_rows(rc)] if rc.get("ok") else [])
+        w("| quantity | three processes |" + (" three nodes in one process (`piezo_loop`) |"
+                                              if len(cols) > 1 else ""))
+        w("|---" * (len(cols) + 1) + "|")
+        for i, (label, _) in enumerate(cols[0]):
+            w(f"| {label} | " + " | ".join(c[i][1] for c in cols) + " |")
+        if rc.get("ok"):
+            w("")
+            w("The second column is the same run with the three nodes in one process "
+              "(`python -m piezo_sim.composed`, as `piezo_sim.graph --composed --realtime` "
+              "starts it): the plant's and the trajectory's timers and the controller share "
+              "one executor thread, so a command no longer waits for another process to wake.")
+        elif rc and not rc.get("ok"):
+            w("")
+            w(f"Three nodes in one process: not measured: {rc.get('reason', 'unknown')}.")
     else:
         w(f"Not measured: {rt.get('reason', 'unknown')}.")
     w("")
@@ -532,6 +520,51 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
 NOTES_PLACEHOLDER = "@@NOTES@@"
 
 
+def _composed_realtime(rc: dict) -> str:
+    """A sentence of the real-time note on the composed run (section 3's second column)."""
+    if not rc.get("ok"):
+        return ""
+    held = rc["achieved_rate_hz"] >= 0.99 * rc["target_rate_hz"] and rc["missed_share"] < 0.01
+    return (f"With the three nodes in one process the timer reaches "
+            f"{rc['achieved_rate_hz']:.0f} Hz ({_pct(rc['late_ticks_share'])} late ticks) and "
+            f"{_pct(rc['missed_share'])} of the samples miss their command"
+            + (": in this run one executor thread kept up. " if held else
+               ": one executor thread does not keep up with the three nodes' work either. "))
+
+
+def _realtime_rows(rt: dict) -> list:
+    """(quantity, value) rows of one real-time run of section 3, in table order."""
+    rows = [("window, plant samples", f"{rt['span_s']:.1f} s, {rt['samples']}"),
+            ("achieved sample rate", f"{rt['achieved_rate_hz']:.0f} Hz (target 2500)"),
+            ("late ticks (interval > 1.5 periods) / longest interval",
+             f"{_pct(rt['late_ticks_share'])} / {rt['plant_max_interval_s'] * 1e3:.1f} ms"),
+            ("samples the controller computed", _pct(rt["controller_computed_share"])),
+            ("latency stamp -> controller output, median / p99 / max",
+             f"{rt['latency_median_s'] * 1e6:.0f} / {rt['latency_p99_s'] * 1e6:.0f} / "
+             f"{rt['latency_max_s'] * 1e6:.0f} us"),
+            ("samples whose command missed the next sample", _pct(rt["missed_share"]))]
+    pd = rt.get("plant_diagnostics", {})
+    if "command_latency_p50_us" in pd:
+        n_cmd = float(pd["commands_before_next_sample"])
+        n_miss = float(pd["samples_without_command"])
+        rows.append(("at the plant: sample out -> first command in, median / p99 / max (whole "
+                     "run)", f"{float(pd['command_latency_p50_us']):.0f} / "
+                     f"{float(pd['command_latency_p99_us']):.0f} / "
+                     f"{float(pd['command_latency_max_us']):.0f} us"))
+        rows.append(("at the plant: samples with no command before the next sample (whole run)",
+                     _pct(n_miss / (n_cmd + n_miss) if n_cmd + n_miss else math.nan)))
+    else:
+        rows += [("at the plant: sample out -> first command in, median / p99 / max (whole "
+                  "run)", "-"),
+                 ("at the plant: samples with no command before the next sample (whole run)",
+                  "-")]
+    rows.append(("CPU per process (share of one core)", ", ".join(
+        f"{k} {_pct(v)}" for k, v in rt.get("cpu_share", {}).items())))
+    rows.append(("controller: safe-state entries (sensor timeout)",
+                 str(rt.get("controller_diagnostics", {}).get("safe_state_entries", "n/a"))))
+    return rows
+
+
 def _plant_side(pd: dict) -> str:
     """The plant's own command timing (its /diagnostics), as a clause of the real-time note."""
     if "command_latency_p50_us" not in pd:
@@ -643,6 +676,7 @@ def notes(res: dict) -> str:
             + _plant_side(rt.get("plant_diagnostics", {})) + ". "
             "Gaps longer than the controller's `sensor_timeout` (4 ms) sent it into its safe "
             f"state {rt.get('controller_diagnostics', {}).get('safe_state_entries', '?')} times. "
+            + _composed_realtime(ros.get("realtime_composed", {})) +
             "Run the ROS loop in lockstep (exact, deterministic) on a machine like this one; "
             "real time at 2.5 kHz needs free cores (or a compiled controller).")
     if ls.get("ok"):

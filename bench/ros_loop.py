@@ -787,6 +787,10 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
     rt = run_graph(tmp, dom["realtime"], "realtime", duration=dur)
     out["realtime"] = dict(analyse_realtime(rt), exit_codes=rt["exit_codes"]) if rt["ok"] \
         else {k: v for k, v in rt.items() if k not in ("record", "cpu_trace")}
+    log(f"[ros] real time at 2.5 kHz for {dur:g} s, the three nodes in one process")
+    rc = run_graph(tmp, dom["realtime"], "realtime", duration=dur, composed=True)
+    out["realtime_composed"] = dict(analyse_realtime(rc), exit_codes=rc["exit_codes"]) \
+        if rc["ok"] else {k: v for k, v in rc.items() if k not in ("record", "cpu_trace")}
     steps = 5000 if quick else 30000
     log(f"[ros] lockstep, {steps} steps")
     ls = run_graph(tmp, dom["lockstep"], "lockstep", steps=steps)

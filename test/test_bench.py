@@ -130,3 +130,15 @@ def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
     assert not refused["ok"] and refused["why"] == "check_stability fails at nominal"
     assert tune.SPACES["law_proof"] == tune.SPACES["law"]
     assert tune.START["law_proof"] == tune.START["law"]
+
+
+def test_real_time_is_also_measured_with_the_three_nodes_in_one_process(quick_run):
+    _, md, r = quick_run
+    ros = r["sections"]["ros"]
+    if not ros["realtime"].get("ok"):
+        pytest.skip(f"real time not measured: {ros['realtime'].get('reason')}")
+    rc = ros["realtime_composed"]
+    assert rc["ok"], rc
+    assert rc["exit_codes"]["composed"] == 0
+    assert set(rc["cpu_share"]) == {"composed"}
+    assert "three nodes in one process (`piezo_loop`)" in md.read_text(encoding="utf-8")
