@@ -37,10 +37,8 @@ import time
 
 from bench.common import REPO
 from piezo_control.timebase import set_stamp, stamp_ns
-import yaml
-
 from piezo_sim.graph import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
-                             param_assignments)
+                             node_command, params_file as params_file_of)
 
 PY = sys.executable
 # the bench's short names for the graph's nodes (piezo_sim.graph.NODES: node name, module)
@@ -442,17 +440,10 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     return 0
 
 
-def _node_cmd(name: str, params: list, params_file: str) -> list:
-    cmd = [PY, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file]
-    for p in params:
-        cmd += ["-p", p]
-    return cmd
-
-
 def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
               params_file: str | None = None, record: str | None = None,
-              recorder_params: tuple = (), sent_ahead: bool = True,
-              null_subs: bool = False, composed: bool = False) -> dict:
+              sent_ahead: bool = True, null_subs: bool = False,
+              composed: bool = False) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
     ``piezo_sim.graph.lockstep_params`` (``sent_ahead=False``: its plain design).
@@ -465,18 +456,13 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     lock = mode == "lockstep"
     nodes = (("composed",) if composed else ("plant", "trajectory", "controller")) \
         + (("recorder",) if record else ())
-    extra = {"plant": [], "trajectory": [], "controller": [],
-             "recorder": ["use_sim_time:=true", f"output:={record}",
-                          "nice_middleware:=true", *recorder_params]}   # as piezo_sim.graph
-    if lock:   # exactly as piezo_sim.graph starts a lockstep loop
-        lp = lockstep_params(steps, sent_ahead=sent_ahead)
-        for short, name in NODE_NAMES.items():
-            extra[short] = ["use_sim_time:=true"] + param_assignments(lp[name])
-        # reports 4x a second: a short (--quick) run that goes fast still has two to time
-        extra["plant"].append("diagnostics_period:=0.25")
-        extra["trajectory"].append("cycles:=1000")
-    else:
-        extra["trajectory"] = ["cycles:=1000"]
+    # each node's parameters besides the config file's and use_sim_time
+    extra = {short: (dict(lockstep_params(steps, sent_ahead=sent_ahead)[name]) if lock else {})
+             for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph runs it
+    extra["trajectory"]["cycles"] = 1000
+    if lock:   # reports 4x a second: a short (--quick) run that goes fast still has two to time
+        extra["plant"]["diagnostics_period"] = 0.25
+    extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph
     logs = {}
     procs = {}
     mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
@@ -491,28 +477,23 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
              ",".join(_null_types())], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL)
     time.sleep(1.0)
-    if composed:
-        sections = {NODE_NAMES[short]: dict(kv.split(":=", 1) for kv in extra[short]
-                                            if not kv.startswith("use_sim_time:="))
-                    for short in NODE_NAMES}
-        own = os.path.join(tmp, f"{mode}_composed.yaml")
-        with open(own, "w", encoding="utf-8") as fh:   # -p would reach all three nodes
-            yaml.safe_dump({f"/**/{n}": {"ros__parameters": {k: yaml.safe_load(v)
-                                                             for k, v in p.items()}}
-                            for n, p in sections.items() if p}, fh)
-        logs["composed"] = open(os.path.join(tmp, f"{mode}_composed.log"), "w",
-                                encoding="utf-8")
-        procs["composed"] = subprocess.Popen(
-            [PY, "-m", COMPOSED_MODULE, "--ros-args", "--params-file", params_file,
-             "--params-file", own, "-p", f"use_sim_time:={'true' if lock else 'false'}"],
-            cwd=REPO, env=env, stdout=logs["composed"], stderr=subprocess.STDOUT)
-    # the plant last: it starts sampling at once; controller and trajectory must be listening
-    for name in (("recorder",) if record else ()) + (
-            () if composed else ("controller", "trajectory", "plant")):
+    cmds = {}
+    if record:
+        cmds["recorder"] = node_command(RECORDER_MODULE, [params_file], "", True,
+                                        extra["recorder"])
+    if composed:   # one process: each node's parameters in a file section, as the graph does
+        own = params_file_of({NODE_NAMES[k]: extra[k] for k in NODE_NAMES},
+                             os.path.join(tmp, f"{mode}_composed.yaml"))
+        cmds["composed"] = node_command(COMPOSED_MODULE, [params_file, own], "", lock)
+    else:   # the plant last: it starts sampling at once; the others must be listening
+        for short in ("controller", "trajectory", "plant"):
+            cmds[short] = node_command(NODE_MODULES[short], [params_file], "", lock,
+                                       extra[short])
+    for name, cmd in cmds.items():
         logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
-        procs[name] = subprocess.Popen(_node_cmd(name, extra[name], params_file), cwd=REPO,
-                                       env=env, stdout=logs[name], stderr=subprocess.STDOUT)
-        if name != "plant":
+        procs[name] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=logs[name],
+                                       stderr=subprocess.STDOUT)
+        if name not in ("plant", "composed"):   # the loop starts sampling at once
             time.sleep(1.5)
     t0 = time.perf_counter()
     timeout = (duration + 60.0) if not lock else max(60.0, steps / 200.0)

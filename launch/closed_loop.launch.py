@@ -56,11 +56,10 @@ def _nodes(context, *args, **kwargs):
         extra = {"piezo_plant": {"lockstep": False, "steps": steps}}
     if _truthy(LaunchConfiguration("composed").perform(context)):
         # one process: a dict would reach all three nodes, so each gets a section of a file
-        import yaml
+        from piezo_sim.graph import params_file as write_params_file
         fd, own = tempfile.mkstemp(prefix="piezo_loop_", suffix=".yaml")
-        with os.fdopen(fd, "w") as fh:
-            yaml.safe_dump({f"/**/{n}": {"ros__parameters": p} for n, p in extra.items() if p},
-                           fh)
+        os.close(fd)
+        write_params_file(extra, own)
         return [Node(package=PACKAGE, executable="piezo_loop", namespace=namespace or None,
                      parameters=[params_file, own, common], remappings=remappings,
                      output="screen", emulate_tty=True)]

@@ -40,9 +40,9 @@ import sys
 from piezo_control.controller_node import NODE_NAME as CONTROLLER_NAME, ControllerNode
 from piezo_control.ros_support import StartupError, main as run_main
 from piezo_control.trajectory_node import NODE_NAME as TRAJECTORY_NAME, TrajectoryNode
+from piezo_sim.graph import COMPOSED_NAME as PROCESS_NAME   # the runner's name for it too
 from piezo_sim.plant_node import NODE_NAME as PLANT_NAME, PlantNode
 
-PROCESS_NAME = "piezo_loop"
 # Built in this order: the plant last, as the graph starts it last (it samples at once;
 # controller and trajectory must be there to listen).
 LOOP_NODES = ((CONTROLLER_NAME, ControllerNode), (TRAJECTORY_NAME, TrajectoryNode),

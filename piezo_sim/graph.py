@@ -127,8 +127,9 @@ def axis_config(config_path: str, axis: Axis = Axis()) -> Config:
                               values["trajectory_publisher"])
 
 
-def _params_file(params: Mapping[str, Mapping], path: str) -> str:
-    """A ROS params file giving each node (in any namespace) its own parameters."""
+def params_file(params: Mapping[str, Mapping], path: str) -> str:
+    """A ROS params file giving each node (in any namespace) its own parameters (a process
+    holding several nodes: ``-p`` would reach all of them)."""
     doc = {f"/**/{node}": {"ros__parameters": {k: list(v) if isinstance(v, tuple) else v
                                                for k, v in values.items()}}
            for node, values in params.items() if values}
@@ -144,7 +145,7 @@ def _axis_file(axis: Axis, directory: str, what: str) -> str:
 def _overrides_file(axis: Axis, directory: str) -> str | None:
     if not axis.overrides:
         return None
-    return _params_file(axis.overrides, _axis_file(axis, directory, "overrides"))
+    return params_file(axis.overrides, _axis_file(axis, directory, "overrides"))
 
 
 LOCKSTEP_LEAD = 16   # lockstep: trajectory points sent ahead of the clock (lead_samples)
@@ -517,15 +518,16 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
             # this runner can miss a sample (see plant_node and ros_support).
             if composed:   # one process: each node's own parameters in a file section
                 # (rcl matches a -p node:name:=value rule only in the root namespace)
-                own = files + ([_params_file(lockstep_params(steps),
-                                             _axis_file(a, log_dir, "lockstep"))]
+                own = files + ([params_file(lockstep_params(steps),
+                                            _axis_file(a, log_dir, "lockstep"))]
                                if lockstep else [])
                 children.append(Child(f"{a.ns}/{COMPOSED_NAME}", node_command(
                     COMPOSED_MODULE, own, a.ns, lockstep, {}, remaps), env, log_dir))
-            for name, module in () if composed else NODES:
-                params = lockstep_params(steps)[name] if lockstep else {}
-                children.append(Child(f"{a.ns}/{name}", node_command(
-                    module, files, a.ns, lockstep, params, remaps), env, log_dir))
+            else:
+                for name, module in NODES:
+                    params = lockstep_params(steps)[name] if lockstep else {}
+                    children.append(Child(f"{a.ns}/{name}", node_command(
+                        module, files, a.ns, lockstep, params, remaps), env, log_dir))
         last_progress = 0.0
         if not lockstep:   # start the trajectory once this runner sees the whole loop
             _restart_when_connected(node, executor, never, collectors, children, deadline)
