@@ -38,7 +38,7 @@ import time
 from bench.common import REPO
 from piezo_control.timebase import set_stamp, stamp_ns
 from piezo_sim.graph import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
-                             node_command, params_file as params_file_of)
+                             node_command, params_file as params_file_of, recorded_counts)
 
 PY = sys.executable
 # the bench's short names for the graph's nodes (piezo_sim.graph.NODES: node name, module)
@@ -427,8 +427,9 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         ex.spin_until_future_complete(never, timeout_sec=0.1)
 
     def recorded() -> int:
-        return max((int(h[-1]["values"].get("count /position", 0))
-                    for name, h in diags.items() if name.startswith("recorder")), default=0)
+        last = {name: (h[-1]["level"], h[-1]["message"], h[-1]["values"])
+                for name, h in diags.items()}
+        return recorded_counts(last).get("position", 0)
     t_end = time.monotonic() + 30.0
     while wait_recorded and recorded() < wait_recorded and time.monotonic() < t_end:
         ex.spin_until_future_complete(never, timeout_sec=0.1)

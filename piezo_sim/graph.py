@@ -620,18 +620,27 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
     return results
 
 
+def recorded_counts(statuses: Mapping, ns: str = "") -> dict:
+    """Topic (relative to namespace ``ns``, ``/x`` style) -> messages the recorder of that
+    namespace has recorded, from its last ``/diagnostics`` status (``statuses``: status name ->
+    ``(level, message, {key: value})``, the recorder's named ``<ns>/recorder: <task>``);
+    ``{}`` before its first report."""
+    name = f"{ns.strip('/')}/recorder" if ns.strip("/") else "recorder"
+    values = next((v for st, (_, _, v) in statuses.items()
+                   if st == name or st.startswith(name + ":")), {})
+    prefix = f"count {ns.rstrip('/')}/"
+    return {k[len(prefix):]: int(v) for k, v in values.items() if k.startswith(prefix)}
+
+
 def _unrecorded(c: _Collector, axis: Axis, steps: int, diagnostics: Mapping) -> dict:
     """Topic -> (recorded, expected) of what the axis's recorder (its last ``/diagnostics``)
     does not hold yet of what this runner received; ``{}`` when it holds everything."""
-    name = f"{axis.ns.strip('/')}/recorder" if axis.ns else "recorder"   # "<name>: <task>"
-    values = next((v for st, (_, _, v) in diagnostics.items()
-                   if st == name or st.startswith(name + ":")), {})
     expected = {"position": len(c.position), "voltage": len(c.voltage),
                 "robust_adaptive_controller/state": len(c.state),
                 "piezo_plant/ground_truth": len(c.truth),
                 "setpoint": lockstep_setpoints(steps)[0]}   # messages, several points each
-    got = {t: int(values.get(f"count {axis.ns}/{t}", 0)) for t in expected}
-    return {t: (got[t], n) for t, n in expected.items() if got[t] < n}
+    got = recorded_counts(diagnostics, axis.ns)
+    return {t: (got.get(t, 0), n) for t, n in expected.items() if got.get(t, 0) < n}
 
 
 def _restart_when_connected(node, executor, never, collectors, children, deadline) -> None:

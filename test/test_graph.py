@@ -169,6 +169,10 @@ def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet():
         == {"voltage": (399, 401)}
     # another axis's recorder, or none yet: everything is missing
     assert len(_unrecorded(c, Axis("x"), steps, diag("y/recorder: recording"))) == 5
+    # the root namespace's recorder (as the bench runs it)
+    from piezo_sim.graph import recorded_counts
+    assert recorded_counts({"recorder: recording": (0, "", {"count /position": "7",
+                                                            "messages": "9"})}) == {"position": 7}
 
 
 # --- parameters --------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from piezo_control.params import ParamError  # noqa: E402
 from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
 from piezo_control.timebase import seconds  # noqa: E402
 from piezo_control.trajectory import Trajectory  # noqa: E402
-from piezo_sim.graph import lockstep_setpoints  # noqa: E402
+from piezo_sim.graph import lockstep_setpoints, recorded_counts  # noqa: E402
 from piezo_sim.loop import Config, run  # noqa: E402
 from piezo_sim.plant import StageParams  # noqa: E402
 from piezo_sim.schema import PLANT as PLANT_SCHEMA  # noqa: E402
@@ -1565,10 +1565,9 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
         want = {"position": steps + int(pub["plant"]["sample0_resends"]),
                 f"{PLANT}/ground_truth": steps, f"{CTRL}/state": steps, "voltage": steps,
                 "setpoint": int(pub["trajectory"]["messages"])}
-        diag.wait(f"{ns}/recorder: recording",
-                  lambda lv, m, v, ns=ns, want=want: all(
-                      int(v.get(f"count /{ns}/{t}", 0)) >= n for t, n in want.items()),
-                  f"{ns} recorder holding every message", timeout=60.0)
+        ros_probe.spin_until(lambda ns=ns, want=want: all(
+            recorded_counts(diag.latest, f"/{ns}").get(t, 0) >= n for t, n in want.items()),
+            60.0, f"{ns} recorder holding every message {want}")
     codes = {}
     for group in ([n for n in procs if not n.endswith("recorder")],
                   [n for n in procs if n.endswith("recorder")]):
