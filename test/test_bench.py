@@ -26,6 +26,16 @@ def quick_run(tmp_path_factory):
     return out, md, result
 
 
+def measured(quick_run, part):
+    """``(BENCHMARKS.md path, result, its ros section)``, or the test is skipped with the
+    bench's reason when ``part`` of the ROS loop was not measured."""
+    _, md, r = quick_run
+    ros = r["sections"]["ros"]
+    if not ros[part].get("ok"):
+        pytest.skip(f"{part} not measured: {ros[part].get('reason')}")
+    return md, r, ros
+
+
 def test_json_states_command_machine_and_date(quick_run):
     _, _, r = quick_run
     assert r["command"].startswith("python -m bench --quick")
@@ -79,10 +89,7 @@ def test_markdown_is_written_with_its_sections(quick_run):
 
 
 def test_lockstep_has_a_pingpong_beside_it_and_recording_its_floor(quick_run):
-    _, md, r = quick_run
-    ros = r["sections"]["ros"]
-    if not ros["lockstep"].get("ok"):
-        pytest.skip(f"lockstep not measured: {ros['lockstep'].get('reason')}")
+    md, r, ros = measured(quick_run, "lockstep")
     near = ros["lockstep"]["beside"]
     assert len(near["ratios"]) == len(near["pingpong_round_trips_per_s"]) >= 1
     assert min(near["ratios"]) <= near["median_ratio"] <= max(near["ratios"])
@@ -96,10 +103,7 @@ def test_lockstep_has_a_pingpong_beside_it_and_recording_its_floor(quick_run):
 
 
 def test_the_composed_graph_is_measured_against_both_ping_pongs(quick_run):
-    _, md, r = quick_run
-    ros = r["sections"]["ros"]
-    if not ros["lockstep"].get("ok"):
-        pytest.skip(f"lockstep not measured: {ros['lockstep'].get('reason')}")
+    md, r, ros = measured(quick_run, "lockstep")
     cp = ros["composed"]
     assert cp["ok"], cp
     assert all(run["exit_codes"]["composed"] == 0 for run in cp["runs"])
@@ -119,11 +123,8 @@ def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
     proof = common.load_tuned_law(common.TUNED_LAW_PROOF_YAML)
     assert not check_stability(law, 0.105, 3000.0, 2e6).ok       # the stored sets as stated
     assert check_stability(proof, 0.105, 3000.0, 2e6).ok
-    x = {"k_p": law.k_p, "k_v": law.k_v, "k_s": law.k_s, "K_inv0": law.K_inv[0],
-         "K_inv1": law.K_inv[1], "K_inv2": law.K_inv[2], "K_inv3": law.K_inv[3],
-         "alpha": law.alpha, "boundary_layer": law.boundary_layer, "m_eq": law.m_eq, "d": law.d,
-         "velocity_estimator": law.velocity_estimator,
-         "velocity_cutoff_hz": law.velocity_cutoff_hz}
+    from bench.__main__ import _point_of
+    x = _point_of("law", law)
     ok = tune.Tuner("law").nominal(x)
     assert ok["ok"] and ok["J"] < 0.1e-6, ok.get("why")
     refused = tune.Tuner("law_proof").nominal(x)
@@ -133,10 +134,7 @@ def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
 
 
 def test_real_time_is_also_measured_with_the_three_nodes_in_one_process(quick_run):
-    _, md, r = quick_run
-    ros = r["sections"]["ros"]
-    if not ros["realtime"].get("ok"):
-        pytest.skip(f"real time not measured: {ros['realtime'].get('reason')}")
+    md, r, ros = measured(quick_run, "realtime")
     rc = ros["realtime_composed"]
     assert rc["ok"], rc
     assert rc["exit_codes"]["composed"] == 0
