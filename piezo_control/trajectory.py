@@ -101,16 +101,29 @@ class QuinticSegment:
         x0, v0, a0, x1, v1, a1 = self.x0, self.v0, self.a0, self.x1, self.v1, self.a1
         h = x1 - x0
         T2 = T * T
-        c3 = (20.0 * h - (8.0 * v1 + 12.0 * v0) * T - (3.0 * a0 - a1) * T2) / (2.0 * T2 * T)
-        c4 = ((-30.0 * h + (14.0 * v1 + 16.0 * v0) * T + (3.0 * a0 - 2.0 * a1) * T2)
-              / (2.0 * T2 * T2))
-        c5 = (12.0 * h - 6.0 * (v1 + v0) * T + (a1 - a0) * T2) / (2.0 * T2 * T2 * T)
+        try:
+            c3 = (20.0 * h - (8.0 * v1 + 12.0 * v0) * T - (3.0 * a0 - a1) * T2) / (2.0 * T2 * T)
+            c4 = ((-30.0 * h + (14.0 * v1 + 16.0 * v0) * T + (3.0 * a0 - 2.0 * a1) * T2)
+                  / (2.0 * T2 * T2))
+            c5 = (12.0 * h - 6.0 * (v1 + v0) * T + (a1 - a0) * T2) / (2.0 * T2 * T2 * T)
+        except ZeroDivisionError:
+            raise TrajectoryError("duration", T, "is too short: T^5 underflows to 0") from None
         c = (x0, v0, 0.5 * a0, c3, c4, c5)
-        object.__setattr__(self, "coefficients", c)
         # Horner coefficients of x, v = x', a = x'' in one flat tuple (unpacked in one go).
-        object.__setattr__(self, "_horner", c + (
-            v0, a0, 3.0 * c3, 4.0 * c4, 5.0 * c5,
-            a0, 6.0 * c3, 12.0 * c4, 20.0 * c5))
+        horner = c + (v0, a0, 3.0 * c3, 4.0 * c4, 5.0 * c5, a0, 6.0 * c3, 12.0 * c4, 20.0 * c5)
+        # Every Horner partial sum for tau in [0, T] is at most sum |c_i| max(1, T)^i: finite
+        # (with a factor 2 to spare for rounding) means no sample can be inf or NaN.
+        reach = max(1.0, T)
+        for chain in (horner[0:6], horner[6:11], horner[11:15]):
+            bound = 0.0
+            for coef in reversed(chain):
+                bound = abs(coef) + reach * bound
+            if not math.isfinite(2.0 * bound):
+                raise TrajectoryError("duration", T, f"too short for the move {x0!r} -> {x1!r} "
+                                      f"(v {v0!r} -> {v1!r}, a {a0!r} -> {a1!r}): its "
+                                      "position, velocity or acceleration overflows")
+        object.__setattr__(self, "coefficients", c)
+        object.__setattr__(self, "_horner", horner)
 
     @property
     def t1(self) -> float:
@@ -267,9 +280,13 @@ class Trajectory:
                 pattern.append((off, off + dwells[i], (waypoints[i], 0.0, 0.0), None))
                 off += dwells[i]
             if i < n - 1:
-                seg = QuinticSegment(start_time + off, move_durations[i],
-                                     waypoints[i], velocities[i], accelerations[i],
-                                     waypoints[i + 1], velocities[i + 1], accelerations[i + 1])
+                try:
+                    seg = QuinticSegment(start_time + off, move_durations[i], waypoints[i],
+                                         velocities[i], accelerations[i], waypoints[i + 1],
+                                         velocities[i + 1], accelerations[i + 1])
+                except TrajectoryError as exc:   # named as the parameter that sets it
+                    raise TrajectoryError(f"move_durations[{i}]", move_durations[i],
+                                          exc.rule) from None
                 segments.append(seg)
                 pattern.append((off, off + move_durations[i], None, seg._horner))
                 off += move_durations[i]
