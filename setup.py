@@ -1,14 +1,15 @@
 """ament_python package: `colcon build` on a ROS 2 Jazzy install, or `pip install .` in a venv."""
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 package_name = "piezo_control"
 
 setup(
     name=package_name,
     version="0.1.0",
-    packages=["piezo_control", "piezo_sim"],
+    packages=find_packages(include=["piezo_control", "piezo_control.*", "piezo_sim",
+                                     "piezo_sim.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
@@ -33,14 +34,14 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "piezo_plant = piezo_sim.plant_node:main",
-            "trajectory_publisher = piezo_control.trajectory_node:main",
-            "robust_adaptive_controller = piezo_control.controller_node:main",
-            "recorder = piezo_control.recorder:main",
-            "analyze = piezo_control.analyze:main",
-            "piezo_graph = piezo_sim.graph:main",
+            "piezo_plant = piezo_sim.nodes.plant:main",
+            "trajectory_publisher = piezo_control.nodes.trajectory:main",
+            "robust_adaptive_controller = piezo_control.nodes.controller:main",
+            "recorder = piezo_control.nodes.recorder:main",
+            "analyze = piezo_control.analysis.analyze:main",
+            "piezo_graph = piezo_sim.graph.runner:main",
             "piezo_simulate = piezo_sim.simulate:main",
-            "piezo_loop = piezo_sim.composed:main",
+            "piezo_loop = piezo_sim.nodes.composed:main",
         ],
     },
 )

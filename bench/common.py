@@ -1,8 +1,8 @@
 """Shared pieces of the benchmarks: the controllers under test, one evaluation, the machine.
 
 Every in-process number of the bench comes from :func:`evaluate`: one closed-loop run of
-``piezo_sim.loop.run`` (the loop the lockstep ROS graph reproduces bit for bit) of a controller
-on a stage, with the tracking metrics of ``piezo_control.metrics`` and the bench's definition of
+``piezo_sim.core.loop.run`` (the loop the lockstep ROS graph reproduces bit for bit) of a controller
+on a stage, with the tracking metrics of ``piezo_control.core.metrics`` and the bench's definition of
 *stable* (:data:`STABLE_RULE`).
 """
 
@@ -18,12 +18,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 import yaml
 
-from piezo_control.law import Gains, RobustAdaptiveController
-from piezo_control.pid import Pid, PidGains, pid_gains_from
-from piezo_control.schemas import CONTROLLER
-from piezo_control.trajectory import Trajectory
-from piezo_sim.loop import Config, run
-from piezo_sim.plant import StageParams
+from piezo_control.core.law import Gains, RobustAdaptiveController
+from piezo_control.core.pid import Pid, PidGains, pid_gains_from
+from piezo_control.core.schemas import CONTROLLER
+from piezo_control.core.trajectory import Trajectory
+from piezo_sim.core.loop import Config, run
+from piezo_sim.core.plant import StageParams
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TUNED_LAW_YAML = os.path.join(REPO, "config", "tuned_law.yaml")
@@ -91,7 +91,7 @@ def _section(path: str) -> dict:
 def load_tuned_law(path: str = TUNED_LAW_YAML) -> Gains:
     """The tuned law's Gains from its parameter file (validated by the CONTROLLER schema)."""
     values = CONTROLLER.validate(_section(path))
-    from piezo_control.schemas import gains_from
+    from piezo_control.core.schemas import gains_from
     return gains_from(values)
 
 

@@ -7,7 +7,7 @@ import os
 
 from bench import robustness, tune
 from bench.common import TUNED_LAW_PROOF, um
-from piezo_sim.graph import LOCKSTEP_BATCH, LOCKSTEP_LEAD
+from piezo_sim.graph.runner import LOCKSTEP_BATCH, LOCKSTEP_LEAD
 
 TUNED_LAW = "tuned law"
 TUNED_PID = "tuned PID"
@@ -146,9 +146,9 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     w("## 1. Tracking on the paper scenario (nominal simulated stage)")
     w("")
     w("Fig. 3 trajectory (5 -> 35 -> 5 um, 51 ms quintic moves, 0.602 s) on `StageParams()` "
-      "(the stage of `config/paper.yaml`), in process (`piezo_sim.loop.run`, the loop the lockstep "
+      "(the stage of `config/paper.yaml`), in process (`piezo_sim.core.loop.run`, the loop the lockstep "
       "graph reproduces exactly). Errors use the true position; windows as defined in "
-      "`piezo_control/metrics.py` (motion: desired velocity or acceleration non-zero; steady: "
+      "`piezo_control/core/metrics.py` (motion: desired velocity or acceleration non-zero; steady: "
       "second half of every dwell).")
     w("")
     w("| controller | max error, motion (um) | RMS error, motion (um) | max error, steady (um) "
@@ -214,7 +214,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     ctrl = res["controllers"]
     g = ctrl.get(TUNED_LAW, {}).get("gains", {})
     if g:
-        from piezo_control.law import Gains
+        from piezo_control.core.law import Gains
         p = Gains()
         keys = ("k_p", "k_v", "K_inv", "alpha", "m_eq", "boundary_layer", "d", "k_s",
                 "velocity_estimator", "velocity_cutoff_hz")
@@ -234,7 +234,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     w("")
     g = ctrl.get(TUNED_LAW, {}).get("gains", {})
     if g:
-        from piezo_control.law import Gains
+        from piezo_control.core.law import Gains
         p = Gains()
         w(f"How the tuned law differs from the paper's: k_p = {g['k_p']:g} V/m "
           f"({g['k_p'] / p.k_p:.0f}x the paper's; the stiffness is 2e6 V/m), m_eq = "
@@ -320,8 +320,8 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     if ros.get("skipped"):
         w(f"Skipped: {ros.get('reason')}.")
     elif rt.get("ok"):
-        w("`python -m piezo_sim.plant_node`, `python -m piezo_control.trajectory_node` and "
-          "`python -m piezo_control.controller_node`, each `--ros-args --params-file "
+        w("`python -m piezo_sim.nodes.plant`, `python -m piezo_control.nodes.trajectory` and "
+          "`python -m piezo_control.nodes.controller`, each `--ros-args --params-file "
           "config/paper.yaml` (trajectory repeated), plus a monitor process "
           "(`bench/ros_loop.py`, EventsExecutor, deep reader queue) that records the arrival of "
           "every controller `~/state` message (stamped with its sample's stamp and published "
@@ -350,7 +350,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
         if rc.get("ok"):
             w("")
             w("The second column is the same run with the three nodes in one process "
-              "(`python -m piezo_sim.composed`, as `piezo_sim.graph --composed --realtime` "
+              "(`python -m piezo_sim.nodes.composed`, as `piezo_sim.graph.runner --composed --realtime` "
               "starts it): the plant's and the trajectory's timers and the controller share "
               "one executor thread, so a command no longer waits for another process to wake.")
         elif rc and not rc.get("ok"):
@@ -372,7 +372,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     w("Two processes, `JointState` on `ping` -> `Float64` on `pong` (the loop's `position` and "
       "`voltage` types), reliable KEEP_LAST 1, one message in flight: the fastest a lockstep "
       "plant <-> controller exchange can go in Python on this machine. The nodes use the "
-      "EventsExecutor (`piezo_control.ros_support.make_executor`), so that is the limit to "
+      "EventsExecutor (`piezo_control.ros.support.make_executor`), so that is the limit to "
       "compare with.")
     w("")
     ls = ros.get("lockstep", {})
@@ -389,7 +389,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
         if near.get("ratios"):
             w("")
             w("The machine's speed changes within minutes (the ping-pong at the start and the "
-              "lockstep run are minutes apart), so each lockstep run as `piezo_sim.graph` runs "
+              "lockstep run are minutes apart), so each lockstep run as `piezo_sim.graph.runner` runs "
               "it is also compared with a ping-pong measured right after it:")
             w("")
             _numbered_rows(w, "run | lockstep (steps/s) | ping-pong right after (round trips/s) "
@@ -406,7 +406,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
           f"controller takes a setpoint message only every {LOCKSTEP_BATCH} samples) and takes "
           "its time from the sample (`clock_from_position`), so it answers at once; the plant's "
           "`/clock` and `~/ground_truth`, the trajectory's next points and the controller's "
-          "`~/state` go out while the other side computes (`piezo_sim.graph.lockstep_params`).")
+          "`~/state` go out while the other side computes (`piezo_sim.graph.runner.lockstep_params`).")
         sa = ros.get("sent_ahead", {})
         if sa.get("ok"):
             w("")
@@ -414,7 +414,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
               "which the controller waits for, and the controller reading `/clock` too), in "
               "alternating pairs:")
             w("")
-            _numbered_rows(w, "pair | as `piezo_sim.graph` runs it (steps/s) | plain design "
+            _numbered_rows(w, "pair | as `piezo_sim.graph.runner` runs it (steps/s) | plain design "
                            "(steps/s)", [sa["plain_steps_per_s"], sa["without_steps_per_s"]],
                            "{:.0f}|{:.0f}")
             w("")
@@ -428,7 +428,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
         w("### The three nodes in one process")
         w("")
         w("The same lockstep graph with its three nodes in one process on one EventsExecutor "
-          "(`piezo_loop`, `piezo_sim.composed`; `python -m piezo_sim.graph --composed`; the "
+          "(`piezo_loop`, `piezo_sim.nodes.composed`; `python -m piezo_sim.graph --composed`; the "
           "same nodes, topics and parameters, and the same result to the last bit, "
           "`test/test_graph.py`). Each run is followed by the two-process ping-pong and by the "
           "same ping-pong between two nodes of one process (`python -m bench.ros_loop "
@@ -462,10 +462,10 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     if rc.get("ok"):
         w("### The cost of recording")
         w("")
-        w(f"The same lockstep run ({rc['steps']} steps) without and with `piezo_control.recorder` "
+        w(f"The same lockstep run ({rc['steps']} steps) without and with `piezo_control.nodes.recorder` "
           "(its default topics: position, setpoint, voltage, ~/state, ~/ground_truth, "
           "/diagnostics; its own process, all its threads at `nice` 10 -- `nice_middleware`, as "
-          "`piezo_sim.graph --record` runs it in lockstep), in alternating pairs so that a "
+          "`piezo_sim.graph.runner --record` runs it in lockstep), in alternating pairs so that a "
           "change of the machine's load hits both halves of a pair:")
         w("")
         _numbered_rows(w, "pair | without (steps/s) | with (steps/s) | ratio | position messages "

@@ -31,8 +31,8 @@ import time
 import numpy as np
 
 from bench.common import evaluate
-from piezo_control.law import check_stability
-from piezo_sim.plant import StageParams
+from piezo_control.core.law import check_stability
+from piezo_sim.core.plant import StageParams
 
 NOMINAL = StageParams()
 TOP_M = 35e-6          # the trajectory's upper waypoint

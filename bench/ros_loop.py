@@ -8,8 +8,8 @@ Every ROS process here runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and
   ``pingpong-echo`` answers each with a ``std_msgs/Float64`` on ``pong`` (the loop's ``voltage``
   type); one message in flight, the same QoS as the loop (reliable, KEEP_LAST 1). Round trips per
   second = the fastest a lockstep plant <-> controller exchange can go.
-* **Real time**: the three node executables (``python -m piezo_sim.plant_node``,
-  ``python -m piezo_control.trajectory_node``, ``python -m piezo_control.controller_node``) with
+* **Real time**: the three node executables (``python -m piezo_sim.nodes.plant``,
+  ``python -m piezo_control.nodes.trajectory``, ``python -m piezo_control.nodes.controller``) with
   ``config/paper.yaml`` at 2.5 kHz, plus a ``monitor`` process that records the arrival (wall
   clock) of every controller ``~/state`` message (stamped with its sample's stamp, published
   right after the command) and the nodes' ``/diagnostics``. Achieved rate and late ticks come
@@ -36,12 +36,12 @@ import sys
 import time
 
 from bench.common import REPO
-from piezo_control.timebase import set_stamp, stamp_ns
-from piezo_sim.graph import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
+from piezo_control.core.timebase import set_stamp, stamp_ns
+from piezo_sim.graph.runner import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
                              node_command, params_file as params_file_of, recorded_counts)
 
 PY = sys.executable
-# the bench's short names for the graph's nodes (piezo_sim.graph.NODES: node name, module)
+# the bench's short names for the graph's nodes (piezo_sim.graph.runner.NODES: node name, module)
 NODE_NAMES = {"plant": "piezo_plant", "trajectory": "trajectory_publisher",
               "controller": "robust_adaptive_controller"}
 NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.items()},
@@ -49,7 +49,7 @@ NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.item
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
 # rclpy's SingleThreadedExecutor and its EventsExecutor (the nodes' default, see
-# piezo_control.ros_support.make_executor): the graph is compared with the same executor.
+# piezo_control.ros.support.make_executor): the graph is compared with the same executor.
 PINGPONG_EXECUTORS = ("single", "events")
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -219,7 +219,7 @@ def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int 
 
 def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float = 60.0) -> int:
     """The same ping-pong between two nodes of one process on one EventsExecutor (as
-    ``piezo_sim.composed`` runs the loop): the reference for the composed lockstep graph."""
+    ``piezo_sim.nodes.composed`` runs the loop): the reference for the composed lockstep graph."""
     import rclpy
     from rclpy.experimental import EventsExecutor
     from sensor_msgs.msg import JointState
@@ -327,7 +327,7 @@ def _null_types() -> dict:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
     from trajectory_msgs.msg import JointTrajectory
-    from piezo_control.recorder import DEFAULT_TOPICS
+    from piezo_control.nodes.recorder import DEFAULT_TOPICS
     by_last = {"position": JointState, "setpoint": JointTrajectory, "voltage": Float64,
                "state": JointState, "ground_truth": JointState, "diagnostics": DiagnosticArray}
     out = {"/" + t.lstrip("/"): by_last[t.rsplit("/", 1)[-1]] for t in DEFAULT_TOPICS}
@@ -346,7 +346,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
     monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
     the end, wait (at most 30 s) until the recorder reports that many positions, so that the
-    writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits)."""
+    writers are not stopped before it holds them (as ``piezo_sim.graph.runner --record`` waits)."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -445,12 +445,12 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
               params_file: str | None = None, record: str | None = None,
               sent_ahead: bool = True, null_subs: bool = False,
               composed: bool = False) -> dict:
-    """Start monitor + the three nodes (+ ``piezo_control.recorder`` writing the bag
+    """Start monitor + the three nodes (+ ``piezo_control.nodes.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
-    ``piezo_sim.graph.lockstep_params`` (``sent_ahead=False``: its plain design).
+    ``piezo_sim.graph.runner.lockstep_params`` (``sent_ahead=False``: its plain design).
     ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of their own
-    (lockstep). ``composed``: the three nodes in one process (``piezo_sim.composed``, as
-    ``piezo_sim.graph --composed`` starts it: their parameters in a file, a section each)."""
+    (lockstep). ``composed``: the three nodes in one process (``piezo_sim.nodes.composed``, as
+    ``piezo_sim.graph.runner --composed`` starts it: their parameters in a file, a section each)."""
     params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
     env = ros_env(domain)
     rec = os.path.join(tmp, f"monitor_{mode}.json")
@@ -459,11 +459,11 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
         + (("recorder",) if record else ())
     # each node's parameters besides the config file's and use_sim_time
     extra = {short: (dict(lockstep_params(steps, sent_ahead=sent_ahead)[name]) if lock else {})
-             for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph runs it
+             for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph.runner runs it
     extra["trajectory"]["cycles"] = 1000
     if lock:   # reports 4x a second: a short (--quick) run that goes fast still has two to time
         extra["plant"]["diagnostics_period"] = 0.25
-    extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph
+    extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph.runner
     logs = {}
     procs = {}
     mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
@@ -637,7 +637,7 @@ def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, vari
         if i == 0:
             p = first
         else:
-            log(f"[ros] lockstep, round {i + 1}/{pairs}: as piezo_sim.graph runs it")
+            log(f"[ros] lockstep, round {i + 1}/{pairs}: as piezo_sim.graph.runner runs it")
             r = run_graph(tmp, domain, "lockstep", steps=steps)
             p = analyse_lockstep(r, steps) if r["ok"] else r
             if beside is not None and p.get("ok"):
@@ -666,7 +666,7 @@ def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, vari
 def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: int,
                    log=None, beside=None) -> dict:
     """Lockstep steps/s without and with the recorder (its default topics, its own process,
-    ``nice_middleware`` on as ``piezo_sim.graph --record`` starts it in lockstep) and with
+    ``nice_middleware`` on as ``piezo_sim.graph.runner --record`` starts it in lockstep) and with
     :func:`null_subscribers` instead (the middleware's share), in :func:`alternating` rounds.
     Cost = 1 - median(with / without) over the rounds. The bags are read back: recorded
     position messages must equal the steps."""
@@ -690,7 +690,7 @@ def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: 
 
 def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
                     log=None, beside=None) -> dict:
-    """What sending the setpoints ahead buys: lockstep steps/s as ``piezo_sim.graph`` runs it
+    """What sending the setpoints ahead buys: lockstep steps/s as ``piezo_sim.graph.runner`` runs it
     and without ``lead_samples``/``points_per_message``/``clock_from_position``, in
     :func:`alternating` pairs. ``speedup`` = 1 / median(plain design / as run)."""
     label = "setpoints on each /clock, controller reading /clock"
@@ -707,7 +707,7 @@ def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
 
 def composed_lockstep(tmp: str, domain: int, pp_domain: int, steps: int, pairs: int,
                       log=None) -> dict:
-    """The lockstep graph with its three nodes in one process (``piezo_sim.composed``),
+    """The lockstep graph with its three nodes in one process (``piezo_sim.nodes.composed``),
     ``pairs`` runs, each followed by the two-process and the in-process ping-pong."""
     import statistics
     log = log or (lambda s: None)

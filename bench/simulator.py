@@ -1,6 +1,6 @@
 """The in-process simulator: steps per second and accuracy against ``solve_ivp`` (item 5).
 
-* Throughput: ``piezo_sim.loop.run`` (stage + controller + trajectory + recording) for the law
+* Throughput: ``piezo_sim.core.loop.run`` (stage + controller + trajectory + recording) for the law
   and the PID, and the stage alone (``measure`` + ``step``) and the law alone (``update``).
 * Accuracy: the voltages the law commanded in a closed-loop run of the paper scenario are
   replayed into a fresh ``Stage`` and into an independent ``scipy.integrate.solve_ivp``
@@ -15,12 +15,12 @@ import time
 
 import numpy as np
 
-from piezo_control.law import Gains, RobustAdaptiveController
-from piezo_control.pid import Pid
-from piezo_control.timebase import seconds
-from piezo_control.trajectory import Trajectory
-from piezo_sim.loop import Config, run
-from piezo_sim.plant import Stage, StageParams
+from piezo_control.core.law import Gains, RobustAdaptiveController
+from piezo_control.core.pid import Pid
+from piezo_control.core.timebase import seconds
+from piezo_control.core.trajectory import Trajectory
+from piezo_sim.core.loop import Config, run
+from piezo_sim.core.plant import Stage, StageParams
 
 
 def throughput(steps: int, pid_gains) -> dict:

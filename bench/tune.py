@@ -8,7 +8,7 @@ gains on any machine whose floating point is IEEE-754):
 
 * **Scenario**: the paper's Fig. 3 trajectory on the nominal simulated stage
   (``StageParams()``: m = 0.105, b = 3000, k = 2e6, Bouc-Wen, v_dc = 2 V, noise seed 1).
-* **Objective**: the maximum |x - x_d| during motion (``piezo_control.metrics``), minimised.
+* **Objective**: the maximum |x - x_d| during motion (``piezo_control.core.metrics``), minimised.
 * **Constraints** (a candidate failing any is infeasible):
   1. nominal run: *stable* (``bench.common.STABLE_RULE``), **no** saturated sample, and the
      steady-state error at most ``STEADY_MAX_M`` (0.1 um: a set that only moves well is no use);
@@ -53,9 +53,9 @@ import numpy as np
 
 from bench.common import (TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML, TUNED_PID_FF_YAML,
                           TUNED_PID_YAML, Candidate, evaluate, machine)
-from piezo_control.law import Gains, check_stability
-from piezo_control.pid import PidGains
-from piezo_sim.plant import StageParams
+from piezo_control.core.law import Gains, check_stability
+from piezo_control.core.pid import PidGains
+from piezo_sim.core.plant import StageParams
 
 STEADY_MAX_M = 0.1e-6
 MARGIN_RATIO = 2.0
@@ -333,8 +333,8 @@ _FILES = {"law": "config/tuned_law.yaml", "law_proof": "config/tuned_law_proof.y
           "pid": "config/tuned_pid.yaml", "pid_ff": "bench/tuned_pid_ff.yaml"}
 _WHAT = {"law": "the paper's law (eq. 46)",
          "law_proof": "the paper's law (eq. 46) within its proof's conditions",
-         "pid": "the PID baseline (piezo_control.pid)",
-         "pid_ff": "the PID baseline (piezo_control.pid)"}
+         "pid": "the PID baseline (piezo_control.core.pid)",
+         "pid_ff": "the PID baseline (piezo_control.core.pid)"}
 
 
 def yaml_text(which: str, result: dict, command: str) -> str:
@@ -365,7 +365,7 @@ def yaml_text(which: str, result: dict, command: str) -> str:
                         "config/tuned_law_proof.yaml requires them)."))
     else:
         lines.append("# controller_type and the pid_* parameters are read by the controller node "
-                     "(controller_type: pid selects piezo_control.pid.Pid).")
+                     "(controller_type: pid selects piezo_control.core.pid.Pid).")
     lines += ["/**/robust_adaptive_controller:", "  ros__parameters:"]
     for k, v in ov.items():   # block style, one parameter a line (as config/paper.yaml)
         text = yaml.safe_dump(v, default_flow_style=True, width=1000).strip()

@@ -9,12 +9,12 @@
 Arguments: ``namespace`` (default: none), ``use_sim_time`` (default: follows ``lockstep``),
 ``lockstep`` (default false), ``steps`` (lockstep: stop after that many samples, 0 = forever),
 ``params_file`` (default: the installed ``config/paper.yaml``). Lockstep sets the parameters of
-``piezo_sim.graph.lockstep_params`` (the trajectory's ``lead_samples`` and
+``piezo_sim.graph.runner.lockstep_params`` (the trajectory's ``lead_samples`` and
 ``points_per_message``, the controller's ``clock_from_position``, the plant's ``lockstep`` and
 ``steps``). In lockstep a namespaced axis gets its own clock (``/clock`` remapped to
 ``<namespace>/clock``), as ``python -m piezo_sim.graph`` does, so several axes can run side by
 side in one domain. ``composed`` (default false) runs the three nodes in one process
-(``piezo_loop``, ``piezo_sim.composed``), each node's own parameters in a section of a
+(``piezo_loop``, ``piezo_sim.nodes.composed``), each node's own parameters in a section of a
 generated params file, as ``python -m piezo_sim.graph --composed`` does.
 """
 
@@ -50,13 +50,13 @@ def _nodes(context, *args, **kwargs):
                     remappings=remappings, output="screen", emulate_tty=True)
 
     if lockstep:   # the parameters python -m piezo_sim.graph starts a lockstep loop with
-        from piezo_sim.graph import lockstep_params
+        from piezo_sim.graph.runner import lockstep_params
         extra = lockstep_params(steps)
     else:
         extra = {"piezo_plant": {"lockstep": False, "steps": steps}}
     if _truthy(LaunchConfiguration("composed").perform(context)):
         # one process: a dict would reach all three nodes, so each gets a section of a file
-        from piezo_sim.graph import params_file as write_params_file
+        from piezo_sim.graph.runner import params_file as write_params_file
         fd, own = tempfile.mkstemp(prefix="piezo_loop_", suffix=".yaml")
         os.close(fd)
         write_params_file(extra, own)

@@ -14,10 +14,10 @@ import os
 import re
 import sys
 
-from piezo_control import law, pid
-from piezo_control.recorder import RECORDER
-from piezo_control.schemas import CONTROLLER, STATE_EXTRA_DOCS, TRAJECTORY
-from piezo_sim.schema import GROUND_TRUTH_DOCS, PLANT
+from piezo_control.core import law, pid
+from piezo_control.nodes.recorder import RECORDER
+from piezo_control.core.schemas import CONTROLLER, STATE_EXTRA_DOCS, TRAJECTORY
+from piezo_sim.core.schema import GROUND_TRUTH_DOCS, PLANT
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCHEMAS = (PLANT, TRAJECTORY, CONTROLLER, RECORDER)

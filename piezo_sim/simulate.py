@@ -3,7 +3,7 @@
     python -m piezo_sim.simulate --config config/paper.yaml [--json] [--steps N]
         [--set controller.k_p=6000 --set plant.b=2500 ...]
 
-The loop is ``piezo_sim.loop.run``: the very sampled-data loop the lockstep ROS graph runs.
+The loop is ``piezo_sim.core.loop.run``: the very sampled-data loop the lockstep ROS graph runs.
 Exit code 0 on success, 2 on a bad configuration (one line naming the parameter and the rule).
 """
 
@@ -15,11 +15,11 @@ import sys
 
 import yaml
 
-from piezo_control.metrics import format_table, meets_paper
-from piezo_control.params import ParamError
-from piezo_control.schemas import CONTROLLER, TRAJECTORY
-from piezo_sim.loop import Config, run
-from piezo_sim.schema import PLANT
+from piezo_control.core.metrics import format_table, meets_paper
+from piezo_control.core.params import ParamError
+from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
+from piezo_sim.core.loop import Config, run
+from piezo_sim.core.schema import PLANT
 
 _SCHEMAS = {"plant": PLANT, "controller": CONTROLLER, "trajectory": TRAJECTORY}
 

@@ -17,11 +17,11 @@ rosbags = pytest.importorskip("rosbags")
 from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from piezo_control import analyze  # noqa: E402
-from piezo_control.law import RobustAdaptiveController  # noqa: E402
-from piezo_control.metrics import tracking_metrics  # noqa: E402
-from piezo_control.timebase import ns_to_stamp  # noqa: E402
-from piezo_sim.loop import Config, run  # noqa: E402
+from piezo_control.analysis import analyze  # noqa: E402
+from piezo_control.core.law import RobustAdaptiveController  # noqa: E402
+from piezo_control.core.metrics import tracking_metrics  # noqa: E402
+from piezo_control.core.timebase import ns_to_stamp  # noqa: E402
+from piezo_sim.core.loop import Config, run  # noqa: E402
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
@@ -84,7 +84,7 @@ def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=Tru
 
 
 def samples_of(result):
-    """Per-sample dicts of a piezo_sim.loop RunResult (recorded with terms)."""
+    """Per-sample dicts of a piezo_sim.core.loop RunResult (recorded with terms)."""
     names = RobustAdaptiveController.TERM_NAMES
     out = []
     for k in range(result.steps):
@@ -195,7 +195,7 @@ def test_setpoint_time_is_stamp_plus_time_from_start(tmp_path):
 
 
 def test_messages_the_controller_ignores_are_ignored_and_noted(tmp_path):
-    # the analysis decodes with the controller's rules (piezo_control.messages): a NaN setpoint
+    # the analysis decodes with the controller's rules (piezo_control.interfaces.messages): a NaN setpoint
     # and a sample of two joints are no data, and the notes say so
     with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
         cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
@@ -317,7 +317,7 @@ def test_default_output_folder_is_beside_the_bag(tmp_path):
 # --- the errors --------------------------------------------------------------------------------
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "piezo_control.analyze", *args],
+    return subprocess.run([sys.executable, "-m", "piezo_control.analysis.analyze", *args],
                           capture_output=True, text=True, timeout=60)
 
 

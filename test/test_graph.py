@@ -19,19 +19,19 @@ import yaml
 
 pytest.importorskip("rclpy")
 
-from piezo_control.metrics import meets_paper  # noqa: E402
-from piezo_control.schemas import CONTROLLER, TRAJECTORY, make_controller  # noqa: E402
-from piezo_control.timebase import seconds  # noqa: E402
-from piezo_sim.graph import Axis, axis_config, run_graph  # noqa: E402
-from piezo_sim.loop import run  # noqa: E402
-from piezo_sim.schema import PLANT  # noqa: E402
+from piezo_control.core.metrics import meets_paper  # noqa: E402
+from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, make_controller  # noqa: E402
+from piezo_control.core.timebase import seconds  # noqa: E402
+from piezo_sim.graph.runner import Axis, axis_config, run_graph  # noqa: E402
+from piezo_sim.core.loop import run  # noqa: E402
+from piezo_sim.core.schema import PLANT  # noqa: E402
 
 from conftest import ROOT, node_env  # noqa: E402
 
-CONTROLLER_MOD = "piezo_control.controller_node"
-TRAJECTORY_MOD = "piezo_control.trajectory_node"
-PLANT_MOD = "piezo_sim.plant_node"
-COMPOSED_MOD = "piezo_sim.composed"
+CONTROLLER_MOD = "piezo_control.nodes.controller"
+TRAJECTORY_MOD = "piezo_control.nodes.trajectory"
+PLANT_MOD = "piezo_sim.nodes.plant"
+COMPOSED_MOD = "piezo_sim.nodes.composed"
 CTRL = "/robust_adaptive_controller"
 PERIOD_NS = 400_000   # 2.5 kHz
 
@@ -148,9 +148,9 @@ def test_the_composed_lockstep_graph_is_the_in_process_loop_exactly(config, ros_
 
 
 def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet():
-    # piezo_sim.graph --record stops the writers only once _unrecorded(...) is empty
+    # piezo_sim.graph.runner --record stops the writers only once _unrecorded(...) is empty
     from types import SimpleNamespace
-    from piezo_sim.graph import _unrecorded, lockstep_setpoints
+    from piezo_sim.graph.runner import _unrecorded, lockstep_setpoints
     steps = 400
     c = SimpleNamespace(position=dict.fromkeys(range(steps)), voltage=[0.0] * (steps + 1),
                         state=dict.fromkeys(range(steps)), truth=[None] * steps)
@@ -170,7 +170,7 @@ def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet():
     # another axis's recorder, or none yet: everything is missing
     assert len(_unrecorded(c, Axis("x"), steps, diag("y/recorder: recording"))) == 5
     # the root namespace's recorder (as the bench runs it)
-    from piezo_sim.graph import recorded_counts
+    from piezo_sim.graph.runner import recorded_counts
     assert recorded_counts({"recorder: recording": (0, "", {"count /position": "7",
                                                             "messages": "9"})}) == {"position": 7}
 
@@ -327,7 +327,7 @@ def _launch_nodes(monkeypatch, **arguments):
 
 
 def test_the_launch_file_starts_the_three_nodes_or_one_composed_process(monkeypatch):
-    from piezo_sim.graph import lockstep_params
+    from piezo_sim.graph.runner import lockstep_params
     nodes = _launch_nodes(monkeypatch, namespace="x", lockstep="true", steps="1506")
     assert [n["executable"] for n in nodes] == ["piezo_plant", "trajectory_publisher",
                                                "robust_adaptive_controller"]

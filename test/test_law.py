@@ -1,4 +1,4 @@
-"""The control law (piezo_control/law.py) against the paper's equations, with hand-checked numbers.
+"""The control law (piezo_control/core/law.py) against the paper's equations, with hand-checked numbers.
 
 Conventions of the hand calculations below: "eps" is epsilon of eq. (3), T = 4e-4 s (2.5 kHz).
 A convenient point: e_p = -3e-6, eps = 4e-6 gives sqrt(eps^2 + e_p^2) = 5e-6, so
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from piezo_control import law
-from piezo_control.law import (TERM_NAMES, GainError, Gains, RobustAdaptiveController,
+from piezo_control.core import law
+from piezo_control.core.law import (TERM_NAMES, GainError, Gains, RobustAdaptiveController,
                                check_stability, lyapunov, rho, s, s_dot, sat, sigma, sign,
                                varrho, x_eq_ddot)
-from piezo_control.velocity import FilteredDifference
+from piezo_control.core.velocity import FilteredDifference
 
 T = 4e-4
 SQRT2 = math.sqrt(2.0)

@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from piezo_control.law import RobustAdaptiveController, lyapunov, sigma
-from piezo_control.metrics import PAPER_MAX_ERROR_MOTION_M, PAPER_MAX_ERROR_STEADY_M
-from piezo_sim.loop import Config, run
+from piezo_control.core.law import RobustAdaptiveController, lyapunov, sigma
+from piezo_control.core.metrics import PAPER_MAX_ERROR_MOTION_M, PAPER_MAX_ERROR_STEADY_M
+from piezo_sim.core.loop import Config, run
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def ideal_runs():
 
 
 def test_default_stage_meets_the_theorems_conditions():
-    from piezo_control.law import check_stability
+    from piezo_control.core.law import check_stability
     c = _ideal(100_000.0)
     report = check_stability(c.gains, c.stage.m, c.stage.b, c.stage.k)
     assert report.ok, str(report)
@@ -167,7 +167,7 @@ def test_closed_loop_integration_matches_solve_ivp_on_the_paper_scenario(paper_r
     # the exact command sequence of the closed-loop paper run, re-integrated by solve_ivp
     # (DOP853, rtol 1e-11) from the continuous eq. (2): the issue asks <= 1 nm; measured ~1e-15 m
     from test_plant import reference_deviation
-    from piezo_sim.plant import StageParams
+    from piezo_sim.core.plant import StageParams
     dev, states = reference_deviation(StageParams(), list(paper_run.v_in))
     np.testing.assert_array_equal(states[:-1, 0], paper_run.x_true)  # same stage, same run
     assert dev[0] <= 1e-9

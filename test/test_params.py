@@ -5,10 +5,10 @@ import math
 import pytest
 import yaml
 
-from piezo_control.params import Param, ParamError, Schema
-from piezo_control.schemas import CONTROLLER, GAIN_NAMES, TRAJECTORY, gains_from
+from piezo_control.core.params import Param, ParamError, Schema
+from piezo_control.core.schemas import CONTROLLER, GAIN_NAMES, TRAJECTORY, gains_from
 from piezo_sim.config import paper_yaml, main as config_main
-from piezo_sim.schema import PLANT, STAGE_NAMES
+from piezo_sim.core.schema import PLANT, STAGE_NAMES
 
 SCHEMAS = (CONTROLLER, TRAJECTORY, PLANT)
 

@@ -1,4 +1,4 @@
-"""Tests of piezo_control.pid: the control_toolbox-style PID baseline."""
+"""Tests of piezo_control.core.pid: the control_toolbox-style PID baseline."""
 
 import math
 
@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_control.law import RobustAdaptiveController
-from piezo_control.pid import (PID_PARAM_NAMES, TERM_NAMES, Pid, PidGainError, PidGains,
+from piezo_control.core.law import RobustAdaptiveController
+from piezo_control.core.pid import (PID_PARAM_NAMES, TERM_NAMES, Pid, PidGainError, PidGains,
                                pid_gains_from)
-from piezo_control.velocity import FilteredDifference
+from piezo_control.core.velocity import FilteredDifference
 
 BD = dict(velocity_estimator="backward_difference")
 
@@ -259,7 +259,7 @@ def test_has_the_law_interface():
 # --- closed loop: the integrator holds the stage -----------------------------------------------
 
 def test_integral_action_removes_the_static_offset_a_p_only_loop_leaves():
-    from piezo_sim.loop import Config, run
+    from piezo_sim.core.loop import Config, run
     config = Config.from_values()
     p_only = run(config, controller=Pid(PidGains(p=2e6, i=0.0))).metrics
     pi = run(config, controller=Pid(PidGains(p=2e6, i=2e9))).metrics

@@ -1,4 +1,4 @@
-"""Tests of piezo_sim.plant: eq. (2) stage, Bouc-Wen hysteresis, amplifier, D/A, sensor, noise."""
+"""Tests of piezo_sim.core.plant: eq. (2) stage, Bouc-Wen hysteresis, amplifier, D/A, sensor, noise."""
 
 import math
 
@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from piezo_control.timebase import seconds
-from piezo_sim.plant import BLOCK, PlantError, Stage, StageParams
+from piezo_control.core.timebase import seconds
+from piezo_sim.core.plant import BLOCK, PlantError, Stage, StageParams
 
 QUIET = dict(v_dc=0.0, v_dn_amplitudes=(), v_dn_frequencies_hz=(), v_dn_noise_std=0.0,
              sensor_noise_std=0.0)   # no disturbances, no sensor noise

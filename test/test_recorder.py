@@ -14,13 +14,13 @@ from rosbags.rosbag2 import Reader  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from conftest import NodeProcess, lockstep_args, node_env  # noqa: E402  (shared ROS helpers)
-from piezo_control import recorder  # noqa: E402
+from piezo_control.nodes import recorder  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TS = get_typestore(Stores.ROS2_JAZZY)
 
 
-RECORDER_MOD = "piezo_control.recorder"
+RECORDER_MOD = "piezo_control.nodes.recorder"
 
 
 def ros_args(*params):
@@ -251,12 +251,12 @@ def test_a_bad_parameter_is_one_line_and_exit_2(tmp_path, node_procs):
 # --- a real lockstep graph ---------------------------------------------------------------------
 
 # The plant starts its lockstep run once the loop is connected; the recorder is not part of the
-# loop, so this stand-in for `python -m piezo_sim.plant_node` also waits for a gate file, which
+# loop, so this stand-in for `python -m piezo_sim.nodes.plant` also waits for a gate file, which
 # the test creates when the recorder's ~/ready says it listens to every topic (see the report:
 # the plant should wait for the recorder itself).
 GATED_PLANT = """
 import os, sys
-import piezo_sim.plant_node as plant_node
+import piezo_sim.nodes.plant as plant_node
 gate = os.environ["PIEZO_TEST_GATE"]
 connected = plant_node.PlantNode._loop_connected
 plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
@@ -280,8 +280,8 @@ def _node_args(*params):
 def graph_run(tmp_path_factory, domain_allocator):
     """The three loop nodes in lockstep and the recorder, recorded once for the tests below."""
     if not all(os.path.exists(os.path.join(ROOT, f)) for f in
-               ("piezo_sim/plant_node.py", "piezo_control/controller_node.py",
-                "piezo_control/trajectory_node.py", "config/paper.yaml")):
+               ("piezo_sim/nodes/plant.py", "piezo_control/nodes/controller.py",
+                "piezo_control/nodes/trajectory.py", "config/paper.yaml")):
         pytest.skip("the loop nodes are not there yet")
     tmp = tmp_path_factory.mktemp("graph")
     domain = domain_allocator()
@@ -293,9 +293,9 @@ def graph_run(tmp_path_factory, domain_allocator):
     procs = {}
     try:
         wait_for_text(rec, "recording into")
-        procs["controller"] = NodeProcess("piezo_control.controller_node", _node_args(
+        procs["controller"] = NodeProcess("piezo_control.nodes.controller", _node_args(
             *lockstep_args("robust_adaptive_controller")), domain, tmp, "controller")
-        procs["trajectory"] = NodeProcess("piezo_control.trajectory_node", _node_args(
+        procs["trajectory"] = NodeProcess("piezo_control.nodes.trajectory", _node_args(
             *lockstep_args("trajectory_publisher")), domain, tmp, "trajectory")
         with pytest.MonkeyPatch.context() as mp:   # the plant process gets the gate
             mp.setenv("PYTHONPATH", str(tmp) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -383,8 +383,8 @@ def test_graph_run_is_readable_by_the_mcap_reader(graph_run):
 
 
 def test_graph_run_analysis_equals_the_in_process_run(graph_run):
-    from piezo_control import analyze
-    from piezo_sim.loop import Config, run
+    from piezo_control.analysis import analyze
+    from piezo_sim.core.loop import Config, run
     ref = run(Config.from_yaml(os.path.join(ROOT, "config", "paper.yaml")), steps=GRAPH_STEPS,
               record_terms=True).metrics
     data = analyze.load_bag(graph_run["bag"])

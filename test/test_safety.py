@@ -41,21 +41,21 @@ pytest.importorskip("rclpy")
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st  # noqa: E402
 
 from conftest import ROOT, lockstep_args  # noqa: E402
-from piezo_control.law import Gains, RobustAdaptiveController  # noqa: E402
-from piezo_control.params import ParamError  # noqa: E402
-from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
-from piezo_control.timebase import seconds  # noqa: E402
-from piezo_control.trajectory import Trajectory  # noqa: E402
-from piezo_sim.graph import lockstep_setpoints, recorded_counts  # noqa: E402
-from piezo_sim.loop import Config, run  # noqa: E402
-from piezo_sim.plant import StageParams  # noqa: E402
-from piezo_sim.schema import PLANT as PLANT_SCHEMA  # noqa: E402
+from piezo_control.core.law import Gains, RobustAdaptiveController  # noqa: E402
+from piezo_control.core.params import ParamError  # noqa: E402
+from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
+from piezo_control.core.timebase import seconds  # noqa: E402
+from piezo_control.core.trajectory import Trajectory  # noqa: E402
+from piezo_sim.graph.runner import lockstep_setpoints, recorded_counts  # noqa: E402
+from piezo_sim.core.loop import Config, run  # noqa: E402
+from piezo_sim.core.plant import StageParams  # noqa: E402
+from piezo_sim.core.schema import PLANT as PLANT_SCHEMA  # noqa: E402
 
 CONFIG = os.path.join(ROOT, "config", "paper.yaml")
-CONTROLLER_MOD = "piezo_control.controller_node"
-TRAJECTORY_MOD = "piezo_control.trajectory_node"
-PLANT_MOD = "piezo_sim.plant_node"
-RECORDER_MOD = "piezo_control.recorder"
+CONTROLLER_MOD = "piezo_control.nodes.controller"
+TRAJECTORY_MOD = "piezo_control.nodes.trajectory"
+PLANT_MOD = "piezo_sim.nodes.plant"
+RECORDER_MOD = "piezo_control.nodes.recorder"
 CTRL = "robust_adaptive_controller"
 PLANT = "piezo_plant"
 TRAJ = "trajectory_publisher"
@@ -355,7 +355,7 @@ def test_a_burst_of_bad_positions_is_counted_in_full_and_warned_about_once_a_sec
     assert warnings[0].endswith("position ignored: non-finite position: nan (1 so far)")
 
 
-# --- the decoding rules themselves (piezo_control.messages, no ROS) ----------------------------
+# --- the decoding rules themselves (piezo_control.interfaces.messages, no ROS) ----------------------------
 
 class _Obj:
     def __init__(self, **kw):
@@ -375,7 +375,7 @@ def _sp_msg(names=("piezo",), points=1, positions=(6e-6,), velocities=(1e-3,),
 
 
 def test_parse_setpoints_is_for_stamp_plus_time_from_start_with_missing_terms_zero():
-    from piezo_control.messages import parse_setpoints
+    from piezo_control.interfaces.messages import parse_setpoints
     # 1 s + 0.5 ms, hand-checked; duck-typed: any object with the message's fields
     assert parse_setpoints(_sp_msg(from_start_ns=500_000), "piezo") == \
         [(1_000_500_000, 6e-6, 1e-3, 0.5)]
@@ -385,7 +385,7 @@ def test_parse_setpoints_is_for_stamp_plus_time_from_start_with_missing_terms_ze
 
 
 def test_parse_setpoints_takes_every_point_at_its_own_time():
-    from piezo_control.messages import parse_setpoints
+    from piezo_control.interfaces.messages import parse_setpoints
     msg = _sp_msg(stamp_ns=2_000_000_000)
     pts = []
     for i, (dt, x) in enumerate(((0, 1e-6), (400_000, 2e-6), (800_000, 3e-6))):
@@ -408,7 +408,7 @@ def test_parse_setpoints_takes_every_point_at_its_own_time():
     (dict(points=2), "piezo", "points not in time order"),   # two points for the same time
 ])
 def test_parse_setpoints_refuses_with_the_reason(kwargs, joint, reason):
-    from piezo_control.messages import BadInput, parse_setpoints
+    from piezo_control.interfaces.messages import BadInput, parse_setpoints
     with pytest.raises(BadInput) as exc:
         parse_setpoints(_sp_msg(**kwargs), joint)
     assert exc.value.reason == reason
@@ -422,7 +422,7 @@ def test_parse_setpoints_refuses_with_the_reason(kwargs, joint, reason):
     (["piezo"], [math.nan], "piezo", "non-finite position"),
 ])
 def test_parse_position_refuses_with_the_reason(names, position, joint, reason):
-    from piezo_control.messages import BadInput, parse_position
+    from piezo_control.interfaces.messages import BadInput, parse_position
     msg = _Obj(header=_Obj(stamp=_stamp(400_000)), name=names, position=position)
     with pytest.raises(BadInput) as exc:
         parse_position(msg, joint)
@@ -432,8 +432,10 @@ def test_parse_position_refuses_with_the_reason(names, position, joint, reason):
 
 
 def test_one_set_of_decoding_rules_for_controller_graph_and_analysis():
-    from piezo_control import analyze, controller_node, messages
-    from piezo_sim import graph
+    from piezo_control.analysis import analyze
+    from piezo_control.interfaces import messages
+    from piezo_control.nodes import controller as controller_node
+    from piezo_sim.graph import runner as graph
     for mod in (controller_node, analyze, graph):
         assert mod.parse_setpoints is messages.parse_setpoints, mod.__name__
         assert mod.parse_position is messages.parse_position, mod.__name__
@@ -638,7 +640,7 @@ def test_in_lockstep_a_non_finite_voltage_still_answers_the_sample(node_procs, r
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Bool, Float64
     from trajectory_msgs.msg import JointTrajectory
-    from piezo_control.ros_support import latched_qos
+    from piezo_control.ros.support import latched_qos
     steps = 7
     plant = node_procs(PLANT_MOD, *ros_args("lockstep:=true", f"steps:={steps}",
                                             "diagnostics_period:=0.05", sim=True), name="plant")
@@ -724,7 +726,7 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
 
 def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node_procs,
                                                                            ros_probe):
-    from piezo_control.controller_node import reference_at
+    from piezo_control.nodes.controller import reference_at
     ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=0.05", sim=False)
     diag = Diag(ros_probe)
     loop = FakeLoop(ros_probe, sim=False)
@@ -1065,7 +1067,7 @@ def test_extreme_but_valid_start_values_start_the_node(node_procs, ros_probe):
 
 CRASHING_NODE = """
 import sys
-from piezo_control.ros_support import main
+from piezo_control.ros.support import main
 def factory():
     raise RuntimeError("a bug in the node's constructor")
 sys.exit(main(factory, "crashing_node"))
@@ -1165,7 +1167,7 @@ def _ros_range_refuses(p, value) -> bool:
     """Whether rclpy's own range check (the descriptor's closed range, see ros_support)
     refuses ``value`` before the node's callback sees it; rclpy takes a float within a
     relative 1e-6 of a bound as on it."""
-    from piezo_control.ros_support import descriptor_for
+    from piezo_control.ros.support import descriptor_for
     d = descriptor_for(p)
     if p.kind == "int" and d.integer_range:
         r = d.integer_range[0]
@@ -1341,7 +1343,7 @@ def test_values_the_trajectory_cannot_evaluate_are_refused_at_run_time(node_proc
 
 
 def test_fuzzed_run_time_parameters_of_the_controller(node_procs, ros_probe):
-    from piezo_control.controller_node import _check_safe_voltage, check_gains_transfer
+    from piezo_control.nodes.controller import _check_safe_voltage, check_gains_transfer
     ctrl = controller(node_procs)
     diag = Diag(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
@@ -1478,7 +1480,7 @@ def test_without_anti_windup_and_projection_the_estimate_winds_up_and_recovery_f
 
 GATED_PLANT = """
 import os, sys
-import piezo_sim.plant_node as plant_node
+import piezo_sim.nodes.plant as plant_node
 gate = os.environ["PIEZO_TEST_GATE"]
 connected = plant_node.PlantNode._loop_connected
 plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
@@ -1502,7 +1504,7 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
     ``warm`` samples (all axes) and when all are done; then every node must answer a
     GetParameters request, and the bags must hold every message."""
     from std_msgs.msg import Bool
-    from piezo_control.ros_support import latched_qos
+    from piezo_control.ros.support import latched_qos
     diag = Diag(ros_probe)
     gate = tmp_path / "gate"
     (tmp_path / "gated_plant.py").write_text(GATED_PLANT)
@@ -1557,7 +1559,7 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
                   f"{ns} trajectory")
     published = {ns: {k: diag.latest[f"{ns}/{n}"][2] for k, n in (
         ("plant", PLANT), ("controller", CTRL), ("trajectory", TRAJ))} for ns in AXES}
-    # Stop the writers only once each recorder holds everything, as piezo_sim.graph --record
+    # Stop the writers only once each recorder holds everything, as piezo_sim.graph.runner --record
     # does: a recorder behind under this load (or awaiting a reliable repair) would otherwise
     # lose the tail for good (seen: the last 312 of 5000 samples of three topics).
     for ns in AXES:

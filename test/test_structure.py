@@ -6,43 +6,99 @@ import os
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ALGORITHM_MODULES = ["piezo_control/law.py", "piezo_control/velocity.py",
-                     "piezo_control/trajectory.py", "piezo_control/params.py",
-                     "piezo_control/schemas.py", "piezo_control/metrics.py",
-                     "piezo_control/timebase.py", "piezo_control/pid.py",
-                     "piezo_sim/plant.py", "piezo_sim/schema.py", "piezo_sim/loop.py",
-                     "piezo_sim/simulate.py", "piezo_sim/config.py"]
+ROS_PACKAGES = ("rclpy", "std_msgs", "sensor_msgs", "trajectory_msgs", "rosgraph_msgs",
+                "diagnostic_msgs", "std_srvs", "rcl_interfaces", "builtin_interfaces")
+MAX_LINES = 500
+
+
+def _modules(folder):
+    """Every .py file under ``folder`` (relative to the repository), sorted."""
+    out = []
+    for dirpath, _, names in os.walk(os.path.join(ROOT, folder)):
+        out += [os.path.relpath(os.path.join(dirpath, n), ROOT) for n in names if n.endswith(".py")]
+    return sorted(out)
 
 
 def _imports(path):
     tree = ast.parse(open(os.path.join(ROOT, path), encoding="utf-8").read())
+    package = os.path.dirname(path).replace(os.sep, ".")
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            yield node.module
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:          # relative: resolve against the module's package
+                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(parts + ([base] if base else []))
+            yield base
+            yield from (f"{base}.{a.name}" for a in node.names)
 
 
-@pytest.mark.parametrize("path", ALGORITHM_MODULES)
-def test_algorithm_modules_import_no_ros(path):
-    if not os.path.exists(os.path.join(ROOT, path)):
-        pytest.fail(f"{path} is listed as an algorithm module but does not exist")
-    ros = [m for m in _imports(path) if m.split(".")[0] in
-           ("rclpy", "std_msgs", "sensor_msgs", "trajectory_msgs", "rosgraph_msgs",
-            "diagnostic_msgs", "std_srvs", "rcl_interfaces", "builtin_interfaces")]
-    assert ros == [], f"{path} imports {ros}"
+def _offenders(folder, rule):
+    return {path: bad for path in _modules(folder)
+            if (bad := sorted({m for m in _imports(path) if rule(m)}))}
 
 
-def test_piezo_control_never_imports_piezo_sim():
-    # piezo_control must run against real hardware, without the simulator
-    folder = os.path.join(ROOT, "piezo_control")
-    offenders = []
-    for name in sorted(os.listdir(folder)):
-        if name.endswith(".py"):
-            rel = f"piezo_control/{name}"
-            if any(m.split(".")[0] == "piezo_sim" for m in _imports(rel)):
-                offenders.append(rel)
-    assert offenders == []
+def _top(m):
+    return m.split(".")[0]
+
+
+# Each rule: (folder, what it must not import, why)
+RULES = [
+    ("piezo_control/core", lambda m: _top(m) in ROS_PACKAGES or
+     (_top(m) in ("piezo_control", "piezo_sim") and not m.startswith("piezo_control.core")),
+     "the algorithms: no ROS, nothing of the package outside core"),
+    ("piezo_control/interfaces", lambda m: _top(m) in ROS_PACKAGES or _top(m) == "piezo_sim" or
+     (_top(m) == "piezo_control" and not m.startswith(("piezo_control.core",
+                                                        "piezo_control.interfaces"))),
+     "names and decoding of the messages: plain Python, shared by nodes and analysis"),
+    ("piezo_control", lambda m: _top(m) == "piezo_sim",
+     "the controller side runs against a real stage, without the simulator"),
+    ("piezo_control/nodes", lambda m: m.startswith("piezo_control.analysis"),
+     "a node never pulls in the offline analysis (matplotlib, bag reading)"),
+    ("piezo_control/ros", lambda m: m.startswith(("piezo_control.nodes",
+                                                  "piezo_control.analysis")),
+     "the ROS plumbing serves the nodes, it does not know them"),
+    ("piezo_control/analysis", lambda m: _top(m) in ROS_PACKAGES or
+     m.startswith(("piezo_control.nodes", "piezo_control.ros")),
+     "analysis reads bags offline, with no ROS installation"),
+    ("piezo_sim/core", lambda m: _top(m) in ROS_PACKAGES or
+     m.startswith(("piezo_sim.nodes", "piezo_sim.graph", "piezo_control.nodes",
+                   "piezo_control.ros", "piezo_control.analysis")),
+     "the stage and the in-process loop: no ROS"),
+]
+
+
+@pytest.mark.parametrize("folder,rule,why", RULES, ids=[r[0] for r in RULES])
+def test_import_rules(folder, rule, why):
+    assert _modules(folder), f"{folder} has no modules"
+    assert _offenders(folder, rule) == {}, why
+
+
+def test_the_rules_catch_an_offender(tmp_path, monkeypatch):
+    # the checker itself: a core module that imports rclpy is reported
+    folder = tmp_path / "piezo_control" / "core"
+    folder.mkdir(parents=True)
+    (folder / "bad.py").write_text("import math\nfrom rclpy.node import Node\n")
+    monkeypatch.setattr(__import__(__name__), "ROOT", str(tmp_path))
+    assert _offenders("piezo_control/core", RULES[0][1]) == {
+        "piezo_control/core/bad.py": ["rclpy.node", "rclpy.node.Node"]}
+
+
+@pytest.mark.parametrize("path", _modules("piezo_control") + _modules("piezo_sim") +
+                         _modules("bench"))
+def test_no_module_is_over_500_lines(path):
+    with open(os.path.join(ROOT, path), encoding="utf-8") as fh:
+        n = sum(1 for _ in fh)
+    assert n <= MAX_LINES, f"{path}: {n} lines; split it by job"
+
+
+def test_every_folder_is_an_installed_package():
+    import setuptools
+    found = set(setuptools.find_packages(ROOT, include=["piezo_control*", "piezo_sim*"]))
+    folders = {os.path.dirname(p).replace(os.sep, ".") for p in
+               _modules("piezo_control") + _modules("piezo_sim")}
+    assert folders <= found, f"folders without __init__.py: {sorted(folders - found)}"
 
 
 def test_setup_cfg_uses_underscore_spellings():

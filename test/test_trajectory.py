@@ -1,4 +1,4 @@
-"""Tests of piezo_control.trajectory (quintic segments, Fig. 3 trajectory)."""
+"""Tests of piezo_control.core.trajectory (quintic segments, Fig. 3 trajectory)."""
 
 import math
 import random
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from piezo_control.trajectory import DEFAULTS, QuinticSegment, Trajectory, TrajectoryError
+from piezo_control.core.trajectory import DEFAULTS, QuinticSegment, Trajectory, TrajectoryError
 
 SQRT3 = math.sqrt(3.0)
 
@@ -572,7 +572,7 @@ if __name__ == "__main__":   # timing print, not a test: PYTHONPATH=. python tes
 
 
 def test_reference_at_extrapolates_within_the_horizon_and_holds_beyond():
-    from piezo_control.trajectory import reference_at
+    from piezo_control.core.trajectory import reference_at
     sp = (0, 1e-6, 1e-3, 0.5)               # stamp 0 ns: x, v, a
     assert reference_at(sp, 0, 800_000) == (1e-6, 1e-3, 0.5)
     # 0.4 ms later: x + v dt + a dt^2/2 = 1e-6 + 4e-7 + 4e-8, v + a dt = 1.2e-3, a
@@ -583,7 +583,7 @@ def test_reference_at_extrapolates_within_the_horizon_and_holds_beyond():
 
 
 def test_lead_stamps_sends_the_window_once_then_one_point_per_tick():
-    from piezo_control.timebase import lead_stamps
+    from piezo_control.core.timebase import lead_stamps
     T = 400
     # first tick at 1000, lead 3: its own point and the next three; next = 1000 + 4 T
     assert lead_stamps(1000, None, None, T, 3) == ([1000, 1400, 1800, 2200], 2600)
@@ -602,7 +602,7 @@ def test_lead_stamps_sends_the_window_once_then_one_point_per_tick():
 
 
 def test_lead_stamps_in_batches_sends_the_new_points_once_there_are_batch_of_them():
-    from piezo_control.timebase import lead_stamps
+    from piezo_control.core.timebase import lead_stamps
     T = 400
     # lead 4, batch 3: the first tick 0 T .. 4 T; next = 5 T
     assert lead_stamps(0, None, None, T, 4, 3) == ([0, 400, 800, 1200, 1600], 2000)
@@ -620,8 +620,8 @@ def test_lead_stamps_in_batches_sends_the_new_points_once_there_are_batch_of_the
 
 
 def test_points_per_message_is_at_most_lead_samples_plus_one():
-    from piezo_control.params import ParamError
-    from piezo_control.schemas import TRAJECTORY
+    from piezo_control.core.params import ParamError
+    from piezo_control.core.schemas import TRAJECTORY
     ok = TRAJECTORY.validate({"lead_samples": 2, "points_per_message": 3})
     assert ok["points_per_message"] == 3
     with pytest.raises(ParamError, match="points_per_message.*lead_samples \\+ 1 = 3"):
@@ -630,7 +630,7 @@ def test_points_per_message_is_at_most_lead_samples_plus_one():
 
 @pytest.mark.parametrize("lead, batch", [(0, 1), (4, 1), (16, 8), (3, 4), (5, 3)])
 def test_lead_points_out_counts_what_lead_stamps_sends(lead, batch):
-    from piezo_control.timebase import lead_points_out, lead_stamps
+    from piezo_control.core.timebase import lead_points_out, lead_stamps
     last = nxt = None
     messages, points = 0, set()
     for k in range(60):
@@ -640,7 +640,7 @@ def test_lead_points_out_counts_what_lead_stamps_sends(lead, batch):
         points.update(stamps)
         assert max(points) >= k + lead - batch + 1       # the promised minimum lead
         assert lead_points_out(k + 1, lead, batch) == (messages, len(points))
-    # the lockstep settings (piezo_sim.graph) by hand: 17 points, then 8 every 8 ticks
+    # the lockstep settings (piezo_sim.graph.runner) by hand: 17 points, then 8 every 8 ticks
     assert lead_points_out(400, 16, 8) == (1 + 399 // 8, 17 + 8 * 49) == (50, 409)
     assert lead_points_out(1506, 16, 8) == (189, 1521)
 

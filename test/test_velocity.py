@@ -1,11 +1,11 @@
-"""Velocity estimators (piezo_control/velocity.py): exact values, delays, dt semantics."""
+"""Velocity estimators (piezo_control/core/velocity.py): exact values, delays, dt semantics."""
 
 import math
 import random
 
 import pytest
 
-from piezo_control.velocity import (VELOCITY_ESTIMATORS, AlphaBeta, BackwardDifference,
+from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, AlphaBeta, BackwardDifference,
                                     FilteredDifference, make_velocity_estimator)
 
 T = 4e-4            # 2.5 kHz

@@ -1,6 +1,6 @@
 """A PID baseline with the semantics of ros-controls/control_toolbox, for the benchmarks.
 
-The paper's law (``piezo_control.law``) is compared with what a ROS user would otherwise use: a
+The paper's law (``piezo_control.core.law``) is compared with what a ROS user would otherwise use: a
 PID as ``control_toolbox::Pid`` defines it. This one has exactly the interface of
 ``RobustAdaptiveController`` (``update``, ``terms``, ``TERM_NAMES``, ``set_gains``,
 ``set_enabled``, ``reset``, ``last_output``) so the in-process loop and the controller node can
@@ -52,8 +52,8 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 
-from piezo_control.law import ControllerOutput
-from piezo_control.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
+from piezo_control.core.law import ControllerOutput
+from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
                                     make_velocity_estimator)
 
 ANTI_WINDUP = ("back_calculation", "conditional", "none")
@@ -185,9 +185,9 @@ def pid_gains_from(values) -> PidGains:
 
 
 def pid_params() -> list:
-    """The controller-node parameter declarations of the PID (``piezo_control.params.Param``),
+    """The controller-node parameter declarations of the PID (``piezo_control.core.params.Param``),
     for the lead to append to the CONTROLLER schema (with ``controller_type``)."""
-    from piezo_control.params import Param   # plain Python; imported lazily (not hot path)
+    from piezo_control.core.params import Param   # plain Python; imported lazily (not hot path)
     g = PidGains()
     nonneg = dict(low=0.0)
     return [

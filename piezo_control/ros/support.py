@@ -1,7 +1,7 @@
 """The rclpy glue every node of the package shares: parameters from a Schema, QoS, diagnostics,
 bad-input accounting and the ``main`` of an executable.
 
-A node declares its parameters from its :class:`~piezo_control.params.Schema` (the single source
+A node declares its parameters from its :class:`~piezo_control.core.params.Schema` (the single source
 of truth) with :class:`SchemaParameters`:
 
 * each parameter gets a ``ParameterDescriptor`` (type, description with unit and rule,
@@ -83,7 +83,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from piezo_control.params import Param, ParamError, Schema
+from piezo_control.core.params import Param, ParamError, Schema
 
 __all__ = [
     "StartupError", "SchemaParameters", "descriptor_for", "loop_qos", "observe_qos",
@@ -640,7 +640,7 @@ def spin(executor, context=None, until: Callable[[], bool] | None = None) -> Non
 def main(node_factory: Callable[[], Any], node_name: str, args=None,
          hard_exit: bool = True) -> int:
     """Run one node (or the sequence of nodes ``node_factory`` returns, on one executor: see
-    ``piezo_sim.composed``): init, build (a :class:`StartupError` -> one line on stderr, exit
+    ``piezo_sim.nodes.composed``): init, build (a :class:`StartupError` -> one line on stderr, exit
     2), spin until SIGINT/SIGTERM, then end the process with code 0. Arguments rcl cannot parse: one
     line, exit 2. Any other exception while building or spinning is a bug: its traceback,
     exit code 1.

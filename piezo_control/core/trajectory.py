@@ -20,7 +20,7 @@ import numbers
 from bisect import bisect_right
 from dataclasses import dataclass, field
 
-from piezo_control.timebase import seconds
+from piezo_control.core.timebase import seconds
 
 __all__ = ["TrajectoryError", "QuinticSegment", "Trajectory", "DEFAULTS", "reference_at"]
 

@@ -1,10 +1,10 @@
 """``robust_adaptive_controller``: the paper's law (eq. 46) as a ROS 2 node.
 
     ros2 run piezo_control robust_adaptive_controller --ros-args --params-file config/paper.yaml
-    python -m piezo_control.controller_node --ros-args --params-file config/paper.yaml
+    python -m piezo_control.nodes.controller --ros-args --params-file config/paper.yaml
 
-A thin shell around :class:`piezo_control.law.RobustAdaptiveController` -- or, with
-``controller_type: pid``, the baseline :class:`piezo_control.pid.Pid` (same topics and safety
+A thin shell around :class:`piezo_control.core.law.RobustAdaptiveController` -- or, with
+``controller_type: pid``, the baseline :class:`piezo_control.core.pid.Pid` (same topics and safety
 rules; ``~/state`` then carries the PID's terms, ``Pid.TERM_NAMES``, before the same extras): it
 converts messages, owns the parameters (``schemas.CONTROLLER``), the timing and the safety
 rules; no control mathematics lives here.
@@ -73,16 +73,16 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from piezo_control.law import RobustAdaptiveController, check_stability
-from piezo_control.messages import BadInput, parse_position, parse_setpoints
-from piezo_control.params import ParamError
-from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
+from piezo_control.core.law import RobustAdaptiveController, check_stability
+from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.core.params import ParamError
+from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
                                        SchemaParameters, SimClockFeed, guarded, loop_qos,
                                        main as run_main, observe_qos, OBSERVE_DEPTH)
-from piezo_control.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
+from piezo_control.core.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    TRAJECTORY, controller_gains_from, make_controller)
-from piezo_control.timebase import period_ns, seconds, to_ns
-from piezo_control.trajectory import reference_at
+from piezo_control.core.timebase import period_ns, seconds, to_ns
+from piezo_control.core.trajectory import reference_at
 
 NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)

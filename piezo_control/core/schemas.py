@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from piezo_control.law import Gains, RobustAdaptiveController
-from piezo_control.params import Param, ParamError, Schema
-from piezo_control.pid import Pid, pid_gains_from, pid_params
-from piezo_control.trajectory import DEFAULTS as TRAJ, Trajectory
-from piezo_control.velocity import VELOCITY_ESTIMATORS
+from piezo_control.core.law import Gains, RobustAdaptiveController
+from piezo_control.core.params import Param, ParamError, Schema
+from piezo_control.core.pid import Pid, pid_gains_from, pid_params
+from piezo_control.core.trajectory import DEFAULTS as TRAJ, Trajectory
+from piezo_control.core.velocity import VELOCITY_ESTIMATORS
 
 _G = Gains()
 

@@ -1,6 +1,6 @@
-"""The parameter schema of the simulated stage node (see ``piezo_control/params.py``).
+"""The parameter schema of the simulated stage node (see ``piezo_control/core/params.py``).
 
-Every field of :class:`piezo_sim.plant.StageParams` is a parameter, with its default taken from
+Every field of :class:`piezo_sim.core.plant.StageParams` is a parameter, with its default taken from
 the dataclass (so it is written once); the table below only adds the description, unit and range.
 A field without an entry here fails at import, so the schema cannot silently fall behind.
 """
@@ -10,9 +10,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from piezo_control.params import Param, Schema
-from piezo_control.schemas import common_params
-from piezo_sim.plant import StageParams
+from piezo_control.core.params import Param, Schema
+from piezo_control.core.schemas import common_params
+from piezo_sim.core.plant import StageParams
 
 _POS = dict(low=0.0, low_open=True)
 _NONNEG = dict(low=0.0)
@@ -54,7 +54,7 @@ _DOCS = {
 _FIELDS = [f for f in dataclasses.fields(StageParams)]
 _missing = [f.name for f in _FIELDS if f.name not in _DOCS]
 if _missing:  # pragma: no cover - a developer error, caught by the test suite at import
-    raise RuntimeError(f"piezo_sim.schema: StageParams fields without documentation: {_missing}")
+    raise RuntimeError(f"piezo_sim.core.schema: StageParams fields without documentation: {_missing}")
 
 STAGE_NAMES = tuple(f.name for f in _FIELDS)
 _DEFAULT_STAGE = StageParams()

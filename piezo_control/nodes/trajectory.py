@@ -1,13 +1,13 @@
 """``trajectory_publisher``: streams the quintic trajectory's setpoints, a point per sample.
 
     ros2 run piezo_control trajectory_publisher --ros-args --params-file config/paper.yaml
-    python -m piezo_control.trajectory_node --ros-args --params-file config/paper.yaml
+    python -m piezo_control.nodes.trajectory --ros-args --params-file config/paper.yaml
 
 Publishes ``setpoint`` (trajectory_msgs/JointTrajectory; each point's ``positions``,
 ``velocities``, ``accelerations`` = x_d, x_d_dot, x_d_ddot, for the time ``header.stamp +
 time_from_start``: one point with ``time_from_start`` 0 in real time, several in lockstep when
 they are sent ahead) and ``/diagnostics``. The values come from
-:meth:`piezo_control.trajectory.Trajectory.sample`; no trajectory mathematics lives here.
+:meth:`piezo_control.core.trajectory.Trajectory.sample`; no trajectory mathematics lives here.
 
 * Real time (``use_sim_time: false``): a timer at ``fs`` publishes ``sample(now - origin)``
   stamped ``now``; ``origin`` is the node's start (or the last ``~/restart``).
@@ -39,11 +39,11 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezo_control.ros_support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
+from piezo_control.ros.support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
                                        SimClockFeed, guarded, loop_qos, main as run_main,
                                        steady_clock)
-from piezo_control.schemas import TRAJECTORY, TRAJECTORY_NAMES
-from piezo_control.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
+from piezo_control.core.schemas import TRAJECTORY, TRAJECTORY_NAMES
+from piezo_control.core.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
 
 NODE_NAME = "trajectory_publisher"
 

@@ -1,7 +1,7 @@
-"""``piezo_plant``: the simulated stage (:class:`piezo_sim.plant.Stage`) as a ROS 2 node.
+"""``piezo_plant``: the simulated stage (:class:`piezo_sim.core.plant.Stage`) as a ROS 2 node.
 
     ros2 run piezo_control piezo_plant --ros-args --params-file config/paper.yaml
-    python -m piezo_sim.plant_node --ros-args --params-file config/paper.yaml \
+    python -m piezo_sim.nodes.plant --ros-args --params-file config/paper.yaml \
         -p lockstep:=true -p use_sim_time:=true
 
 Publishes ``position`` (sensor_msgs/JointState: ``header.stamp`` = sample time, ``name =
@@ -30,7 +30,7 @@ position with exactly one ``voltage``, so *the first voltage
 received after publishing sample k is the answer to sample k* (one message in flight per topic,
 reliable QoS: nothing can overtake or be lost once the endpoints are matched). Only then does
 the stage step and sample ``k+1`` go out: the run is the in-process loop
-(``piezo_sim.loop.run``) call for call, float for float, as fast as the graph allows. Before
+(``piezo_sim.core.loop.run``) call for call, float for float, as fast as the graph allows. Before
 sample 0 the plant waits until the loop is connected (a subscriber of ``position``, a publisher
 of ``voltage``, both ends of ``setpoint``, a subscriber of ``/clock`` other than itself) and then
 :data:`LOCKSTEP_SETTLE_S` more, so that every endpoint has matched (a message published before its
@@ -61,7 +61,7 @@ changed at run time (validated like all parameters) take effect at the next ``~/
 stage's state cannot be carried over to other physics without a jump.
 
 ``~/ground_truth`` (``name[i]`` labels ``position[i]``; same stamp as the ``position`` sample):
-the names of ``piezo_sim.schema.GROUND_TRUTH_DOCS``, tabled in the README.
+the names of ``piezo_sim.core.schema.GROUND_TRUTH_DOCS``, tabled in the README.
 """
 
 from __future__ import annotations
@@ -75,14 +75,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
-from piezo_control.ros_support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
+from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
                                        RateMeter, Rejects, SimClockFeed,
                                        SchemaParameters, guarded, latched_qos, loop_qos,
                                        main as run_main, observe_qos, steady_clock,
                                        OBSERVE_DEPTH)
-from piezo_control.timebase import seconds, set_stamp
-from piezo_sim.plant import Stage
-from piezo_sim.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
+from piezo_control.core.timebase import seconds, set_stamp
+from piezo_sim.core.plant import Stage
+from piezo_sim.core.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
 
 NODE_NAME = "piezo_plant"
 TRUTH_FROM_STAGE = GROUND_TRUTH_NAMES[:-1]      # Stage.ground_truth() keys; then x_measured

@@ -79,8 +79,8 @@ from numbers import Integral, Real
 
 import numpy as np
 
-from piezo_control.timebase import period_ns as _period_ns
-from piezo_control.timebase import seconds
+from piezo_control.core.timebase import period_ns as _period_ns
+from piezo_control.core.timebase import seconds
 
 HYSTERESIS_MODELS = ("bouc_wen", "none")
 BLOCK = 1024          # samples of disturbance/sensor noise made at once with numpy

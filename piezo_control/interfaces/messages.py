@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from piezo_control.timebase import stamp_ns
+from piezo_control.core.timebase import stamp_ns
 
 
 class BadInput(ValueError):

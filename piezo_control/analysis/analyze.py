@@ -1,7 +1,7 @@
 """Turn a recorded bag into the paper's metrics and figures (Section VII, Figs. 3-6).
 
     analyze BAG [--out DIR] [--namespace NS] [--boundary-layer DELTA] [--v-min V] [--v-max V]
-    python -m piezo_control.analyze BAG ...
+    python -m piezo_control.analysis.analyze BAG ...
 
 ``BAG`` is a rosbag2 folder (or its ``.mcap`` file) written by the ``recorder`` node or by
 ``ros2 bag record``. The samples are rebuilt from the message stamps:
@@ -18,8 +18,8 @@
   per measurement, in order; or, if the counts differ, the last measurement received before it).
 
 In lockstep a sample is a stamp with both a position and a setpoint. The metrics are
-``piezo_control.metrics.tracking_metrics`` of those samples, the very function the in-process
-runner uses, so a lockstep bag and ``piezo_sim.loop.run`` of the same config give the same
+``piezo_control.core.metrics.tracking_metrics`` of those samples, the very function the in-process
+runner uses, so a lockstep bag and ``piezo_sim.core.loop.run`` of the same config give the same
 numbers. They are printed as a table beside the paper's figures and written to
 ``DIR/metrics.json``; the figures go to ``DIR/fig3_desired_trajectory.png`` ... ``fig6_*.png``.
 
@@ -43,9 +43,9 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_control.metrics import format_table, tracking_metrics
-from piezo_control.messages import BadInput, parse_position, parse_setpoints
-from piezo_control.timebase import seconds, stamp_ns
+from piezo_control.core.metrics import format_table, tracking_metrics
+from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.core.timebase import seconds, stamp_ns
 
 PAPER_BOUNDARY_LAYER = 0.16  # Delta (m/s), Section VI
 DEFAULT_V_MIN = -20.0        # amplifier output range (V), Section VI
@@ -337,10 +337,10 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
     if exact and len(exact) == len(inside):
         return exact, np.array([setpoint[k] for k in exact], dtype=float)
     try:
-        from piezo_control.trajectory import reference_at  # the controller's own rule
+        from piezo_control.core.trajectory import reference_at  # the controller's own rule
     except ImportError as exc:  # no rclpy here
         raise AnalysisError("setpoint stamps differ from the sample stamps (a real-time bag): "
-                            f"evaluating them needs piezo_control.controller_node ({exc})"
+                            f"evaluating them needs piezo_control.nodes.controller ({exc})"
                             ) from None
 
     stamps = sorted(k for k in source if k >= sp_stamps[0])

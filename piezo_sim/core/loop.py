@@ -10,7 +10,7 @@ At each sample instant ``t_k = k * period_ns``:
    whose computation takes one sample would.
 
 The lockstep ROS graph performs exactly these calls in the same order with the same floats
-(times converted by ``piezo_control.timebase.seconds``), which is why it reproduces this loop
+(times converted by ``piezo_control.core.timebase.seconds``), which is why it reproduces this loop
 to the last bit.
 """
 
@@ -22,13 +22,13 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from piezo_control.law import Gains, RobustAdaptiveController
-from piezo_control.metrics import tracking_metrics
-from piezo_control.schemas import CONTROLLER, TRAJECTORY, gains_from, make_controller
-from piezo_control.timebase import period_ns, seconds
-from piezo_control.trajectory import Trajectory
-from piezo_sim.plant import Stage, StageParams
-from piezo_sim.schema import PLANT, stage_from
+from piezo_control.core.law import Gains, RobustAdaptiveController
+from piezo_control.core.metrics import tracking_metrics
+from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from, make_controller
+from piezo_control.core.timebase import period_ns, seconds
+from piezo_control.core.trajectory import Trajectory
+from piezo_sim.core.plant import Stage, StageParams
+from piezo_sim.core.schema import PLANT, stage_from
 
 
 @dataclass
@@ -96,7 +96,7 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     ``record_terms`` also keeps every term of ``v_in`` per sample (slower; for plots and the
     Lyapunov test). ``progress(k, steps)`` is called every 1000 samples when given.
     ``controller`` replaces the paper's law by any object with the same ``update(t, x, x_d,
-    x_d_dot, x_d_ddot)``, ``terms()`` and ``TERM_NAMES`` (a baseline, e.g. ``piezo_control.pid``).
+    x_d_dot, x_d_ddot)``, ``terms()`` and ``TERM_NAMES`` (a baseline, e.g. ``piezo_control.core.pid``).
     """
     steps = config.default_steps() if steps is None else int(steps)
     if steps < 1:

@@ -1,7 +1,7 @@
 """Record topics of the loop into a rosbag2 bag (format version 9, MCAP storage), for analysis.
 
     ros2 run piezo_control recorder --ros-args -p output:=runs/paper/bag [-p use_sim_time:=true]
-    python -m piezo_control.recorder --ros-args -p output:=runs/paper/bag
+    python -m piezo_control.nodes.recorder --ros-args -p output:=runs/paper/bag
 
 ``ros2 bag`` is not installable here, so this node writes the bag itself with the ``rosbags``
 library; the result is an ordinary Jazzy bag that ``ros2 bag info/play``, PlotJuggler and
@@ -36,7 +36,7 @@ Foxglove open, and that ``analyze`` turns into the paper's figures.
   machine with few cores it still competes with the loop, so the recording thread runs at a
   lower priority (``nice``, +10) and relies on its deep queues; the middleware's receive threads
   keep their priority (a message the transport drops is lost for good when the writer keeps
-  only its last sample, as in real time) unless ``nice_middleware`` (``piezo_sim.graph`` sets it
+  only its last sample, as in real time) unless ``nice_middleware`` (``piezo_sim.graph.runner`` sets it
   in lockstep, where the writers keep 10000 samples). The cost to the loop is measured by
   ``python -m bench`` (BENCHMARKS.md, "The cost of recording").
 * SIGINT/SIGTERM: stop, take what is still arriving (the backlog of a recorder that lags, until
@@ -59,8 +59,8 @@ import time
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from piezo_control.params import Param, ParamError, Schema
-from piezo_control.timebase import stamp_to_ns
+from piezo_control.core.params import Param, ParamError, Schema
+from piezo_control.core.timebase import stamp_to_ns
 
 DEFAULT_TOPICS = ("position", "setpoint", "voltage", "robust_adaptive_controller/state",
                   "piezo_plant/ground_truth", "/diagnostics")
@@ -199,7 +199,7 @@ class BagSink:
             self._writer.open()
         except (WriterError, OSError) as exc:
             raise RecorderError(f"cannot create the bag {path!r}: {exc}") from None
-        self._writer.set_custom_data("recorder", "piezo_control.recorder")
+        self._writer.set_custom_data("recorder", "piezo_control.nodes.recorder")
         self.counts: dict = {}         # topic -> messages written
         self._lock = threading.Lock()  # add_topic (node thread) vs write (recording thread)
         self._closed = False
@@ -426,7 +426,7 @@ def make_node(**kwargs):
     from rclpy.qos import ReliabilityPolicy
     from std_msgs.msg import Bool
 
-    from piezo_control.ros_support import (OK, WARN, Diagnostics, SchemaParameters,
+    from piezo_control.ros.support import (OK, WARN, Diagnostics, SchemaParameters,
                                            StartupError, guarded, latched_qos, steady_clock)
 
     class RecorderNode(Node):
@@ -653,7 +653,7 @@ def _say(text: str) -> None:
 
 def main(args=None) -> int:
     """Entry point: record until SIGINT/SIGTERM, close the bag, exit 0 (2 on a bad start)."""
-    from piezo_control.ros_support import main as run_main
+    from piezo_control.ros.support import main as run_main
     return run_main(make_node, NODE_NAME, args)
 
 

@@ -13,7 +13,7 @@ __ns:=NS -p use_sim_time:=...`` and, in lockstep, the parameters of :func:`locks
 (plant ``lockstep:=true steps:=N``, trajectory ``lead_samples:=16 points_per_message:=8``,
 controller ``clock_from_position:=true``), with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the environment says otherwise.
-``--composed`` starts one ``python -m piezo_sim.composed`` process per axis instead, holding
+``--composed`` starts one ``python -m piezo_sim.nodes.composed`` process per axis instead, holding
 the three nodes, with the same files and the lockstep parameters in a generated params file
 (a section per node). In lockstep a
 namespaced axis gets its own clock (``-r /clock:=/NS/clock``): ``/clock`` is one global topic, and
@@ -24,11 +24,11 @@ the controller's ``~/state`` of every axis (reliable, deep history, transient-lo
 nothing may be lost however late discovery matches it), waits for the plant's latched ``~/done``
 (lockstep: ``steps`` samples, default the whole trajectory) or ``--duration`` wall seconds (real
 time: counted from a ``~/restart`` of the trajectory once the runner sees the whole loop),
-shows progress on stderr, computes :func:`piezo_control.metrics.tracking_metrics` and stops the
+shows progress on stderr, computes :func:`piezo_control.core.metrics.tracking_metrics` and stops the
 nodes with SIGINT, checking that each exits 0. Samples are keyed by stamp; ``v_in`` comes from
 ``~/state`` (stamped), and the ``voltage`` topic is checked against it, the repeated answers to
 a resent sample 0 aside (see ``plant_node``). The lockstep speed is the plant's own count (its
-final ``/diagnostics``). ``--record DIR`` also starts ``python -m piezo_control.recorder`` per axis
+final ``/diagnostics``). ``--record DIR`` also starts ``python -m piezo_control.nodes.recorder`` per axis
 (``DIR`` for one axis, ``DIR/NS`` for several).
 
 Exit code: 0 when the run completed and every node exited 0, 1 otherwise, 2 for a bad config.
@@ -54,21 +54,21 @@ import numpy as np
 import yaml
 
 import piezo_sim
-from piezo_control.metrics import format_table, tracking_metrics
-from piezo_control.params import ParamError
-from piezo_control.schemas import CONTROLLER, TRAJECTORY
-from piezo_control.messages import BadInput, parse_position, parse_setpoints
-from piezo_control.timebase import lead_points_out, period_ns, seconds, stamp_ns
-from piezo_sim.loop import Config
-from piezo_sim.schema import PLANT
+from piezo_control.core.metrics import format_table, tracking_metrics
+from piezo_control.core.params import ParamError
+from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
+from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.core.timebase import lead_points_out, period_ns, seconds, stamp_ns
+from piezo_sim.core.loop import Config
+from piezo_sim.core.schema import PLANT
 
 NODES = (
-    ("piezo_plant", "piezo_sim.plant_node"),
-    ("robust_adaptive_controller", "piezo_control.controller_node"),
-    ("trajectory_publisher", "piezo_control.trajectory_node"),
+    ("piezo_plant", "piezo_sim.nodes.plant"),
+    ("robust_adaptive_controller", "piezo_control.nodes.controller"),
+    ("trajectory_publisher", "piezo_control.nodes.trajectory"),
 )
-RECORDER_MODULE = "piezo_control.recorder"
-COMPOSED_MODULE, COMPOSED_NAME = "piezo_sim.composed", "piezo_loop"   # --composed: NODES in one
+RECORDER_MODULE = "piezo_control.nodes.recorder"
+COMPOSED_MODULE, COMPOSED_NAME = "piezo_sim.nodes.composed", "piezo_loop"   # --composed: NODES in one
 SCHEMAS = {"piezo_plant": PLANT, "trajectory_publisher": TRAJECTORY,
            "robust_adaptive_controller": CONTROLLER}
 RECORD_SETTLE_S = 30.0   # lockstep --record: how long the recorder may take to hold every message
@@ -287,7 +287,7 @@ class _Collector:
         from std_msgs.msg import Bool, Float64
         from trajectory_msgs.msg import JointTrajectory
 
-        from piezo_control.ros_support import latched_qos
+        from piezo_control.ros.support import latched_qos
         # lockstep writers are transient-local (see ros_support): ask for their history, so a
         # reader that matched late still gets every sample
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
@@ -413,7 +413,7 @@ def _lockstep_result(c: _Collector, axis: Axis, cfg: Config, steps: int) -> Axis
 
 
 def _realtime_result(c: _Collector, axis: Axis, cfg: Config) -> AxisResult:
-    from piezo_control.trajectory import reference_at
+    from piezo_control.core.trajectory import reference_at
     if not c.truth or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
     horizon = 2 * period_ns(cfg.stage.fs)
@@ -448,14 +448,14 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
               qos_depth: int = 100_000, composed: bool = False) -> list:
     """Start the graph for ``axes``, run it to completion, stop it; one :class:`AxisResult` per
     axis (``exit_codes`` filled). Raises :class:`GraphError` when the run cannot complete.
-    ``composed``: each axis's three nodes in one process (``piezo_sim.composed``)."""
+    ``composed``: each axis's three nodes in one process (``piezo_sim.nodes.composed``)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
     from rclpy.task import Future
 
-    from piezo_control.ros_support import make_executor
+    from piezo_control.ros.support import make_executor
 
     axes = list(axes)
     if len({a.ns for a in axes}) != len(axes):
@@ -690,9 +690,9 @@ def bag_dir(record: str, ns: str, n_axes: int) -> str:
 
 
 def _analyse(record: str, results) -> int:
-    """Analyse each recorded bag (``piezo_control.analyze``) into ``.../analysis``: the metrics
+    """Analyse each recorded bag (``piezo_control.analysis.analyze``) into ``.../analysis``: the metrics
     the user's files hold, figures and metrics.json. Returns the worst exit code."""
-    from piezo_control import analyze
+    from piezo_control.analysis import analyze
 
     worst = 0
     for r in results:
@@ -723,12 +723,12 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="lockstep: number of samples")
     ap.add_argument("--json", action="store_true", help="print the metrics as JSON")
     ap.add_argument("--record", metavar="DIR", default=None,
-                    help="also record each axis with piezo_control.recorder into DIR/bag "
+                    help="also record each axis with piezo_control.nodes.recorder into DIR/bag "
                          "(DIR/<ns>/bag with several axes) and analyse it into DIR/analysis")
     ap.add_argument("--timeout", type=float, default=None, help="give up after this many s")
     ap.add_argument("--composed", action="store_true",
                     help="run each axis's three nodes in one process (piezo_loop, "
-                         "piezo_sim.composed) instead of one process each")
+                         "piezo_sim.nodes.composed) instead of one process each")
     args = ap.parse_args(argv)
     axes = [Axis(ns) for ns in (args.namespace or [""])]
     if args.record and os.path.exists(args.record):

@@ -23,7 +23,7 @@ import numbers
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
-from piezo_control.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
+from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
                                     make_velocity_estimator)
 
 # --------------------------------------------------------------------------------------------
@@ -273,7 +273,7 @@ _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)
 
 
 class ControllerOutput:
-    """What the law and the PID baseline (``piezo_control.pid``) share: the disable/enable
+    """What the law and the PID baseline (``piezo_control.core.pid``) share: the disable/enable
     switch with its safe voltage and bumpless re-enable, and the accessors of the last sample.
     Subclasses hold the slots (``_enabled``, ``_bump``, ``_safe``, ``_vmin``, ``_vmax``,
     ``_gains``, ``_est`` and one ``_T_<name>`` per entry of ``TERM_NAMES``)."""
