@@ -22,6 +22,9 @@ EXECUTABLES = tuple(re.findall(r'"(\w+) = [\w.]+:main"', open(
     os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "setup.py"),
     encoding="utf-8").read()))
 
+# a copy, not a link: a build must see exactly the files a user's checkout has
+_IGNORE = shutil.ignore_patterns(".git", ".venv", "build", "install", "log", "__pycache__",
+                                 "*.egg-info", ".hypothesis", ".pytest_cache", "runs")
 pytestmark = pytest.mark.skipif(COLCON is None, reason="colcon-common-extensions not installed")
 
 
@@ -29,11 +32,7 @@ pytestmark = pytest.mark.skipif(COLCON is None, reason="colcon-common-extensions
 def workspace(tmp_path_factory):
     ws = tmp_path_factory.mktemp("ws")
     os.makedirs(ws / "src")
-    # a copy, not a link: colcon must see exactly the files a user's checkout has
-    shutil.copytree(ROOT, ws / "src" / "piezo_control",
-                    ignore=shutil.ignore_patterns(".git", ".venv", "build", "install", "log",
-                                                  "__pycache__", "*.egg-info", ".hypothesis",
-                                                  ".pytest_cache", "runs"))
+    shutil.copytree(ROOT, ws / "src" / "piezo_control", ignore=_IGNORE)
     env = dict(os.environ, PATH=BIN + os.pathsep + os.environ.get("PATH", ""))
     build = subprocess.run([COLCON, "build", "--packages-select", "piezo_control"], cwd=ws,
                            env=env, capture_output=True, text=True, timeout=300)
@@ -63,6 +62,36 @@ def test_install_layout(workspace):
     marker = ws / "install" / "piezo_control" / "share" / "ament_index" / "resource_index" / \
         "packages" / "piezo_control"
     assert marker.is_file()
+
+
+def test_symlink_install_keeps_the_ros2_run_layout(tmp_path):
+    # `colcon build --symlink-install` goes through setup.py develop: setup.cfg's script_dir
+    ws = tmp_path / "ws"
+    shutil.copytree(ROOT, ws / "src" / "piezo_control", ignore=_IGNORE)
+    env = dict(os.environ, PATH=BIN + os.pathsep + os.environ.get("PATH", ""))
+    build = subprocess.run([COLCON, "build", "--symlink-install", "--packages-select",
+                            "piezo_control"], cwd=ws, env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert build.returncode == 0, build.stdout + build.stderr
+    lib = ws / "install" / "piezo_control" / "lib" / "piezo_control"
+    for exe in EXECUTABLES:
+        assert os.access(lib / exe, os.X_OK), f"{exe} missing from {lib}"
+
+
+def test_pip_editable_install_puts_the_executables_on_path(tmp_path):
+    # a venv that already has `wheel`: the case where setup.cfg's [develop] script_dir used to
+    # send the scripts to venv/lib/piezo_control, off PATH
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q"]
+    subprocess.run(pip + ["wheel"], check=True, capture_output=True, timeout=300)
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=_IGNORE)
+    out = subprocess.run(pip + ["--no-deps", "-e", str(src)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    for exe in EXECUTABLES:
+        assert os.access(venv / "bin" / exe, os.X_OK), f"{exe} not in {venv / 'bin'}"
+    assert not (venv / "lib" / "piezo_control").exists()
 
 
 def test_installed_executable_starts_after_sourcing_setup(workspace, ros_env):
