@@ -71,3 +71,19 @@ def parse_setpoints(msg, joint: str | None) -> list:
                            f"point {i} at {t_ns} ns <= point {i - 1} at {out[-1][0]} ns")
         out.append((t_ns, x, v, a))
     return out
+
+
+def recorded_counts(msg) -> dict:
+    """``{topic: messages written}`` of the recorder's ``~/recorded`` std_msgs/UInt64MultiArray,
+    or :class:`BadInput`.
+
+    ``layout.dim[i].label`` is the recorded topic's name relative to the recorder's namespace
+    (``position``, ``robust_adaptive_controller/state``; a topic outside it keeps its absolute
+    name, ``/diagnostics`` under ``/x``), ``layout.dim[i].size`` is 1 and ``data[i]`` its count.
+    """
+    dims = msg.layout.dim
+    data = msg.data
+    if len(dims) != len(data) or any(d.size != 1 for d in dims):
+        raise BadInput("recorded counts layout",
+                       f"{len(dims)} labels of sizes {[d.size for d in dims]}, {len(data)} counts")
+    return {d.label: int(n) for d, n in zip(dims, data)}
