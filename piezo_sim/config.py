@@ -15,7 +15,7 @@ import re
 import sys
 
 from piezo_control.core import law, pid
-from piezo_control.nodes.recorder import RECORDER
+from piezo_control.recording.schema import RECORDER
 from piezo_control.core.schemas import CONTROLLER, STATE_EXTRA_DOCS, TRAJECTORY
 from piezo_sim.core.schema import GROUND_TRUTH_DOCS, PLANT
 

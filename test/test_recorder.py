@@ -13,8 +13,13 @@ pytest.importorskip("rosbags")
 from rosbags.rosbag2 import Reader  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from conftest import NodeProcess, lockstep_args, node_env  # noqa: E402  (shared ROS helpers)
+from conftest import NodeProcess, Probe, lockstep_args, node_env  # noqa: E402  (shared ROS helpers)
+from piezo_control.interfaces import names  # noqa: E402
+from piezo_control.interfaces.messages import BadInput, recorded_counts  # noqa: E402
 from piezo_control.nodes import recorder  # noqa: E402
+from piezo_control.recording import bag as recording_bag  # noqa: E402
+from piezo_control.recording import inbox as recording_inbox  # noqa: E402
+from piezo_control.recording import schema as recording_schema  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -119,18 +124,31 @@ def fake_run(tmp_path_factory, domain_allocator):
     bag = tmp / "nested" / "folders" / "bag"
     rec = NodeProcess(RECORDER_MOD, ros_args(f"output:={bag}", "topics:=[position, voltage]",
                                              "use_sim_time:=true"), domain, tmp, "recorder")
+    probe = Probe(domain)
     try:
+        from std_msgs.msg import UInt64MultiArray
+        from piezo_control.ros.support import latched_qos
+        counts = []       # (time received, ~/recorded message)
+        probe.node.create_subscription(
+            UInt64MultiArray, names.node_topic("/", names.RECORDER, names.RECORDED_COUNTS),
+            lambda m: counts.append((time.monotonic(), m)), latched_qos())
         wait_for_text(rec, "recording into")
         first = tmp / "first.cdr"
         first.write_bytes(marked_first_sample())
         pub = subprocess.run([sys.executable, "-c", PUBLISHER, str(N_MSGS), str(first)],
                              env=node_env(domain), capture_output=True, text=True, timeout=60)
         assert pub.returncode == 0, pub.stderr
+        probe.spin_until(lambda: counts and recorded_counts(counts[-1][1]).get("voltage", 0)
+                         >= N_MSGS, 30, "~/recorded to count every message")
+        stopped_at = time.monotonic()
         rc, _ = rec.stop(signal.SIGTERM)   # the graph run below stops its recorder with SIGINT
+        probe.spin_for(1.0)   # what the recorder sent before it ended is still takeable
     finally:
         if rec.alive():
             rec.proc.kill()
-    return dict(bag=str(bag), rc=rc, log=rec.stderr(), first=first.read_bytes())
+        probe.close()
+    return dict(bag=str(bag), rc=rc, log=rec.stderr(), first=first.read_bytes(),
+                counts=counts, stopped_at=stopped_at)
 
 
 def _messages(bag):
@@ -210,6 +228,82 @@ def test_the_mcap_reader_reads_the_bag(fake_run):
     assert topics.count("/position") == N_MSGS and topics.count("/voltage") == N_MSGS
     assert log_times == sorted(log_times)
     assert summary.statistics.message_count == 2 * N_MSGS
+
+
+def _declared_hash(msgtype):
+    """The RIHS01 hash the installed message package declares (share/<pkg>/msg/<Name>.json)."""
+    import json
+    pkg, kind, name = msgtype.split("/")
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    path = next(p for p in (os.path.join(prefix, "share", pkg, kind, f"{name}.json")
+                            for prefix in prefixes + [sys.prefix]) if os.path.isfile(p))
+    with open(path, encoding="utf-8") as fh:
+        hashes = json.load(fh)["type_hashes"]
+    return next(h["hash_string"] for h in hashes if h["type_name"] == msgtype)
+
+
+def test_metadata_yaml_says_what_ros2_bag_record_on_jazzy_writes(fake_run):
+    import yaml
+    info = yaml.safe_load(open(os.path.join(fake_run["bag"], "metadata.yaml")))[
+        "rosbag2_bagfile_information"]
+    assert info["ros_distro"] == "jazzy"
+    hashes = {t["topic_metadata"]["type"]: t["topic_metadata"]["type_description_hash"]
+              for t in info["topics_with_message_count"]}
+    assert hashes == {m: _declared_hash(m) for m in ("sensor_msgs/msg/JointState",
+                                                      "std_msgs/msg/Float64")}
+    with Reader(fake_run["bag"]) as r:
+        assert r.ros_distro == "jazzy"
+
+
+def test_mcap_channels_and_metadata_record_say_what_rosbag2_on_jazzy_writes(fake_run):
+    # rosbag2_storage_mcap (Jazzy): channel metadata offered_qos_profiles + topic_type_hash, and
+    # a metadata record "rosbag2" whose ROS_DISTRO key is the distribution
+    from mcap.reader import make_reader
+    with open(os.path.join(fake_run["bag"], "bag.mcap"), "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        records = {m.name: m.metadata for m in reader.iter_metadata()}
+    for channel in summary.channels.values():
+        msgtype = summary.schemas[channel.schema_id].name
+        assert set(channel.metadata) == {"offered_qos_profiles", "topic_type_hash"}
+        assert channel.metadata["topic_type_hash"] == _declared_hash(msgtype)
+    assert records["rosbag2"]["ROS_DISTRO"] == "jazzy"
+    assert "ros_distro: jazzy" in records["rosbag2"]["serialized_metadata"]
+
+
+def test_recorded_counts_are_published_and_end_with_the_bags(fake_run):
+    with Reader(fake_run["bag"]) as r:
+        in_bag = {t.lstrip("/"): info.msgcount for t, info in r.topics.items()}
+    assert in_bag == {"position": N_MSGS, "voltage": N_MSGS}
+    msgs = [m for _, m in fake_run["counts"]]
+    assert msgs, "no ~/recorded message"
+    for m in msgs:   # the contract: one label per topic, size 1, sorted
+        assert [d.size for d in m.layout.dim] == [1] * len(m.data)
+        assert [d.label for d in m.layout.dim] == sorted(d.label for d in m.layout.dim)
+    assert recorded_counts(msgs[-1]) == in_bag
+    # counts never decrease, and the last word came after the stop (the bag closed)
+    seen = [recorded_counts(m).get("position", 0) for m in msgs]
+    assert seen == sorted(seen)
+    assert fake_run["counts"][-1][0] >= fake_run["stopped_at"]
+
+
+def test_recorded_labels_are_relative_to_the_recorders_namespace():
+    m = recorder.counts_message({"/x/position": 3, "/x/piezo_plant/ground_truth": 4,
+                                 "/diagnostics": 2}, "/x")
+    assert recorded_counts(m) == {"position": 3, "piezo_plant/ground_truth": 4,
+                                  "/diagnostics": 2}
+    assert recorded_counts(recorder.counts_message({"/position": 1}, "/")) == {"position": 1}
+
+
+def test_recorded_counts_refuses_a_layout_that_breaks_the_contract():
+    m = recorder.counts_message({"/position": 1, "/voltage": 2}, "/")
+    m.data = [1]
+    with pytest.raises(BadInput, match="recorded counts layout"):
+        recorded_counts(m)
+    m = recorder.counts_message({"/position": 1}, "/")
+    m.layout.dim[0].size = 2
+    with pytest.raises(BadInput):
+        recorded_counts(m)
 
 
 def test_an_existing_output_is_refused(tmp_path, node_procs):
@@ -428,51 +522,42 @@ def test_qos_profile_to_bag_metadata():
     from rclpy.duration import Duration
     p = _profile(True, True)
     p.deadline = Duration(seconds=1, nanoseconds=5)
-    q = recorder.to_bag_qos(p)
+    q = recording_bag.to_bag_qos(p)
     assert (q.history.name, q.depth, q.reliability.name, q.durability.name) == (
         "KEEP_LAST", 1, "RELIABLE", "TRANSIENT_LOCAL")
     assert (q.deadline.sec, q.deadline.nsec) == (1, 5)
 
 
 def test_schema_defaults_are_the_six_topics():
-    assert recorder.RECORDER.defaults()["topics"] == (
+    assert recording_schema.RECORDER.defaults()["topics"] == (
         "position", "setpoint", "voltage", "robust_adaptive_controller/state",
         "piezo_plant/ground_truth", "/diagnostics")
 
 
 def test_schema_rejects_a_repeated_topic():
     with pytest.raises(ValueError, match="topics=.*must not repeat a topic"):
-        recorder.RECORDER.validate({"topics": ["position", "position"]})
+        recording_schema.RECORDER.validate({"topics": ["position", "position"]})
 
 
 def test_default_output_is_the_ros2_bag_record_name():
     import datetime
-    assert recorder.default_output(datetime.datetime(2024, 5, 6, 7, 8, 9)) == \
+    assert recording_schema.default_output(datetime.datetime(2024, 5, 6, 7, 8, 9)) == \
         "rosbag2_2024_05_06-07_08_09"
 
 
 # --- the recording thread's bookkeeping (fake subscriptions, no graph) ---------------------------
 
-class _FakeHandle:
+class _FakeQueue:
+    """``take()`` of a subscription queue: (cdr, received_ns, publication_sequence_number)."""
+
     def __init__(self, messages):
-        self.messages = list(messages)   # (cdr, received_ns, publication_sequence_number)
+        self.messages = list(messages)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-    def take_message(self, msg_type, raw):
+    def __call__(self):
         if not self.messages:
             return None
         data, received, seq = self.messages.pop(0)
         return data, {"received_timestamp": received, "publication_sequence_number": seq}
-
-
-class _FakeSub:
-    def __init__(self, messages):
-        self.handle, self.msg_type = _FakeHandle(messages), object
 
 
 class _FakeSink:
@@ -495,7 +580,7 @@ def _clock_cdr(t_ns):
 
 def _inbox(use_sim_time, *entries):
     sink = _FakeSink()
-    inbox = recorder.Inbox(sink, poll_period=60.0, use_sim_time=use_sim_time)
+    inbox = recording_inbox.Inbox(sink, poll_period=60.0, use_sim_time=use_sim_time)
     inbox.stop()   # these tests call poll_once themselves
     for e in entries:
         inbox.add(e)
@@ -504,14 +589,14 @@ def _inbox(use_sim_time, *entries):
 
 def test_clock_ns_reads_a_serialised_clock():
     # sec = 3, nanosec = 5 -> 3 * 1e9 + 5 ns
-    assert recorder.clock_ns(_clock_cdr(3_000_000_005)) == 3_000_000_005
+    assert recording_inbox.clock_ns(_clock_cdr(3_000_000_005)) == 3_000_000_005
 
 
 def test_sim_time_stamp_is_the_last_clock_received_before_the_message():
     # /clock 0.4 ms received at 100, 0.8 ms at 300 (wall ns); samples received at 200 and 350:
     # stamped 0.4 ms and 0.8 ms, in reception order though taken topic by topic
-    pos = recorder._Entry(_FakeSub([(b"a", 200, 1), (b"b", 350, 2)]), _Conn("/p"), "/p")
-    clock = recorder._Entry(_FakeSub([(_clock_cdr(400_000), 100, 1),
+    pos = recording_inbox.Entry(_FakeQueue([(b"a", 200, 1), (b"b", 350, 2)]), _Conn("/p"), "/p")
+    clock = recording_inbox.Entry(_FakeQueue([(_clock_cdr(400_000), 100, 1),
                                       (_clock_cdr(800_000), 300, 2)]),
                             None, "/clock", is_clock=True, track=False)
     inbox, sink = _inbox(True, pos, clock)
@@ -522,17 +607,17 @@ def test_sim_time_stamp_is_the_last_clock_received_before_the_message():
 
 def test_real_time_stamp_is_the_reception_time_and_never_decreases():
     # received at 500 (first batch), then one received at 400 taken in the next batch: 500 again
-    pos = recorder._Entry(_FakeSub([(b"a", 500, 1)]), _Conn("/p"), "/p")
+    pos = recording_inbox.Entry(_FakeQueue([(b"a", 500, 1)]), _Conn("/p"), "/p")
     inbox, sink = _inbox(False, pos)
     inbox.poll_once()
-    pos.sub.handle.messages.append((b"b", 400, 2))
+    pos.take.messages.append((b"b", 400, 2))
     inbox.poll_once()
     assert [t for _, t, _ in sink.items] == [500, 500]
 
 
 def test_a_gap_in_the_publication_sequence_counts_as_lost():
     # sequence 1, 2, 5: samples 3 and 4 never arrived -> 2 lost
-    pos = recorder._Entry(_FakeSub([(b"a", 1, 1), (b"b", 2, 2), (b"c", 3, 5)]), _Conn("/p"),
+    pos = recording_inbox.Entry(_FakeQueue([(b"a", 1, 1), (b"b", 2, 2), (b"c", 3, 5)]), _Conn("/p"),
                           "/p")
     inbox, _ = _inbox(False, pos)
     inbox.poll_once()
