@@ -18,6 +18,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from piezo_control.analysis import analyze  # noqa: E402
+from piezo_control.analysis import bag as analysis_bag  # noqa: E402
 from piezo_control.core.law import RobustAdaptiveController  # noqa: E402
 from piezo_control.core.metrics import tracking_metrics  # noqa: E402
 from piezo_control.core.timebase import ns_to_stamp  # noqa: E402
@@ -176,7 +177,7 @@ def test_voltage_by_reception_time_when_counts_differ():
     # the 2nd sample holds the 1st command (zero-order hold).
     stamps = [100, 200, 300]
     order = [(0, 100), (10, 200), (20, 300)]
-    v, source = analyze._voltage_per_sample(stamps, order, [(5, 1.0), (25, 3.0)])
+    v, source = analysis_bag._voltage_per_sample(stamps, order, [(5, 1.0), (25, 3.0)])
     assert v.tolist() == [1.0, 1.0, 3.0]
     assert "reception" in source
 

@@ -1,0 +1,345 @@
+"""Reading a recorded bag into per-sample arrays: the samples the controller took, rebuilt from the
+message stamps (no ROS import; rosbags only).
+
+Roles are found by name and type (``names.POSITION`` JointState, ``names.SETPOINT``
+JointTrajectory, ``names.VOLTAGE`` Float64, ``<controller>/state``, ``<plant>/ground_truth``;
+several axes: one namespace). Position and setpoint messages are decoded with the controller's
+own rules (:mod:`piezo_control.interfaces.messages`): every setpoint point at
+``header.stamp + time_from_start``, what the controller ignores is no sample here either. In
+lockstep a sample is a stamp with both a position and a setpoint; in real time each sample takes
+the latest setpoint extrapolated as the controller does. The control input is the state's
+``v_in``, else the ``voltage`` topic (in order, or by reception time). A bag that cannot be
+analysed raises :class:`AnalysisError` with the one line to print.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from piezo_control.core.timebase import seconds, stamp_ns
+from piezo_control.core.trajectory import reference_at
+from piezo_control.interfaces import names
+from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+
+_TYPES = dict(names.RECORDED)
+JOINT_STATE = _TYPES[names.POSITION]
+TRAJECTORY = _TYPES[names.SETPOINT]
+FLOAT64 = _TYPES[names.VOLTAGE]
+PREFERRED_STATE = f"{names.CONTROLLER}/{names.STATE}"   # when several nodes publish a state
+# (role, last name component, type, name components below the namespace)
+_ROLES = (("position", names.POSITION, JOINT_STATE, 1),
+          ("setpoint", names.SETPOINT, TRAJECTORY, 1),
+          ("voltage", names.VOLTAGE, FLOAT64, 1),
+          ("state", names.STATE, JOINT_STATE, 2),
+          ("ground_truth", names.GROUND_TRUTH, JOINT_STATE, 2))
+
+
+class AnalysisError(ValueError):
+    """The bag cannot be analysed; the message is the one line the command prints."""
+
+
+@dataclass
+class Topics:
+    """The topics of one axis, as found in the bag (None when absent)."""
+
+    namespace: str
+    position: str | None = None
+    setpoint: str | None = None
+    voltage: str | None = None
+    state: str | None = None
+    ground_truth: str | None = None
+
+
+@dataclass
+class BagData:
+    """Per-sample arrays rebuilt from a bag (one entry per sample, sorted by stamp)."""
+
+    bag: str
+    topics: Topics
+    t_ns: np.ndarray
+    t: np.ndarray              # s, timebase.seconds(t_ns)
+    x_d: np.ndarray            # m
+    x_d_dot: np.ndarray        # m/s
+    x_d_ddot: np.ndarray       # m/s^2
+    x: np.ndarray              # m, the position the error is taken of (true when available)
+    x_source: str              # "ground_truth" or "measured"
+    x_measured: np.ndarray | None = None
+    x_true: np.ndarray | None = None
+    x_dot_true: np.ndarray | None = None
+    voltage: np.ndarray | None = None
+    voltage_source: str | None = None
+    terms: dict = field(default_factory=dict)   # controller state name -> array
+    notes: list = field(default_factory=list)
+
+    @property
+    def error(self) -> np.ndarray:
+        """Position tracking error e_p = x - x_d (m), the error of the paper's Fig. 5."""
+        return self.x - self.x_d
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+def _open_reader(path: str):
+    from rosbags.rosbag2 import Reader
+
+    p = Path(path)
+    if not p.exists():
+        raise AnalysisError(f"{path}: no such file or folder")
+    if p.is_dir() and not (p / "metadata.yaml").is_file():
+        raise AnalysisError(f"{path}: not a rosbag2 bag (no metadata.yaml)")
+    if p.is_file() and p.suffix not in (".mcap", ".db3"):
+        raise AnalysisError(f"{path}: not a rosbag2 bag "
+                            "(a folder with metadata.yaml or an .mcap file)")
+    try:
+        reader = Reader(p)
+        reader.open()
+    except Exception as exc:  # rosbags raises several types for a damaged or foreign file
+        raise AnalysisError(f"{path}: not a readable rosbag2 bag ({exc})") from None
+    return reader
+
+
+def _namespace_of(topic: str, levels: int) -> str:
+    """The namespace of ``topic`` after dropping its last ``levels`` name components."""
+    parts = topic.strip("/").split("/")
+    ns = "/".join(parts[:-levels]) if len(parts) > levels else ""
+    return "/" + ns if ns else "/"
+
+
+def find_topics(topic_types: dict, namespace: str | None = None) -> Topics:
+    """Pick one axis' topics from ``{topic: msgtype}`` (several axes: ``namespace`` chooses).
+
+    Roles are recognised by name and type: ``<ns>/position`` (JointState), ``<ns>/setpoint``
+    (JointTrajectory), ``<ns>/voltage`` (Float64), ``<ns>/<controller>/state`` and
+    ``<ns>/<plant>/ground_truth`` (JointState).
+    """
+    by_ns: dict = {}
+
+    def put(ns, role, topic):
+        entry = by_ns.setdefault(ns, Topics(ns))
+        if getattr(entry, role) is None or topic.endswith(PREFERRED_STATE):
+            setattr(entry, role, topic)
+
+    for topic, msgtype in sorted(topic_types.items()):
+        name = topic.rsplit("/", 1)[-1]
+        for role, last, role_type, levels in _ROLES:
+            if name == last and msgtype == role_type and topic.count("/") >= levels:
+                put(_namespace_of(topic, levels), role, topic)
+                break
+
+    if namespace is not None:
+        ns = "/" + namespace.strip("/") if namespace.strip("/") else "/"
+        if ns not in by_ns:
+            known = ", ".join(sorted(by_ns)) or "none"
+            raise AnalysisError(f"no topics of namespace {ns} in the bag "
+                                f"(namespaces found: {known})")
+        return by_ns[ns]
+    axes = [t for t in by_ns.values() if t.setpoint or t.position or t.ground_truth]
+    if len(axes) > 1:
+        raise AnalysisError("the bag holds several axes (" + ", ".join(t.namespace for t in axes)
+                            + "): choose one with --namespace")
+    return axes[0] if axes else Topics("/")
+
+
+def _check_needed(topics: Topics, path: str, topic_types: dict) -> None:
+    missing = []
+    if topics.setpoint is None:
+        missing.append("setpoint (trajectory_msgs/msg/JointTrajectory)")
+    if topics.position is None and topics.ground_truth is None:
+        missing.append("position (sensor_msgs/msg/JointState) or the plant's ground_truth")
+    if missing:
+        have = ", ".join(sorted(topic_types)) or "no topics"
+        raise AnalysisError(f"{path}: bag lacks the topics needed for the analysis: "
+                            + "; ".join(missing) + f" (it has: {have})")
+
+
+def load_bag(path: str, namespace: str | None = None) -> BagData:
+    """Read ``path`` and rebuild the per-sample arrays; raise :class:`AnalysisError` if it can't."""
+    from rosbags.typesys import Stores, get_typestore
+
+    reader = _open_reader(path)
+    try:
+        topic_types = {name: info.msgtype for name, info in reader.topics.items()}
+        topics = find_topics(topic_types, namespace)
+        _check_needed(topics, path, topic_types)
+        if reader.message_count == 0:
+            raise AnalysisError(f"{path}: the bag is empty (0 messages)")
+        store = get_typestore(Stores.ROS2_JAZZY)
+        deser = store.deserialize_cdr
+        roles = {topics.position: "position", topics.setpoint: "setpoint",
+                 topics.voltage: "voltage", topics.state: "state",
+                 topics.ground_truth: "ground_truth"}
+        roles.pop(None, None)
+        conns = [c for c in reader.connections if c.topic in roles]
+        position: dict = {}     # stamp -> measured x
+        position_order: list = []  # (bag time, stamp) in reception order
+        truth_order: list = []     # the same for the ground truth (when there is no position)
+        setpoint: dict = {}     # stamp -> (x_d, v, a)
+        state: dict = {}        # stamp -> values
+        state_names: tuple = ()
+        truth: dict = {}        # stamp -> (x, x_dot)
+        voltage: list = []      # (bag time, volts)
+        duplicates = 0
+        ignored = 0             # position/setpoint messages the controller would ignore
+        parsers = {"position": parse_position, "setpoint": parse_setpoints}
+        for conn, bag_t, raw in reader.messages(connections=conns):
+            role = roles[conn.topic]
+            msg = deser(raw, conn.msgtype)
+            if role in parsers:
+                try:     # the controller's rules: what it ignored is no sample here either
+                    got = parsers[role](msg, None)
+                except BadInput:
+                    ignored += 1
+                    continue
+                if role == "position":
+                    k = got[0]
+                    duplicates += k in position
+                    position.setdefault(k, got[1])
+                    position_order.append((bag_t, k))
+                else:    # every point of the message (several when sent ahead)
+                    for sp in got:
+                        setpoint.setdefault(sp[0], sp[1:])
+            elif role == "state":
+                names = tuple(msg.name)
+                if not state_names:
+                    state_names = names
+                if names == state_names:
+                    state.setdefault(stamp_ns(msg.header.stamp),
+                                     np.array(msg.position, dtype=float))
+            elif role == "ground_truth":
+                names = list(msg.name)
+                if "x" in names:
+                    i = names.index("x")
+                    j = names.index("x_dot") if "x_dot" in names else None
+                    k = stamp_ns(msg.header.stamp)
+                    truth.setdefault(k, (float(msg.position[i]),
+                                         float(msg.position[j]) if j is not None else math.nan))
+                    truth_order.append((bag_t, k))
+            else:
+                voltage.append((bag_t, float(msg.data)))
+    finally:
+        reader.close()
+    return _assemble(path, topics, position, position_order or truth_order, setpoint, state,
+                     state_names, truth, voltage, duplicates, ignored)
+
+
+def _assemble(path, topics, position, position_order, setpoint, state, state_names, truth,
+              voltage, duplicates, ignored) -> BagData:
+    notes = []
+    source = truth if truth else position
+    x_source = "ground_truth" if truth else "measured"
+    if not truth:
+        notes.append("no ground truth in the bag: the error is taken of the measured position")
+    stamps, sp = _references(source, setpoint, notes)
+    if not stamps:
+        raise AnalysisError(
+            f"{path}: no sample to analyse: no {('ground_truth' if truth else 'position')} "
+            f"stamp at or after the first setpoint ({len(source)} positions, "
+            f"{len(setpoint)} setpoints)")
+    if duplicates:
+        notes.append(f"{duplicates} position messages repeat an earlier stamp (first one kept)")
+    if ignored:
+        notes.append(f"{ignored} position/setpoint messages ignored (empty, non-finite, several "
+                     "joints: the controller ignores them too)")
+    t_ns = np.array(stamps, dtype=np.int64)
+    # Time from the first sample (lockstep starts at 0, so this is the runner's own time base;
+    # a real-time bag's stamps are epoch times, which make unreadable axes).
+    t = np.array([seconds(k - stamps[0]) for k in stamps])
+    if truth:
+        tr = np.array([truth[k] for k in stamps])
+        x_true, x_dot_true = tr[:, 0], tr[:, 1]
+        x = x_true
+    else:
+        x_true = x_dot_true = None
+        x = np.array([position[k] for k in stamps])
+    x_measured = (np.array([position.get(k, math.nan) for k in stamps]) if position else None)
+
+    terms: dict = {}
+    if state:
+        rows = [state.get(k) for k in stamps]
+        have = sum(r is not None for r in rows)
+        if have:
+            nan_row = np.full(len(state_names), math.nan)
+            mat = np.array([r if r is not None else nan_row for r in rows])
+            terms = {name: mat[:, i] for i, name in enumerate(state_names)}
+        if have < len(stamps):
+            notes.append(f"controller state missing for {len(stamps) - have} of "
+                         f"{len(stamps)} samples")
+    else:
+        notes.append("no controller state in the bag: sigma and the estimated velocity are not "
+                     "shown, the control input comes from the voltage topic")
+
+    v = None
+    v_source = None
+    if "v_in" in terms and not np.isnan(terms["v_in"]).any():
+        v, v_source = terms["v_in"], "state v_in"
+    elif voltage:
+        v, v_source = _voltage_per_sample(stamps, position_order, voltage)
+    if v is None:
+        notes.append("no control input in the bag (no voltage topic, no controller state)")
+    return BagData(path, topics, t_ns, t, sp[:, 0], sp[:, 1], sp[:, 2], x, x_source,
+                   x_measured=x_measured, x_true=x_true, x_dot_true=x_dot_true,
+                   voltage=v, voltage_source=v_source, terms=terms, notes=notes)
+
+
+def _references(source: dict, setpoint: dict, notes: list) -> tuple:
+    """Sample stamps and the reference ``(x_d, dx_d, ddx_d)`` at each.
+
+    Lockstep: every sample stamp has a setpoint of the same stamp (the graph evaluates the
+    trajectory at the measurement's stamp) and the samples are exactly those. Real time (or
+    a real stage): stamps differ; each sample at or after the first setpoint takes the latest
+    setpoint at or before it, evaluated at the sample's stamp the way the controller does
+    (``trajectory.reference_at``: constant acceleration within two sample periods, held
+    beyond).
+    """
+    exact = sorted(set(source) & set(setpoint))
+    sp_stamps = sorted(setpoint)
+    if not sp_stamps:
+        return [], np.empty((0, 3))
+    inside = [k for k in source if sp_stamps[0] <= k <= sp_stamps[-1]]
+    if exact and len(exact) == len(inside):
+        return exact, np.array([setpoint[k] for k in exact], dtype=float)
+
+    stamps = sorted(k for k in source if k >= sp_stamps[0])
+    if len(stamps) < 2:
+        return [], np.empty((0, 3))
+    horizon = 2 * int(np.median(np.diff(np.array(stamps, dtype=np.int64))))
+    refs = []
+    for k in stamps:
+        i = bisect.bisect_right(sp_stamps, k) - 1
+        s0 = sp_stamps[i]
+        refs.append(reference_at((s0, *setpoint[s0]), k, horizon))
+    notes.append(f"setpoint stamps differ from the sample stamps (real time): the reference at "
+                 f"each sample is the latest setpoint extrapolated as the controller does "
+                 f"(horizon {horizon * 1e-6:g} ms)")
+    return stamps, np.array(refs, dtype=float)
+
+
+def _voltage_per_sample(stamps, position_order, voltage):
+    """Map Float64 commands (no stamp) onto samples: in order when there is one per measurement,
+    else the command received after a measurement answers it (zero-order hold until the next)."""
+    volts = [v for _, v in voltage]
+    received = [k for _, k in position_order]
+    if len(volts) == len(received) and len(set(received)) == len(received):
+        by_stamp = dict(zip(received, volts))
+        return np.array([by_stamp.get(k, math.nan) for k in stamps]), "voltage topic (in order)"
+    # Reception-time mapping: the latest measurement received at or before each command.
+    pos_t = np.array([bt for bt, _ in position_order], dtype=np.int64)
+    pos_k = [k for _, k in position_order]
+    answer: dict = {}
+    for bt, value in voltage:
+        i = int(np.searchsorted(pos_t, bt, side="right")) - 1
+        if i >= 0:
+            answer[pos_k[i]] = value
+    out = np.full(len(stamps), math.nan)
+    last = math.nan
+    for n, k in enumerate(stamps):
+        last = answer.get(k, last)
+        out[n] = last
+    return out, "voltage topic (by reception time)"
+
+
