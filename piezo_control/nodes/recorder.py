@@ -41,7 +41,7 @@ __all__ = ["RecorderNode", "adapt_qos", "relative_name", "counts_message", "main
 NODE_NAME = names.RECORDER
 DIAGNOSTICS_PERIOD_S = 1.0
 DRAIN_QUIET_S = 0.1          # at exit: the backlog is done when nothing came for this long
-FINAL_ACK_S = 1.0            # at exit: how long the last ~/recorded may take to be acknowledged
+FINAL_ACK_S = 0.5            # at exit: how long the last ~/recorded may take to be acknowledged
 
 
 def adapt_qos(offered, depth: int) -> QoSProfile:
