@@ -62,6 +62,9 @@ RULES = [
     ("piezo_control/analysis", lambda m: _top(m) in ROS_PACKAGES or
      m.startswith(("piezo_control.nodes", "piezo_control.ros")),
      "analysis reads bags offline, with no ROS installation"),
+    ("piezo_control/recording", lambda m: _top(m) in ROS_PACKAGES or
+     m.startswith(("piezo_control.nodes", "piezo_control.ros", "piezo_control.analysis")),
+     "bag writing: rosbags only, usable without rclpy"),
     ("piezo_sim/core", lambda m: _top(m) in ROS_PACKAGES or
      m.startswith(("piezo_sim.nodes", "piezo_sim.graph", "piezo_control.nodes",
                    "piezo_control.ros", "piezo_control.analysis")),
