@@ -28,9 +28,11 @@ STATE = "state"                  # the controller's per-sample terms, sensor_msg
 GROUND_TRUTH = "ground_truth"    # the simulated stage's true state, sensor_msgs/JointState
 DONE = "done"                    # the plant's finite run is over, std_msgs/Bool, latched
 READY = "ready"                  # the recorder's subscriptions exist, std_msgs/Bool, latched
+RECORDED_COUNTS = "recorded"     # the recorder's counts, std_msgs/UInt64MultiArray, latched
 RESET = "reset"                  # std_srvs/Trigger (controller, plant)
 ENABLE = "enable"                # std_srvs/SetBool (controller)
 RESTART = "restart"              # std_srvs/Trigger (trajectory)
+ORIGIN = "origin"                # the trajectory's time origin, builtin_interfaces/Time, latched
 
 
 def private(name: str) -> str:

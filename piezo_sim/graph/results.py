@@ -1,0 +1,114 @@
+"""What a graph run gives back per axis: the samples, matched by stamp and checked, and their
+metrics (:func:`piezo_control.core.metrics.tracking_metrics`).
+
+Lockstep (:func:`lockstep_result`): every topic must hold exactly the run's stamps (the
+trajectory's last points aside, which are for samples that never come), ``v_in`` comes from the
+controller's stamped ``~/state`` and the ``voltage`` topic must say the same, the repeated
+answers to a resent sample 0 aside; else :class:`GraphError`. Real time
+(:func:`realtime_result`): the samples from the trajectory's origin on, each with the reference
+in force at its stamp.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from piezo_control.core.metrics import tracking_metrics
+from piezo_control.core.timebase import period_ns, seconds
+from piezo_sim.core.loop import Config
+from piezo_sim.graph.collector import Collector
+from piezo_sim.graph.commands import Axis, lockstep_setpoints
+
+
+class GraphError(RuntimeError):
+    """The graph run failed (a node died, timed out, lost messages, ...)."""
+
+
+@dataclass
+class AxisResult:
+    """What the runner collected for one axis, sample by sample, and its metrics."""
+
+    namespace: str
+    t_ns: np.ndarray
+    t: np.ndarray
+    x_true: np.ndarray
+    x_dot_true: np.ndarray
+    x_measured: np.ndarray
+    x_d: np.ndarray
+    x_d_dot: np.ndarray
+    x_d_ddot: np.ndarray
+    v_in: np.ndarray
+    metrics: dict
+    counts: dict
+    exit_codes: dict = field(default_factory=dict)
+    wall_time_s: float = math.nan
+    diagnostics: dict = field(default_factory=dict)   # node -> last /diagnostics values
+
+
+def lockstep_result(c: Collector, axis: Axis, cfg: Config, steps: int) -> AxisResult:
+    name = axis.ns or "/"
+    counts = c.counts()
+    extra = counts.pop("voltage") - steps    # answers to sample 0 sent again (plant_node)
+    # the trajectory's last points are for samples that never come
+    expected = dict({k: steps for k in counts}, setpoint=lockstep_setpoints(steps)[1])
+    if counts != expected or extra < 0:
+        raise GraphError(f"axis '{name}': expected {expected} distinct stamps per topic, got "
+                         f"{c.counts()} (lost or extra messages)")
+    t_ns = np.array([k for k, _ in c.truth], dtype=np.int64)
+    stamps = t_ns.tolist()
+    if not (stamps == sorted(c.position) == sorted(c.setpoint)[:steps] == sorted(c.state)):
+        raise GraphError(f"axis '{name}': ground_truth, position, setpoint and state stamps "
+                         "differ")
+    names = c.truth_names
+    truth = np.array([row for _, row in c.truth])
+    ix, ixd = names.index("x"), names.index("x_dot")
+    sp = np.array([c.setpoint[k] for k in stamps])
+    v = np.array([c.state[k] for k in stamps])
+    # the voltage topic must say the same, the repeated answers to sample 0 aside
+    sent = c.voltage[:1] + c.voltage[1 + extra:]
+    if set(c.voltage[1:1 + extra]) - {c.voltage[0]} or not np.array_equal(sent, v):
+        raise GraphError(f"axis '{name}': the voltage topic differs from the v_in of ~/state")
+    t = np.array([seconds(int(k)) for k in t_ns])
+    g = cfg.gains
+    m = tracking_metrics(t, truth[:, ix], sp[:, 0], sp[:, 1], sp[:, 2], voltage=v,
+                         saturated=(v >= g.v_max) | (v <= g.v_min))
+    wall = (c.done_wall - c.first_wall) if c.done_wall and c.first_wall else math.nan
+    m["steps"] = steps
+    m["wall_time_s"] = wall
+    m["steps_per_second"] = steps / wall if wall and wall > 0 else math.nan
+    return AxisResult(name, t_ns, t, truth[:, ix], truth[:, ixd],
+                      np.array([c.position[k] for k in stamps]), sp[:, 0], sp[:, 1], sp[:, 2],
+                      v, m, c.counts(), wall_time_s=wall)
+
+
+def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
+    from piezo_control.core.trajectory import reference_at
+    if not c.truth or not c.setpoint:
+        raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
+    horizon = 2 * period_ns(cfg.stage.fs)
+    sps = sorted((k,) + v for k, v in c.setpoint.items())
+    sp_t = [s[0] for s in sps]
+    pos = c.position
+    rows = []
+    for k, row in c.truth:
+        i = bisect.bisect_right(sp_t, k) - 1
+        if i < 0 or k < c.restart_ns or sps[i][0] < c.restart_ns:
+            continue            # before the (re)start of the trajectory
+        rows.append((k, row, reference_at(sps[i], k, horizon), pos.get(k, math.nan)))
+    names = c.truth_names
+    ix, ixd = names.index("x"), names.index("x_dot")
+    t_ns = np.array([r[0] for r in rows], dtype=np.int64)
+    t = (t_ns - t_ns[0]) * 1e-9
+    x = np.array([r[1][ix] for r in rows])
+    ref = np.array([r[2] for r in rows])
+    v = np.array(c.voltage)
+    g = cfg.gains
+    m = tracking_metrics(t, x, ref[:, 0], ref[:, 1], ref[:, 2], voltage=v,
+                         saturated=(v >= g.v_max) | (v <= g.v_min))
+    return AxisResult(axis.ns or "/", t_ns, t, x, np.array([r[1][ixd] for r in rows]),
+                      np.array([r[3] for r in rows]), ref[:, 0], ref[:, 1], ref[:, 2], v, m,
+                      c.counts())
