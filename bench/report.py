@@ -7,7 +7,7 @@ import os
 
 from bench import robustness, tune
 from bench.common import TUNED_LAW_PROOF, um
-from piezo_sim.graph.runner import LOCKSTEP_BATCH, LOCKSTEP_LEAD
+from piezo_sim.graph.commands import LOCKSTEP_BATCH, LOCKSTEP_LEAD
 
 TUNED_LAW = "tuned law"
 TUNED_PID = "tuned PID"

@@ -37,13 +37,14 @@ import time
 
 from bench.common import REPO
 from piezo_control.core.timebase import set_stamp, stamp_ns
-from piezo_sim.graph.runner import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
-                             node_command, params_file as params_file_of, recorded_counts)
+from piezo_control.interfaces import messages, names
+from piezo_sim.graph.commands import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
+                                      node_command, params_file as params_file_of)
 
 PY = sys.executable
-# the bench's short names for the graph's nodes (piezo_sim.graph.runner.NODES: node name, module)
-NODE_NAMES = {"plant": "piezo_plant", "trajectory": "trajectory_publisher",
-              "controller": "robust_adaptive_controller"}
+# the bench's short names for the graph's nodes (piezo_sim.graph.commands.NODES: name, module)
+NODE_NAMES = {"plant": names.PLANT, "trajectory": names.TRAJECTORY,
+              "controller": names.CONTROLLER}
 NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.items()},
                     recorder=RECORDER_MODULE)
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
@@ -328,10 +329,11 @@ def _null_types() -> dict:
     from std_msgs.msg import Float64
     from trajectory_msgs.msg import JointTrajectory
     from piezo_control.nodes.recorder import DEFAULT_TOPICS
-    by_last = {"position": JointState, "setpoint": JointTrajectory, "voltage": Float64,
-               "state": JointState, "ground_truth": JointState, "diagnostics": DiagnosticArray}
+    by_last = {names.POSITION: JointState, names.SETPOINT: JointTrajectory,
+               names.VOLTAGE: Float64, names.STATE: JointState, names.GROUND_TRUTH: JointState,
+               names.DIAGNOSTICS.lstrip("/"): DiagnosticArray}
     out = {"/" + t.lstrip("/"): by_last[t.rsplit("/", 1)[-1]] for t in DEFAULT_TOPICS}
-    out["/clock"] = Clock
+    out[names.CLOCK] = Clock
     return out
 
 
@@ -346,7 +348,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
     monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
     the end, wait (at most 30 s) until the recorder reports that many positions, so that the
-    writers are not stopped before it holds them (as ``piezo_sim.graph.runner --record`` waits)."""
+    writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits)."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -378,19 +380,24 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     wanted = set(topics.split(","))
     done = []
     if "position" in wanted:
-        node.create_subscription(JointState, "position", on_pos, deep)
+        node.create_subscription(JointState, names.POSITION, on_pos, deep)
     if "state" in wanted:
-        node.create_subscription(JointState, "robust_adaptive_controller/state", on_state, deep)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+        node.create_subscription(JointState, f"{names.CONTROLLER}/{names.STATE}", on_state, deep)
+    node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on_diag, 100)
+    from rclpy.qos import DurabilityPolicy
+    latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
     if "done" in wanted:
         from std_msgs.msg import Bool
-        from rclpy.qos import DurabilityPolicy
-        latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        node.create_subscription(Bool, "piezo_plant/done",
+        node.create_subscription(Bool, f"{names.PLANT}/{names.DONE}",
                                  lambda m: done.append(time.time_ns()) if m.data else None,
                                  latched)
+    counts = []   # the recorder's ~/recorded messages
+    if wait_recorded:
+        from std_msgs.msg import UInt64MultiArray
+        node.create_subscription(UInt64MultiArray, f"{names.RECORDER}/{names.RECORDED_COUNTS}",
+                                 counts.append, latched)
     ex = _executor(executor)
     ex.add_node(node)
     never = Future()
@@ -427,9 +434,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         ex.spin_until_future_complete(never, timeout_sec=0.1)
 
     def recorded() -> int:
-        last = {name: (h[-1]["level"], h[-1]["message"], h[-1]["values"])
-                for name, h in diags.items()}
-        return recorded_counts(last).get("position", 0)
+        return messages.recorded_counts(counts[-1]).get(names.POSITION, 0) if counts else 0
     t_end = time.monotonic() + 30.0
     while wait_recorded and recorded() < wait_recorded and time.monotonic() < t_end:
         ex.spin_until_future_complete(never, timeout_sec=0.1)
@@ -447,7 +452,7 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
               composed: bool = False) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.nodes.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
-    ``piezo_sim.graph.runner.lockstep_params`` (``sent_ahead=False``: its plain design).
+    ``piezo_sim.graph.commands.lockstep_params`` (``sent_ahead=False``: its plain design).
     ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of their own
     (lockstep). ``composed``: the three nodes in one process (``piezo_sim.nodes.composed``, as
     ``piezo_sim.graph.runner --composed`` starts it: their parameters in a file, a section each)."""
@@ -563,8 +568,8 @@ def analyse_realtime(res: dict, fs: float = 2500.0) -> dict:
     import numpy as np
     rec = res["record"]
     period_ns = int(round(1e9 / fs))
-    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
-    ctrl = _node_history(rec, "robust_adaptive_controller")
+    plant = [h for h in _node_history(rec, names.PLANT) if "samples" in h["values"]]
+    ctrl = _node_history(rec, names.CONTROLLER)
     if len(plant) < 2:
         return {"ok": False, "reason": "fewer than two plant diagnostics reports"}
     a, b = plant[0], plant[-1]
@@ -600,7 +605,7 @@ def analyse_lockstep(res: dict, steps: int) -> dict:
     """Steps per second from the plant's diagnostics (sample counter over wall time) while it
     was stepping; the monitor subscribes to nothing of the loop, so it cannot slow it down."""
     rec = res["record"]
-    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
+    plant = [h for h in _node_history(rec, names.PLANT) if "samples" in h["values"]]
     running = [h for h in plant if 0 < float(h["values"]["samples"]) < steps]
     if len(running) < 2:
         return {"ok": False, "reason": f"fewer than two plant diagnostics reports while "
@@ -683,7 +688,7 @@ def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: 
                median_ratio=rec["median_ratio"], cost=1.0 - rec["median_ratio"],
                null_steps_per_s=null["steps_per_s"], null_ratios=null["ratios"],
                null_cost=1.0 - null["median_ratio"],
-               recorded_positions=[_bag_count(b, "/position") for b in bags],
+               recorded_positions=[_bag_count(b, names.topic("", names.POSITION)) for b in bags],
                recorder_cpu_share=rec["last"]["cpu_share"].get("recorder"))
     return res
 

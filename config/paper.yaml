@@ -38,6 +38,7 @@
     lockstep_timeout: 2.0  # lockstep: report an ERROR on /diagnostics when no command arrived for this long (wall time), and keep waiting [s]
     command_delay_samples: 0  # 0: the command computed from sample k is applied from t_k on; 1: from t_(k+1) on (a one-sample computational delay)
     steps: 0  # stop after this many samples (0 = run forever)
+    exit_when_done: false  # steps > 0: end the process once the steps are done (ros2 launch then shuts the loop down); false: stay up, ~/done true
     command_timeout: 0.02  # real time: with no command for this long the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage) [s]
     safe_voltage: 0.0  # voltage the plant ramps to on a command timeout [V]
     safe_ramp_rate: 1000.0  # slew rate of that ramp [V/s]

@@ -6,16 +6,19 @@
     ros2 launch piezo_control closed_loop.launch.py params_file:=/path/to/my.yaml
     ros2 launch piezo_control closed_loop.launch.py lockstep:=true composed:=true  # 1 process
 
-Arguments: ``namespace`` (default: none), ``use_sim_time`` (default: follows ``lockstep``),
-``lockstep`` (default false), ``steps`` (lockstep: stop after that many samples, 0 = forever),
-``params_file`` (default: the installed ``config/paper.yaml``). Lockstep sets the parameters of
-``piezo_sim.graph.runner.lockstep_params`` (the trajectory's ``lead_samples`` and
+Arguments: ``namespace`` (default: none), ``use_sim_time`` (``true``/``false``, default: as
+``lockstep``), ``lockstep`` (``true``/``false``, default false), ``steps`` (stop after that many
+samples, 0 = forever: with ``steps`` > 0 the plant ends when they are done and the launch shuts
+the loop down), ``params_file`` (default: the installed ``config/paper.yaml``). The plant's exit,
+for whatever reason, ends the launch: without the stage there is no loop. Lockstep sets the
+parameters of ``piezo_sim.graph.commands.lockstep_params`` (the trajectory's ``lead_samples`` and
 ``points_per_message``, the controller's ``clock_from_position``, the plant's ``lockstep`` and
 ``steps``). In lockstep a namespaced axis gets its own clock (``/clock`` remapped to
 ``<namespace>/clock``), as ``python -m piezo_sim.graph`` does, so several axes can run side by
-side in one domain. ``composed`` (default false) runs the three nodes in one process
-(``piezo_loop``, ``piezo_sim.nodes.composed``), each node's own parameters in a section of a
-generated params file, as ``python -m piezo_sim.graph --composed`` does.
+side in one domain. ``composed`` (``true``/``false``, default false) runs the three nodes in
+one process (``piezo_loop``, ``piezo_sim.nodes.composed``), each node's own parameters in a
+section of a generated params file (removed when the launch shuts down), as ``python -m
+piezo_sim.graph --composed`` does.
 """
 
 import os
@@ -23,49 +26,64 @@ import tempfile
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import (DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler,
+                            Shutdown)
+from launch.event_handlers import OnShutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from piezo_control.interfaces import names
+from piezo_sim.graph.commands import lockstep_params, params_file as write_params_file
+
 PACKAGE = "piezo_control"
+BOOLEAN = ["true", "false"]
 
 
-def _truthy(text: str) -> bool:
-    return text.strip().lower() in ("true", "1", "yes", "on")
+def _flag(context, name: str) -> bool:
+    return LaunchConfiguration(name).perform(context) == "true"
 
 
 def _nodes(context, *args, **kwargs):
     namespace = LaunchConfiguration("namespace").perform(context).strip("/")
-    lockstep = _truthy(LaunchConfiguration("lockstep").perform(context))
-    sim_text = LaunchConfiguration("use_sim_time").perform(context).strip()
-    use_sim_time = lockstep if sim_text == "" else _truthy(sim_text)
+    lockstep = _flag(context, "lockstep")
     steps = int(LaunchConfiguration("steps").perform(context) or 0)
     params_file = LaunchConfiguration("params_file").perform(context)
-    remappings = [("/clock", f"/{namespace}/clock")] if (lockstep and namespace) else []
-    common = {"use_sim_time": use_sim_time}
+    remappings = ([(names.CLOCK, names.topic("/" + namespace, "clock"))]
+                  if (lockstep and namespace) else [])
+    common = {"use_sim_time": _flag(context, "use_sim_time")}
+    # the plant is the loop's stage (and clock): when it ends, so does the launch
+    plant_exit = Shutdown(reason=f"{names.PLANT} ended")
 
-    def node(executable, extra=None):
+    def node(executable, extra=None, **kw):
         return Node(package=PACKAGE, executable=executable, namespace=namespace or None,
                     parameters=[params_file, dict(common, **(extra or {}))],
-                    remappings=remappings, output="screen", emulate_tty=True)
+                    remappings=remappings, output="screen", emulate_tty=True, **kw)
 
-    if lockstep:   # the parameters python -m piezo_sim.graph starts a lockstep loop with
-        from piezo_sim.graph.runner import lockstep_params
-        extra = lockstep_params(steps)
-    else:
-        extra = {"piezo_plant": {"lockstep": False, "steps": steps}}
-    if _truthy(LaunchConfiguration("composed").perform(context)):
+    # the parameters python -m piezo_sim.graph starts a loop with
+    extra = lockstep_params(steps) if lockstep else {names.PLANT: {"lockstep": False,
+                                                                  "steps": steps}}
+    extra[names.PLANT]["exit_when_done"] = steps > 0   # a finite run ends by itself
+    if _flag(context, "composed"):
         # one process: a dict would reach all three nodes, so each gets a section of a file
-        from piezo_sim.graph.runner import params_file as write_params_file
         fd, own = tempfile.mkstemp(prefix="piezo_loop_", suffix=".yaml")
         os.close(fd)
         write_params_file(extra, own)
-        return [Node(package=PACKAGE, executable="piezo_loop", namespace=namespace or None,
+        return [Node(package=PACKAGE, executable=names.COMPOSED, namespace=namespace or None,
                      parameters=[params_file, own, common], remappings=remappings,
-                     output="screen", emulate_tty=True)]
-    return [node(executable, extra.get(executable))
-            for executable in ("piezo_plant", "trajectory_publisher",
-                               "robust_adaptive_controller")]
+                     output="screen", emulate_tty=True, on_exit=plant_exit),
+                RegisterEventHandler(OnShutdown(on_shutdown=[OpaqueFunction(
+                    function=lambda context: _remove(own))]))]
+    return [node(names.PLANT, extra[names.PLANT], on_exit=plant_exit)] + [
+        node(executable, extra.get(executable))
+        for executable in (names.TRAJECTORY, names.CONTROLLER)]
+
+
+def _remove(path: str) -> list:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+    return []
 
 
 def generate_launch_description():
@@ -73,16 +91,18 @@ def generate_launch_description():
     return LaunchDescription([
         DeclareLaunchArgument("namespace", default_value="",
                               description="namespace of this axis (e.g. x)"),
-        DeclareLaunchArgument("lockstep", default_value="false",
+        DeclareLaunchArgument("lockstep", default_value="false", choices=BOOLEAN,
                               description="plant advances only when the command answering the "
                                           "previous sample arrived; publishes /clock"),
-        DeclareLaunchArgument("use_sim_time", default_value="",
+        DeclareLaunchArgument("use_sim_time", default_value=LaunchConfiguration("lockstep"),
+                              choices=BOOLEAN,
                               description="use /clock (default: same as lockstep)"),
         DeclareLaunchArgument("steps", default_value="0",
-                              description="lockstep: stop after this many samples (0 = forever)"),
+                              description="stop after this many samples and end the launch "
+                                          "(0 = run forever)"),
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="ROS parameter file of the three nodes"),
-        DeclareLaunchArgument("composed", default_value="false",
+        DeclareLaunchArgument("composed", default_value="false", choices=BOOLEAN,
                               description="the three nodes in one process (piezo_loop)"),
         OpaqueFunction(function=_nodes),
     ])

@@ -21,7 +21,8 @@ import time
 
 import pytest
 
-from piezo_sim.graph.runner import Child, lockstep_params, param_assignments
+from piezo_sim.graph.children import Child
+from piezo_sim.graph.commands import lockstep_params, param_assignments
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -79,13 +80,13 @@ def node_env(domain: int) -> dict:
 
 def lockstep_args(node_name: str, steps: int = 0) -> list:
     """``-p`` values (``name:=value``) that put one node of the loop into lockstep, exactly as
-    ``piezo_sim.graph.runner`` starts it (``lockstep_params``); ``use_sim_time`` not included."""
+    ``piezo_sim.graph`` starts it (``commands.lockstep_params``); ``use_sim_time`` not included."""
     return param_assignments(lockstep_params(steps)[node_name])
 
 
 class NodeProcess(Child):
-    """One started node process (``piezo_sim.graph.runner.Child``, run from the repository root in
-    this test's domain); ``stop()`` -> (exit code, seconds the exit took)."""
+    """One started node process (``piezo_sim.graph.children.Child``, run from the repository root
+    in this test's domain); ``stop()`` -> (exit code, seconds the exit took)."""
 
     def __init__(self, module: str, args: list, domain: int, log_dir, name: str):
         super().__init__(name, [sys.executable, "-m", module, *args], node_env(domain),

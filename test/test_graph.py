@@ -22,7 +22,9 @@ pytest.importorskip("rclpy")
 from piezo_control.core.metrics import meets_paper  # noqa: E402
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, make_controller  # noqa: E402
 from piezo_control.core.timebase import seconds  # noqa: E402
-from piezo_sim.graph.runner import Axis, axis_config, run_graph  # noqa: E402
+from piezo_control.interfaces import names  # noqa: E402
+from piezo_sim.graph.commands import Axis, axis_config  # noqa: E402
+from piezo_sim.graph.runner import run_graph  # noqa: E402
 from piezo_sim.core.loop import run  # noqa: E402
 from piezo_sim.core.schema import PLANT  # noqa: E402
 
@@ -32,7 +34,9 @@ CONTROLLER_MOD = "piezo_control.nodes.controller"
 TRAJECTORY_MOD = "piezo_control.nodes.trajectory"
 PLANT_MOD = "piezo_sim.nodes.plant"
 COMPOSED_MOD = "piezo_sim.nodes.composed"
-CTRL = "/robust_adaptive_controller"
+CTRL = "/" + names.CONTROLLER
+RESTART = names.node_topic("", names.TRAJECTORY, names.RESTART)
+SETPOINT = names.topic("", names.SETPOINT)
 PERIOD_NS = 400_000   # 2.5 kHz
 
 
@@ -147,32 +151,44 @@ def test_the_composed_lockstep_graph_is_the_in_process_loop_exactly(config, ros_
         r.diagnostics)
 
 
-def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet():
-    # piezo_sim.graph.runner --record stops the writers only once _unrecorded(...) is empty
+def _recorded_msg(counts: dict):
+    """A std_msgs/UInt64MultiArray as the recorder's ~/recorded carries ``counts``."""
+    from std_msgs.msg import MultiArrayDimension, MultiArrayLayout, UInt64MultiArray
+    return UInt64MultiArray(layout=MultiArrayLayout(dim=[MultiArrayDimension(label=t, size=1)
+                                                         for t in counts]),
+                            data=list(counts.values()))
+
+
+@pytest.fixture
+def recorded_counts(monkeypatch):
+    """``messages.recorded_counts`` (the recorder's side of the contract; a stand-in to the
+    contract where this branch does not have it yet)."""
+    from piezo_control.interfaces import messages
+    if not hasattr(messages, "recorded_counts"):
+        monkeypatch.setattr(messages, "recorded_counts", lambda msg: {
+            d.label: int(n) for d, n in zip(msg.layout.dim, msg.data)}, raising=False)
+    return messages.recorded_counts
+
+
+def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet(recorded_counts):
+    # python -m piezo_sim.graph --record stops the writers only once unrecorded(...) is empty
     from types import SimpleNamespace
-    from piezo_sim.graph.runner import _unrecorded, lockstep_setpoints
+    from piezo_sim.graph.collector import unrecorded
+    from piezo_sim.graph.commands import lockstep_setpoints
     steps = 400
     c = SimpleNamespace(position=dict.fromkeys(range(steps)), voltage=[0.0] * (steps + 1),
-                        state=dict.fromkeys(range(steps)), truth=[None] * steps)
+                        state=dict.fromkeys(range(steps)), truth=[None] * steps, recorded=None)
     counts = {"position": steps, "voltage": steps + 1, "robust_adaptive_controller/state": steps,
               "piezo_plant/ground_truth": steps, "setpoint": lockstep_setpoints(steps)[0]}
     assert counts["setpoint"] == 50      # timebase: 400 steps in messages of 8 points
-
-    def diag(name, **fewer):
-        values = {f"count /x/{t}": str(n - fewer.get(t.split("/")[-1], 0))
-                  for t, n in counts.items()}
-        return {name: (0, "recording 6 topics", values)}
-    assert _unrecorded(c, Axis("x"), steps, diag("x/recorder: recording")) == {}
-    assert _unrecorded(c, Axis("x"), steps, diag("x/recorder: recording", ground_truth=312)) \
-        == {"piezo_plant/ground_truth": (88, 400)}
-    assert _unrecorded(c, Axis("x"), steps, diag("x/recorder: recording", voltage=2)) \
-        == {"voltage": (399, 401)}
-    # another axis's recorder, or none yet: everything is missing
-    assert len(_unrecorded(c, Axis("x"), steps, diag("y/recorder: recording"))) == 5
-    # the root namespace's recorder (as the bench runs it)
-    from piezo_sim.graph.runner import recorded_counts
-    assert recorded_counts({"recorder: recording": (0, "", {"count /position": "7",
-                                                            "messages": "9"})}) == {"position": 7}
+    assert len(unrecorded(c, steps)) == 5          # no ~/recorded yet: everything is missing
+    c.recorded = _recorded_msg(counts)
+    assert recorded_counts(c.recorded) == counts
+    assert unrecorded(c, steps) == {}
+    c.recorded = _recorded_msg(dict(counts, **{"piezo_plant/ground_truth": 88}))
+    assert unrecorded(c, steps) == {"piezo_plant/ground_truth": (88, 400)}
+    c.recorded = _recorded_msg(dict(counts, voltage=399))
+    assert unrecorded(c, steps) == {"voltage": (399, 401)}
 
 
 # --- parameters --------------------------------------------------------------------------------
@@ -294,25 +310,29 @@ def test_the_launch_file_compiles(tmp_path):
                        cfile=str(tmp_path / "launch.pyc"), doraise=True)
 
 
-def _launch_nodes(monkeypatch, **arguments):
-    """The Node actions closed_loop.launch.py makes for ``arguments``, with stand-ins for the
-    launch packages (not installable here): each Node is the dict of its keyword arguments."""
+def _launch(monkeypatch, **arguments):
+    """``(declared arguments, actions)`` closed_loop.launch.py makes for ``arguments``, with
+    stand-ins for the launch packages (not installable here): each action is the dict of its
+    keyword arguments and its type (``"action"``), a substitution default is performed."""
     import importlib.util
     import sys
     import types
-    fake = {"launch": types.ModuleType("launch"),
-            "launch.actions": types.ModuleType("launch.actions"),
-            "launch.substitutions": types.ModuleType("launch.substitutions"),
-            "launch_ros": types.ModuleType("launch_ros"),
-            "launch_ros.actions": types.ModuleType("launch_ros.actions"),
-            "ament_index_python": types.ModuleType("ament_index_python"),
-            "ament_index_python.packages": types.ModuleType("ament_index_python.packages")}
+    fake = {m: types.ModuleType(m) for m in (
+        "launch", "launch.actions", "launch.event_handlers", "launch.substitutions",
+        "launch_ros", "launch_ros.actions", "ament_index_python", "ament_index_python.packages")}
+
+    def action(kind):
+        return lambda **kw: dict(kw, action=kind)
     fake["launch"].LaunchDescription = list
     fake["launch.actions"].DeclareLaunchArgument = lambda name, **kw: (name, kw)
     fake["launch.actions"].OpaqueFunction = lambda function: function
+    fake["launch.actions"].Shutdown = action("Shutdown")
+    fake["launch.actions"].RegisterEventHandler = lambda handler: dict(
+        handler, action="RegisterEventHandler")
+    fake["launch.event_handlers"].OnShutdown = action("OnShutdown")
     fake["launch.substitutions"].LaunchConfiguration = lambda name: types.SimpleNamespace(
         perform=lambda context: context[name])
-    fake["launch_ros.actions"].Node = lambda **kw: kw
+    fake["launch_ros.actions"].Node = action("Node")
     fake["ament_index_python.packages"].get_package_share_directory = lambda pkg: ROOT
     for name, mod in fake.items():
         monkeypatch.setitem(sys.modules, name, mod)
@@ -321,29 +341,80 @@ def _launch_nodes(monkeypatch, **arguments):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     declared = mod.generate_launch_description()
-    context = {name: kw["default_value"] for name, kw in declared[:-1]}
-    context.update(arguments)
-    return declared[-1](context)
+    context = dict(arguments)
+    for name, kw in declared[:-1]:   # in order, as launch does: a default may name another
+        default = kw["default_value"]
+        value = context.setdefault(
+            name, default.perform(context) if hasattr(default, "perform") else default)
+        assert kw.get("choices") is None or value in kw["choices"], (name, value)
+    return dict(declared[:-1]), declared[-1](context)
+
+
+def _launch_nodes(monkeypatch, **arguments):
+    return [a for a in _launch(monkeypatch, **arguments)[1] if a["action"] == "Node"]
 
 
 def test_the_launch_file_starts_the_three_nodes_or_one_composed_process(monkeypatch):
-    from piezo_sim.graph.runner import lockstep_params
+    from piezo_sim.graph.commands import lockstep_params
     nodes = _launch_nodes(monkeypatch, namespace="x", lockstep="true", steps="1506")
-    assert [n["executable"] for n in nodes] == ["piezo_plant", "trajectory_publisher",
-                                               "robust_adaptive_controller"]
+    assert [n["executable"] for n in nodes] == [names.PLANT, names.TRAJECTORY, names.CONTROLLER]
     lp = lockstep_params(1506)
+    lp[names.PLANT]["exit_when_done"] = True      # a finite run ends by itself
     for n in nodes:
-        assert n["namespace"] == "x" and n["remappings"] == [("/clock", "/x/clock")]
+        assert n["namespace"] == "x" and n["remappings"] == [(names.CLOCK, "/x/clock")]
         assert n["parameters"][1] == dict({"use_sim_time": True}, **lp[n["executable"]])
     (one,) = _launch_nodes(monkeypatch, namespace="x", lockstep="true", steps="1506",
                            composed="true")
-    assert one["executable"] == "piezo_loop" and one["remappings"] == [("/clock", "/x/clock")]
+    assert one["executable"] == names.COMPOSED
+    assert one["remappings"] == [(names.CLOCK, "/x/clock")]
     params_file, own, common = one["parameters"]
     assert common == {"use_sim_time": True}
     with open(own, encoding="utf-8") as fh:   # each node's own section
         assert yaml.safe_load(fh) == {f"/**/{name}": {"ros__parameters": values}
                                       for name, values in lp.items()}
     os.unlink(own)
+
+
+def test_the_launch_ends_when_the_plant_ends(monkeypatch):
+    # steps > 0: the plant ends when done (exit_when_done), and its exit shuts the launch down;
+    # steps = 0 runs until Ctrl-C; the other nodes' exits do not end the launch
+    for composed in ("false", "true"):
+        nodes = _launch_nodes(monkeypatch, lockstep="true", steps="1506", composed=composed)
+        assert nodes[0]["on_exit"]["action"] == "Shutdown"
+        assert all("on_exit" not in n for n in nodes[1:])
+        if composed == "true":
+            os.unlink(nodes[0]["parameters"][1])
+    for lockstep in ("true", "false"):
+        for steps, ends in (("1506", True), ("0", False)):
+            plant = _launch_nodes(monkeypatch, lockstep=lockstep, steps=steps)[0]
+            assert plant["parameters"][1]["exit_when_done"] is ends
+            assert plant["parameters"][1]["steps"] == int(steps)
+
+
+def test_the_launch_arguments_declare_their_choices(monkeypatch):
+    declared, _ = _launch(monkeypatch)
+    for flag in ("lockstep", "use_sim_time", "composed"):
+        assert declared[flag]["choices"] == ["true", "false"], flag
+    for lockstep in ("true", "false"):   # use_sim_time follows lockstep unless given
+        (plant, *_) = _launch_nodes(monkeypatch, lockstep=lockstep)
+        assert plant["parameters"][1]["use_sim_time"] is (lockstep == "true")
+    plant = _launch_nodes(monkeypatch, lockstep="false", use_sim_time="true")[0]
+    assert plant["parameters"][1]["use_sim_time"] is True
+    with pytest.raises(AssertionError):   # launch refuses a value outside the choices
+        _launch(monkeypatch, lockstep="yes")
+
+
+def test_the_composed_launch_removes_its_params_file_on_shutdown(monkeypatch):
+    _, actions = _launch(monkeypatch, lockstep="true", steps="10", composed="true")
+    (node,) = [a for a in actions if a["action"] == "Node"]
+    (handler,) = [a for a in actions if a["action"] == "RegisterEventHandler"]
+    own = node["parameters"][1]
+    assert os.path.exists(own) and os.path.basename(own).startswith("piezo_loop_")
+    for fn in handler["on_shutdown"]:     # OpaqueFunction stand-in: the function itself
+        fn({})
+    assert not os.path.exists(own)
+    for fn in handler["on_shutdown"]:     # a second shutdown event is no error
+        fn({})
 
 
 # --- a probe that stands in for the plant and the trajectory -----------------------------------
@@ -489,7 +560,7 @@ def _diagnostics(probe, node_suffix):
             if st.name.endswith(node_suffix):
                 latest.clear()
                 latest.update({kv.key: kv.value for kv in st.values}, _level=st.level)
-    probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
+    probe.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on, 10)
     return latest
 
 
@@ -554,8 +625,8 @@ def test_trajectory_restart_starts_again_from_the_current_time(config, node_proc
     from trajectory_msgs.msg import JointTrajectory
     node_procs(TRAJECTORY_MOD, *ros_args(config, sim=True), name="trajectory")
     got = []
-    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 10)
-    pub = ros_probe.node.create_publisher(Clock, "/clock", 10)
+    sub = ros_probe.node.create_subscription(JointTrajectory, SETPOINT, got.append, 10)
+    pub = ros_probe.node.create_publisher(Clock, names.CLOCK, 10)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and pub.get_subscription_count() >= 1,   # its own (time source detached)
                          what="the trajectory publisher")
@@ -574,7 +645,7 @@ def test_trajectory_restart_starts_again_from_the_current_time(config, node_proc
 
     # Fig. 3: dwell 0.1 s at 5 um, 51 ms up, dwell 0.2 s at 35 um (0.151 .. 0.351 s)
     assert tick(300_000_000) == (35e-6, 0.0)
-    assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
+    assert ros_probe.call(Trigger, RESTART, Trigger.Request()).success
     assert tick(300_400_000) == (5e-6, 0.0)           # 0.4 ms into the restarted trajectory
     stamp = got[-1].header.stamp
     assert (stamp.sec, stamp.nanosec) == (0, 300_400_000)   # stamped with the clock
@@ -588,8 +659,8 @@ class ClockDriver:
         from rosgraph_msgs.msg import Clock
         from trajectory_msgs.msg import JointTrajectory
         self.probe, self.Clock, self.got = probe, Clock, []
-        sub = probe.node.create_subscription(JointTrajectory, "/setpoint", self.got.append, 100)
-        self.pub = probe.node.create_publisher(Clock, "/clock", 10)
+        sub = probe.node.create_subscription(JointTrajectory, SETPOINT, self.got.append, 100)
+        self.pub = probe.node.create_publisher(Clock, names.CLOCK, 10)
         probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and self.pub.get_subscription_count() >= 1,
                          what="the trajectory publisher")
@@ -653,7 +724,7 @@ def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, nod
             traj.sample(seconds(t))
     # ~/restart: the points already out stay; the new trajectory starts at the first one not
     # out yet (off + 4T), so that point is sample(0) and the next one sample(T)
-    assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
+    assert ros_probe.call(Trigger, RESTART, Trigger.Request()).success
     stamps, new = drv.after(off + T, 1)
     assert stamps == [off + 4 * T]
     assert new[0].positions[0] == traj.sample(seconds(T))[0] == 5e-6
@@ -691,12 +762,12 @@ def test_clock_from_position_the_controller_takes_its_time_from_the_samples(conf
     def on(msg):
         if any(st.name.endswith("robust_adaptive_controller") for st in msg.status):
             stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
-    ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
+    ros_probe.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on, 10)
     loop = FakeLoop(ros_probe)
     loop.connect()
     # the controller is the only node here and its other endpoints are matched: a /clock
     # reader would be its time source's (node names may not be discovered yet: count them)
-    assert ros_probe.node.count_subscribers("/clock") == 0
+    assert ros_probe.node.count_subscribers(names.CLOCK) == 0
     for k in (2500, 2501):                   # 1.0 s and 1.0004 s of simulated time
         loop.sample(k, 5e-6, 6e-6)
     # a report sent before sample 2501 may still arrive after its answer (another topic):
@@ -715,10 +786,10 @@ def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
     node_procs(PLANT_MOD, *ros_args(config, "fs:=50.0"), name="plant")
     truth = []
     sub = ros_probe.node.create_subscription(
-        JointState, "/piezo_plant/ground_truth",
+        JointState, names.node_topic("", names.PLANT, names.GROUND_TRUTH),
         lambda m: truth.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
                                 dict(zip(m.name, m.position)))), 1000)
-    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    pub = ros_probe.node.create_publisher(Float64, names.topic("", names.VOLTAGE), 10)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and pub.get_subscription_count() >= 1, what="the plant")
 
@@ -730,7 +801,8 @@ def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
 
     drive_until(lambda g: g["x"] > 10e-6, "the stage to move")     # 60 V ~ 25 um
     n = len(truth)
-    assert ros_probe.call(Trigger, "/piezo_plant/reset", Trigger.Request()).success
+    reset = names.node_topic("", names.PLANT, names.RESET)
+    assert ros_probe.call(Trigger, reset, Trigger.Request()).success
     ros_probe.spin_until(lambda: len(truth) > n + 10, what="samples after the reset")
     after = [g for _, g in truth[n:]]
     rest = [g for g in after if g["x"] == 0.0 and g["x_dot"] == 0.0 and g["v_amp"] == 0.0
@@ -752,8 +824,8 @@ def test_the_plant_times_the_commands_that_answer_its_samples(config, node_procs
         for st_ in m.status:
             if st_.name.startswith("piezo_plant"):
                 diag.update({kv.key: kv.value for kv in st_.values})
-    ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
-    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    ros_probe.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on_diag, 100)
+    pub = ros_probe.node.create_publisher(Float64, names.topic("", names.VOLTAGE), 10)
     answer = [True]
     got = []
 
@@ -761,7 +833,8 @@ def test_the_plant_times_the_commands_that_answer_its_samples(config, node_procs
         got.append(m)
         if answer[0]:
             pub.publish(Float64(data=10.0))      # the answer, at once
-    sub = ros_probe.node.create_subscription(JointState, "/position", on_position, 100)
+    sub = ros_probe.node.create_subscription(JointState, names.topic("", names.POSITION),
+                                             on_position, 100)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and pub.get_subscription_count() >= 1, what="the plant")
     ros_probe.spin_until(lambda: int(diag.get("commands_before_next_sample", 0)) >= 30,
@@ -786,9 +859,9 @@ def test_a_non_finite_voltage_is_ignored_by_the_plant(config, node_procs, ros_pr
                        name="plant")
     truth = []
     sub = ros_probe.node.create_subscription(
-        JointState, "/piezo_plant/ground_truth",
+        JointState, names.node_topic("", names.PLANT, names.GROUND_TRUTH),
         lambda m: truth.append(dict(zip(m.name, m.position))), 1000)
-    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    pub = ros_probe.node.create_publisher(Float64, names.topic("", names.VOLTAGE), 10)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and pub.get_subscription_count() >= 1, what="the plant")
     pub.publish(Float64(data=50.0))
@@ -811,10 +884,10 @@ def test_a_command_timeout_ramps_the_plant_to_the_safe_voltage(config, node_proc
     node_procs(PLANT_MOD, *ros_args(config, "fs:=250.0"), name="plant")
     truth = []
     sub = ros_probe.node.create_subscription(
-        JointState, "/piezo_plant/ground_truth",
+        JointState, names.node_topic("", names.PLANT, names.GROUND_TRUTH),
         lambda m: truth.append(dict(zip(m.name, m.position),
                                     t=m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)), 1000)
-    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
+    pub = ros_probe.node.create_publisher(Float64, names.topic("", names.VOLTAGE), 10)
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and pub.get_subscription_count() >= 1, what="the plant")
 

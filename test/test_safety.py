@@ -46,7 +46,8 @@ from piezo_control.core.params import ParamError  # noqa: E402
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
 from piezo_control.core.timebase import seconds  # noqa: E402
 from piezo_control.core.trajectory import Trajectory  # noqa: E402
-from piezo_sim.graph.runner import lockstep_setpoints, recorded_counts  # noqa: E402
+from piezo_control.interfaces import messages  # noqa: E402
+from piezo_sim.graph.commands import lockstep_setpoints  # noqa: E402
 from piezo_sim.core.loop import Config, run  # noqa: E402
 from piezo_sim.core.plant import StageParams  # noqa: E402
 from piezo_sim.core.schema import PLANT as PLANT_SCHEMA  # noqa: E402
@@ -435,7 +436,7 @@ def test_one_set_of_decoding_rules_for_controller_graph_and_analysis():
     from piezo_control.analysis import analyze
     from piezo_control.interfaces import messages
     from piezo_control.nodes import controller as controller_node
-    from piezo_sim.graph import runner as graph
+    from piezo_sim.graph import collector as graph
     for mod in (controller_node, analyze, graph):
         assert mod.parse_setpoints is messages.parse_setpoints, mod.__name__
         assert mod.parse_position is messages.parse_position, mod.__name__
@@ -670,7 +671,7 @@ def test_in_lockstep_a_non_finite_voltage_still_answers_the_sample(node_procs, r
     # v_cmd at sample k is the command applied over [t_(k-1), t_k): the answer to sample k-1
     expected = [0.0, 10.0, 10.0, 10.0, 120.0, 120.0, 10.0]
     assert [abs(g["v_cmd"] - e) <= DAC_LSB for g, e in zip(truth, expected)] == [True] * steps
-    diag.wait(PLANT, lambda lv, m, v: m.startswith("done"), "the plant done")
+    diag.wait(PLANT, lambda lv, m, v: v["samples"] == str(steps), "the plant's last report")
     assert diag.value(PLANT, "bad_commands") == "3"
     assert diag.value(PLANT, "clamped_commands") == "1"
     assert_clean_exit(plant)
@@ -1503,13 +1504,13 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
     The plants start when every recorder is ready (a gate file). RSS of every node is read at
     ``warm`` samples (all axes) and when all are done; then every node must answer a
     GetParameters request, and the bags must hold every message."""
-    from std_msgs.msg import Bool
+    from std_msgs.msg import Bool, UInt64MultiArray
     from piezo_control.ros.support import latched_qos
     diag = Diag(ros_probe)
     gate = tmp_path / "gate"
     (tmp_path / "gated_plant.py").write_text(GATED_PLANT)
     procs = {}
-    ready, done = {}, {}
+    ready, done, recorded = {}, {}, {}
     for ns in AXES:
         remaps = [("__ns", f"/{ns}"), ("/clock", f"/{ns}/clock")]
         procs[f"{ns}/recorder"] = node_procs(
@@ -1531,6 +1532,9 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
         ros_probe.node.create_subscription(Bool, f"/{ns}/{PLANT}/done",
                                            lambda m, ns=ns: done.__setitem__(ns, m.data),
                                            latched_qos())
+        ros_probe.node.create_subscription(
+            UInt64MultiArray, f"/{ns}/recorder/recorded",
+            lambda m, ns=ns: recorded.__setitem__(ns, messages.recorded_counts(m)), latched_qos())
     ros_probe.spin_until(lambda: all(ready.get(ns) for ns in AXES), timeout=120,
                          what="every recorder ready")
     gate.write_text("go")
@@ -1550,7 +1554,8 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
         answers[name] = ros_probe.get_parameters(f"/{name}", ["use_sim_time"])["use_sim_time"]
     # the published counts, from each node's last report
     for ns in AXES:
-        diag.wait(f"{ns}/{PLANT}", lambda lv, m, v: m.startswith("done"), f"{ns} plant done")
+        diag.wait(f"{ns}/{PLANT}", lambda lv, m, v: v["samples"] == str(steps),
+                  f"{ns} plant's last report")
         diag.wait(f"{ns}/{CTRL}", lambda lv, m, v: v["samples"] == str(steps),
                   f"{ns} controller")
         # all the points of the run: a report from before the last batch would count short
@@ -1559,7 +1564,7 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
                   f"{ns} trajectory")
     published = {ns: {k: diag.latest[f"{ns}/{n}"][2] for k, n in (
         ("plant", PLANT), ("controller", CTRL), ("trajectory", TRAJ))} for ns in AXES}
-    # Stop the writers only once each recorder holds everything, as piezo_sim.graph.runner --record
+    # Stop the writers only once each recorder holds everything, as piezo_sim.graph --record
     # does: a recorder behind under this load (or awaiting a reliable repair) would otherwise
     # lose the tail for good (seen: the last 312 of 5000 samples of three topics).
     for ns in AXES:
@@ -1568,7 +1573,7 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
                 f"{PLANT}/ground_truth": steps, f"{CTRL}/state": steps, "voltage": steps,
                 "setpoint": int(pub["trajectory"]["messages"])}
         ros_probe.spin_until(lambda ns=ns, want=want: all(
-            recorded_counts(diag.latest, f"/{ns}").get(t, 0) >= n for t, n in want.items()),
+            recorded.get(ns, {}).get(t, 0) >= n for t, n in want.items()),
             60.0, f"{ns} recorder holding every message {want}")
     codes = {}
     for group in ([n for n in procs if not n.endswith("recorder")],

@@ -27,12 +27,15 @@ they are sent ahead) and ``/diagnostics``. The values come from
   ``timebase.lead_points_out``) are for samples that never come.
 * ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time (lockstep
   with a lead: from the first point not yet published; those already out stay).
+* ``~/origin`` (builtin_interfaces/Time, latched): the time origin of the trajectory in force,
+  published at start and on every ``~/restart`` (the Trigger reply's text is for people).
 * Parameter changes are validated like every node's; a new trajectory takes effect at the next
   ``~/restart`` (switching in the middle of a move would make the setpoint jump).
 """
 
 from __future__ import annotations
 
+from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -40,8 +43,8 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezo_control.ros.support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
-                                       SimClockFeed, guarded, loop_qos, main as run_main,
-                                       steady_clock)
+                                       SimClockFeed, guarded, latched_qos, loop_qos,
+                                       main as run_main, steady_clock)
 from piezo_control.core.schemas import TRAJECTORY, TRAJECTORY_NAMES
 from piezo_control.core.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
 
@@ -94,6 +97,8 @@ class TrajectoryNode(Node):
             self._timer = self.create_timer(seconds(self.period_ns), guarded(self, self._on_tick),
                                             clock=steady_clock())
         self.create_service(Trigger, "~/restart", guarded(self, self._srv_restart))
+        self.pub_origin = self.create_publisher(Time, "~/origin", latched_qos())
+        self._publish_origin()
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
         mode = "on /clock" if self.sync else f"{v['fs']:g} Hz timer"
         self.get_logger().info(
@@ -158,10 +163,17 @@ class TrajectoryNode(Node):
         else:
             now = self.get_clock().now().nanoseconds
         self.origin_ns = now
+        self._publish_origin()
         response.success = True
         response.message = f"restarted at t = {seconds(now):.9f} s ({self.traj.duration:g} s)"
         self.get_logger().info(response.message)
         return response
+
+    def _publish_origin(self) -> None:
+        """``~/origin`` (latched): the time origin of the trajectory in force."""
+        msg = Time()
+        set_stamp(msg, self.origin_ns)
+        self.pub_origin.publish(msg)
 
     def _report(self):
         rate = self._rate.rate()

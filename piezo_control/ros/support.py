@@ -38,10 +38,12 @@ In lockstep (sim time) the *writers* of all these topics are TRANSIENT_LOCAL, re
 loop stay VOLATILE (so a bag replay or any volatile publisher still matches them). Discovery on
 a loaded machine can lag by seconds, and an observer whose reader matched after the run started
 would otherwise miss its first samples for good; with transient-local writers it receives the
-last :data:`LOCKSTEP_HISTORY` samples (at least ``qos_depth``) on matching (the trajectory's
+last :data:`LOCKSTEP_HISTORY` samples (at least ``qos_depth``), none older than
+:data:`LOCKSTEP_LIFESPAN_S` (QoS lifespan), on matching (the trajectory's
 setpoints: that many points, in messages of ``points_per_message``); the graph runner asks
 for transient-local, so it loses nothing unless its discovery lags by that many samples.
-Volatile readers (``ros2 topic echo``, the loop itself) are unaffected: they never get history.
+Volatile readers (the loop itself) never get history; ``ros2 topic echo``, which asks for
+transient-local when every writer offers it, gets none older than the lifespan.
 
 Executor (:func:`make_executor`): the ``EventsExecutor`` where it imports, else the
 ``SingleThreadedExecutor`` (``PIEZO_EXECUTOR=single`` forces it). Measured here (2 cores, other
@@ -77,6 +79,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -99,6 +102,7 @@ ROS_OWN_PREFIXES = ("qos_overrides.",)
 
 OBSERVE_DEPTH = 100        # ~/state, ~/ground_truth: 40 ms of backlog at 2.5 kHz
 LOCKSTEP_HISTORY = 10000   # lockstep writers keep this many samples for late-matching observers
+LOCKSTEP_LIFESPAN_S = 10.0   # ... for this long at most (wall time): no stale sample after that
 SPIN_SLICE_S = 0.1         # how often the spin loop returns to Python (signals, rclpy.ok())
 EXIT_GUARD_S = 1.5         # a teardown that takes longer than this ends the process anyway
 
@@ -451,7 +455,7 @@ def loop_qos(reliability: str = "reliable", depth: int = 1, durable: bool = Fals
     if durable:
         depth = max(int(depth), -(-LOCKSTEP_HISTORY // int(samples_per_message)))
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=rel,
-                      durability=_durability(durable))
+                      durability=_durability(durable), lifespan=_lifespan(durable))
 
 
 def observe_qos(depth: int = OBSERVE_DEPTH, durable: bool = False) -> QoSProfile:
@@ -459,7 +463,13 @@ def observe_qos(depth: int = OBSERVE_DEPTH, durable: bool = False) -> QoSProfile
     if durable:
         depth = max(int(depth), LOCKSTEP_HISTORY)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
-                      reliability=ReliabilityPolicy.RELIABLE, durability=_durability(durable))
+                      reliability=ReliabilityPolicy.RELIABLE, durability=_durability(durable),
+                      lifespan=_lifespan(durable))
+
+
+def _lifespan(durable: bool) -> Duration:
+    """A lockstep writer's samples expire after :data:`LOCKSTEP_LIFESPAN_S`; others never."""
+    return Duration(seconds=LOCKSTEP_LIFESPAN_S) if durable else Duration()
 
 
 def latched_qos() -> QoSProfile:

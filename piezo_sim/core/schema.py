@@ -93,6 +93,9 @@ PLANT = Schema(
               low=0, high=1, read_only=True),
         Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
               high=2**62, read_only=True),
+        Param("exit_when_done", False, "steps > 0: end the process once the steps are done "
+              "(ros2 launch then shuts the loop down); false: stay up, ~/done true",
+              read_only=True),
         Param("command_timeout", 0.02, "real time: with no command for this long the plant "
               "ramps its voltage to safe_voltage (a dead controller must not hold the stage at a "
               "stale voltage)", "s", **_POS, high=60.0),

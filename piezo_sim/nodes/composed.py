@@ -5,7 +5,7 @@
     piezo_loop --ros-args --params-file config/paper.yaml --params-file lockstep.yaml \\
         -r __ns:=/x -r /clock:=/x/clock -p use_sim_time:=true                   # lockstep
 
-with ``lockstep.yaml`` holding each node's lockstep parameters (``piezo_sim.graph.runner``'s
+with ``lockstep.yaml`` holding each node's lockstep parameters (``piezo_sim.graph.commands``'s
 ``lockstep_params``; ``python -m piezo_sim.graph --composed`` writes and uses one)::
 
     /**/piezo_plant: {ros__parameters: {lockstep: true, steps: 1506}}
@@ -40,7 +40,7 @@ import sys
 from piezo_control.nodes.controller import NODE_NAME as CONTROLLER_NAME, ControllerNode
 from piezo_control.ros.support import StartupError, main as run_main
 from piezo_control.nodes.trajectory import NODE_NAME as TRAJECTORY_NAME, TrajectoryNode
-from piezo_sim.graph.runner import COMPOSED_NAME as PROCESS_NAME   # the runner's name for it too
+from piezo_control.interfaces.names import COMPOSED as PROCESS_NAME
 from piezo_sim.nodes.plant import NODE_NAME as PLANT_NAME, PlantNode
 
 # Built in this order: the plant last, as the graph starts it last (it samples at once;

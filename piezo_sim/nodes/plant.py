@@ -41,7 +41,8 @@ answers a repeated stamp again) and, if that happened, the plant waits :data:`QU
 first answer so that the answers to the copies cannot be taken for the answer to sample 1.
 A missing answer after ``lockstep_timeout`` (wall time)
 is an ERROR on ``/diagnostics``; the plant keeps waiting (timers and services keep running: no
-blocking wait anywhere). ``steps`` > 0 stops after that many samples and sets ``~/done``.
+blocking wait anywhere). ``steps`` > 0 stops after that many samples and sets ``~/done``; with
+``exit_when_done`` the process then ends with code 0 (``ros2 launch`` shuts the loop down).
 
 Command timing (real time, on ``/diagnostics``): the first command that arrives after a sample
 is taken as its answer, and its arrival minus the instant the sample was published (both node
@@ -89,6 +90,7 @@ TRUTH_FROM_STAGE = GROUND_TRUTH_NAMES[:-1]      # Stage.ground_truth() keys; the
 LOCKSTEP_SETTLE_S = 0.5      # after the loop is connected, before sample 0 (endpoint matching)
 GATE_PERIOD_S = 0.02
 RESEND_S = 1.0               # lockstep: sample 0 unanswered this long -> /clock and position again
+EXIT_DELAY_S = 0.5           # exit_when_done: ~/done and the last report leave before the exit
 QUIET_S = 1.0                # after a resend: answers to the duplicates are let pass this long
 
 
@@ -105,6 +107,7 @@ class PlantNode(Node):
         self.T = seconds(self.period_ns)
         self.lockstep = v["lockstep"]
         self.steps = v["steps"]
+        self.exit_when_done = v["exit_when_done"]
         self.delay = v["command_delay_samples"]
         self._pending_stage = None
         self._reset_requested = False
@@ -219,6 +222,14 @@ class PlantNode(Node):
             f"{self.samples} samples done (steps={self.steps}) in {wall:.3f} s wall"
             + (f", {self.samples / wall:.0f} samples/s" if wall > 0 else ""))
         self.diagnostics.publish()
+        if self.exit_when_done:   # a finite run is over: so is the process, with code 0
+            self._exit_timer = self.create_timer(
+                EXIT_DELAY_S, guarded(self, self._end_process), clock=steady_clock())
+
+    def _end_process(self) -> None:
+        self._exit_timer.cancel()
+        self.get_logger().info("exit_when_done: ending the process")
+        self.context.try_shutdown()
 
     # -- commands -----------------------------------------------------------------------------
     def _command(self, value: float) -> float:
