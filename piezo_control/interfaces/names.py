@@ -32,6 +32,7 @@ RECORDED_COUNTS = "recorded"     # the recorder's messages written per topic, UI
 RESET = "reset"                  # std_srvs/Trigger (controller, plant)
 ENABLE = "enable"                # std_srvs/SetBool (controller)
 RESTART = "restart"              # std_srvs/Trigger (trajectory)
+ORIGIN = "origin"                # the trajectory's time origin, builtin_interfaces/Time, latched
 
 
 def private(name: str) -> str:
