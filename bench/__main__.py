@@ -60,7 +60,7 @@ def _tune_check(stored: dict, log) -> dict:
                       "worst_margin_ratio": feas[1], "reason": feas[2],
                       "check_stability_ok": None}
         if which in tune.LAWS:
-            from piezo_control.core.law import check_stability
+            from piezo_control.core.stability import check_stability
             rep = check_stability(gains, 0.105, 3000.0, 2e6)
             out[which]["check_stability_ok"] = rep.ok
             out[which]["check_stability"] = str(rep)

@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 from bench.common import evaluate
-from piezo_control.core.law import check_stability
+from piezo_control.core.stability import check_stability
 from piezo_sim.core.plant import StageParams
 
 NOMINAL = StageParams()

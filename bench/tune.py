@@ -53,7 +53,8 @@ import numpy as np
 
 from bench.common import (TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML, TUNED_PID_FF_YAML,
                           TUNED_PID_YAML, Candidate, evaluate, machine)
-from piezo_control.core.law import Gains, check_stability
+from piezo_control.core.law import Gains
+from piezo_control.core.stability import check_stability
 from piezo_control.core.pid import PidGains
 from piezo_sim.core.plant import StageParams
 

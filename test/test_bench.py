@@ -118,7 +118,7 @@ def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
     # bench.tune: constraint 3 ((32)/(34), m* > 0 at the nominal plant) is law_proof's only
     sys.path.insert(0, REPO)
     from bench import common, tune
-    from piezo_control.core.law import check_stability
+    from piezo_control.core.stability import check_stability
     law = common.load_tuned_law(common.TUNED_LAW_YAML)
     proof = common.load_tuned_law(common.TUNED_LAW_PROOF_YAML)
     assert not check_stability(law, 0.105, 3000.0, 2e6).ok       # the stored sets as stated

@@ -13,9 +13,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from piezo_control.core import law
-from piezo_control.core.law import (TERM_NAMES, GainError, Gains, RobustAdaptiveController,
-                               check_stability, lyapunov, rho, s, s_dot, sat, sigma, sign,
-                               varrho, x_eq_ddot)
+from piezo_control.core.law import (TERM_NAMES, Gains, RobustAdaptiveController, rho, s, s_dot,
+                                    sat, sigma, sign, varrho, x_eq_ddot)
+from piezo_control.core.rules import ParamError
+from piezo_control.core.stability import check_stability, lyapunov
 from piezo_control.core.velocity import FilteredDifference
 
 T = 4e-4
@@ -494,7 +495,7 @@ def test_set_enabled_rejects_bad_safe_voltage():
 # ==== Gains validation =========================================================================
 
 def test_gain_error_message_exact():
-    with pytest.raises(GainError) as e:
+    with pytest.raises(ParamError) as e:
         Gains(alpha=-1)
     assert str(e.value) == "alpha=-1.0: must be > 0"
     assert (e.value.name, e.value.value, e.value.rule) == ("alpha", -1.0, "must be > 0")
@@ -503,7 +504,7 @@ def test_gain_error_message_exact():
 
 def test_eq20_d_rule_message_exact():
     # d >= delta_v_hd + epsilon_robust = 30 + 1 = 31
-    with pytest.raises(GainError) as e:
+    with pytest.raises(ParamError) as e:
         Gains(d=20.0)
     assert str(e.value) == "d=20.0: must be >= delta_v_hd + epsilon_robust = 31.0 (eq. 20)"
     Gains(d=31.0)                  # the boundary is allowed
@@ -524,8 +525,8 @@ def test_eq20_d_rule_message_exact():
     ({"k_p": math.nan}, "k_p", "k_p=nan: must be finite"),
     ({"f_e": math.inf}, "f_e", "f_e=inf: must be finite"),
     ({"K_inv": (math.inf, 1.0, 1.0, 1.0)}, "K_inv", "K_inv[0]=inf: must be finite"),
-    ({"k_v": "200"}, "k_v", "k_v='200': must be a number"),
-    ({"k_p": True}, "k_p", "must be a number"),
+    ({"k_v": "200"}, "k_v", "k_v='200': must be a real number"),
+    ({"k_p": True}, "k_p", "must be a real number"),
     ({"delta_v_hd": -1.0}, "delta_v_hd", "delta_v_hd=-1.0: must be >= 0"),
     ({"v_min": 120.0, "v_max": 100.0}, "v_min", "v_min=120.0: must be < v_max = 100.0"),
     ({"v_min": 5.0, "v_max": 5.0}, "v_min", "must be < v_max"),
@@ -544,7 +545,7 @@ def test_eq20_d_rule_message_exact():
     ({"robust": None}, "robust", "must be a bool"),
 ])
 def test_validation_rules_name_the_parameter(kwargs, name, fragment):
-    with pytest.raises(GainError) as e:
+    with pytest.raises(ParamError) as e:
         Gains(**kwargs)
     assert e.value.name == name
     assert fragment in str(e.value)

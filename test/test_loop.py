@@ -8,7 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from piezo_control.core.law import RobustAdaptiveController, lyapunov, sigma
+from piezo_control.core.law import RobustAdaptiveController, sigma
+from piezo_control.core.stability import lyapunov
 from piezo_control.core.metrics import PAPER_MAX_ERROR_MOTION_M, PAPER_MAX_ERROR_STEADY_M
 from piezo_sim.core.loop import Config, run
 
@@ -98,7 +99,7 @@ def ideal_runs():
 
 
 def test_default_stage_meets_the_theorems_conditions():
-    from piezo_control.core.law import check_stability
+    from piezo_control.core.stability import check_stability
     c = _ideal(100_000.0)
     report = check_stability(c.gains, c.stage.m, c.stage.b, c.stage.k)
     assert report.ok, str(report)

@@ -1,30 +1,27 @@
 """The robust adaptive motion-tracking law of the paper, eqs. (3)-(20), (45), (46).
 
-Notation follows the paper (symbols in the docstrings, ASCII names in the code):
-
-* e_p = x - x_d, e_p_dot = x_dot_hat - x_d_dot (x_dot_hat from a ``velocity`` estimator);
-* rho (3), s = d rho/d e_p (4), varrho = d s/d e_p (5), s_dot = varrho e_p_dot (6);
-* sigma = e_p_dot + alpha s(e_p) (14), x_eq_ddot = x_d_ddot - alpha s_dot (19);
-* x_d = [x_d_ddot, x_d_dot, x_d, 1]^T, phi_hat = [m*_hat, b_hat, k_hat, v_dc_hat]^T (12);
-  adaptation d phi_hat/dt = -K^-1 x_d sigma (13); v_hat_in = x_d^T phi_hat (15);
-* output (46): v_in = -k_p e_p - k_v e_p_dot + v_hat_in + f_e + m_eq x_eq_ddot - k_s sigma
-  - d sat(sigma/Delta), with sat of (45); ``switching="sign"`` uses sigma/|sigma| instead (18).
-
-Beyond the paper (which never saturates in its run): output limits with adaptation anti-windup
-and a projection of phi_hat onto a box; both leave an unsaturated, in-bounds run unchanged.
-
-No ROS import, no numpy in the per-sample path: Python floats and ``math`` only.
+``RobustAdaptiveController.update(t, x, x_d, x_d_dot, x_d_ddot)`` returns the voltage v_in of
+eq. (46) (of eq. 18 with ``switching="sign"``) for one position sample, adapting phi_hat by
+eq. (13); ``Gains`` holds and validates its settings, the paper's Section VI values by default.
+The module also gives the paper's functions rho (3), s (4), varrho (5), s_dot (6), sigma (14),
+x_eq_ddot (19) and sat (45) on their own. Beyond the paper, the output is clamped to
+[v_min, v_max] with adaptation anti-windup and phi_hat is projected onto a box; both leave an
+unsaturated, in-bounds run unchanged. The per-sample template (input checks, velocity
+estimate, commit or undo) is the shared ``controller.Controller``; the stability conditions
+(32)/(34) are in ``stability.py``. No ROS; Python floats and ``math`` only per sample.
 """
 
 from __future__ import annotations
 
 import math
-import numbers
-from dataclasses import dataclass, field, fields
-from typing import NamedTuple
+from dataclasses import dataclass, fields
 
-from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
-                                    make_velocity_estimator)
+from piezo_control.core.controller import Controller
+from piezo_control.core.rules import (NONNEGATIVE, POSITIVE, ParamError, check_bounds, one_of,
+                                      real, sequence)
+from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, check_alpha_beta,
+                                         estimator_settings, make_velocity_estimator)
+
 
 # --------------------------------------------------------------------------------------------
 # The special positive definite function and the switching function, eqs. (3)-(6), (14), (19)
@@ -92,41 +89,19 @@ def sign(z: float) -> float:
 # Gains
 # --------------------------------------------------------------------------------------------
 
+SWITCHING = ("sat", "sign")
 
-class GainError(ValueError):
-    """A bad gain: ``.name`` (the Gains field), ``.value`` (offending value), ``.rule``.
-
-    ``.index`` is the element index for the array gains (else None). The message reads
-    ``name=value: rule`` (``name[i]=value: rule`` for an element), e.g. ``alpha=-1.0: must be > 0``.
-    """
-
-    def __init__(self, name: str, value, rule: str, index: int | None = None):
-        self.name = name
-        self.value = value
-        self.rule = rule
-        self.index = index
-        label = name if index is None else f"{name}[{index}]"
-        super().__init__(f"{label}={value!r}: {rule}")
-
+#: the single-value bound of each gain, written once: ``Gains`` checks it and the controller
+#: node's schema declares it (``schemas.py``)
+GAIN_BOUNDS = {name: POSITIVE for name in ("epsilon", "alpha", "m_eq", "boundary_layer",
+                                           "epsilon_robust", "k_s", "velocity_cutoff_hz",
+                                           "K_inv")}   # K_inv > 0: K positive definite, eq. 13
+GAIN_BOUNDS["delta_v_hd"] = NONNEGATIVE   # a bound on |v_hd|, eq. 16
 
 _FLOAT_FIELDS = ("k_p", "k_v", "epsilon", "alpha", "m_eq", "boundary_layer", "delta_v_hd",
                  "epsilon_robust", "d", "k_s", "f_e", "v_min", "v_max", "velocity_cutoff_hz")
-_POSITIVE_FIELDS = ("epsilon", "alpha", "m_eq", "boundary_layer", "epsilon_robust", "k_s",
-                    "velocity_cutoff_hz")
-_VECTOR_FIELDS = {"K_inv": 4, "phi_hat_0": 4, "phi_hat_min": 4, "phi_hat_max": 4,
-                  "alpha_beta": 2}
+_VECTOR_FIELDS = {"K_inv": 4, "phi_hat_0": 4, "phi_hat_min": 4, "phi_hat_max": 4}
 _BOOL_FIELDS = ("anti_windup", "adaptation", "robust")
-SWITCHING = ("sat", "sign")
-
-
-def _as_float(name: str, value, index: int | None = None) -> float:
-    # bool is an int subclass but a bool where a number is expected is a configuration mistake.
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise GainError(name, value, "must be a number", index)
-    v = float(value)
-    if not math.isfinite(v):
-        raise GainError(name, v, "must be finite", index)
-    return v
 
 
 @dataclass(frozen=True)
@@ -135,19 +110,20 @@ class Gains:
 
     Ints are accepted where floats are expected (converted); the arrays accept tuples or lists
     and are stored as tuples of float. ``__post_init__`` validates everything and raises
-    ``GainError`` naming the parameter, value and rule:
+    ``ParamError`` naming the parameter (and element index), value and rule:
 
     * every number finite;
-    * ``alpha, epsilon, boundary_layer, m_eq, k_s, epsilon_robust, velocity_cutoff_hz > 0``
-      and every ``K_inv`` entry > 0 (K positive definite, eq. 13);
-    * ``delta_v_hd >= 0`` (a bound on |v_hd|, eq. 16) and ``d >= delta_v_hd + epsilon_robust``
-      (eq. 20);
+    * the bounds of ``GAIN_BOUNDS``: ``alpha, epsilon, boundary_layer, m_eq, k_s,
+      epsilon_robust, velocity_cutoff_hz > 0``, every ``K_inv`` entry > 0 (K positive definite,
+      eq. 13), ``delta_v_hd >= 0`` (a bound on |v_hd|, eq. 16);
+    * ``d >= delta_v_hd + epsilon_robust`` (eq. 20);
     * ``v_min < v_max``; ``phi_hat_min <= phi_hat_max`` element-wise and ``phi_hat_0`` inside;
     * ``switching`` in ``("sat", "sign")``, ``velocity_estimator`` in ``VELOCITY_ESTIMATORS``;
-    * ``alpha_beta = (a, b)`` with ``0 < a < 2``, ``0 < b < 4 - 2a`` (tracker stability);
+    * ``alpha_beta`` stable for the tracker (``velocity.check_alpha_beta``);
     * ``anti_windup, adaptation, robust`` are bools.
 
-    The gains k_p, k_v themselves are not restricted here; ``check_stability`` tests (32), (34).
+    The gains k_p, k_v themselves are not restricted here; ``stability.check_stability`` tests
+    (32), (34).
     """
 
     k_p: float = 5000.0           # V/m
@@ -178,51 +154,36 @@ class Gains:
     def __post_init__(self):
         put = object.__setattr__   # frozen: normalise types in place once
         for name in _FLOAT_FIELDS:
-            put(self, name, _as_float(name, getattr(self, name)))
+            put(self, name, real(name, getattr(self, name)))
         for name, n in _VECTOR_FIELDS.items():
-            value = getattr(self, name)
-            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-                raise GainError(name, value, f"must be a sequence of {n} numbers")
-            if len(value) != n:
-                raise GainError(name, value, f"must have {n} elements, got {len(value)}")
-            put(self, name, tuple(_as_float(name, v, i) for i, v in enumerate(value)))
+            put(self, name, sequence(name, getattr(self, name), n))
+        put(self, "alpha_beta", check_alpha_beta("alpha_beta", self.alpha_beta))
         for name in _BOOL_FIELDS:
             value = getattr(self, name)
             if not isinstance(value, bool):
-                raise GainError(name, value, "must be a bool")
-        for name in _POSITIVE_FIELDS:
+                raise ParamError(name, value, "must be a bool")
+        for name, bound in GAIN_BOUNDS.items():
             value = getattr(self, name)
-            if not value > 0.0:
-                raise GainError(name, value, "must be > 0")
-        for i, v in enumerate(self.K_inv):
-            if not v > 0.0:
-                raise GainError("K_inv", v, "must be > 0 (K positive definite, eq. 13)", i)
-        if not self.delta_v_hd >= 0.0:
-            raise GainError("delta_v_hd", self.delta_v_hd, "must be >= 0 (bound on |v_hd|, eq. 16)")
+            if isinstance(value, tuple):
+                for i, v in enumerate(value):
+                    check_bounds(name, v, **bound, index=i)
+            else:
+                check_bounds(name, value, **bound)
         bound = self.delta_v_hd + self.epsilon_robust
         if not self.d >= bound:
-            raise GainError("d", self.d, f"must be >= delta_v_hd + epsilon_robust = {bound!r} "
-                            "(eq. 20)")
+            raise ParamError("d", self.d, f"must be >= delta_v_hd + epsilon_robust = {bound!r} "
+                             "(eq. 20)")
         if not self.v_min < self.v_max:
-            raise GainError("v_min", self.v_min, f"must be < v_max = {self.v_max!r}")
+            raise ParamError("v_min", self.v_min, f"must be < v_max = {self.v_max!r}")
         for i, (lo, hi) in enumerate(zip(self.phi_hat_min, self.phi_hat_max)):
             if not lo <= hi:
-                raise GainError("phi_hat_min", lo, f"must be <= phi_hat_max[{i}] = {hi!r}", i)
+                raise ParamError("phi_hat_min", lo, f"must be <= phi_hat_max[{i}] = {hi!r}", i)
         for i, (v, lo, hi) in enumerate(zip(self.phi_hat_0, self.phi_hat_min, self.phi_hat_max)):
             if not lo <= v <= hi:
-                raise GainError("phi_hat_0", v, f"must be within [phi_hat_min[{i}], "
-                                f"phi_hat_max[{i}]] = [{lo!r}, {hi!r}]", i)
-        if self.switching not in SWITCHING:
-            raise GainError("switching", self.switching, f"must be one of {SWITCHING}")
-        if self.velocity_estimator not in VELOCITY_ESTIMATORS:
-            raise GainError("velocity_estimator", self.velocity_estimator,
-                            f"must be one of {VELOCITY_ESTIMATORS}")
-        a, b = self.alpha_beta
-        if not 0.0 < a < 2.0:
-            raise GainError("alpha_beta", a, "must be in (0, 2) (alpha-beta stability)", 0)
-        if not 0.0 < b < 4.0 - 2.0 * a:
-            raise GainError("alpha_beta", b, f"must be in (0, 4 - 2*alpha_beta[0]) = "
-                            f"(0, {4.0 - 2.0 * a!r}) (alpha-beta stability)", 1)
+                raise ParamError("phi_hat_0", v, f"must be within [phi_hat_min[{i}], "
+                                 f"phi_hat_max[{i}]] = [{lo!r}, {hi!r}]", i)
+        one_of("switching", self.switching, SWITCHING)
+        one_of("velocity_estimator", self.velocity_estimator, VELOCITY_ESTIMATORS)
 
     def velocity_settings(self) -> tuple:
         """The settings that define the velocity estimator (a change means a new estimator)."""
@@ -237,7 +198,6 @@ class Gains:
 
 
 GAIN_FIELDS = tuple(f.name for f in fields(Gains))
-
 # --------------------------------------------------------------------------------------------
 # The controller
 # --------------------------------------------------------------------------------------------
@@ -272,72 +232,7 @@ TERM_NAMES = tuple(name for name, _, _ in TERM_DOCS)
 _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)
 
 
-class ControllerOutput:
-    """What the law and the PID baseline (``piezo_control.core.pid``) share: the disable/enable
-    switch with its safe voltage and bumpless re-enable, and the accessors of the last sample.
-    Subclasses hold the slots (``_enabled``, ``_bump``, ``_safe``, ``_vmin``, ``_vmax``,
-    ``_gains``, ``_est`` and one ``_T_<name>`` per entry of ``TERM_NAMES``)."""
-
-    __slots__ = ()
-    TERM_NAMES: tuple = ()
-    _TERM_SLOTS: tuple = ()
-
-    def set_enabled(self, enabled: bool, safe_voltage: float = 0.0) -> None:
-        """Disable (update() returns ``safe_voltage``; the integrating state -- the law's
-        phi_hat, the PID's integral term -- frozen; estimator and terms still evaluated) or
-        re-enable.
-
-        Re-enabling is bumpless: at the first update after it, the integrating state (the
-        law's phi_hat_dc, the PID's integral term) is shifted so that the output equals the
-        last applied output (the safe voltage), and the controller continues from there.
-        """
-        if enabled:
-            if not self._enabled:
-                self._enabled = True
-                self._bump = True
-            return
-        if isinstance(safe_voltage, bool) or not isinstance(safe_voltage, numbers.Real):
-            raise ValueError(f"safe_voltage={safe_voltage!r}: must be a number")
-        sv = float(safe_voltage)
-        if not (math.isfinite(sv) and self._vmin <= sv <= self._vmax):
-            raise ValueError(f"safe_voltage={sv!r}: must be finite and within [v_min, v_max] = "
-                             f"[{self._vmin!r}, {self._vmax!r}]")
-        self._enabled = False
-        self._bump = False
-        self._safe = sv
-        self._T_v_in = sv
-        self._T_saturated = 0
-
-    @property
-    def gains(self):
-        return self._gains
-
-    @property
-    def last_output(self) -> float:
-        """The last returned (applied) voltage."""
-        return self._T_v_in
-
-    @property
-    def enabled(self) -> bool:
-        return self._enabled
-
-    @property
-    def velocity_estimator(self):
-        return self._est
-
-    def terms(self) -> dict:
-        """Every term of the last update, in ``TERM_NAMES`` order (built on request).
-
-        ``v_in_unsat`` is the controller's value before the limits, ``v_in`` the returned
-        voltage (the clamped value, or the safe voltage while disabled), ``saturated`` -1/0/+1
-        for clamped at v_min / not clamped / clamped at v_max. While disabled the other terms
-        are still evaluated (the integrating state frozen).
-        """
-        return {name: getattr(self, slot) for name, slot in zip(self.TERM_NAMES,
-                                                                self._TERM_SLOTS)}
-
-
-class RobustAdaptiveController(ControllerOutput):
+class RobustAdaptiveController(Controller):
     """The paper's law (46) (or (18) with ``switching="sign"``) with adaptation (13), (15).
 
     ``update(t, x, x_d, x_d_dot, x_d_ddot)`` takes the sample instant ``t`` (s, from
@@ -363,32 +258,20 @@ class RobustAdaptiveController(ControllerOutput):
     phi_hat_dc shifts of a bumpless transfer); ``robust=False`` removes the d term (d = 0).
     """
 
+    GAINS = Gains
     TERM_NAMES = TERM_NAMES
     _TERM_SLOTS = _TERM_SLOTS
 
     __slots__ = (
-        "_gains", "_est", "_est_settings",
         # constants from the gains (_precompute)
-        "_kp", "_kv", "_eps", "_alpha", "_meq", "_inv_delta", "_d", "_ks", "_fe", "_vmin",
-        "_vmax", "_K0", "_K1", "_K2", "_K3", "_lo0", "_lo1", "_lo2", "_lo3", "_hi0", "_hi1",
+        "_kp", "_kv", "_eps", "_alpha", "_meq", "_inv_delta", "_d", "_ks", "_fe",
+        "_K0", "_K1", "_K2", "_K3", "_lo0", "_lo1", "_lo2", "_lo3", "_hi0", "_hi1",
         "_hi2", "_hi3", "_adapt", "_aw", "_sign",
-        # state
-        "_t", "_p0", "_p1", "_p2", "_p3", "_enabled", "_safe", "_bump",
-        "_x", "_xd", "_xd_dot", "_xd_ddot",
+        # state: phi_hat
+        "_p0", "_p1", "_p2", "_p3",
     ) + _TERM_SLOTS
 
-    def __init__(self, gains: Gains = Gains()):
-        if not isinstance(gains, Gains):
-            raise TypeError(f"gains must be a Gains, got {type(gains).__name__}")
-        self._gains = gains
-        self._precompute()
-        self._est = gains.make_velocity_estimator()
-        self._est_settings = gains.velocity_settings()
-        self._enabled = True
-        self._safe = 0.0
-        self.reset()
-
-    # ---- configuration ---------------------------------------------------------------------
+    # ---- the hooks of Controller -------------------------------------------------------------
 
     def _precompute(self) -> None:
         """Per-gain constants of the hot path (called at init and by set_gains)."""
@@ -413,100 +296,28 @@ class RobustAdaptiveController(ControllerOutput):
         self._p2 = min(max(self._p2, self._lo2), self._hi2)
         self._p3 = min(max(self._p3, self._lo3), self._hi3)
 
-    def reset(self) -> None:
-        """phi_hat back to phi_hat(0); estimator and history cleared (next update is a first).
-
-        The enabled/disabled mode is kept. The last output becomes 0 V clamped into the limits
-        (the safe voltage while disabled); every term is 0.
-        """
+    def _reset_state(self) -> None:
+        """phi_hat back to phi_hat(0)."""
         self._p0, self._p1, self._p2, self._p3 = self._gains.phi_hat_0
-        self._est.reset()
-        self._t = None
-        self._bump = False
-        self._x = self._xd = self._xd_dot = self._xd_ddot = 0.0
-        for name in _TERM_SLOTS:
-            setattr(self, name, 0.0)
-        self._T_saturated = 0
-        self._store_phi_terms()
-        self._T_v_in = self._safe if not self._enabled else min(max(0.0, self._vmin), self._vmax)
 
-    def _store_phi_terms(self) -> None:
+    def _state_terms(self) -> None:
         self._T_phi_hat_m, self._T_phi_hat_b = self._p0, self._p1
         self._T_phi_hat_k, self._T_phi_hat_dc = self._p2, self._p3
 
-    def set_gains(self, gains: Gains, bumpless: bool = True) -> None:
-        """Replace the gains.
-
-        The velocity estimator is re-created only if its settings changed (primed with the last
-        sample and velocity estimate, so the next estimate is not a first-call 0). phi_hat is
-        kept (projected onto the new bounds; before any update it becomes the new phi_hat(0)).
-        After a first update the terms are re-evaluated at the last state with the new gains;
-        with ``bumpless`` phi_hat_dc is shifted so that this output equals the last applied
-        output (clamped into the new limits) -- exact unless the projection bounds of phi_hat_dc
-        stop the shift.
-        """
-        if not isinstance(gains, Gains):
-            raise TypeError(f"gains must be a Gains, got {type(gains).__name__}")
-        settings = gains.velocity_settings()
-        if settings != self._est_settings:
-            est = gains.make_velocity_estimator()
-            if self._t is not None:
-                est.prime(self._t, self._x, self._T_x_dot_hat)
-            self._est = est
-            self._est_settings = settings
-        self._gains = gains
-        self._precompute()
-        if self._t is None:
-            self._p0, self._p1, self._p2, self._p3 = gains.phi_hat_0
-            self._store_phi_terms()
-            if self._enabled:
-                self._T_v_in = min(max(self._T_v_in, self._vmin), self._vmax)
-            return
-        self._project()
-        target = None
-        if bumpless and self._enabled:
-            target = min(max(self._T_v_in, self._vmin), self._vmax)
-        v = self._compute(self._x, self._xd, self._xd_dot, self._xd_ddot, self._T_x_dot_hat,
-                          0.0, target)
-        if v is None:
-            raise ValueError("set_gains: the new gains overflow at the last state")
-
-    # ---- accessors (the rest: ControllerOutput) ------------------------------------------
+    def _fit_state(self, fresh: bool) -> None:
+        """New gains: before any update phi_hat becomes the new phi_hat(0); after one, phi_hat
+        is kept, projected onto the new bounds."""
+        if fresh:
+            self._reset_state()
+        else:
+            self._project()
 
     @property
     def phi_hat(self) -> tuple:
         """phi_hat = (m*_hat, b_hat, k_hat, v_dc_hat), eq. (12)."""
         return (self._p0, self._p1, self._p2, self._p3)
 
-    # ---- per sample ------------------------------------------------------------------------
-
-    def update(self, t: float, x: float, x_d: float, x_d_dot: float, x_d_ddot: float) -> float:
-        """One sample of the law; returns v_in (V), clamped to [v_min, v_max]. See the class."""
-        c = t + x + x_d + x_d_dot + x_d_ddot
-        if c - c != 0.0:           # a NaN or inf somewhere (or an overflowing sum)
-            _check_finite(t=t, x=x, x_d=x_d, x_d_dot=x_d_dot, x_d_ddot=x_d_ddot)
-        t_prev = self._t
-        if t_prev is None:
-            dt = 0.0               # first call: no step to integrate over
-        else:
-            dt = t - t_prev
-            if not dt > 0.0:
-                if dt == 0.0:
-                    return self._T_v_in
-                raise ValueError(f"t={t!r}: must be >= previous sample time {t_prev!r} "
-                                 f"(dt={dt!r} < 0); state unchanged")
-        est = self._est
-        x_dot_hat = est.update(t, x)
-        v = self._compute(x, x_d, x_d_dot, x_d_ddot, x_dot_hat, dt,
-                          self._T_v_in if self._bump else None)
-        if v is None:
-            est.undo()
-            raise ValueError(f"update(t={t!r}, x={x!r}, x_d={x_d!r}, x_d_dot={x_d_dot!r}, "
-                             f"x_d_ddot={x_d_ddot!r}): numerical overflow; state unchanged")
-        self._t = t
-        self._bump = False
-        self._x, self._xd, self._xd_dot, self._xd_ddot = x, x_d, x_d_dot, x_d_ddot
-        return v
+    # ---- per sample (the template: Controller.update) ----------------------------------------
 
     def _compute(self, x, x_d, x_d_dot, x_d_ddot, x_dot_hat, dt, target):
         """The law at one state; commits phi_hat and the terms and returns v_in, or returns
@@ -602,85 +413,3 @@ class RobustAdaptiveController(ControllerOutput):
         self._T_v_eq, self._T_v_s, self._T_v_d = v_eq, v_s, v_d
         self._T_v_in_unsat, self._T_v_in, self._T_saturated = v_unsat, v, satd
         return v
-
-
-def _check_finite(**values) -> None:
-    """Raise ValueError naming the first non-finite input (slow path only)."""
-    for name, v in values.items():
-        if not math.isfinite(v):
-            raise ValueError(f"{name}={v!r}: must be finite; state unchanged")
-
-
-# --------------------------------------------------------------------------------------------
-# Stability conditions (32), (34) and the Lyapunov functions (31)/(28), (35), (39)
-# --------------------------------------------------------------------------------------------
-
-
-class Condition(NamedTuple):
-    """One inequality ``lhs > rhs``; ``margin = lhs - rhs``."""
-    label: str
-    lhs: float
-    rhs: float
-    margin: float
-    ok: bool
-
-
-@dataclass
-class StabilityReport:
-    """Result of ``check_stability``: ``ok`` iff every condition holds."""
-    ok: bool
-    conditions: list = field(default_factory=list)
-
-    def failures(self) -> list:
-        """The conditions that do not hold."""
-        return [c for c in self.conditions if not c.ok]
-
-    def __str__(self) -> str:
-        lines = ["stability conditions (32), (34): " + ("all hold" if self.ok else
-                 f"{len(self.failures())} FAIL")]
-        for c in self.conditions:
-            lines.append(f"  [{'ok' if c.ok else 'FAIL'}] {c.label}: {c.lhs:.6g} > {c.rhs:.6g} "
-                         f"(margin {c.margin:+.6g})")
-        return "\n".join(lines)
-
-
-def check_stability(gains: Gains, m_hat: float, b_hat: float, k_hat: float) -> StabilityReport:
-    """The proof's gain conditions for a plant estimate (m_hat, b_hat, k_hat), m* = m_hat - m_eq:
-
-    * (32a) ``k_p > 2 alpha^2 m* / epsilon^2 - k``, (32b) ``k_v > -b`` (u1 of (31) pos. definite);
-    * (34a) ``k_p > -k``, (34b) ``k_v > alpha m* / |epsilon| - b`` (w of (33) pos. definite);
-    * ``m* > 0``: u1 (31) is positive definite only then (its [e_p_dot + 2 alpha s]^2 term).
-    """
-    m_hat = _as_float("m_hat", m_hat)
-    b_hat = _as_float("b_hat", b_hat)
-    k_hat = _as_float("k_hat", k_hat)
-    g = gains
-    m_star = m_hat - g.m_eq
-    rows = [
-        ("(32a) k_p > 2 alpha^2 m*/epsilon^2 - k", g.k_p,
-         2.0 * g.alpha ** 2 * m_star / g.epsilon ** 2 - k_hat),
-        ("(32b) k_v > -b", g.k_v, 0.0 - b_hat),
-        ("(34a) k_p > -k", g.k_p, 0.0 - k_hat),
-        ("(34b) k_v > alpha m*/|epsilon| - b", g.k_v, g.alpha * m_star / abs(g.epsilon) - b_hat),
-        ("m* = m - m_eq > 0", m_star, 0.0),
-    ]
-    conditions = [Condition(label, lhs, rhs, lhs - rhs, lhs > rhs) for label, lhs, rhs in rows]
-    return StabilityReport(all(c.ok for c in conditions), conditions)
-
-
-def lyapunov(e_p, e_p_dot, sigma_, phi_hat, phi_true, gains: Gains, m, b, k) -> tuple:
-    """(u1, u2, u3) of the proof for a state and a true plant (m, b, k), m* = m - m_eq:
-
-    * u1, eq. (31), evaluated in its equal form (28):
-      ``u1 = 1/2 m* e_p_dot^2 + alpha (b + k_v) rho(e_p) + 1/2 (k + k_p) e_p^2
-      + alpha m* s(e_p) e_p_dot``;
-    * u2, eq. (35): ``1/2 dphi^T K dphi``, ``dphi = phi_hat - phi_true``, ``K = diag(1/K_inv)``;
-    * u3, eq. (39): ``1/2 m_eq sigma^2``.
-    """
-    g = gains
-    m_star = m - g.m_eq
-    u1 = (0.5 * m_star * e_p_dot ** 2 + g.alpha * (b + g.k_v) * rho(e_p, g.epsilon)
-          + 0.5 * (k + g.k_p) * e_p ** 2 + g.alpha * m_star * s(e_p, g.epsilon) * e_p_dot)
-    u2 = 0.5 * sum((ph - pt) ** 2 / ki for ph, pt, ki in zip(phi_hat, phi_true, g.K_inv))
-    u3 = 0.5 * g.m_eq * sigma_ ** 2
-    return (u1, u2, u3)

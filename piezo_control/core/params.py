@@ -1,21 +1,13 @@
 """Parameter schemas: one per node, the single source of truth for its parameters.
 
-A :class:`Schema` lists a node's parameters (name, default, unit, range, description, whether it
-may change at run time) and knows how to turn a full set of values into the core object the node
-runs (``Gains``, ``Trajectory``, ``StageParams``). Everything else is derived from it:
-
-* the ROS node declares its parameters from it (``piezo_control.ros_params``),
-* its on-set callback validates a change with :meth:`Schema.validate`,
-* ``config/paper.yaml`` and the README's parameter tables are generated from it
-  (``python -m piezo_sim.config``) and a test keeps them in step,
-* the in-process runner reads the same YAML with :meth:`Schema.load_yaml`.
-
-Validation happens in two layers, on purpose: :meth:`Param.check` does what one value can be
-checked for alone (type, finiteness, range, choices, length); :meth:`Schema.validate` then builds
-the core object, whose constructor enforces the rules that tie several values together (eq. 20's
-``d >= delta_v_hd + epsilon_robust``, ``v_min < v_max``, ...). No rule is written twice.
-
-This module imports no ROS: it is used by the in-process simulator too.
+A :class:`Schema` lists a node's :class:`Param` entries (name, default, unit, range,
+description, run-time changeable or not) and builds from a full set of values the core object
+the node runs; the ROS node declares and validates its parameters from it, the in-process runner
+reads the same ROS parameter file with :meth:`Schema.load_yaml`, and ``config/paper.yaml`` and
+the README tables are generated from it (``python -m piezo_sim.config``). :meth:`Param.check`
+checks what one value can be checked for alone; :meth:`Schema.validate` then builds the core
+object, whose constructor enforces the rules that tie several values together. Every refusal is
+a ``rules.ParamError`` naming the parameter. No ROS import.
 """
 
 from __future__ import annotations
@@ -26,15 +18,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import yaml
 
+from piezo_control.core.rules import ParamError, bounds_text, check_bounds
 
-class ParamError(ValueError):
-    """A parameter value broke a rule; the message names the parameter, the value and the rule."""
-
-    def __init__(self, name: str, value: Any, rule: str):
-        self.name = name
-        self.value = value
-        self.rule = rule
-        super().__init__(f"{name}={value!r}: {rule}")
+__all__ = ["Param", "ParamError", "Schema"]
 
 
 _KINDS = ("bool", "int", "float", "str", "float[]", "str[]")
@@ -85,15 +71,8 @@ class Param:
 
     def rule(self) -> str:
         """Human-readable statement of the single-value rules (for errors and the README)."""
-        parts = []
-        if self.low is not None and self.high is not None:
-            lb = "(" if self.low_open else "["
-            hb = ")" if self.high_open else "]"
-            parts.append(f"in {lb}{self.low:g}, {self.high:g}{hb}")
-        elif self.low is not None:
-            parts.append(f"{'>' if self.low_open else '>='} {self.low:g}")
-        elif self.high is not None:
-            parts.append(f"{'<' if self.high_open else '<='} {self.high:g}")
+        bound = bounds_text(self.low, self.high, self.low_open, self.high_open)
+        parts = [bound] if bound else []
         if self.choices:
             parts.append("one of " + ", ".join(map(str, self.choices)))
         if self.length is not None:
@@ -105,11 +84,8 @@ class Param:
     def _check_number(self, v: Any, where: str) -> Any:
         if not math.isfinite(v):
             raise ParamError(self.name, v, f"{where}must be finite")
-        if self.low is not None and (v < self.low or (self.low_open and v == self.low)):
-            raise ParamError(self.name, v, f"{where}must be {self.rule()}")
-        if self.high is not None and (v > self.high or (self.high_open and v == self.high)):
-            raise ParamError(self.name, v, f"{where}must be {self.rule()}")
-        return v
+        return check_bounds(self.name, v, self.low, self.high, self.low_open, self.high_open,
+                            where=where)
 
     def check(self, value: Any) -> Any:
         """Return ``value`` normalised to this parameter's type, or raise :class:`ParamError`."""
@@ -198,9 +174,9 @@ class Schema:
         """Build the core object from a full, single-value-checked dict of values."""
         try:
             return self._build(values)
-        except ParamError:
+        except ParamError:         # the core's own cross-checks (eq. 20, v_min < v_max, ...)
             raise
-        except ValueError as exc:  # the core's own cross-checks (GainError, PlantError, ...)
+        except ValueError as exc:  # any other refusal of the core, named as well as it can be
             name = getattr(exc, "name", None) or "(parameters)"
             value = getattr(exc, "value", values.get(name))
             rule = getattr(exc, "rule", None) or str(exc)

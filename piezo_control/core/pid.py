@@ -1,96 +1,46 @@
 """A PID baseline with the semantics of ros-controls/control_toolbox, for the benchmarks.
 
-The paper's law (``piezo_control.core.law``) is compared with what a ROS user would otherwise use: a
-PID as ``control_toolbox::Pid`` defines it. This one has exactly the interface of
-``RobustAdaptiveController`` (``update``, ``terms``, ``TERM_NAMES``, ``set_gains``,
-``set_enabled``, ``reset``, ``last_output``) so the in-process loop and the controller node can
-run either, and a bag of either is analysed the same way.
-
-Per sample k (``dt_k = t_k - t_{k-1}``), with the control_toolbox sign convention
-``error = x_d - x`` (so all gains are >= 0 for this stage)::
-
-    x_dot_hat = estimator(t, x)                          (velocity.py, default filtered)
-    error     = x_d - x,   error_dot = x_d_dot - x_dot_hat
-    i_term_k  = clamp(i_term_{k-1} + dt_k * i * error_k, i_clamp_min, i_clamp_max)
-    v_unsat   = p * error + i_term_k + d * error_dot + ff_velocity * x_d_dot
-                + ff_acceleration * x_d_ddot
-    v_in      = clamp(v_unsat, v_min, v_max)
-
-* The integral is the rectangle rule with the error at the end of the step (the law's
-  adaptation uses the same rule), so the command of sample k already holds sample k's error.
-* The derivative acts on ``x_d_dot - x_dot_hat``: the setpoint's own derivative (known exactly
-  from the trajectory) minus a *filtered* velocity estimate, never a difference of the raw error
-  -- no derivative kick on setpoint steps and no amplified 2 nm sensor noise.
-* Anti-windup (``anti_windup``):
-  ``"back_calculation"``: after clamping, ``i_term += dt_k (v_in - v_unsat) / T_t`` with
-  ``T_t = tracking_time_constant``
-  (control_toolbox's rule; it takes effect from the next sample), with ``dt_k / T_t`` capped at 1
-  so that one sample never removes more than the whole excess (a discrete-time safeguard for
-  ``T_t`` shorter than a sample). ``tracking_time_constant = 0`` picks control_toolbox's default
-  ``sqrt(d/i)`` (``p/i`` if ``d = 0``).
-  ``"conditional"``: the step's integration is skipped when the output computed with it is
-  beyond a limit and the increment has the sign of that saturation (it would deepen it); an
-  increment leading back inside is kept. (control_toolbox writes the condition as
-  ``error * command <= 0``, which assumes limits symmetric about 0; the amplifier's -20..120 V
-  is not, so the direction is taken from the limit that is hit.)
-  ``"none"``: only the clamps.
-* Feed-forward of the desired velocity/acceleration is available and off (0) by default.
-
-Same dt semantics as the law: first call -- velocity estimate 0, no integration; ``dt == 0``
-returns the last output and changes nothing; ``dt < 0`` or a non-finite input raises
-``ValueError`` with the state unchanged. The output is never NaN.
-
-The stage's stiffness is about 2e6 V/m, so holding 35 um takes ~70 V: without feed-forward of
-position that voltage can only come from the integrator, which is why ``i`` is essential here.
-
-No ROS import; per-sample code uses Python floats only.
+The paper's law is compared with what a ROS user would otherwise use: a PID as
+``control_toolbox::Pid`` defines it (error ``x_d - x``, integral clamp, back-calculation or
+conditional anti-windup, optional velocity/acceleration feed-forward). ``Pid`` is a
+``controller.Controller`` like ``RobustAdaptiveController``, with the same interface and the
+same per-sample rules, so the in-process loop and the controller node run either and a bag of
+either is analysed the same way; ``PidGains`` holds and validates its settings and
+``pid_params()`` declares them as controller-node parameters. The equations are in the ``Pid``
+docstring. No ROS import; per-sample code uses Python floats only.
 """
 
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass, fields
 
-from piezo_control.core.law import ControllerOutput
-from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, estimator_settings,
-                                    make_velocity_estimator)
+from piezo_control.core.controller import Controller
+from piezo_control.core.rules import (NONNEGATIVE, POSITIVE, ParamError, check_bounds, one_of,
+                                      real)
+from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, check_alpha_beta,
+                                         estimator_settings, make_velocity_estimator)
 
 ANTI_WINDUP = ("back_calculation", "conditional", "none")
 
 
-class PidGainError(ValueError):
-    """A bad PID setting: ``.name``, ``.value``, ``.rule``; message ``name=value: rule``."""
-
-    def __init__(self, name: str, value, rule: str):
-        self.name = name
-        self.value = value
-        self.rule = rule
-        super().__init__(f"{name}={value!r}: {rule}")
-
-
-def _num(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise PidGainError(name, value, "must be a number")
-    v = float(value)
-    if not math.isfinite(v):
-        raise PidGainError(name, v, "must be finite")
-    return v
-
-
 _FLOATS = ("p", "i", "d", "v_min", "v_max", "tracking_time_constant", "i_clamp_min",
            "i_clamp_max", "ff_velocity", "ff_acceleration", "velocity_cutoff_hz")
-_NONNEG = ("p", "i", "d", "tracking_time_constant")
+#: the single-value bound of each setting, written once: ``PidGains`` checks it and
+#: ``pid_params()`` declares it
+PID_BOUNDS = {"p": NONNEGATIVE, "i": NONNEGATIVE, "d": NONNEGATIVE,
+              "tracking_time_constant": NONNEGATIVE, "velocity_cutoff_hz": POSITIVE}
 
 
 @dataclass(frozen=True)
 class PidGains:
-    """PID settings (control_toolbox semantics). Validation raises ``PidGainError``:
+    """PID settings (control_toolbox semantics). Validation raises ``ParamError``:
 
-    * every number finite; ``p, i, d, tracking_time_constant >= 0``;
+    * every number finite; the bounds of ``PID_BOUNDS`` (``p, i, d, tracking_time_constant
+      >= 0``, ``velocity_cutoff_hz > 0``);
     * ``v_min < v_max``; ``i_clamp_min <= i_clamp_max``;
     * ``anti_windup`` in ``ANTI_WINDUP``; ``velocity_estimator`` in ``VELOCITY_ESTIMATORS``;
-      ``velocity_cutoff_hz > 0``; ``alpha_beta = (a, b)``, ``0 < a < 2``, ``0 < b < 4 - 2a``.
+      ``alpha_beta`` stable for the tracker (``velocity.check_alpha_beta``).
 
     The defaults are a safe, untuned starting point (tuned values: ``config/tuned_pid.yaml``).
     """
@@ -113,31 +63,17 @@ class PidGains:
     def __post_init__(self):
         put = object.__setattr__
         for name in _FLOATS:
-            put(self, name, _num(name, getattr(self, name)))
-        for name in _NONNEG:
-            if not getattr(self, name) >= 0.0:
-                raise PidGainError(name, getattr(self, name), "must be >= 0")
+            put(self, name, real(name, getattr(self, name)))
+        put(self, "alpha_beta", check_alpha_beta("alpha_beta", self.alpha_beta))
+        for name, bound in PID_BOUNDS.items():
+            check_bounds(name, getattr(self, name), **bound)
         if not self.v_min < self.v_max:
-            raise PidGainError("v_min", self.v_min, f"must be < v_max = {self.v_max!r}")
+            raise ParamError("v_min", self.v_min, f"must be < v_max = {self.v_max!r}")
         if not self.i_clamp_min <= self.i_clamp_max:
-            raise PidGainError("i_clamp_min", self.i_clamp_min,
-                               f"must be <= i_clamp_max = {self.i_clamp_max!r}")
-        if self.anti_windup not in ANTI_WINDUP:
-            raise PidGainError("anti_windup", self.anti_windup, f"must be one of {ANTI_WINDUP}")
-        if self.velocity_estimator not in VELOCITY_ESTIMATORS:
-            raise PidGainError("velocity_estimator", self.velocity_estimator,
-                               f"must be one of {VELOCITY_ESTIMATORS}")
-        if not self.velocity_cutoff_hz > 0.0:
-            raise PidGainError("velocity_cutoff_hz", self.velocity_cutoff_hz, "must be > 0")
-        ab = self.alpha_beta
-        if isinstance(ab, (str, bytes)) or not hasattr(ab, "__len__") or len(ab) != 2:
-            raise PidGainError("alpha_beta", ab, "must be a sequence of 2 numbers")
-        a, b = (_num("alpha_beta", v) for v in ab)
-        if not 0.0 < a < 2.0:
-            raise PidGainError("alpha_beta", a, "alpha_beta[0] must be in (0, 2)")
-        if not 0.0 < b < 4.0 - 2.0 * a:
-            raise PidGainError("alpha_beta", b, f"alpha_beta[1] must be in (0, {4.0 - 2.0 * a!r})")
-        put(self, "alpha_beta", (a, b))
+            raise ParamError("i_clamp_min", self.i_clamp_min,
+                             f"must be <= i_clamp_max = {self.i_clamp_max!r}")
+        one_of("anti_windup", self.anti_windup, ANTI_WINDUP)
+        one_of("velocity_estimator", self.velocity_estimator, VELOCITY_ESTIMATORS)
 
     def effective_tracking_time_constant(self) -> float:
         """The back-calculation time constant used (s); ``inf`` when there is no integrator."""
@@ -172,16 +108,16 @@ PID_PARAM_NAMES = {f"pid_{n}": n for n in PID_GAIN_FIELDS if n not in ("v_min", 
 def pid_gains_from(values) -> PidGains:
     """``PidGains`` from a mapping of controller-node parameters (``pid_*`` plus ``v_min``,
     ``v_max``); missing names take the ``PidGains`` defaults. A bad value raises
-    ``PidGainError`` named by its *parameter* (``pid_i_clamp_min=...``), not the field."""
+    ``ParamError`` named by its *parameter* (``pid_i_clamp_min=...``), not the field."""
     kw = {field: values[name] for name, field in PID_PARAM_NAMES.items() if name in values}
     for name in ("v_min", "v_max"):
         if name in values:
             kw[name] = values[name]
     try:
         return PidGains(**kw)
-    except PidGainError as exc:
+    except ParamError as exc:
         name = exc.name if exc.name in ("v_min", "v_max") else f"pid_{exc.name}"
-        raise PidGainError(name, exc.value, exc.rule) from None
+        raise ParamError(name, exc.value, exc.rule, exc.index) from None
 
 
 def pid_params() -> list:
@@ -189,17 +125,17 @@ def pid_params() -> list:
     for the lead to append to the CONTROLLER schema (with ``controller_type``)."""
     from piezo_control.core.params import Param   # plain Python; imported lazily (not hot path)
     g = PidGains()
-    nonneg = dict(low=0.0)
+    b = PID_BOUNDS
     return [
-        Param("pid_p", g.p, "PID proportional gain on error = x_d - x", "V/m", **nonneg),
+        Param("pid_p", g.p, "PID proportional gain on error = x_d - x", "V/m", **b["p"]),
         Param("pid_i", g.i, "PID integral gain (i_term += dt * pid_i * error)", "V/(m s)",
-              **nonneg),
-        Param("pid_d", g.d, "PID derivative gain on x_d_dot - x_dot_hat", "V s/m", **nonneg),
+              **b["i"]),
+        Param("pid_d", g.d, "PID derivative gain on x_d_dot - x_dot_hat", "V s/m", **b["d"]),
         Param("pid_anti_windup", g.anti_windup, "PID anti-windup strategy",
               choices=ANTI_WINDUP),
         Param("pid_tracking_time_constant", g.tracking_time_constant, "back_calculation "
               "tracking time constant; 0 = sqrt(pid_d/pid_i) (pid_p/pid_i if pid_d = 0)", "s",
-              **nonneg),
+              **b["tracking_time_constant"]),
         Param("pid_i_clamp_min", g.i_clamp_min, "lower bound of the integral term "
               "(<= pid_i_clamp_max)", "V"),
         Param("pid_i_clamp_max", g.i_clamp_max, "upper bound of the integral term", "V"),
@@ -210,7 +146,7 @@ def pid_params() -> list:
         Param("pid_velocity_estimator", g.velocity_estimator, "velocity estimator of the "
               "derivative term", choices=VELOCITY_ESTIMATORS),
         Param("pid_velocity_cutoff_hz", g.velocity_cutoff_hz, "cut-off of "
-              "'filtered_difference' for the derivative", "Hz", low=0.0, low_open=True),
+              "'filtered_difference' for the derivative", "Hz", **b["velocity_cutoff_hz"]),
         Param("pid_alpha_beta", g.alpha_beta, "(alpha, beta) of the 'alpha_beta' estimator",
               length=2, low=0.0),
     ]
@@ -233,8 +169,45 @@ TERM_NAMES = tuple(name for name, _, _ in TERM_DOCS)
 _TERM_SLOTS = tuple("_T_" + n for n in TERM_NAMES)
 
 
-class Pid(ControllerOutput):
-    """The PID of the module docstring, with ``RobustAdaptiveController``'s interface.
+class Pid(Controller):
+    """The control_toolbox-style PID, with ``RobustAdaptiveController``'s interface.
+
+    Per sample k (``dt_k = t_k - t_{k-1}``), with the control_toolbox sign convention
+    ``error = x_d - x`` (so all gains are >= 0 for this stage)::
+
+        x_dot_hat = estimator(t, x)                          (velocity.py, default filtered)
+        error     = x_d - x,   error_dot = x_d_dot - x_dot_hat
+        i_term_k  = clamp(i_term_{k-1} + dt_k * i * error_k, i_clamp_min, i_clamp_max)
+        v_unsat   = p * error + i_term_k + d * error_dot + ff_velocity * x_d_dot
+                    + ff_acceleration * x_d_ddot
+        v_in      = clamp(v_unsat, v_min, v_max)
+
+    * The integral is the rectangle rule with the error at the end of the step (the law's
+      adaptation uses the same rule), so the command of sample k already holds sample k's error.
+    * The derivative acts on ``x_d_dot - x_dot_hat``: the setpoint's own derivative (known
+      exactly from the trajectory) minus a *filtered* velocity estimate, never a difference of
+      the raw error -- no derivative kick on setpoint steps and no amplified sensor noise.
+    * Anti-windup (``anti_windup``):
+      ``"back_calculation"``: after clamping, ``i_term += dt_k (v_in - v_unsat) / T_t`` with
+      ``T_t = tracking_time_constant`` (control_toolbox's rule; it takes effect from the next
+      sample), with ``dt_k / T_t`` capped at 1 so that one sample never removes more than the
+      whole excess (a discrete-time safeguard for ``T_t`` shorter than a sample).
+      ``tracking_time_constant = 0`` picks control_toolbox's default ``sqrt(d/i)`` (``p/i`` if
+      ``d = 0``).
+      ``"conditional"``: the step's integration is skipped when the output computed with it is
+      beyond a limit and the increment has the sign of that saturation (it would deepen it); an
+      increment leading back inside is kept. (control_toolbox writes the condition as
+      ``error * command <= 0``, which assumes limits symmetric about 0; the amplifier's -20..120 V
+      is not, so the direction is taken from the limit that is hit.)
+      ``"none"``: only the clamps.
+    * Feed-forward of the desired velocity/acceleration is available and off (0) by default.
+
+    Same dt semantics as the law: first call -- velocity estimate 0, no integration; ``dt == 0``
+    returns the last output and changes nothing; ``dt < 0`` or a non-finite input raises
+    ``ValueError`` with the state unchanged. The output is never NaN.
+
+    Without feed-forward of position, the voltage that holds the stage against its stiffness can
+    only come from the integrator, which is why ``i`` is essential here.
 
     Terms (``terms()``, names in ``TERM_NAMES``): ``e_p = x - x_d`` and
     ``e_p_dot = x_dot_hat - x_d_dot`` in the *law's* convention (so plots of both controllers
@@ -243,24 +216,14 @@ class Pid(ControllerOutput):
     ``v_in`` and ``saturated`` (-1/0/+1).
     """
 
+    GAINS = PidGains
     TERM_NAMES = TERM_NAMES
     _TERM_SLOTS = _TERM_SLOTS
 
-    __slots__ = ("_gains", "_est", "_est_settings", "_p", "_i", "_d", "_ffv", "_ffa",
-                 "_vmin", "_vmax", "_imin", "_imax", "_aw", "_inv_tt",
-                 "_t", "_iterm", "_enabled", "_safe", "_bump",
-                 "_x", "_xd", "_xd_dot", "_xd_ddot") + _TERM_SLOTS
+    __slots__ = ("_p", "_i", "_d", "_ffv", "_ffa", "_imin", "_imax", "_aw", "_inv_tt",
+                 "_iterm") + _TERM_SLOTS
 
-    def __init__(self, gains: PidGains = PidGains()):
-        if not isinstance(gains, PidGains):
-            raise TypeError(f"gains must be a PidGains, got {type(gains).__name__}")
-        self._gains = gains
-        self._precompute()
-        self._est = gains.make_velocity_estimator()
-        self._est_settings = gains.velocity_settings()
-        self._enabled = True
-        self._safe = 0.0
-        self.reset()
+    # ---- the hooks of Controller -------------------------------------------------------------
 
     def _precompute(self) -> None:
         g = self._gains
@@ -273,92 +236,23 @@ class Pid(ControllerOutput):
         # 1/T_t; an underflowed T_t (tiny d/i) acts as "remove the whole excess" (see below)
         self._inv_tt = 0.0 if math.isinf(tt) else (1.0 / tt if tt > 0.0 else math.inf)
 
-    # ---- state -----------------------------------------------------------------------------
-
-    def reset(self) -> None:
-        """Integral term 0, estimator and history cleared (next update is a first update).
-
-        The enabled/disabled mode is kept; the last output becomes 0 V clamped into the limits
-        (the safe voltage while disabled); every term is 0.
-        """
-        self._est.reset()
-        self._t = None
-        self._bump = False
+    def _reset_state(self) -> None:
+        """Integral term 0 (clamped into its bounds)."""
         self._iterm = min(max(0.0, self._imin), self._imax)
-        self._x = self._xd = self._xd_dot = self._xd_ddot = 0.0
-        for name in _TERM_SLOTS:
-            setattr(self, name, 0.0)
-        self._T_saturated = 0
+
+    def _state_terms(self) -> None:
         self._T_v_i = self._iterm
-        self._T_v_in = self._safe if not self._enabled else min(max(0.0, self._vmin), self._vmax)
 
-    def set_gains(self, gains: PidGains, bumpless: bool = True) -> None:
-        """Replace the gains. The estimator is re-created (primed with the last sample) only if
-        its settings changed. After a first update the output is re-evaluated at the last state;
-        with ``bumpless`` the integral term is shifted so it equals the last applied output
-        (clamped into the new limits) -- exact unless the integral clamp stops the shift."""
-        if not isinstance(gains, PidGains):
-            raise TypeError(f"gains must be a PidGains, got {type(gains).__name__}")
-        settings = gains.velocity_settings()
-        if settings != self._est_settings:
-            est = gains.make_velocity_estimator()
-            if self._t is not None:
-                est.prime(self._t, self._x, self._T_x_dot_hat)
-            self._est = est
-            self._est_settings = settings
-        self._gains = gains
-        self._precompute()
+    def _fit_state(self, fresh: bool) -> None:
+        """New gains: the integral term is kept, clamped into the new bounds."""
         self._iterm = min(max(self._iterm, self._imin), self._imax)
-        if self._t is None:
-            self._T_v_i = self._iterm
-            if self._enabled:
-                self._T_v_in = min(max(self._T_v_in, self._vmin), self._vmax)
-            return
-        target = None
-        if bumpless and self._enabled:
-            target = min(max(self._T_v_in, self._vmin), self._vmax)
-        self._compute(self._x, self._xd, self._xd_dot, self._xd_ddot, self._T_x_dot_hat,
-                      0.0, target)
-
-    # ---- accessors (the rest: ControllerOutput) ------------------------------------------
 
     @property
     def i_term(self) -> float:
         """The integral term (V)."""
         return self._iterm
 
-    # ---- per sample ------------------------------------------------------------------------
-
-    def update(self, t: float, x: float, x_d: float, x_d_dot: float, x_d_ddot: float) -> float:
-        """One sample; returns v_in (V) clamped to [v_min, v_max]. See the module docstring."""
-        c = t + x + x_d + x_d_dot + x_d_ddot
-        if c - c != 0.0:
-            for name, v in (("t", t), ("x", x), ("x_d", x_d), ("x_d_dot", x_d_dot),
-                            ("x_d_ddot", x_d_ddot)):
-                if not math.isfinite(v):
-                    raise ValueError(f"{name}={v!r}: must be finite; state unchanged")
-        t_prev = self._t
-        if t_prev is None:
-            dt = 0.0
-        else:
-            dt = t - t_prev
-            if not dt > 0.0:
-                if dt == 0.0:
-                    return self._T_v_in
-                raise ValueError(f"t={t!r}: must be >= previous sample time {t_prev!r} "
-                                 f"(dt={dt!r} < 0); state unchanged")
-        est = self._est
-        x_dot_hat = est.update(t, x)
-        v = self._compute(x, x_d, x_d_dot, x_d_ddot, x_dot_hat, dt,
-                          self._T_v_in if self._bump else None)
-        if v is None:
-            est.undo()
-            raise ValueError(f"update(t={t!r}, x={x!r}, x_d={x_d!r}): numerical overflow; "
-                             "state unchanged")
-        self._t = t
-        self._bump = False
-        self._x, self._xd, self._xd_dot, self._xd_ddot = x, x_d, x_d_dot, x_d_ddot
-        return v
+    # ---- per sample (the template: Controller.update) ----------------------------------------
 
     def _compute(self, x, x_d, x_d_dot, x_d_ddot, x_dot_hat, dt, target):
         """The PID at one state; commits the integral term and the terms and returns v_in, or

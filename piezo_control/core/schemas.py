@@ -1,14 +1,16 @@
-"""The parameter schemas of the controller and trajectory nodes (see ``params.py``).
+"""The parameter schemas of the controller and trajectory nodes (``params.Schema``).
 
-Defaults come from the core classes themselves (``Gains()`` holds the paper's Section VI values,
-``trajectory.DEFAULTS`` the Fig. 3 trajectory), so a default is written exactly once.
+Defaults and single-value bounds come from the core classes themselves (``Gains()`` and
+``law.GAIN_BOUNDS`` for the paper's law, ``pid.pid_params()`` for the PID,
+``trajectory.DEFAULTS`` for the Fig. 3 trajectory), so each is written exactly once; the
+schema adds descriptions, units and the node-level parameters. No ROS import.
 """
 
 from __future__ import annotations
 
 from typing import Any, Mapping
 
-from piezo_control.core.law import Gains, RobustAdaptiveController
+from piezo_control.core.law import GAIN_BOUNDS, SWITCHING, Gains, RobustAdaptiveController
 from piezo_control.core.params import Param, ParamError, Schema
 from piezo_control.core.pid import Pid, pid_gains_from, pid_params
 from piezo_control.core.trajectory import DEFAULTS as TRAJ, Trajectory
@@ -36,43 +38,45 @@ def common_params(default_qos: str = "reliable") -> list:
     ]
 
 
+def _gain(name: str, description: str, unit: str = "", **rules) -> Param:
+    """The parameter of the ``Gains`` field ``name``: its default, and its bound from
+    ``GAIN_BOUNDS`` (the one statement of it)."""
+    return Param(name, getattr(_G, name), description, unit, **GAIN_BOUNDS.get(name, {}),
+                 **rules)
+
+
 def _gain_params() -> list:
-    g = _G
-    pos = dict(low=0.0, low_open=True)
     return [
-        Param("k_p", g.k_p, "proportional gain, eq. 18/46", "V/m"),
-        Param("k_v", g.k_v, "derivative gain, eq. 18/46", "V s/m"),
-        Param("K_inv", g.K_inv, "diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13",
-              "V s^4/m^3, V s^2/m^3, V/m^3, V/m", length=4, **pos),
-        Param("epsilon", g.epsilon, "epsilon of the special function rho, eq. 3", "m", **pos),
-        Param("alpha", g.alpha, "alpha of the switching function sigma, eq. 14", "m/s", **pos),
-        Param("m_eq", g.m_eq, "m_eq of eqs. 7 and 18/46", "V s^2/m", **pos),
-        Param("boundary_layer", g.boundary_layer, "boundary layer thickness Delta, eq. 45",
-              "m/s", **pos),
-        Param("delta_v_hd", g.delta_v_hd, "bound on hysteresis + disturbance, eq. 16", "V",
+        _gain("k_p", "proportional gain, eq. 18/46", "V/m"),
+        _gain("k_v", "derivative gain, eq. 18/46", "V s/m"),
+        _gain("K_inv", "diagonal of the adaptation gain K^-1 for [m*, b, k, v_dc], eq. 13",
+              "V s^4/m^3, V s^2/m^3, V/m^3, V/m", length=4),
+        _gain("epsilon", "epsilon of the special function rho, eq. 3", "m"),
+        _gain("alpha", "alpha of the switching function sigma, eq. 14", "m/s"),
+        _gain("m_eq", "m_eq of eqs. 7 and 18/46", "V s^2/m"),
+        _gain("boundary_layer", "boundary layer thickness Delta, eq. 45", "m/s"),
+        _gain("delta_v_hd", "bound on hysteresis + disturbance, eq. 16", "V"),
+        _gain("epsilon_robust", "positive scalar epsilon of eq. 20", "V"),
+        _gain("d", "robust gain, must be >= delta_v_hd + epsilon_robust (eq. 20)", "V",
               low=0.0),
-        Param("epsilon_robust", g.epsilon_robust, "positive scalar epsilon of eq. 20", "V", **pos),
-        Param("d", g.d, "robust gain, must be >= delta_v_hd + epsilon_robust (eq. 20)", "V",
-              low=0.0),
-        Param("k_s", g.k_s, "switching-function gain, eq. 18/46", "V s/m", **pos),
-        Param("f_e", g.f_e, "known external-load term f_e, eq. 18/46", "V"),
-        Param("phi_hat_0", g.phi_hat_0, "initial estimate phi_hat(0) = [m*, b, k, v_dc], eq. 12",
+        _gain("k_s", "switching-function gain, eq. 18/46", "V s/m"),
+        _gain("f_e", "known external-load term f_e, eq. 18/46", "V"),
+        _gain("phi_hat_0", "initial estimate phi_hat(0) = [m*, b, k, v_dc], eq. 12",
               "V s^2/m, V s/m, V/m, V", length=4),
-        Param("switching", g.switching, "'sat': boundary-layer law eq. 46; 'sign': eq. 18",
-              choices=("sat", "sign")),
-        Param("v_min", g.v_min, "lower output limit (amplifier range)", "V"),
-        Param("v_max", g.v_max, "upper output limit (amplifier range)", "V"),
-        Param("anti_windup", g.anti_windup, "freeze adaptation while the output is saturated in "
+        _gain("switching", "'sat': boundary-layer law eq. 46; 'sign': eq. 18",
+              choices=SWITCHING),
+        _gain("v_min", "lower output limit (amplifier range)", "V"),
+        _gain("v_max", "upper output limit (amplifier range)", "V"),
+        _gain("anti_windup", "freeze adaptation while the output is saturated in "
               "the direction the update would deepen"),
-        Param("phi_hat_min", g.phi_hat_min, "lower projection bounds of phi_hat", length=4),
-        Param("phi_hat_max", g.phi_hat_max, "upper projection bounds of phi_hat", length=4),
-        Param("adaptation", g.adaptation, "ablation switch: false freezes phi_hat (K^-1 = 0)"),
-        Param("robust", g.robust, "ablation switch: false removes the d term (d = 0)"),
-        Param("velocity_estimator", g.velocity_estimator, "velocity estimator feeding e_p_dot",
+        _gain("phi_hat_min", "lower projection bounds of phi_hat", length=4),
+        _gain("phi_hat_max", "upper projection bounds of phi_hat", length=4),
+        _gain("adaptation", "ablation switch: false freezes phi_hat (K^-1 = 0)"),
+        _gain("robust", "ablation switch: false removes the d term (d = 0)"),
+        _gain("velocity_estimator", "velocity estimator feeding e_p_dot",
               choices=VELOCITY_ESTIMATORS),
-        Param("velocity_cutoff_hz", g.velocity_cutoff_hz, "cut-off of 'filtered_difference'",
-              "Hz", **pos),
-        Param("alpha_beta", g.alpha_beta, "(alpha, beta) gains of the 'alpha_beta' estimator",
+        _gain("velocity_cutoff_hz", "cut-off of 'filtered_difference'", "Hz"),
+        _gain("alpha_beta", "(alpha, beta) gains of the 'alpha_beta' estimator",
               length=2, low=0.0),
     ]
 

@@ -1,16 +1,11 @@
 """Desired motion trajectory x_d(t): quintic polynomial segments joined by dwells.
 
-The paper (Section VI, Fig. 3) drives the stage along "segments of quintic polynomials [17]" and
-its stability argument (Section III) needs x_d twice continuously differentiable with bounded
-ẋ_d, ẍ_d. A quintic is the lowest-order polynomial that meets position, velocity and acceleration
-at both ends, so segments that share the values at every joint give a C2 trajectory by
-construction; the controller's feed-forward terms (x_d ϕ̂ in eq. 13/18, ẍ_eq in eq. 19) then see
-no jumps.
-
-Per-sample code (``Trajectory.sample``, ``Trajectory.is_moving``) is plain Python on floats:
-Horner evaluation of precomputed coefficients and a cached "current piece" so that the
-common monotone-time case costs two comparisons; arbitrary times fall back to ``bisect``.
-No rclpy, no numpy.
+The paper's Fig. 3 trajectory is made of quintic segments, and its stability argument needs
+x_d twice continuously differentiable with bounded derivatives; segments that share position,
+velocity and acceleration at every joint give that by construction. ``Trajectory`` is built
+and validated by ``from_waypoints`` (a bad argument is a ``ParamError`` naming it) and sampled
+per tick by ``sample``/``is_moving``: plain Python floats with a cached current piece, so the
+common monotone-time case costs two comparisons. No rclpy, no numpy.
 """
 
 from __future__ import annotations
@@ -20,9 +15,11 @@ import numbers
 from bisect import bisect_right
 from dataclasses import dataclass, field
 
+from piezo_control.core.rules import ParamError, nonnegative, positive, real
 from piezo_control.core.timebase import seconds
 
-__all__ = ["TrajectoryError", "QuinticSegment", "Trajectory", "DEFAULTS", "reference_at"]
+__all__ = ["ParamError", "TrajectoryError", "QuinticSegment", "Trajectory", "DEFAULTS",
+           "reference_at"]
 
 # --- paper defaults (Fig. 3) -------------------------------------------------------------------
 # Section VII: 30 µm range, peak velocity 1.1 mm/s, peak acceleration ≈0.07 m/s². A rest-to-rest
@@ -45,24 +42,8 @@ DEFAULTS = {
 }
 
 
-class TrajectoryError(ValueError):
-    """A bad trajectory definition. ``.name`` (argument, with index), ``.value``, ``.rule``."""
-
-    def __init__(self, name, value, rule):
-        self.name = name
-        self.value = value
-        self.rule = rule
-        super().__init__(f"{name}={value!r}: {rule}")
-
-
-def _real(name, value):
-    """``value`` as a finite Python float, else TrajectoryError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TrajectoryError(name, value, "must be a real number")
-    v = float(value)
-    if not math.isfinite(v):
-        raise TrajectoryError(name, value, "must be finite")
-    return v
+#: the trajectory's errors are the core's one parameter-rule error (name kept for callers)
+TrajectoryError = ParamError
 
 
 # --- one quintic segment -----------------------------------------------------------------------
@@ -94,10 +75,10 @@ class QuinticSegment:
 
     def __post_init__(self):
         for name in ("t0", "duration", "x0", "v0", "a0", "x1", "v1", "a1"):
-            object.__setattr__(self, name, _real(name, getattr(self, name)))
+            object.__setattr__(self, name, real(name, getattr(self, name)))
         T = self.duration
         if not T > 0.0:
-            raise TrajectoryError("duration", T, "must be > 0")
+            raise ParamError("duration", T, "must be > 0")
         x0, v0, a0, x1, v1, a1 = self.x0, self.v0, self.a0, self.x1, self.v1, self.a1
         h = x1 - x0
         T2 = T * T
@@ -118,9 +99,9 @@ class QuinticSegment:
             for coef in reversed(chain):
                 bound = abs(coef) + reach * bound
             if not math.isfinite(2.0 * bound):
-                raise TrajectoryError("duration", T, f"too short for the move {x0!r} -> {x1!r} "
-                                      f"(v {v0!r} -> {v1!r}, a {a0!r} -> {a1!r}): its "
-                                      "position, velocity or acceleration overflows")
+                raise ParamError("duration", T, f"too short for the move {x0!r} -> {x1!r} "
+                                 f"(v {v0!r} -> {v1!r}, a {a0!r} -> {a1!r}): its "
+                                 "position, velocity or acceleration overflows")
         object.__setattr__(self, "coefficients", c)
         object.__setattr__(self, "_horner", horner)
 
@@ -237,7 +218,7 @@ def _quadratic_roots_in_unit(A, B, C):
 def _sequence(name, value):
     if (isinstance(value, (str, bytes)) or not hasattr(value, "__len__")
             or not hasattr(value, "__iter__")):
-        raise TrajectoryError(name, value, "must be a list or tuple of numbers")
+        raise ParamError(name, value, "must be a list or tuple of numbers")
     return list(value)
 
 
@@ -283,9 +264,9 @@ class Trajectory:
                     seg = QuinticSegment(start_time + off, move_durations[i], waypoints[i],
                                          velocities[i], accelerations[i], waypoints[i + 1],
                                          velocities[i + 1], accelerations[i + 1])
-                except TrajectoryError as exc:   # named as the parameter that sets it
-                    raise TrajectoryError(f"move_durations[{i}]", move_durations[i],
-                                          exc.rule) from None
+                except ParamError as exc:   # named as the parameter that sets it
+                    raise ParamError("move_durations", move_durations[i], exc.rule,
+                                     i) from None
                 segments.append(seg)
                 pattern.append((off, off + move_durations[i], None, seg._horner))
                 off += move_durations[i]
@@ -339,10 +320,10 @@ class Trajectory:
         """
         wp = _sequence("waypoints", waypoints)
         if not wp:
-            raise TrajectoryError("waypoints", waypoints, "is empty, must have at least 2 entries")
+            raise ParamError("waypoints", waypoints, "is empty, must have at least 2 entries")
         if len(wp) < 2:
-            raise TrajectoryError("waypoints", waypoints,
-                                  f"must have at least 2 entries, got {len(wp)}")
+            raise ParamError("waypoints", waypoints,
+                             f"must have at least 2 entries, got {len(wp)}")
         n = len(wp)
         md = _sequence("move_durations", move_durations)
         dw = _sequence("dwells", dwells)
@@ -354,37 +335,34 @@ class Trajectory:
                 ("velocities", vel, n, "len(waypoints)"),
                 ("accelerations", acc, n, "len(waypoints)")):
             if len(seq) != want:
-                raise TrajectoryError(name, list(seq),
-                                      f"has {len(seq)} entries, must have {rule} = {want}")
-        wp = tuple(_real(f"waypoints[{i}]", v) for i, v in enumerate(wp))
-        md = tuple(_real(f"move_durations[{i}]", v) for i, v in enumerate(md))
-        dw = tuple(_real(f"dwells[{i}]", v) for i, v in enumerate(dw))
-        vel = tuple(_real(f"velocities[{i}]", v) for i, v in enumerate(vel))
-        acc = tuple(_real(f"accelerations[{i}]", v) for i, v in enumerate(acc))
+                raise ParamError(name, list(seq),
+                                 f"has {len(seq)} entries, must have {rule} = {want}")
+        wp = tuple(real("waypoints", v, i) for i, v in enumerate(wp))
+        md = tuple(real("move_durations", v, i) for i, v in enumerate(md))
+        dw = tuple(real("dwells", v, i) for i, v in enumerate(dw))
+        vel = tuple(real("velocities", v, i) for i, v in enumerate(vel))
+        acc = tuple(real("accelerations", v, i) for i, v in enumerate(acc))
         for i, v in enumerate(md):
-            if not v > 0.0:
-                raise TrajectoryError(f"move_durations[{i}]", v, "must be > 0")
+            positive("move_durations", v, i)
         for i, v in enumerate(dw):
-            if v < 0.0:
-                raise TrajectoryError(f"dwells[{i}]", v, "must be >= 0")
+            nonnegative("dwells", v, i)
         for name, seq in (("velocities", vel), ("accelerations", acc)):
             for i, v in enumerate(seq):
                 if v != 0.0 and dw[i] > 0.0:
-                    raise TrajectoryError(f"{name}[{i}]", v,
-                                          f"must be 0 where dwells[{i}]={dw[i]!r} > 0 "
-                                          "(the stage is at rest during a dwell)")
+                    raise ParamError(name, v, f"must be 0 where dwells[{i}]={dw[i]!r} > 0 "
+                                     "(the stage is at rest during a dwell)", i)
         if isinstance(cycles, bool) or not isinstance(cycles, numbers.Integral):
-            raise TrajectoryError("cycles", cycles, "must be an integer >= 1")
+            raise ParamError("cycles", cycles, "must be an integer >= 1")
         cycles = int(cycles)
         if cycles < 1:
-            raise TrajectoryError("cycles", cycles, "must be >= 1")
+            raise ParamError("cycles", cycles, "must be >= 1")
         if cycles > 1:
             for name, seq in (("waypoints", wp), ("velocities", vel), ("accelerations", acc)):
                 if seq[-1] != seq[0]:
-                    raise TrajectoryError("cycles", cycles,
-                                          f"cycles > 1 needs {name}[-1]={seq[-1]!r} equal to "
-                                          f"{name}[0]={seq[0]!r} (the repeat must join C2)")
-        start_time = _real("start_time", start_time)
+                    raise ParamError("cycles", cycles,
+                                     f"cycles > 1 needs {name}[-1]={seq[-1]!r} equal to "
+                                     f"{name}[0]={seq[0]!r} (the repeat must join C2)")
+        start_time = real("start_time", start_time)
         return cls(wp, md, dw, vel, acc, cycles, start_time)
 
     @classmethod
@@ -400,7 +378,7 @@ class Trajectory:
 
     def _seek(self, t):
         if t != t:
-            raise TrajectoryError("t", t, "must not be NaN")
+            raise ParamError("t", t, "must not be NaN")
         if t < self.start_time:
             cur = self._before
         elif t >= self.end_time:

@@ -1,54 +1,45 @@
 """Velocity estimators: x_dot_hat from sampled positions (t, x), for e_p_dot of eq. (14).
 
-The paper's law needs the velocity error e_p_dot = x_dot - x_d_dot (eqs. 14, 18/46) but the stage
-only measures position; Fig. 4 shows "estimated velocities" without saying how they were obtained.
-These estimators are the choices on offer, selected by ``Gains.velocity_estimator``.
-
-Common behaviour of every estimator (the controller relies on it):
-
-* ``update(t, x)`` takes the sample instant ``t`` (s, from ``timebase.seconds``) and the measured
-  position ``x`` (m) and returns the velocity estimate (m/s);
-* the first update (no previous sample) returns 0.0;
-* ``dt == 0`` (same instant again) changes nothing and returns the last estimate;
-* ``dt < 0`` or a non-finite input or result raises ``ValueError`` and leaves the state unchanged;
-* ``reset()`` forgets all history; ``undo()`` reverts the last state-changing update (one level,
-  used by the controller to keep its state unchanged when it rejects a sample);
-  ``prime(t, x, v)`` sets the state as if the last sample had been ``(t, x)`` with estimate ``v``
-  (used for a bumpless switch of estimator);
-* ``delay_s(fs)`` is the steady-state delay of the estimate behind the true velocity for a
-  uniformly accelerating position sampled at ``fs`` (see each class for the formula).
-
-Pure Python floats (no numpy): these run once per sample in the hot path.
+The stage only measures position and the paper does not say how its "estimated velocities" were
+obtained, so these are the choices on offer (``Gains.velocity_estimator``). Every estimator has
+one contract, kept by the shared template ``_Estimator.update``: ``update(t, x)`` takes the
+sample instant (s) and the measured position (m) and returns the estimate (m/s); the first
+update returns 0.0; ``dt == 0`` changes nothing and returns the last estimate; ``dt < 0`` or a
+non-finite input or result raises ``ValueError`` with the state unchanged; ``reset()`` forgets
+the history, ``undo()`` reverts the last state-changing update (one level), ``prime(t, x, v)``
+sets the state as if the last sample had been ``(t, x)`` with estimate ``v``; ``delay_s(fs)``
+is the steady delay behind the true velocity of a uniformly accelerating position. Each
+estimator supplies only its ``_step``. Pure Python floats: this runs once per sample.
 """
 
 from __future__ import annotations
 
 import math
 
+from piezo_control.core.rules import ParamError, positive, real, sequence
+
 VELOCITY_ESTIMATORS = ("backward_difference", "filtered_difference", "alpha_beta")
 
 _TWO_PI = 2.0 * math.pi
 
 
-def _check_dt(dt: float, t: float, t_prev: float) -> None:
-    # Only reached off the fast path (dt <= 0 or NaN): build the message here.
-    if dt < 0.0:
-        raise ValueError(f"t={t!r}: must be >= previous sample time {t_prev!r} (dt={dt!r} < 0)")
+def check_alpha_beta(name: str, value) -> tuple:
+    """``(alpha, beta)`` as floats if the tracker is stable (``0 < alpha < 2``,
+    ``0 < beta < 4 - 2 alpha``), else ParamError naming ``name`` and the element."""
+    a, b = sequence(name, value, 2)
+    if not 0.0 < a < 2.0:
+        raise ParamError(name, a, "must be in (0, 2) (alpha-beta stability)", 0)
+    if not 0.0 < b < 4.0 - 2.0 * a:
+        raise ParamError(name, b, f"must be in (0, 4 - 2*{name}[0]) = (0, {4.0 - 2.0 * a!r}) "
+                         "(alpha-beta stability)", 1)
+    return a, b
 
 
-def _nonfinite(name: str, t: float, x: float) -> ValueError:
-    return ValueError(f"{name}.update(t={t!r}, x={x!r}): inputs must be finite "
-                      "(or the estimate overflowed); state unchanged")
+class _Estimator:
+    """The (t, x, v) history of an estimator, one level of undo, and the ``update`` template.
 
-
-def _check_first(name: str, t: float, x: float) -> None:
-    if not (math.isfinite(t) and math.isfinite(x)):
-        raise _nonfinite(name, t, x)
-
-
-class _DifferenceState:
-    """The (t, x, v) history shared by the estimators, with one level of undo.
-
+    A subclass defines ``_step(dt, x) -> (x_state, v)``: the position state to keep (the sample
+    itself, or the alpha-beta tracker's ``x_hat``) and the estimate, for a step ``dt > 0``.
     ``prime(t, x, v)`` sets the state as if the last sample had been ``(t, x)`` with estimate
     ``v`` (for the alpha-beta tracker: ``x_hat = x``, ``v_hat = v``)."""
 
@@ -71,8 +62,37 @@ class _DifferenceState:
         """Revert the last state-changing update (one level)."""
         self._t, self._x, self._v = self._ot, self._ox, self._ov
 
+    def _nonfinite(self, t: float, x: float) -> ValueError:
+        return ValueError(f"{type(self).__name__}.update(t={t!r}, x={x!r}): inputs must be "
+                          "finite (or the estimate overflowed); state unchanged")
 
-class BackwardDifference(_DifferenceState):
+    def update(self, t: float, x: float) -> float:
+        """Velocity estimate at ``t`` (m/s); first call and dt rules: see the module docstring."""
+        t_prev = self._t
+        if t_prev is None:
+            if not (math.isfinite(t) and math.isfinite(x)):
+                raise self._nonfinite(t, x)
+            self._ot, self._ox, self._ov = t_prev, self._x, self._v
+            self._t, self._x, self._v = t, x, 0.0
+            return 0.0
+        dt = t - t_prev
+        if not dt > 0.0:
+            if dt == 0.0:
+                return self._v
+            if dt < 0.0:
+                raise ValueError(f"t={t!r}: must be >= previous sample time {t_prev!r} "
+                                 f"(dt={dt!r} < 0)")
+            raise self._nonfinite(t, x)
+        x_new, v = self._step(dt, x)
+        c = v + x_new + dt
+        if c - c != 0.0:            # NaN or inf (non-finite t or x, or overflow)
+            raise self._nonfinite(t, x)
+        self._ot, self._ox, self._ov = t_prev, self._x, self._v
+        self._t, self._x, self._v = t, x_new, v
+        return v
+
+
+class BackwardDifference(_Estimator):
     """Backward difference ``v_k = (x_k - x_{k-1}) / dt_k``.
 
     Delay: half a sample. ``v_k`` is the mean velocity over ``[t_{k-1}, t_k]``, which for a
@@ -86,34 +106,15 @@ class BackwardDifference(_DifferenceState):
     def __init__(self) -> None:
         self.reset()
 
-    def update(self, t: float, x: float) -> float:
-        """Velocity estimate at ``t`` (m/s); first call and dt rules: see the module docstring."""
-        t_prev = self._t
-        if t_prev is None:
-            _check_first("BackwardDifference", t, x)
-            self._ot, self._ox, self._ov = t_prev, self._x, self._v
-            self._t, self._x, self._v = t, x, 0.0
-            return 0.0
-        dt = t - t_prev
-        if not dt > 0.0:
-            if dt == 0.0:
-                return self._v
-            _check_dt(dt, t, t_prev)
-            raise _nonfinite("BackwardDifference", t, x)
-        v = (x - self._x) / dt
-        c = v + dt
-        if c - c != 0.0:            # NaN or inf (non-finite t or x, or overflow)
-            raise _nonfinite("BackwardDifference", t, x)
-        self._ot, self._ox, self._ov = t_prev, self._x, self._v
-        self._t, self._x, self._v = t, x, v
-        return v
+    def _step(self, dt: float, x: float) -> tuple:
+        return x, (x - self._x) / dt
 
     def delay_s(self, fs: float) -> float:
         """Steady delay behind the true velocity at sample rate ``fs``: ``1 / (2 fs)``."""
         return 0.5 / fs
 
 
-class FilteredDifference(_DifferenceState):
+class FilteredDifference(_Estimator):
     """Backward difference through a first-order low-pass of cut-off ``cutoff_hz``.
 
     ``u_k = (x_k - x_{k-1}) / dt_k`` (mean velocity over the step) drives the low-pass
@@ -133,40 +134,19 @@ class FilteredDifference(_DifferenceState):
     __slots__ = ("cutoff_hz", "_w", "_dt_a", "_a")
 
     def __init__(self, cutoff_hz: float = 500.0) -> None:
-        cutoff_hz = float(cutoff_hz)
-        if not (math.isfinite(cutoff_hz) and cutoff_hz > 0.0):
-            raise ValueError(f"cutoff_hz={cutoff_hz!r}: must be finite and > 0")
+        cutoff_hz = positive("cutoff_hz", real("cutoff_hz", cutoff_hz))
         self.cutoff_hz = cutoff_hz
         self._w = _TWO_PI * cutoff_hz
         self._dt_a = None          # cache of a = exp(-dt w) for the last dt (dt is ~constant)
         self._a = 0.0
         self.reset()
 
-    def update(self, t: float, x: float) -> float:
-        """Filtered velocity estimate at ``t`` (m/s)."""
-        t_prev = self._t
-        if t_prev is None:
-            _check_first("FilteredDifference", t, x)
-            self._ot, self._ox, self._ov = t_prev, self._x, self._v
-            self._t, self._x, self._v = t, x, 0.0
-            return 0.0
-        dt = t - t_prev
-        if not dt > 0.0:
-            if dt == 0.0:
-                return self._v
-            _check_dt(dt, t, t_prev)
-            raise _nonfinite("FilteredDifference", t, x)
+    def _step(self, dt: float, x: float) -> tuple:
         if dt != self._dt_a:       # exp only when the step changes
             self._a = math.exp(-dt * self._w)
             self._dt_a = dt
         a = self._a
-        v = a * self._v + (1.0 - a) * ((x - self._x) / dt)
-        c = v + dt
-        if c - c != 0.0:            # NaN or inf (non-finite t or x, or overflow)
-            raise _nonfinite("FilteredDifference", t, x)
-        self._ot, self._ox, self._ov = t_prev, self._x, self._v
-        self._t, self._x, self._v = t, x, v
-        return v
+        return x, a * self._v + (1.0 - a) * ((x - self._x) / dt)
 
     def delay_s(self, fs: float) -> float:
         """Steady delay at sample rate ``fs``: ``T/2 + T a/(1-a)``, ``a = exp(-2 pi f_c T)``."""
@@ -175,7 +155,7 @@ class FilteredDifference(_DifferenceState):
         return 0.5 * T + T * a / (1.0 - a)
 
 
-class AlphaBeta(_DifferenceState):
+class AlphaBeta(_Estimator):
     """Alpha-beta tracker with gains ``(alpha, beta)``.
 
     Per sample (``dt`` the actual step): predict ``x_p = x_hat + dt v_hat``, residual
@@ -193,43 +173,18 @@ class AlphaBeta(_DifferenceState):
     1.41 s/T for the backward difference).
     """
 
-    __slots__ = ("alpha", "beta")   # (t, x_hat, v_hat) history: _DifferenceState
+    __slots__ = ("alpha", "beta")   # (t, x_hat, v_hat) history: _Estimator
 
     def __init__(self, alpha: float = 0.5, beta: float = 0.1) -> None:
-        alpha, beta = float(alpha), float(beta)
-        if not (math.isfinite(alpha) and 0.0 < alpha < 2.0):
-            raise ValueError(f"alpha={alpha!r}: must be in (0, 2) (alpha-beta stability)")
-        if not (math.isfinite(beta) and 0.0 < beta < 4.0 - 2.0 * alpha):
-            raise ValueError(f"beta={beta!r}: must be in (0, 4 - 2 alpha) = (0, "
-                             f"{4.0 - 2.0 * alpha!r}) (alpha-beta stability)")
+        alpha, beta = check_alpha_beta("alpha_beta", (alpha, beta))
         self.alpha = alpha
         self.beta = beta
         self.reset()
 
-    def update(self, t: float, x: float) -> float:
-        """Tracked velocity estimate at ``t`` (m/s)."""
-        t_prev = self._t
-        if t_prev is None:
-            _check_first("AlphaBeta", t, x)
-            self._ot, self._ox, self._ov = t_prev, self._x, self._v
-            self._t, self._x, self._v = t, x, 0.0
-            return 0.0
-        dt = t - t_prev
-        if not dt > 0.0:
-            if dt == 0.0:
-                return self._v
-            _check_dt(dt, t, t_prev)
-            raise _nonfinite("AlphaBeta", t, x)
+    def _step(self, dt: float, x: float) -> tuple:
         x_p = self._x + dt * self._v
         r = x - x_p
-        x_new = x_p + self.alpha * r
-        v = self._v + (self.beta / dt) * r
-        c = v + x_new + dt
-        if c - c != 0.0:            # NaN or inf (non-finite t or x, or overflow)
-            raise _nonfinite("AlphaBeta", t, x)
-        self._ot, self._ox, self._ov = t_prev, self._x, self._v
-        self._t, self._x, self._v = t, x_new, v
-        return v
+        return x_p + self.alpha * r, self._v + (self.beta / dt) * r
 
     def delay_s(self, fs: float) -> float:
         """Steady delay for constant acceleration at ``fs``: ``(alpha - beta/2) / (beta fs)``.
@@ -258,4 +213,4 @@ def make_velocity_estimator(name: str, *, cutoff_hz: float = 500.0,
     if name == "alpha_beta":
         a, b = alpha_beta
         return AlphaBeta(a, b)
-    raise ValueError(f"velocity_estimator={name!r}: must be one of {VELOCITY_ESTIMATORS}")
+    raise ParamError("velocity_estimator", name, f"must be one of {VELOCITY_ESTIMATORS}")

@@ -73,7 +73,8 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from piezo_control.core.law import RobustAdaptiveController, check_stability
+from piezo_control.core.law import RobustAdaptiveController
+from piezo_control.core.stability import check_stability
 from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
 from piezo_control.core.params import ParamError
 from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,

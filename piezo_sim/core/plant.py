@@ -79,6 +79,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
+from piezo_control.core.rules import ParamError
 from piezo_control.core.timebase import period_ns as _period_ns
 from piezo_control.core.timebase import seconds
 
@@ -88,14 +89,8 @@ SERIES_TOL = 1e-10    # V, volt-scaled truncation bound of the Bouc-Wen series p
 _Q_LIMIT = 200.0      # (beta + |gamma|) * amplifier range: bounds the series length (~400 terms)
 
 
-class PlantError(ValueError):
-    """Bad stage configuration or input; ``name``, ``value`` and ``rule`` say which and why."""
-
-    def __init__(self, name: str, value, rule: str):
-        self.name = name
-        self.value = value
-        self.rule = rule
-        super().__init__(f"{name}={value!r}: {rule}")
+#: the stage's errors are the core's one parameter-rule error (name kept for callers)
+PlantError = ParamError
 
 
 _FLOAT_FIELDS = ("fs", "m", "b", "k", "bw_a", "bw_beta", "bw_gamma", "v_dc", "v_dn_noise_std",

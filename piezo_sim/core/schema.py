@@ -11,11 +11,12 @@ import dataclasses
 from typing import Any, Mapping
 
 from piezo_control.core.params import Param, Schema
+from piezo_control.core.rules import NONNEGATIVE, POSITIVE
 from piezo_control.core.schemas import common_params
 from piezo_sim.core.plant import StageParams
 
-_POS = dict(low=0.0, low_open=True)
-_NONNEG = dict(low=0.0)
+_POS = POSITIVE
+_NONNEG = NONNEGATIVE
 
 # name: (description, unit, rules, read_only)
 _DOCS = {
