@@ -1,17 +1,12 @@
 """Tracking metrics with one definition, shared by the in-process runner and the bag analysis.
 
-Section VII of the paper reports the position error "within 0.5 um during motion and less than
-0.03 um at steady state". We make those words precise once, from the setpoint samples alone, so a
-recorded bag (setpoints on a topic) and an in-process run (setpoints from the trajectory) give the
-same windows:
-
-* **motion**: samples whose desired velocity or acceleration is non-zero (a segment is moving);
-* **dwell**: a maximal run of samples with zero desired velocity and acceleration;
-* **steady**: the second half (in time) of every dwell, including the initial hold: by then the
-  transient of the preceding move has had half the dwell to settle.
-
-The error is position minus desired position (true position where the simulator provides it,
-else the measured one). No ROS import.
+The paper's Section VII words "within 0.5 um during motion and less than 0.03 um at steady
+state" are made precise once, from the setpoint samples alone, so a recorded bag and an
+in-process run give the same windows: **motion** is every sample whose desired velocity or
+acceleration is non-zero, a **dwell** a maximal run of samples with both zero, and **steady**
+the second half (in time) of every dwell, including the initial hold. The error is position
+minus desired position (the true position where the simulator provides it, else the measured
+one). No ROS import.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """One definition of time shared by the in-process loop and the ROS graph.
 
-ROS stamps are integer nanoseconds. If the in-process loop computed ``k / fs`` while the graph
-computed ``sec + nanosec / 1e9``, the controller would see different floats and the lockstep
-graph could not reproduce the simulation bit for bit. Everything converts with these functions.
+ROS stamps are integer nanoseconds; every conversion between a stamp, a sample index and the
+float seconds the controller sees goes through these functions, so the in-process loop and
+the lockstep graph hand the controller the same floats and agree bit for bit. No ROS import.
 """
 
 
