@@ -148,7 +148,7 @@ def pid_params() -> list:
         Param("pid_velocity_cutoff_hz", g.velocity_cutoff_hz, "cut-off of "
               "'filtered_difference' for the derivative", "Hz", **b["velocity_cutoff_hz"]),
         Param("pid_alpha_beta", g.alpha_beta, "(alpha, beta) of the 'alpha_beta' estimator",
-              length=2, low=0.0),
+              length=2, **NONNEGATIVE),
     ]
 
 

@@ -13,6 +13,7 @@ from typing import Any, Mapping
 from piezo_control.core.law import GAIN_BOUNDS, SWITCHING, Gains, RobustAdaptiveController
 from piezo_control.core.params import Param, ParamError, Schema
 from piezo_control.core.pid import Pid, pid_gains_from, pid_params
+from piezo_control.core.rules import NONNEGATIVE, POSITIVE
 from piezo_control.core.trajectory import DEFAULTS as TRAJ, Trajectory
 from piezo_control.core.velocity import VELOCITY_ESTIMATORS
 
@@ -26,7 +27,7 @@ def common_params(default_qos: str = "reliable") -> list:
     return [
         Param("joint_name", "piezo", "joint name in JointState/JointTrajectory messages; "
               "messages for another joint are ignored", read_only=True),
-        Param("fs", 2500.0, "sample rate of the loop", "Hz", low=0.0, low_open=True,
+        Param("fs", 2500.0, "sample rate of the loop", "Hz", **POSITIVE,
               high=100000.0, read_only=True),
         Param("qos_reliability", default_qos, "reliability of the loop topics (position, voltage, "
               "setpoint); 'reliable' with depth 1 still gives the newest sample and lets "
@@ -58,7 +59,7 @@ def _gain_params() -> list:
         _gain("delta_v_hd", "bound on hysteresis + disturbance, eq. 16", "V"),
         _gain("epsilon_robust", "positive scalar epsilon of eq. 20", "V"),
         _gain("d", "robust gain, must be >= delta_v_hd + epsilon_robust (eq. 20)", "V",
-              low=0.0),
+              **NONNEGATIVE),
         _gain("k_s", "switching-function gain, eq. 18/46", "V s/m"),
         _gain("f_e", "known external-load term f_e, eq. 18/46", "V"),
         _gain("phi_hat_0", "initial estimate phi_hat(0) = [m*, b, k, v_dc], eq. 12",
@@ -77,7 +78,7 @@ def _gain_params() -> list:
               choices=VELOCITY_ESTIMATORS),
         _gain("velocity_cutoff_hz", "cut-off of 'filtered_difference'", "Hz"),
         _gain("alpha_beta", "(alpha, beta) gains of the 'alpha_beta' estimator",
-              length=2, low=0.0),
+              length=2, **NONNEGATIVE),
     ]
 
 
@@ -138,17 +139,17 @@ CONTROLLER = Schema(
               "~/state with the PID's terms)", choices=CONTROLLER_TYPES, read_only=True),
     ] + _gain_params() + pid_params() + [
         Param("m_hat", 0.105, "nominal mass estimate for the (32)/(34) stability check",
-              "V s^2/m", low=0.0, low_open=True),
+              "V s^2/m", **POSITIVE),
         Param("b_hat", 3000.0, "nominal damping estimate for the stability check", "V s/m",
-              low=0.0),
+              **NONNEGATIVE),
         Param("k_hat", 2.0e6, "nominal stiffness estimate for the stability check", "V/m",
-              low=0.0, low_open=True),
+              **POSITIVE),
         Param("safe_voltage", 0.0, "voltage published when disabled or in the safe state", "V",
               low=-20.0, high=120.0),
         Param("sensor_timeout", 0.004, "no position for this long puts the loop in its safe "
-              "state (default ten sample periods)", "s", low=0.0, low_open=True, high=10.0),
+              "state (default ten sample periods)", "s", **POSITIVE, high=10.0),
         Param("setpoint_timeout", 0.1, "no setpoint for this long holds the last position with "
-              "zero velocity and acceleration", "s", low=0.0, low_open=True, high=60.0),
+              "zero velocity and acceleration", "s", **POSITIVE, high=60.0),
         Param("bumpless_start", True, "real time: the first output is safe_voltage (what a "
               "plant whose commands stopped ramps to) and the controller continues from it "
               "bumplessly, so a restarted controller takes over without a jump; false: the "
@@ -183,9 +184,9 @@ def _trajectory_params() -> list:
         Param("waypoints", tuple(TRAJ["waypoints"]), "positions the quintic segments join",
               "m", min_length=2),
         Param("move_durations", tuple(TRAJ["move_durations"]), "duration of each move "
-              "(one fewer than waypoints)", "s", low=0.0, low_open=True, min_length=1),
+              "(one fewer than waypoints)", "s", **POSITIVE, min_length=1),
         Param("dwells", tuple(TRAJ["dwells"]), "hold at each waypoint before the move leaving "
-              "it; the last one after the final move", "s", low=0.0, min_length=2),
+              "it; the last one after the final move", "s", **NONNEGATIVE, min_length=2),
         Param("velocities", tuple(float(v) for v in TRAJ["velocities"]),
               "velocity at each waypoint", "m/s", min_length=2),
         Param("accelerations", tuple(float(a) for a in TRAJ["accelerations"]),
@@ -193,7 +194,7 @@ def _trajectory_params() -> list:
         Param("cycles", int(TRAJ["cycles"]), "times the pattern is run (one cycle is built; "
               "10^9 cycles of the paper pattern are 19 years)", low=1, high=1_000_000_000),
         Param("start_time", 0.0, "time (clock of the node) the trajectory starts at", "s",
-              low=0.0),
+              **NONNEGATIVE),
     ]
 
 
