@@ -220,5 +220,8 @@ class Controller:
                              f"x_d_ddot={x_d_ddot!r}): numerical overflow; state unchanged")
         self._t = t
         self._bump = False
-        self._x, self._xd, self._xd_dot, self._xd_ddot = x, x_d, x_d_dot, x_d_ddot
+        self._x = x                # one assignment each: no tuple built per sample
+        self._xd = x_d
+        self._xd_dot = x_d_dot
+        self._xd_ddot = x_d_ddot
         return v
