@@ -1,0 +1,124 @@
+"""Excitation for identification: a ramp from rest, quasi-static loops, a staircase of steps and
+a chirp, all inside ``[v_lo, v_hi]``, checked against the stage's safe range before it starts.
+
+The loops of two amplitudes determine the Bouc-Wen ``a``, ``beta`` (and ``gamma``) and ``k``; the
+steps (each held long against the slow pole) give ``k``, ``b`` and ``v_dc``; the chirp (up to
+``chirp_f1_hz``) gives the dynamics. :func:`check` refuses a command sequence whose voltage leaves
+``[v_min, v_max]`` or whose displacement, predicted from the conservative static gain bound
+``x in [gain_min v - offset_max, gain_max v + offset_max]``, leaves ``[x_min, x_max]``: the
+prediction is the only knowledge of the stage there is before it has been identified.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class ExcitationError(ValueError):
+    """An excitation that would leave the safe range, or a bad design parameter."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Safe range of the stage: voltage (V), displacement (m), static gain bounds (m/V)."""
+
+    v_min: float = 0.0
+    v_max: float = 100.0
+    x_min: float = -50e-6        # m: below the sensor's zero only the reading clips
+    x_max: float = 45e-6
+    gain_min: float = 0.0         # m/V: the stiffest stage with the most hysteresis
+    gain_max: float = 1.0e-6      # m/V: the softest stage (45 um at 100 V is 0.45 um/V)
+    offset_max: float = 5e-6      # m: |v_dc + f_e| / k at most
+
+    def __post_init__(self):
+        for name in ("v_min", "v_max", "x_min", "x_max", "gain_min", "gain_max", "offset_max"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ExcitationError(f"limits.{name}={value!r}: must be a finite number")
+        if not self.v_min < self.v_max or not self.x_min < self.x_max:
+            raise ExcitationError("limits: need v_min < v_max and x_min < x_max")
+        if not 0.0 <= self.gain_min <= self.gain_max or self.gain_max <= 0.0:
+            raise ExcitationError("limits: need 0 <= gain_min <= gain_max, gain_max > 0")
+        if self.offset_max < 0.0:
+            raise ExcitationError("limits.offset_max must be >= 0")
+
+
+@dataclass(frozen=True)
+class Design:
+    """The excitation's shape (volts, seconds, hertz)."""
+
+    v_lo: float = 20.0
+    v_hi: float = 34.0
+    v_rest: float = 0.0           # where the stage is before and after
+    loop_hz: float = 5.0          # quasi-static triangle loops
+    loops: int = 2
+    step_hold_s: float = 0.025
+    chirp_f0_hz: float = 2.0
+    chirp_f1_hz: float = 600.0
+    chirp_s: float = 0.5
+
+
+def predicted_range(v, limits: Limits) -> tuple:
+    """``(x_low, x_high)`` the static gain bound allows for the commands ``v``."""
+    v = np.asarray(v, dtype=float)
+    lo, hi = float(v.min()), float(v.max())
+    gains = (limits.gain_min, limits.gain_max)
+    xs = [g * u for g in gains for u in (lo, hi)]
+    return min(xs) - limits.offset_max, max(xs) + limits.offset_max
+
+
+def check(v, limits: Limits) -> None:
+    """Raise :class:`ExcitationError` unless every command and the predicted displacement are
+    inside the limits (called before a single sample is sent)."""
+    v = np.asarray(v, dtype=float)
+    if v.size == 0 or not np.all(np.isfinite(v)):
+        raise ExcitationError("excitation: empty or not finite")
+    if v.min() < limits.v_min or v.max() > limits.v_max:
+        raise ExcitationError(f"excitation refused: voltage {v.min():.3g}..{v.max():.3g} V leaves "
+                              f"the limits {limits.v_min:g}..{limits.v_max:g} V")
+    x_lo, x_hi = predicted_range(v, limits)
+    if x_lo < limits.x_min or x_hi > limits.x_max:
+        raise ExcitationError(
+            f"excitation refused: predicted displacement {x_lo * 1e6:.3g}..{x_hi * 1e6:.3g} um "
+            f"(gain {limits.gain_min:g}..{limits.gain_max:g} m/V, offset "
+            f"{limits.offset_max * 1e6:g} um) leaves {limits.x_min * 1e6:g}..{limits.x_max * 1e6:g}"
+            " um; lower v_hi / raise v_lo, or give tighter gain bounds")
+
+
+def _ramp(a, b, n):
+    return np.linspace(a, b, max(2, n), endpoint=False)
+
+
+def design(d: Design, fs: float, limits: Limits) -> np.ndarray:
+    """The command sequence (one value per sample at ``fs``), checked by :func:`check`."""
+    if not fs > 0 or not math.isfinite(fs):
+        raise ExcitationError(f"fs={fs!r}: must be > 0")
+    if not d.v_lo < d.v_hi:
+        raise ExcitationError(f"v_lo={d.v_lo!r} must be < v_hi={d.v_hi!r}")
+    if not 0 < d.chirp_f0_hz < d.chirp_f1_hz <= fs / 2:
+        raise ExcitationError("chirp: need 0 < chirp_f0_hz < chirp_f1_hz <= fs/2")
+    n = lambda s: int(round(s * fs))   # noqa: E731
+    lo, hi = d.v_lo, d.v_hi
+    span = hi - lo
+    mid = 0.5 * (lo + hi)
+    parts = [np.full(n(0.02), d.v_rest), _ramp(d.v_rest, lo, n(0.1)), np.full(n(0.05), lo)]
+    half = n(0.5 / d.loop_hz)
+    for amp in [1.0] * d.loops + [0.5, 0.25]:    # loops of full, half and quarter amplitude
+        top = lo + amp * span
+        parts += [_ramp(lo, top, half), _ramp(top, lo, half)]
+    for level in (0.25, 0.75, 0.5, 1.0, 0.0, 0.6, 0.3, 0.9, 0.1, 0.5):   # staircase
+        parts.append(np.full(n(d.step_hold_s), lo + level * span))
+    tc = np.arange(n(d.chirp_s)) / fs
+    rate = (d.chirp_f1_hz - d.chirp_f0_hz) / d.chirp_s
+    phase = 2 * math.pi * (d.chirp_f0_hz * tc + 0.5 * rate * tc ** 2)
+    parts.append(mid + 0.25 * span * np.sin(phase))
+    parts += [np.full(n(0.02), mid), _ramp(mid, d.v_rest, n(0.1)), np.full(n(0.02), d.v_rest)]
+    v = np.concatenate(parts)
+    check(v, limits)
+    return v
+
+
+__all__ = ["Design", "ExcitationError", "Limits", "check", "design", "predicted_range"]

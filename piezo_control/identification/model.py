@@ -1,0 +1,218 @@
+"""Eq. (2) with Bouc-Wen hysteresis, sampled: the model the identification fits and tunes on.
+
+``m x_ddot + b x_dot + k x + v_h + v_dc = u`` with ``h_dot = a u_dot - beta |u_dot| h -
+gamma u_dot |h|`` (``v_h = h``), driven by the stack voltage ``u``. The command ``v`` is held over
+each sample (zero-order hold). ``u`` either equals the held command (ideal amplifier) or follows
+it with a known first-order lag ``tau`` (the amplifier's bandwidth is a datasheet figure, not
+identified). Along the monotone path of ``u`` in one sample, ``dh/du = a - c h`` with
+``c = beta sgn(du) + gamma sgn(h)``, solved exactly (a sign change of ``h`` splits the branch);
+the mechanics are integrated exactly for the drive ``g(s) = u(s) - h(s) - v_dc``, with ``h(s)``
+taken as moving with the amplifier's exponential (exact for an ideal amplifier, first order in
+``beta |du|`` otherwise). ``v_dc`` stands for every constant voltage (``v_dc + f_e``): the two
+cannot be told apart from the response. Pure numpy/scipy, no simulator and no rclpy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.signal import lfilter
+
+NAMES = ("m", "b", "k", "a", "beta", "gamma", "v_dc")
+
+
+@dataclass(frozen=True)
+class Model:
+    """The parameters of eq. (2) + Bouc-Wen (volts, metres, seconds)."""
+
+    m: float
+    b: float
+    k: float
+    a: float = 0.0
+    beta: float = 0.0
+    gamma: float = 0.0
+    v_dc: float = 0.0
+
+    def as_vector(self) -> np.ndarray:
+        return np.array([getattr(self, n) for n in NAMES], dtype=float)
+
+    @classmethod
+    def from_vector(cls, vec) -> "Model":
+        return cls(*(float(v) for v in vec))
+
+    def with_(self, **kw) -> "Model":
+        return replace(self, **kw)
+
+    def poles(self) -> tuple:
+        """The two poles of ``m s^2 + b s + k`` (1/s), sorted by real part, slow first."""
+        r = np.roots([self.m, self.b, self.k])
+        return tuple(sorted(r, key=lambda z: -z.real))
+
+
+def discretise(model: Model, T: float, tau: float = 0.0) -> tuple:
+    """``(Phi, G0, G1)``: ``[x, x_dot]_{k+1} = Phi s_k + G0 c0 + G1 c1`` for the drive
+    ``g(s) = c0 + c1 exp(-s/tau)`` over one sample (``G1 = 0`` when ``tau = 0``)."""
+    m, b, k = model.m, model.b, model.k
+    A = np.array([[0.0, 1.0], [-k / m, -b / m]])
+    big = np.zeros((4, 4))
+    big[:2, :2] = A
+    big[1, 2] = 1.0 / m      # constant input
+    big[1, 3] = 1.0 / m      # exp(-s/tau) input
+    if tau > 0.0:
+        big[3, 3] = -1.0 / tau
+    e = expm(big * T)
+    G1 = e[:2, 3] if tau > 0.0 else np.zeros(2)
+    return e[:2, :2], e[:2, 2], G1
+
+
+def _h_branch(h0: float, du: float, a: float, beta: float, gamma: float) -> float:
+    """``h`` after ``u`` moved monotonically by ``du`` from ``h0`` (exact, splits at h = 0)."""
+    if du == 0.0:
+        return h0
+    sigma = 1.0 if du > 0.0 else -1.0
+    sh = sigma if h0 == 0.0 else (1.0 if h0 > 0.0 else -1.0)
+    c = beta * sigma + gamma * sh
+    if c == 0.0:
+        h1 = h0 + a * du
+    else:
+        h1 = a / c + (h0 - a / c) * math.exp(-c * du)
+    if gamma != 0.0 and h0 != 0.0 and h1 * h0 < 0.0 and a > 0.0:
+        w = -h0 / a if c == 0.0 else math.log1p(-c * h0 / a) / c   # u* - u0, h(u*) = 0
+        c2 = (beta + gamma) * sigma
+        rest = du - w
+        return a * rest if c2 == 0.0 else (a / c2) * (1.0 - math.exp(-c2 * rest))
+    return h1
+
+
+def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: float = 0.0):
+    """Per-sample drive coefficients ``(c0, c1)`` and the stack voltage and ``h`` at each sample
+    start, for held commands ``v`` (arrays of ``len(v)``)."""
+    vl = np.asarray(v, dtype=float).tolist()
+    ET = math.exp(-T / tau) if tau > 0.0 else 0.0
+    a, beta, gamma = model.a, model.beta, model.gamma
+    c0, c1, us, hs = [], [], [], []
+    u, h = u0, h0
+    hyst = a != 0.0 or beta != 0.0
+    branch = _h_branch
+    for vq in vl:
+        us.append(u)
+        hs.append(h)
+        d = vq - u
+        h_inf = branch(h, d, a, beta, gamma) if hyst else 0.0
+        c0.append(vq - h_inf)
+        c1.append(h_inf - h - d)
+        if tau > 0.0:
+            u_next = vq - d * ET
+            h = branch(h, u_next - u, a, beta, gamma) if hyst else 0.0
+            u = u_next
+        else:
+            u, h = vq, h_inf
+    c0, c1, us, hs = np.array(c0), np.array(c1), np.array(us), np.array(hs)
+    return c0 - model.v_dc, c1, us, hs
+
+
+def simulate(model: Model, v, T: float, x0: float = 0.0, tau: float = 0.0,
+             u0: float = 0.0, h0: float = 0.0) -> np.ndarray:
+    """Positions ``x(t_k)``, ``k = 0..len(v)-1``, from rest at ``x0`` (``x_dot = 0``), for the
+    command ``v[k]`` held over ``[t_k, t_k + T)``."""
+    v = np.asarray(v, dtype=float)
+    Phi, G0, G1 = discretise(model, T, tau)
+    c0, c1, _, _ = drive(model, v, T, tau, u0, h0)
+    # state-space -> two SISO filters on x (input delayed by one sample: x_{k+1} depends on c_k)
+    out = np.empty(len(v))
+    out[0] = x0
+    if len(v) == 1:
+        return out
+    tr, det = Phi[0, 0] + Phi[1, 1], Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]
+    den = np.array([1.0, -tr, det])
+
+    def num(G):   # C (zI - Phi)^-1 G with C = [1, 0], times z^-1 already in the filter form
+        return np.array([0.0, G[0], G[1] * Phi[0, 1] - G[0] * Phi[1, 1]])
+
+    y = lfilter(num(G0), den, c0) + lfilter(num(G1), den, c1)
+    # free response from x0 at rest: x_0 = x0, x_1 = Phi00 x0, then the recursion of den
+    delta = np.zeros(len(v))
+    delta[0] = 1.0
+    free = lfilter([x0, Phi[0, 0] * x0 - tr * x0], den, delta)
+    out[:] = free
+    out[1:] += y[1:len(v)] if len(y) >= len(v) else y[1:]
+    return out
+
+
+def static_loop(model: Model, v_lo: float, v_hi: float, points: int = 400, cycles: int = 3):
+    """The periodic quasi-static loop between ``v_lo`` and ``v_hi``: ``(u, x)`` of the last
+    cycle (rising then falling branch) with ``x = (u - h(u) - v_dc) / k``."""
+    up = np.linspace(v_lo, v_hi, points)
+    path = np.concatenate([np.linspace(0.0, v_lo, points)]
+                          + [np.concatenate([up, up[::-1]])] * cycles)
+    h = 0.0
+    hs = np.empty(len(path))
+    prev = 0.0
+    for i, u in enumerate(path):
+        h = _h_branch(h, u - prev, model.a, model.beta, model.gamma)
+        hs[i] = h
+        prev = u
+    n = 2 * points
+    u = path[-n:]
+    x = (u - hs[-n:] - model.v_dc) / model.k
+    return u, x
+
+
+def loop_area(model: Model, v_lo: float, v_hi: float) -> float:
+    """Area (V m) of the periodic quasi-static loop in the (u, x) plane (shoelace formula)."""
+    u, x = static_loop(model, v_lo, v_hi)
+    return float(abs(0.5 * np.sum(u * np.roll(x, -1) - np.roll(u, -1) * x)))
+
+
+class ModelStage:
+    """A stage made of :class:`Model` for closed-loop runs: ``measure()``, ``step(v)``,
+    ``x``, ``t_ns`` as the simulator's, with the amplifier's clamp ``[v_min, v_max]``."""
+
+    def __init__(self, model: Model, fs: float, tau: float = 0.0, v_min: float = -20.0,
+                 v_max: float = 120.0, x0: float | None = None):
+        from piezo_control.core.timebase import period_ns
+        self.model = model
+        self.period_ns = period_ns(fs)
+        self._T = self.period_ns * 1e-9
+        self._tau = tau
+        self._ET = math.exp(-self._T / tau) if tau > 0.0 else 0.0
+        Phi, G0, G1 = discretise(model, self._T, tau)
+        self._P = Phi.tolist()
+        self._G0 = G0.tolist()
+        self._G1 = G1.tolist()
+        self.v_min, self.v_max = v_min, v_max
+        self.t_ns = 0
+        self.x = (-model.v_dc / model.k) if x0 is None else x0
+        self._v = 0.0
+        self._u = 0.0
+        self._h = 0.0
+
+    def measure(self) -> float:
+        return self.x
+
+    def step(self, v_cmd: float) -> None:
+        vq = min(max(v_cmd, self.v_min), self.v_max)
+        mdl = self.model
+        d = vq - self._u
+        h0 = self._h
+        h_inf = _h_branch(h0, d, mdl.a, mdl.beta, mdl.gamma)
+        c0 = vq - h_inf - mdl.v_dc
+        c1 = -(d - (h_inf - h0))
+        P, G0, G1 = self._P, self._G0, self._G1
+        x, v = self.x, self._v
+        self.x = P[0][0] * x + P[0][1] * v + G0[0] * c0 + G1[0] * c1
+        self._v = P[1][0] * x + P[1][1] * v + G0[1] * c0 + G1[1] * c1
+        if self._tau > 0.0:
+            u_next = vq - d * self._ET
+            self._h = _h_branch(h0, u_next - self._u, mdl.a, mdl.beta, mdl.gamma)
+            self._u = u_next
+        else:
+            self._u, self._h = vq, h_inf
+        self.t_ns += self.period_ns
+
+
+__all__ = ["Model", "ModelStage", "NAMES", "discretise", "drive", "loop_area", "simulate",
+           "static_loop"]
