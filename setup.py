@@ -18,7 +18,7 @@ setup(
     ],
     # rclpy and the message packages come from the ROS distribution (or, in a plain venv, from
     # the `ros` extra below): never from install_requires, or pip would shadow a real install.
-    install_requires=["setuptools", "numpy", "pyyaml"],
+    install_requires=["setuptools", "numpy", "pyyaml", "scipy"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "record": ["rosbags", "matplotlib"],

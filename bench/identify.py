@@ -1,0 +1,154 @@
+"""Identification verified on the simulator: N random stages of the robustness sweep's
+distribution, each identified from its own excitation (in process), then gains tuned on the
+identified model against gains tuned on the true model, both run on the true stage.
+
+    python -m bench.identify [--n 20] [--seed 6] [--n-random 30] [--json PATH] [--md PATH]
+
+The load step of the sweep's stages is held off during the identification (a load that changes
+mid-run is not part of eq. (2)) and applied in the closed-loop runs. Both tunings use the same
+search (``piezo_control.identification.tuning``) with the same small budget; "true model" means
+eq. (2) with the stage's own m, b, k, a, beta, gamma and v_dc + f_e and exact intervals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from bench.common import Candidate, evaluate, machine
+from bench.robustness import random_plants
+from piezo_control.identification.excitation import Design, Limits, design
+from piezo_control.identification.fit import IdentificationError, fit
+from piezo_control.identification.model import Model, loop_area
+from piezo_control.identification.tuning import Tuner
+from piezo_sim.core.plant import Stage
+
+
+def excite(params, v):
+    """Run the commands open loop on the simulated stage: (t, D/A output, measured x)."""
+    st = Stage(params)
+    y, vq = np.empty(len(v)), np.empty(len(v))
+    for i, vi in enumerate(v):
+        y[i] = st.measure()
+        vq[i] = st.quantise_command(vi)
+        st.step(float(vi))
+    return np.arange(len(v)) / params.fs, vq, y
+
+
+def one(i, p, args, v):
+    tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
+    t, vq, y = excite(replace(p, f_e_step=0.0), v)
+    t0 = time.perf_counter()
+    row = {"plant": i, "m": p.m, "b": p.b, "k": p.k, "bw_a": p.bw_a, "bw_beta": p.bw_beta}
+    try:
+        r = fit(t, vq, y, tau=tau, valid=(y > p.sensor_min) & (y < p.sensor_max))
+    except IdentificationError as exc:
+        row["error"] = str(exc)
+        return row
+    row["fit_s"] = time.perf_counter() - t0
+    mdl = r.model
+    true = Model(p.m, p.b, p.k, p.bw_a, p.bw_beta, p.bw_gamma, p.v_dc + p.f_e)
+    row.update({"k_err": mdl.k / p.k - 1, "b_err": mdl.b / p.b - 1, "m_err": mdl.m / p.m - 1,
+                "m_low": r.low["m"], "m_high": r.high["m"], "m_determined": r.determined["m"],
+                "k_ci_rel": r.high["k"] / mdl.k - 1, "b_ci_rel": r.high["b"] / mdl.b - 1,
+                "area_err_0_100": loop_area(mdl, 0, 100) / loop_area(true, 0, 100) - 1,
+                "area_err_excitation": (loop_area(mdl, args.v_lo, args.v_hi)
+                                        / loop_area(true, args.v_lo, args.v_hi) - 1),
+                "rms_residual_m": r.rms_residual_m,
+                "undetermined": [n for n, d in r.determined.items() if not d]})
+    box = {n: (r.low[n], r.high[n]) for n in ("m", "b", "k")}
+    rel = {n: r.high[n] / getattr(mdl, n) - 1 for n in ("m", "b", "k")}
+    budget = dict(n_random=args.n_random, n_starts=1, factors=(2.0, 1.41), max_sweeps=1)
+    out = {}
+    for name, model, bx, rl in (("identified", mdl, box, rel),
+                                ("true", true, {n: (getattr(true, n),) * 2 for n in box},
+                                 {n: 0.0 for n in box})):
+        try:
+            res = Tuner(model, bx, rl, fs=p.fs, tau=tau, **budget).search()
+        except ValueError as exc:
+            res = {"ok": False, "reason": str(exc)}
+        if not res.get("ok"):
+            out[name] = {"ok": False, "reason": res.get("reason")}
+            continue
+        m = evaluate(p, Candidate(name, "law", res["gains"]))
+        out[name] = {"ok": True, "stable": m["stable"], "runs": res["runs"],
+                     "error_motion_m": m["max_abs_error_motion_m"],
+                     "error_steady_m": m["max_abs_error_steady_m"], "x": res["x"]}
+    row["tuned"] = out
+    if out["identified"].get("ok") and out["true"].get("ok"):
+        row["ratio"] = out["identified"]["error_motion_m"] / out["true"]["error_motion_m"]
+    return row
+
+
+def markdown(res) -> str:
+    rows = [r for r in res["rows"] if "k_err" in r]
+    ke = [abs(r["k_err"]) for r in rows]
+    be = [abs(r["b_err"]) for r in rows]
+    ae = [abs(r["area_err_0_100"]) for r in rows]
+    ratios = [r["ratio"] for r in rows if "ratio" in r]
+    unstable = sum(1 for r in rows for k in ("identified",)
+                   if r.get("tuned", {}).get(k, {}).get("ok") and not r["tuned"][k]["stable"])
+    lines = ["## Identification (`python -m bench.identify`)", "",
+             f"{res['n']} random stages of the robustness sweep's distribution (seed "
+             f"{res['seed']}), each identified in process from its own {res['samples']}-sample "
+             f"excitation ({res['v_lo']:g}..{res['v_hi']:g} V), load step held off during the "
+             "identification.", "",
+             "| quantity | median | max | bound |", "|---|---|---|---|",
+             f"| k error | {np.median(ke):.3%} | {max(ke):.3%} | 2 % |",
+             f"| b error | {np.median(be):.3%} | {max(be):.3%} | 5 % |",
+             f"| loop area error (0..100 V loop) | {np.median(ae):.3%} | {max(ae):.3%} | 10 % |",
+             f"| m error | {np.median([abs(r['m_err']) for r in rows]):.1%} | "
+             f"{max(abs(r['m_err']) for r in rows):.1%} | (not required) |"]
+    if ratios:
+        lines.append(f"| error ratio, gains tuned on identified / on true model | "
+                     f"{np.median(ratios):.3f} | {max(ratios):.3f} | 1.2 |")
+    nd = sum(1 for r in rows if not r["m_determined"])
+    lines += ["", f"Fits that failed: {res['n'] - len(rows)}. m judged not determined "
+              f"(95 % interval wider than +-50 %) on {nd} of {len(rows)} stages. Tunings with "
+              f"no feasible set: identified {sum(1 for r in rows if not r.get('tuned', {}).get('identified', {}).get('ok'))}, "
+              f"true {sum(1 for r in rows if not r.get('tuned', {}).get('true', {}).get('ok'))}; "
+              f"unstable on the true stage with gains from the identified model: {unstable}. "
+              f"Tuning budget: {res['n_random']} random candidates, factors 2 and 1.41, one sweep "
+              "(the bench's tune uses 1500 and 4 .. 1.09)."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=6)
+    ap.add_argument("--n-random", type=int, default=30)
+    ap.add_argument("--v-lo", type=float, default=20.0)
+    ap.add_argument("--v-hi", type=float, default=34.0)
+    ap.add_argument("--json", default="bench/results/identify.json")
+    ap.add_argument("--md", default="bench/results/identify.md")
+    args = ap.parse_args(argv)
+    v = design(Design(v_lo=args.v_lo, v_hi=args.v_hi), 2500.0, Limits())
+    t0 = time.perf_counter()
+    rows = []
+    for i, p in enumerate(random_plants(args.n, args.seed)):
+        row = one(i, p, args, v)
+        rows.append(row)
+        print(json.dumps({k: row.get(k) for k in ("plant", "k_err", "b_err", "m_err",
+                                                   "area_err_0_100", "ratio", "error")}),
+              flush=True)
+    res = {"machine": machine(), "n": args.n, "seed": args.seed, "n_random": args.n_random,
+           "v_lo": args.v_lo, "v_hi": args.v_hi, "samples": len(v),
+           "seconds": time.perf_counter() - t0, "rows": rows}
+    with open(args.json, "w", encoding="utf-8") as fh:
+        json.dump(res, fh, indent=1, default=str)
+    md = markdown(res)
+    with open(args.md, "w", encoding="utf-8") as fh:
+        fh.write(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,228 @@
+"""Gain tuning of the law (eq. 46) on an identified model: the bench's procedure, on the model.
+
+The same search as ``bench/tune.py`` (log-uniform random candidates rounded to 3 significant
+digits, then a coordinate search with shrinking factors; objective: the max |x - x_d| during
+motion of the paper's Fig. 3 trajectory), the same constraints (stable by the bench's rule, no
+saturated sample, steady error <= 0.1 um, and every corner plant of the margin box stable,
+unsaturated and within 2x of the nominal error) and the proof's conditions (32), (34) and
+m* > 0 (``law.check_stability``) required at every corner of the identified intervals, so
+``m_eq`` stays below the mass's lower bound. The margin box is the bench's +-30 % widened by the
+identification's uncertainty: per parameter ``0.3 + the 95 % half-width (relative)``, at most
+0.9. Closed-loop runs use :class:`~piezo_control.identification.model.ModelStage`; the budget
+is a parameter (the bench's is 1500 random candidates and factors 4 .. 1.09).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from piezo_control.core.law import Gains, RobustAdaptiveController, check_stability
+from piezo_control.core.metrics import tracking_metrics
+from piezo_control.core.timebase import seconds
+from piezo_control.core.trajectory import Trajectory
+from piezo_control.identification.model import Model, ModelStage
+
+STEADY_MAX_M = 0.1e-6
+MARGIN_RATIO = 2.0
+MARGIN_SCALE = 0.3
+MARGIN_CAP = 0.9
+SAT_SHARE_MAX = 0.01
+FINAL_WINDOW_S = 0.05
+FINAL_ERROR_MAX_M = 1e-6
+ESTIMATORS = ("backward_difference", "filtered_difference")
+SPACE = {"k_p": (1e3, 1e7), "k_v": (1.0, 1e4), "k_s": (1.0, 1e4),
+         "K_inv0": (1e2, 1e10), "K_inv1": (1e2, 1e12), "K_inv2": (1e2, 1e15),
+         "K_inv3": (1e3, 1e8), "alpha": (1e-3, 1e-1), "boundary_layer": (1e-3, 1.0),
+         "m_eq": (0.01, 0.104), "d": (1.0, 100.0),
+         "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0)}
+_G = Gains()
+START = {"k_p": _G.k_p, "k_v": _G.k_v, "k_s": _G.k_s, "K_inv0": _G.K_inv[0],
+         "K_inv1": _G.K_inv[1], "K_inv2": _G.K_inv[2], "K_inv3": _G.K_inv[3], "alpha": _G.alpha,
+         "boundary_layer": _G.boundary_layer, "m_eq": _G.m_eq, "d": _G.d,
+         "velocity_estimator": _G.velocity_estimator, "velocity_cutoff_hz": _G.velocity_cutoff_hz}
+# the bench's set tuned within (32)/(34) on the nominal simulated stage: a second start point
+START_PROOF = {"k_p": 6.6e6, "k_v": 156.0, "k_s": 96.9, "K_inv0": 3.61e6, "K_inv1": 1.86e7,
+               "K_inv2": 9.05e7, "K_inv3": 6.41e6, "alpha": 0.0055, "boundary_layer": 0.299,
+               "m_eq": 0.0168, "d": 27.6, "velocity_estimator": "filtered_difference",
+               "velocity_cutoff_hz": 59.5}
+
+
+def round_sig(v: float, sig: int = 3) -> float:
+    return v if v == 0.0 or not math.isfinite(v) else float(f"{v:.{sig - 1}e}")
+
+
+def to_gains(x: dict) -> Gains:
+    return Gains(k_p=x["k_p"], k_v=x["k_v"], k_s=x["k_s"],
+                 K_inv=(x["K_inv0"], x["K_inv1"], x["K_inv2"], x["K_inv3"]), alpha=x["alpha"],
+                 boundary_layer=x["boundary_layer"], m_eq=x["m_eq"], d=x["d"],
+                 delta_v_hd=max(0.0, x["d"] - _G.epsilon_robust),
+                 velocity_estimator=x["velocity_estimator"],
+                 velocity_cutoff_hz=x["velocity_cutoff_hz"])
+
+
+def closed_loop(model: Model, gains: Gains, fs: float = 2500.0, tau: float = 0.0,
+                trajectory: Trajectory | None = None) -> dict:
+    """One run of the law on the model: tracking metrics, ``stable`` (the bench's rule)."""
+    traj = trajectory or Trajectory.paper()
+    stage = ModelStage(model, fs, tau, gains.v_min, gains.v_max)
+    ctrl = RobustAdaptiveController(gains)
+    steps = int(round(traj.duration * fs)) + 1
+    t, x, xd, xdd, xddd, vin = (np.empty(steps) for _ in range(6))
+    try:
+        for i in range(steps):
+            tk = seconds(stage.t_ns)
+            y = stage.measure()
+            r, rd, rdd = traj.sample(tk)
+            v = ctrl.update(tk, y, r, rd, rdd)
+            t[i], x[i], xd[i], xdd[i], xddd[i], vin[i] = tk, y, r, rd, rdd, v
+            stage.step(v)
+    except (ValueError, OverflowError):
+        return {"stable": False, "max_abs_error_motion_m": math.inf,
+                "max_abs_error_steady_m": math.inf, "saturated_samples": -1}
+    m = tracking_metrics(t, x, xd, xdd, xddd, voltage=vin,
+                         saturated=(vin >= gains.v_max) | (vin <= gains.v_min))
+    n_final = max(1, int(round(FINAL_WINDOW_S * fs)))
+    final = float(np.max(np.abs(x - xd)[-n_final:]))
+    m["stable"] = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(vin))
+                       and m["saturated_samples"] / steps <= SAT_SHARE_MAX
+                       and final <= FINAL_ERROR_MAX_M)
+    return m
+
+
+def margin_models(model: Model, rel: dict) -> list:
+    """The 8 (m, b, k) corners, each at ``1 -+ min(0.3 + rel[n], 0.9)``."""
+    s = {n: min(MARGIN_SCALE + rel.get(n, 0.0), MARGIN_CAP) for n in ("m", "b", "k")}
+    return [replace(model, m=model.m * fm, b=model.b * fb, k=model.k * fk)
+            for fm in (1 - s["m"], 1 + s["m"]) for fb in (1 - s["b"], 1 + s["b"])
+            for fk in (1 - s["k"], 1 + s["k"])]
+
+
+class Tuner:
+    """The search of the module docstring on one model (``box``: (low, high) of m, b, k)."""
+
+    def __init__(self, model: Model, box: dict, rel: dict, fs: float = 2500.0, tau: float = 0.0,
+                 seed: int = 1, n_random: int = 1500, n_starts: int = 3,
+                 factors=(4.0, 2.0, 1.41, 1.19, 1.09), max_sweeps: int = 3):
+        self.model, self.fs, self.tau = model, fs, tau
+        self.box = box
+        self.space = dict(SPACE)
+        m_eq_hi = 0.99 * box["m"][0]
+        if not m_eq_hi > SPACE["m_eq"][0]:
+            raise ValueError(f"the mass's lower bound {box['m'][0]:.3g} leaves no m_eq in "
+                             f"[{SPACE['m_eq'][0]}, m_low): m* > 0 cannot be guaranteed")
+        self.space["m_eq"] = (SPACE["m_eq"][0], m_eq_hi)
+        self.names = list(self.space)
+        self.margin = margin_models(model, rel)
+        self.seed, self.n_random, self.n_starts = seed, n_random, n_starts
+        self.factors, self.max_sweeps = tuple(factors), max_sweeps
+        self.runs = 0
+        self._nom, self._feas = {}, {}
+
+    def clip_round(self, x):
+        out = {}
+        for n in self.names:
+            if isinstance(self.space[n][0], str):
+                out[n] = x[n]
+            else:
+                lo, hi = self.space[n]
+                out[n] = min(max(round_sig(min(max(x[n], lo), hi)), lo), hi)
+        return out
+
+    def proof_holds(self, g: Gains) -> bool:
+        (m0, m1), (b0, b1), (k0, k1) = self.box["m"], self.box["b"], self.box["k"]
+        return all(check_stability(g, m, b, k).ok for m in (m0, m1) for b in (b0, b1)
+                   for k in (k0, k1))
+
+    def nominal(self, x):
+        key = tuple(x[n] for n in self.names)
+        if key in self._nom:
+            return self._nom[key]
+        try:
+            g = to_gains(x)
+        except ValueError:
+            res = (math.inf, None)
+        else:
+            if not self.proof_holds(g):
+                res = (math.inf, None)
+            else:
+                m = closed_loop(self.model, g, self.fs, self.tau)
+                self.runs += 1
+                ok = (m["stable"] and m["saturated_samples"] == 0
+                      and m["max_abs_error_steady_m"] <= STEADY_MAX_M)
+                res = (m["max_abs_error_motion_m"] if ok else math.inf, m)
+        self._nom[key] = res
+        return res
+
+    def feasible(self, x):
+        key = tuple(x[n] for n in self.names)
+        if key in self._feas:
+            return self._feas[key]
+        J, _ = self.nominal(x)
+        ok = math.isfinite(J)
+        if ok:
+            g = to_gains(x)
+            for mdl in self.margin:
+                m = closed_loop(mdl, g, self.fs, self.tau)
+                self.runs += 1
+                if (not m["stable"] or m["saturated_samples"] != 0
+                        or m["max_abs_error_motion_m"] > MARGIN_RATIO * J):
+                    ok = False
+                    break
+        self._feas[key] = ok
+        return ok
+
+    def search(self) -> dict:
+        rng = np.random.default_rng(self.seed)
+        start = self.clip_round(START)
+        pool = [start, self.clip_round(START_PROOF)]
+        for _ in range(self.n_random):
+            x = {}
+            for n in self.names:
+                sp = self.space[n]
+                x[n] = (sp[int(rng.integers(len(sp)))] if isinstance(sp[0], str)
+                        else math.exp(rng.uniform(math.log(sp[0]), math.log(sp[1]))))
+            pool.append(self.clip_round(x))
+        scored = sorted(((self.nominal(x)[0], i, x) for i, x in enumerate(pool)),
+                        key=lambda s: (s[0], s[1]))
+        starts = []
+        for J, _, x in scored:
+            if not math.isfinite(J) or len(starts) >= self.n_starts:
+                break
+            if self.feasible(x):
+                starts.append((x, J))
+        if not starts:
+            return {"ok": False, "runs": self.runs,
+                    "reason": "no candidate met the constraints on the identified model"}
+        best, best_J = None, math.inf
+        for x0, J0 in starts:
+            x, J = self._coordinate(x0, J0)
+            if J < best_J:
+                best, best_J = x, J
+        return {"ok": True, "x": best, "gains": to_gains(best), "objective_m": best_J,
+                "runs": self.runs, "margin_models": len(self.margin)}
+
+    def _coordinate(self, best, best_J):
+        for f in self.factors:
+            for _ in range(self.max_sweeps):
+                improved = False
+                for n in self.names:
+                    sp = self.space[n]
+                    moves = ([c for c in sp if c != best[n]] if isinstance(sp[0], str)
+                             else [best[n] * f, best[n] / f])
+                    for value in moves:
+                        x = self.clip_round({**best, n: value})
+                        if x == best:
+                            continue
+                        J = self.nominal(x)[0]
+                        if J < best_J and self.feasible(x):
+                            best, best_J, improved = x, J, True
+                            break
+                if not improved:
+                    break
+        return best, best_J
+
+
+__all__ = ["Tuner", "closed_loop", "margin_models", "to_gains"]
