@@ -30,7 +30,7 @@
   <exec_depend>launch_ros</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-scipy</test_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <test_depend>python3-hypothesis</test_depend>
 
   <export>
