@@ -372,7 +372,7 @@ def markdown(res: dict, png_path: str, md_path: str) -> str:
     w("Two processes, `JointState` on `ping` -> `Float64` on `pong` (the loop's `position` and "
       "`voltage` types), reliable KEEP_LAST 1, one message in flight: the fastest a lockstep "
       "plant <-> controller exchange can go in Python on this machine. The nodes use the "
-      "EventsExecutor (`piezo_control.ros.support.make_executor`), so that is the limit to "
+      "EventsExecutor (`piezo_control.ros.process.make_executor`), so that is the limit to "
       "compare with.")
     w("")
     ls = ros.get("lockstep", {})

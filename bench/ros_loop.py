@@ -49,7 +49,7 @@ NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.item
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
 # rclpy's SingleThreadedExecutor and its EventsExecutor (the nodes' default, see
-# piezo_control.ros.support.make_executor): the graph is compared with the same executor.
+# piezo_control.ros.process.make_executor): the graph is compared with the same executor.
 PINGPONG_EXECUTORS = ("single", "events")
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -141,7 +141,7 @@ def pingpong_echo(executor: str = "single") -> int:
     ex.add_node(node)
     never = Future()
     try:
-        # spun in slices, as the nodes do (ros_support.spin): signals are handled in between
+        # spun in slices, as the nodes do (piezo_control.ros.process.spin): signals between
         while rclpy.ok():
             ex.spin_until_future_complete(never, timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -249,7 +249,7 @@ def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float 
     with open(out_path, "w", encoding="utf-8") as fh:
         json.dump(res, fh)
     sys.stdout.flush()
-    os._exit(0 if res["ok"] else 1)   # the EventsExecutor's teardown (see ros_support.main)
+    os._exit(0 if res["ok"] else 1)   # the EventsExecutor's teardown
 
 
 def pingpong_one_process(n: int, tmp: str, domain: int) -> dict:

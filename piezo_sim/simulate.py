@@ -1,10 +1,12 @@
 """Run the paper scenario in process and print its metrics (no ROS needed).
 
     python -m piezo_sim.simulate --config config/paper.yaml [--json] [--steps N]
-        [--set controller.k_p=6000 --set plant.b=2500 ...]
+        [--namespace /x] [--set controller.k_p=6000 --set plant.b=2500 ...]
 
 The loop is ``piezo_sim.core.loop.run``: the very sampled-data loop the lockstep ROS graph runs.
-Exit code 0 on success, 2 on a bad configuration (one line naming the parameter and the rule).
+Each node gets the values of the parameter file that the node would get in ``--namespace``
+(the matcher of ``piezo_control.ros.params_files``, the one the nodes use). Exit code 0 on
+success, 2 on a bad configuration (one line naming the parameter and the rule).
 """
 
 from __future__ import annotations
@@ -18,16 +20,35 @@ import yaml
 from piezo_control.core.metrics import format_table, meets_paper
 from piezo_control.core.params import ParamError
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
+from piezo_control.ros import params_files
 from piezo_sim.core.loop import Config, run
 from piezo_sim.core.schema import PLANT
 
 _SCHEMAS = {"plant": PLANT, "controller": CONTROLLER, "trajectory": TRAJECTORY}
 
 
-def load(config_path: str | None, overrides: list) -> Config:
+def file_values(config_path: str, namespace: str = "") -> dict:
+    """Node key -> validated values a parameter file gives each node in ``namespace``."""
+    try:
+        doc = params_files.read(config_path)
+        out = {}
+        for key, schema in _SCHEMAS.items():
+            fqn = "/" + "/".join(t for t in (namespace.strip("/"), schema.node_name) if t)
+            given = params_files.node_values([doc], fqn)
+            # as the node: another node's name from a wildcard section is none of its business
+            out[key] = schema.validate({
+                name: (params_files.yaml_number(schema.by_name[name].kind, value)
+                       if name in schema else value)
+                for name, (value, named) in given.items() if named or name in schema})
+        return out
+    except params_files.ParamsFileError as exc:
+        raise ParamError("--config", config_path, str(exc).removeprefix(f"{config_path}: "))
+
+
+def load(config_path: str | None, overrides: list, namespace: str = "") -> Config:
     """Config from a parameter file (or the defaults) with ``node.name=value`` overrides."""
-    values = {key: (s.load_yaml(config_path) if config_path else s.defaults())
-              for key, s in _SCHEMAS.items()}
+    values = (file_values(config_path, namespace) if config_path
+              else {key: s.defaults() for key, s in _SCHEMAS.items()})
     for item in overrides:
         target, sep, text = item.partition("=")
         node, dot, name = target.partition(".")
@@ -51,10 +72,12 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="samples to run (default: whole trajectory)")
     parser.add_argument("--set", action="append", default=[], metavar="NODE.NAME=VALUE",
                         help="override one parameter (NODE: plant, controller, trajectory)")
+    parser.add_argument("--namespace", default="",
+                        help="the nodes' namespace, for the file's sections (default: root)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     try:
-        config = load(args.config, args.set)
+        config = load(args.config, args.set, args.namespace)
         result = run(config, steps=args.steps)
     except ParamError as exc:
         print(f"piezo_sim.simulate: invalid parameter {exc}", file=sys.stderr)

@@ -640,7 +640,7 @@ def test_in_lockstep_a_non_finite_voltage_still_answers_the_sample(node_procs, r
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Bool, Float64
     from trajectory_msgs.msg import JointTrajectory
-    from piezo_control.ros.support import latched_qos
+    from piezo_control.ros.qos import latched_qos
     steps = 7
     plant = node_procs(PLANT_MOD, *ros_args("lockstep:=true", f"steps:={steps}",
                                             "diagnostics_period:=0.05", sim=True), name="plant")
@@ -1067,8 +1067,8 @@ def test_extreme_but_valid_start_values_start_the_node(node_procs, ros_probe):
 
 CRASHING_NODE = """
 import sys
-from piezo_control.ros.support import main
-def factory():
+from piezo_control.ros.process import main
+def factory(**kwargs):
     raise RuntimeError("a bug in the node's constructor")
 sys.exit(main(factory, "crashing_node"))
 """
@@ -1164,10 +1164,10 @@ def param_values(p):
 
 
 def _ros_range_refuses(p, value) -> bool:
-    """Whether rclpy's own range check (the descriptor's closed range, see ros_support)
+    """Whether rclpy's own range check (the descriptor's closed range, see piezo_control.ros.parameters)
     refuses ``value`` before the node's callback sees it; rclpy takes a float within a
     relative 1e-6 of a bound as on it."""
-    from piezo_control.ros.support import descriptor_for
+    from piezo_control.ros.parameters import descriptor_for
     d = descriptor_for(p)
     if p.kind == "int" and d.integer_range:
         r = d.integer_range[0]
@@ -1186,7 +1186,7 @@ def expected_outcome(schema, current, name, kind, value, check=None):
     node must follow -- rclpy refuses read-only parameters, a type other than the declared one
     and a value outside the descriptor's range; then ``Schema.validate`` of the full candidate
     set and the node's own rules (``check(old, new)``) decide, and their message is the reason
-    (an arithmetic error of the core object is a refusal too: see ros_support)."""
+    (an arithmetic error of the core object is a refusal too: see piezo_control.ros.parameters)."""
     p = schema.by_name[name]
     if p.read_only or kind != p.kind or _ros_range_refuses(p, value):
         return False, None, None
@@ -1504,7 +1504,7 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
     ``warm`` samples (all axes) and when all are done; then every node must answer a
     GetParameters request, and the bags must hold every message."""
     from std_msgs.msg import Bool
-    from piezo_control.ros.support import latched_qos
+    from piezo_control.ros.qos import latched_qos
     diag = Diag(ros_probe)
     gate = tmp_path / "gate"
     (tmp_path / "gated_plant.py").write_text(GATED_PLANT)

@@ -76,9 +76,12 @@ from trajectory_msgs.msg import JointTrajectory
 from piezo_control.core.law import RobustAdaptiveController, check_stability
 from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
 from piezo_control.core.params import ParamError
-from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
-                                       SchemaParameters, SimClockFeed, guarded, loop_qos,
-                                       main as run_main, observe_qos, OBSERVE_DEPTH)
+from piezo_control.ros.clock import SimClockFeed
+from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
+                                           guarded)
+from piezo_control.ros.parameters import SchemaParameters
+from piezo_control.ros.process import main as run_main
+from piezo_control.ros.qos import OBSERVE_DEPTH, loop_qos, observe_qos
 from piezo_control.core.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    TRAJECTORY, controller_gains_from, make_controller)
 from piezo_control.core.timebase import period_ns, seconds, to_ns
@@ -365,9 +368,9 @@ class ControllerNode(Node):
             v = self.ctrl.update(seconds(t_ns), x, x_d, x_d_dot, x_d_ddot)
         except (ValueError, ArithmeticError) as exc:   # no voltage would stall the loop
             self.update_errors += 1
-            if self.update_errors <= 3 or self.update_errors % 1000 == 0:
-                self.get_logger().error(f"law refused the sample ({self.update_errors} so far), "
-                                        f"holding {self.ctrl.last_output:g} V: {exc}")
+            self.get_logger().error(f"law refused the sample ({self.update_errors} so far), "
+                                    f"holding {self.ctrl.last_output:g} V: {exc}",
+                                    throttle_duration_sec=1.0)
             v = self.ctrl.last_output
         self._last_t_ns = t_ns
         if self.sync:   # setpoints for this stamp and before are used up
@@ -478,7 +481,7 @@ class ControllerNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``robust_adaptive_controller``."""
-    return run_main(ControllerNode, NODE_NAME, args)
+    return run_main(ControllerNode, NODE_NAME, args, schemas=[CONTROLLER])
 
 
 if __name__ == "__main__":

@@ -61,6 +61,7 @@ from typing import Any, Mapping
 
 from piezo_control.core.params import Param, ParamError, Schema
 from piezo_control.core.timebase import stamp_to_ns
+from piezo_control.ros.compat import take_serialized
 
 DEFAULT_TOPICS = ("position", "setpoint", "voltage", "robust_adaptive_controller/state",
                   "piezo_plant/ground_truth", "/diagnostics")
@@ -298,10 +299,8 @@ class Inbox:
         batch = []
         for e in self.entries:
             sub = e.sub
-            handle, msg_type = sub.handle, sub.msg_type
             while True:
-                with handle:
-                    got = handle.take_message(msg_type, True)
+                got = take_serialized(sub)
                 if got is None:
                     break
                 data, info = got
@@ -426,8 +425,11 @@ def make_node(**kwargs):
     from rclpy.qos import ReliabilityPolicy
     from std_msgs.msg import Bool
 
-    from piezo_control.ros.support import (OK, WARN, Diagnostics, SchemaParameters,
-                                           StartupError, guarded, latched_qos, steady_clock)
+    from piezo_control.ros import compat
+    from piezo_control.ros.clock import steady_clock
+    from piezo_control.ros.diagnostics import OK, WARN, Diagnostics, guarded
+    from piezo_control.ros.parameters import SchemaParameters, StartupError
+    from piezo_control.ros.qos import latched_qos
 
     class RecorderNode(Node):
         """Discovers the configured topics, subscribes (raw) as they appear, records them."""
@@ -445,12 +447,11 @@ def make_node(**kwargs):
                     raise StartupError(f"invalid parameter topics={list(self.config.topics)!r}: "
                                        f"{name!r} is not a valid topic name ({exc})") from None
             self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
-            ts = getattr(self, "_time_source", None)
-            if self.use_sim_time and ts is not None and hasattr(ts, "detach_node"):
+            if self.use_sim_time:
                 # rclpy's time source is a second subscription to every /clock message with a
                 # Python callback in the executor (a third of the recorder's CPU in lockstep);
                 # the inbox follows /clock anyway and sets this node's clock from it
-                ts.detach_node()
+                compat.detach_time_source(self)
             self._clock_topic = self.resolve_topic_name(CLOCK_TOPIC)
             # The sim-time clock is followed on its own subscription (unless recorded anyway).
             self._clock_pending = self.use_sim_time and self._clock_topic not in self._pending
@@ -626,7 +627,7 @@ def make_node(**kwargs):
                     + (f"; never appeared: {missing}" if missing else ""))
 
         def exit_report(self) -> str | None:
-            """``ros_support.main`` calls this after spinning and prints the text."""
+            """``piezo_control.ros.process.main`` calls this after spinning and logs it."""
             return self._finish()
 
         def destroy_node(self):
@@ -653,8 +654,8 @@ def _say(text: str) -> None:
 
 def main(args=None) -> int:
     """Entry point: record until SIGINT/SIGTERM, close the bag, exit 0 (2 on a bad start)."""
-    from piezo_control.ros.support import main as run_main
-    return run_main(make_node, NODE_NAME, args)
+    from piezo_control.ros.process import main as run_main
+    return run_main(make_node, NODE_NAME, args, schemas=[RECORDER])
 
 
 if __name__ == "__main__":

@@ -39,9 +39,11 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezo_control.ros.support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
-                                       SimClockFeed, guarded, loop_qos, main as run_main,
-                                       steady_clock)
+from piezo_control.ros.clock import SimClockFeed, steady_clock
+from piezo_control.ros.diagnostics import OK, WARN, Diagnostics, RateMeter, guarded
+from piezo_control.ros.parameters import SchemaParameters
+from piezo_control.ros.process import main as run_main
+from piezo_control.ros.qos import loop_qos
 from piezo_control.core.schemas import TRAJECTORY, TRAJECTORY_NAMES
 from piezo_control.core.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
 
@@ -180,7 +182,7 @@ class TrajectoryNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``trajectory_publisher``."""
-    return run_main(TrajectoryNode, NODE_NAME, args)
+    return run_main(TrajectoryNode, NODE_NAME, args, schemas=[TRAJECTORY])
 
 
 if __name__ == "__main__":

@@ -287,8 +287,8 @@ class _Collector:
         from std_msgs.msg import Bool, Float64
         from trajectory_msgs.msg import JointTrajectory
 
-        from piezo_control.ros.support import latched_qos
-        # lockstep writers are transient-local (see ros_support): ask for their history, so a
+        from piezo_control.ros.qos import latched_qos
+        # lockstep writers are transient-local (see piezo_control.ros.qos): ask for their history, so a
         # reader that matched late still gets every sample
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                          reliability=ReliabilityPolicy.RELIABLE,
@@ -455,7 +455,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
 
     from rclpy.task import Future
 
-    from piezo_control.ros.support import make_executor
+    from piezo_control.ros.process import make_executor
 
     axes = list(axes)
     if len({a.ns for a in axes}) != len(axes):
@@ -515,7 +515,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
                     RECORDER_MODULE, [], a.ns, lockstep, rec, remaps), env, log_dir))
             # All at once: discovery may lag by seconds, but in lockstep the plant resends an
             # unanswered sample 0 and every writer is transient-local, so neither the loop nor
-            # this runner can miss a sample (see plant_node and ros_support).
+            # this runner can miss a sample (see the plant node and piezo_control.ros.qos).
             if composed:   # one process: each node's own parameters in a file section
                 # (rcl matches a -p node:name:=value rule only in the root namespace)
                 own = files + ([params_file(lockstep_params(steps),

@@ -30,17 +30,20 @@ messages are delivered between endpoints of one DDS participant, and the step is
 thread's work. Measured in ``python -m bench`` (BENCHMARKS.md, "Lockstep throughput").
 
 A node that cannot start (a bad parameter) ends the process with one line naming it, exit 2.
-SIGINT/SIGTERM end it with code 0 and each node's exit report (``ros_support.main``).
+SIGINT/SIGTERM end it with code 0 and each node's exit report (``piezo_control.ros.process.main``).
 """
 
 from __future__ import annotations
 
 import sys
 
+from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
 from piezo_control.nodes.controller import NODE_NAME as CONTROLLER_NAME, ControllerNode
-from piezo_control.ros.support import StartupError, main as run_main
+from piezo_control.ros.parameters import StartupError
+from piezo_control.ros.process import main as run_main
 from piezo_control.nodes.trajectory import NODE_NAME as TRAJECTORY_NAME, TrajectoryNode
 from piezo_sim.graph.runner import COMPOSED_NAME as PROCESS_NAME   # the runner's name for it too
+from piezo_sim.core.schema import PLANT
 from piezo_sim.nodes.plant import NODE_NAME as PLANT_NAME, PlantNode
 
 # Built in this order: the plant last, as the graph starts it last (it samples at once;
@@ -49,12 +52,13 @@ LOOP_NODES = ((CONTROLLER_NAME, ControllerNode), (TRAJECTORY_NAME, TrajectoryNod
               (PLANT_NAME, PlantNode))
 
 
-def build_nodes() -> list:
-    """The loop's nodes; a :class:`StartupError` of one names it, the others are destroyed."""
+def build_nodes(**kwargs) -> list:
+    """The loop's nodes (``kwargs``: for each ``Node``); a :class:`StartupError` of one names
+    it, the others are destroyed."""
     nodes = []
     for name, cls in LOOP_NODES:
         try:
-            nodes.append(cls())
+            nodes.append(cls(**kwargs))
         except StartupError as exc:
             for n in nodes:
                 n.destroy_node()
@@ -64,7 +68,7 @@ def build_nodes() -> list:
 
 def main(args=None) -> int:
     """Entry point of ``piezo_loop``."""
-    return run_main(build_nodes, PROCESS_NAME, args)
+    return run_main(build_nodes, PROCESS_NAME, args, schemas=[CONTROLLER, TRAJECTORY, PLANT])
 
 
 if __name__ == "__main__":

@@ -75,11 +75,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import Trigger
 
-from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
-                                       RateMeter, Rejects, SimClockFeed,
-                                       SchemaParameters, guarded, latched_qos, loop_qos,
-                                       main as run_main, observe_qos, steady_clock,
-                                       OBSERVE_DEPTH)
+from piezo_control.ros.clock import SimClockFeed, steady_clock
+from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
+                                           RateMeter, Rejects, guarded)
+from piezo_control.ros.parameters import SchemaParameters
+from piezo_control.ros.process import main as run_main
+from piezo_control.ros.qos import OBSERVE_DEPTH, latched_qos, loop_qos, observe_qos
 from piezo_control.core.timebase import seconds, set_stamp
 from piezo_sim.core.plant import Stage
 from piezo_sim.core.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
@@ -470,7 +471,7 @@ class PlantNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``piezo_plant``."""
-    return run_main(PlantNode, NODE_NAME, args)
+    return run_main(PlantNode, NODE_NAME, args, schemas=[PLANT])
 
 
 if __name__ == "__main__":

@@ -1,0 +1,176 @@
+"""The ``main`` of every executable of the package: ``--help`` without ROS, rclpy init, the
+node(s) built (a :class:`~piezo_control.ros.parameters.StartupError` is one line on stderr and
+exit code 2; arguments rcl cannot parse likewise), spinning until SIGINT or SIGTERM, then each
+node's exit report, ``destroy_node()`` (the node leaves the graph), ``rclpy.try_shutdown()``
+and exit code 0; a bug is its traceback and exit code 1. A signal only sets a stop flag, which
+the spin loop checks between executor slices of at most :data:`SPIN_SLICE_S`: rclpy's own
+handlers shut the context down under a running callback, and the EventsExecutor's ``spin()``
+never returns on them.
+"""
+
+from __future__ import annotations
+
+import faulthandler
+import os
+import re
+import signal
+import sys
+import tempfile
+import traceback
+from typing import Any, Callable, Sequence
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+from piezo_control.core.params import Schema
+from piezo_control.ros.parameters import StartupError, help_text
+
+SPIN_SLICE_S = 0.1         # the longest the spin loop stays in the executor between checks
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class ArgvContext(Context):
+    """An rclpy context that remembers the command line it was initialised with, so a
+    :class:`~piezo_control.ros.parameters.SchemaParameters` can read its params files."""
+
+    def __init__(self, argv: Sequence[str] | None = None):
+        super().__init__()
+        self.argv = list(sys.argv if argv is None else argv)
+
+
+def make_executor(context=None):
+    """The ``EventsExecutor`` where it imports, else the ``SingleThreadedExecutor``
+    (``PIEZO_EXECUTOR=single`` forces it; see BENCHMARKS.md for the measured difference)."""
+    if os.environ.get("PIEZO_EXECUTOR", "events").strip().lower() != "single":
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except (ImportError, AttributeError):  # pragma: no cover - older rclpy
+            pass
+    return SingleThreadedExecutor(context=context)
+
+
+def spin(executor, context=None, until: Callable[[], bool] | None = None) -> None:
+    """Spin in slices of at most :data:`SPIN_SLICE_S` until the context shuts down or
+    ``until()`` becomes true."""
+    ok = (context.ok if context is not None else rclpy.ok)
+    while ok() and not (until is not None and until()):
+        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+
+
+def wants_help(argv: Sequence[str]) -> bool:
+    """``-h``/``--help`` among the program's own arguments (before ``--ros-args``)."""
+    for tok in list(argv)[1:]:
+        if tok == "--ros-args":
+            return False
+        if tok in ("-h", "--help"):
+            return True
+    return False
+
+
+def main(node_factory: Callable[..., Any], node_name: str, args=None,
+         schemas: Sequence[Schema] = ()) -> int:
+    """Run the node (or the sequence of nodes) ``node_factory(context=...)`` builds, on one
+    executor, and return the exit code (see the module docstring)."""
+    argv = list(sys.argv if args is None else args)
+    if wants_help(argv):
+        print(help_text(node_name, schemas))
+        return 0
+    stop: list = []
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1: stacks to stderr
+    context = ArgvContext(argv)
+    try:
+        try:
+            _init_quietly(argv, context)
+        except Exception as exc:  # RCLError: a params file or a -p rule rcl cannot parse
+            print(f"{node_name}: invalid arguments: {_rcl_reason(exc)}", file=sys.stderr,
+                  flush=True)
+            return 2
+        return _run(node_factory, node_name, context, stop)
+    finally:
+        faulthandler.unregister(signal.SIGUSR1)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        sys.stdout.flush()
+        sys.stderr.flush()
+
+
+def _run(node_factory, node_name: str, context, stop: list) -> int:
+    nodes: list = []
+    executor = None
+    code = 0
+    try:
+        built = node_factory(context=context)
+        nodes = list(built) if isinstance(built, (list, tuple)) else [built]
+        if not stop:
+            executor = make_executor(context)
+            for node in nodes:
+                executor.add_node(node)
+            spin(executor, context, until=lambda: bool(stop))
+    except StartupError as exc:
+        print(f"{node_name}: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # a bug (not a bad parameter): its traceback, never a silent exit 0
+        traceback.print_exc()
+        code = 1
+    finally:
+        _exit_reports(nodes)
+        if executor is not None:
+            for node in nodes:
+                executor.remove_node(node)
+            executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return code
+
+
+def _exit_reports(nodes: Sequence) -> None:
+    """Each node's ``exit_report()`` line, logged under its own (namespaced) logger."""
+    for node in nodes:
+        report = getattr(node, "exit_report", None)
+        try:
+            text = report() if report is not None else None
+            if text:
+                node.get_logger().info(text)
+        except Exception as exc:  # never block the exit
+            print(f"{node.get_name()}: exit report failed: {type(exc).__name__}: {exc}",
+                  file=sys.stderr, flush=True)
+
+
+def _init_quietly(argv: Sequence[str], context) -> None:
+    """``rclpy.init`` with what rcl writes to stderr held back: on arguments it cannot parse
+    it logs a line of its own before raising, and the caller prints the one line instead.
+    Whatever it writes on a successful init is passed on."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    ok = False
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            rclpy.init(args=argv, context=context,
+                       signal_handler_options=SignalHandlerOptions.NO)
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                text = held.read()
+                if text:
+                    os.write(2, text)
+
+
+def _rcl_reason(exc: Exception) -> str:
+    """rcl's message without its prefix and source locations (``, at /path/file.c:123``)."""
+    text = str(exc).strip().removeprefix("failed to initialize rcl: ")
+    return re.sub(r", at [^,]*:\d+", "", text).strip() or type(exc).__name__

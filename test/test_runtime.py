@@ -1,0 +1,102 @@
+"""The plain runtime: every executable ends cleanly on SIGINT and SIGTERM (exit code 0, no
+traceback, no hang) over consecutive start/stop cycles, leaves the ROS graph, and prints help
+without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 3."""
+
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import ROOT, node_env
+
+LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
+CYCLES = 200 if LONG else 3
+READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
+EXIT_TIMEOUT_S = 20.0
+
+EXECUTABLES = {
+    "plant": ("piezo_sim.nodes.plant", []),
+    "controller": ("piezo_control.nodes.controller", []),
+    "trajectory": ("piezo_control.nodes.trajectory", []),
+    "recorder": ("piezo_control.nodes.recorder", ["-p", "output:=bag"]),
+    "composed": ("piezo_sim.nodes.composed", []),
+}
+READY_TEXT = {"plant": "piezo_plant", "controller": "ready", "trajectory": "trajectory",
+              "recorder": "recorder", "composed": "piezo_plant"}
+
+
+def _wait_for_text(path, text, proc, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and proc.poll() is None:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            if text in fh.read():
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def cycle(key, domain, workdir, sig):
+    """One start/stop of an executable; ``(exit code, seconds from the signal, stderr)``."""
+    module, extra = EXECUTABLES[key]
+    os.makedirs(workdir, exist_ok=True)
+    err_path = os.path.join(workdir, "stderr.txt")
+    with open(err_path, "w") as err, open(os.path.join(workdir, "stdout.txt"), "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *extra],
+                                stdout=out, stderr=err, cwd=workdir, env=node_env(domain))
+    try:
+        if not _wait_for_text(err_path, READY_TEXT[key], proc, READY_TIMEOUT_S):
+            time.sleep(1.0)   # no start line seen: stop it anyway, the exit is what is tested
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        code = proc.wait(EXIT_TIMEOUT_S)
+        took = time.monotonic() - t0
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        code, took = "hang", math_inf()
+    with open(err_path, encoding="utf-8", errors="replace") as fh:
+        return code, took, fh.read()
+
+
+def math_inf():
+    return float("inf")
+
+
+@pytest.mark.parametrize("key", sorted(EXECUTABLES))
+def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
+    times, failures = [], []
+    for i in range(CYCLES):
+        sig = signal.SIGINT if i % 2 == 0 else signal.SIGTERM
+        code, took, err = cycle(key, ros_domain, str(tmp_path / f"c{i}"), sig)
+        times.append(took)
+        if code != 0 or "Traceback" in err:
+            failures.append((i, sig.name, code, err[-500:]))
+    print(f"{key}: {CYCLES} cycles, exit after the signal: max {max(times):.3f} s, "
+          f"median {statistics.median(times):.3f} s, failures {len(failures)}")
+    assert failures == []
+
+
+def test_a_stopped_node_leaves_the_graph(node_procs, ros_probe):
+    p = node_procs("piezo_sim.nodes.plant", "--ros-args", name="plant")
+    ros_probe.wait_for_node("piezo_plant")
+    p.send(signal.SIGINT)
+    assert p.wait_stopped()[0] == 0
+    # destroy_node() announces the leave: gone long before a DDS lease (~20 s) would expire
+    ros_probe.spin_until(lambda: ("piezo_plant", "/") not in
+                         ros_probe.node.get_node_names_and_namespaces(),
+                         timeout=10.0, what="piezo_plant to leave the graph")
+
+
+@pytest.mark.parametrize("key", sorted(EXECUTABLES))
+def test_help_prints_the_parameters_and_exits_0_without_ros(key):
+    module, _ = EXECUTABLES[key]
+    env = dict(os.environ, ROS_DOMAIN_ID="0", PYTHONPATH=ROOT)
+    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
+                       text=True, timeout=60, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("usage: ") and "--ros-args" in r.stdout
+    assert "parameters of " in r.stdout and r.stderr == ""   # no node started, nothing logged
