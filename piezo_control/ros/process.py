@@ -2,10 +2,10 @@
 node(s) built (a :class:`~piezo_control.ros.parameters.StartupError` is one line on stderr and
 exit code 2; arguments rcl cannot parse likewise), spinning until SIGINT or SIGTERM, then each
 node's exit report, ``destroy_node()`` (the node leaves the graph), ``rclpy.try_shutdown()``
-and exit code 0; a bug is its traceback and exit code 1. A signal only sets a stop flag, which
-the spin loop checks between executor slices of at most :data:`SPIN_SLICE_S`: rclpy's own
-handlers shut the context down under a running callback, and the EventsExecutor's ``spin()``
-never returns on them.
+and exit code 0; a bug is its traceback and exit code 1. A signal only sets a stop flag (taken
+by a watcher thread, which also wakes the executor), checked between executor slices of at most
+:data:`SPIN_SLICE_S`: rclpy's own handlers shut the context down under a running callback, and
+the EventsExecutor's ``spin()`` never returns on them.
 """
 
 from __future__ import annotations
@@ -13,9 +13,11 @@ from __future__ import annotations
 import faulthandler
 import os
 import re
+import select
 import signal
 import sys
 import tempfile
+import threading
 import traceback
 from typing import Any, Callable, Sequence
 
@@ -78,14 +80,13 @@ def main(node_factory: Callable[..., Any], node_name: str, args=None,
     if wants_help(argv):
         print(help_text(node_name, schemas))
         return 0
-    stop: list = []
-
-    def on_signal(signum, frame):
-        stop.append(signum)
-
-    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1: stacks to stderr
     context = ArgvContext(argv)
+    # A stop signal, whichever thread the kernel gives it to, is written by Python's C-level
+    # handler to a wakeup fd; a watcher thread reads it, sets the stop flag and wakes the
+    # executor (the main thread may be inside the executor for a while).
+    previous = {s: signal.signal(s, _ignore) for s in STOP_SIGNALS}
+    watcher = _SignalWatcher()
     try:
         try:
             _init_quietly(argv, context)
@@ -93,16 +94,54 @@ def main(node_factory: Callable[..., Any], node_name: str, args=None,
             print(f"{node_name}: invalid arguments: {_rcl_reason(exc)}", file=sys.stderr,
                   flush=True)
             return 2
-        return _run(node_factory, node_name, context, stop)
+        return _run(node_factory, node_name, context, watcher)
     finally:
-        faulthandler.unregister(signal.SIGUSR1)
+        watcher.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
         sys.stdout.flush()
         sys.stderr.flush()
 
 
-def _run(node_factory, node_name: str, context, stop: list) -> int:
+def _ignore(signum, frame) -> None:
+    """The handler of a stop signal that reached Python anyway: the watcher has it."""
+
+
+class _SignalWatcher:
+    """Reads the stop signals from Python's wakeup fd in a thread of its own: ``stop`` lists
+    those received; ``executor`` (once set) is woken up by one."""
+
+    def __init__(self):
+        self.stop: list = []
+        self.executor = None
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)
+        self._previous_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="signal-watcher", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while not self._closed.is_set():
+            ready, _, _ = select.select([self._read], [], [], SPIN_SLICE_S)
+            if not ready:
+                continue
+            data = os.read(self._read, 64)
+            self.stop.extend(b for b in data if b in STOP_SIGNALS)
+            wake = getattr(self.executor, "wake", None)
+            if self.stop and wake is not None:
+                wake()
+
+    def close(self) -> None:
+        self._closed.set()
+        self._thread.join()
+        signal.set_wakeup_fd(self._previous_fd)
+        os.close(self._read)
+        os.close(self._write)
+
+
+def _run(node_factory, node_name: str, context, watcher) -> int:
+    stop = watcher.stop
     nodes: list = []
     executor = None
     code = 0
@@ -110,7 +149,7 @@ def _run(node_factory, node_name: str, context, stop: list) -> int:
         built = node_factory(context=context)
         nodes = list(built) if isinstance(built, (list, tuple)) else [built]
         if not stop:
-            executor = make_executor(context)
+            executor = watcher.executor = make_executor(context)
             for node in nodes:
                 executor.add_node(node)
             spin(executor, context, until=lambda: bool(stop))
@@ -124,12 +163,15 @@ def _run(node_factory, node_name: str, context, stop: list) -> int:
         code = 1
     finally:
         _exit_reports(nodes)
+        watcher.executor = None
         if executor is not None:
             for node in nodes:
                 executor.remove_node(node)
             executor.shutdown()
+            del executor   # freed here, while rclpy is up, not at interpreter exit
         for node in nodes:
             node.destroy_node()
+        del nodes
         rclpy.try_shutdown(context=context)
     return code
 
