@@ -127,7 +127,7 @@ def fake_run(tmp_path_factory, domain_allocator):
     probe = Probe(domain)
     try:
         from std_msgs.msg import UInt64MultiArray
-        from piezo_control.ros.support import latched_qos
+        from piezo_control.ros.qos import latched_qos
         counts = []       # (time received, ~/recorded message)
         probe.node.create_subscription(
             UInt64MultiArray, names.node_topic("/", names.RECORDER, names.RECORDED_COUNTS),

@@ -32,8 +32,12 @@ from piezo_control.interfaces import names
 from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos
 from piezo_control.recording.inbox import Entry, Inbox, lower_priority
 from piezo_control.recording.schema import DEFAULT_TOPICS, RECORDER, default_output
-from piezo_control.ros.support import (OK, WARN, Diagnostics, SchemaParameters, StartupError,
-                                       guarded, latched_qos, main as run_main, steady_clock)
+from piezo_control.ros import compat
+from piezo_control.ros.clock import steady_clock
+from piezo_control.ros.diagnostics import OK, WARN, Diagnostics, guarded
+from piezo_control.ros.parameters import SchemaParameters, StartupError
+from piezo_control.ros.process import main as run_main
+from piezo_control.ros.qos import latched_qos
 
 __all__ = ["RecorderNode", "adapt_qos", "relative_name", "counts_message", "main",
            "RECORDER", "DEFAULT_TOPICS"]
@@ -89,12 +93,7 @@ def _message_class(msgtype: str):
 def _taker(sub):
     """``take()`` of the recording thread: the next queued message of ``sub`` as raw bytes and
     the middleware's info, or None (the subscription's own queue, no executor)."""
-    handle, msg_type = sub.handle, sub.msg_type
-
-    def take():
-        with handle:
-            return handle.take_message(msg_type, True)
-    return take
+    return lambda: compat.take_serialized(sub)
 
 
 def _never_called(_msg) -> None:  # pragma: no cover - the inbox node is never spun
@@ -125,11 +124,10 @@ class RecorderNode(Node):
                 raise StartupError(f"invalid parameter topics={list(self.config.topics)!r}: "
                                    f"{name!r} is not a valid topic name ({exc})") from None
         self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
-        ts = getattr(self, "_time_source", None)
-        if self.use_sim_time and ts is not None and hasattr(ts, "detach_node"):
+        if self.use_sim_time:
             # rclpy's time source is a second /clock subscription with a Python callback per
             # message; the inbox follows /clock anyway and sets this node's clock from it
-            ts.detach_node()
+            compat.detach_time_source(self)
         self._clock_topic = self.resolve_topic_name(names.CLOCK)
         # the sim-time clock is followed on its own subscription (unless recorded anyway)
         self._clock_pending = self.use_sim_time and self._clock_topic not in self._pending
@@ -326,7 +324,7 @@ class RecorderNode(Node):
 
 def main(args=None) -> int:
     """Entry point: record until SIGINT/SIGTERM, close the bag, exit 0 (2 on a bad start)."""
-    return run_main(RecorderNode, NODE_NAME, args)
+    return run_main(RecorderNode, NODE_NAME, args, schemas=[RECORDER])
 
 
 if __name__ == "__main__":

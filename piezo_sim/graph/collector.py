@@ -31,7 +31,7 @@ class Collector:
         from std_msgs.msg import Bool, Float64, UInt64MultiArray
         from trajectory_msgs.msg import JointTrajectory
 
-        from piezo_control.ros.support import latched_qos
+        from piezo_control.ros.qos import latched_qos
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL if durable

@@ -66,7 +66,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
     from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
 
-    from piezo_control.ros.support import make_executor
+    from piezo_control.ros.process import make_executor
 
     axes = list(axes)
     if len({a.ns for a in axes}) != len(axes):
