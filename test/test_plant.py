@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from piezo_control.core.timebase import seconds
+from piezo_sim.core.hold import CommandDelay
 from piezo_sim.core.plant import BLOCK, PlantError, Stage, StageParams
 
 QUIET = dict(v_dc=0.0, v_dn_amplitudes=(), v_dn_frequencies_hz=(), v_dn_noise_std=0.0,
@@ -94,6 +95,120 @@ def test_matches_solve_ivp_for_random_full_range_commands(params):
     rng = np.random.default_rng(7)
     dev, _ = reference_deviation(params, rng.uniform(-40.0, 140.0, 150).tolist())
     assert dev[0] <= 1e-12
+
+
+# --- a command that switches inside a sample (real-time arrival, fractional delay) -------------
+
+def piecewise_deviation(params, segments, seed=3):
+    """Run ``Stage.step_piecewise`` on ``segments`` (per sample: ``(v_start, [(s, v), ...])``)
+    and solve_ivp restarted at every sample boundary and switch with the same D/A outputs."""
+    stage = Stage(params)
+    y = list(stage.state)
+    worst = np.zeros(4)
+    for v_start, switches in segments:
+        ta = seconds(stage.t_ns)
+        held = [(0.0, stage.quantise_command(v_start))] + [
+            (s, stage.quantise_command(v)) for s, v in switches]
+        stage.step_piecewise(v_start, switches)
+        tb = seconds(stage.t_ns)
+        for (s, vq), nxt in zip(held, [h[0] for h in held[1:]] + [tb - ta]):
+            if nxt > s:
+                sol = solve_ivp(stage.rhs, (ta + s, ta + nxt), y, method="DOP853", rtol=1e-11,
+                                atol=[1e-15, 1e-13, 1e-12, 1e-12], args=(vq,))
+                assert sol.success
+                y = sol.y[:, -1]
+        worst = np.maximum(worst, np.abs(np.array(stage.state) - y))
+    return worst, stage
+
+
+@pytest.mark.parametrize("params", [
+    StageParams(),
+    StageParams(b=50.0, bw_gamma=-0.015),
+    StageParams(hysteresis="none", b=2.0 * math.sqrt(2e6 * 0.105)),
+    StageParams(bw_beta=0.0),
+], ids=["defaults", "underdamped_gamma", "critical", "linear_h"])
+def test_a_command_switching_inside_the_interval_matches_solve_ivp(params):
+    rng = np.random.default_rng(11)
+    period = seconds(Stage(params).period_ns)
+    segments = []
+    for k in range(120):
+        v = rng.uniform(-30.0, 130.0, 3).tolist()
+        s = sorted(rng.uniform(0.0, period, 2).tolist())
+        segments.append((v[0], [(s[0], v[1])] if k % 3 else [(s[0], v[1]), (s[1], v[2])]))
+    dev, stage = piecewise_deviation(params, segments)
+    print(f"\nmax |x - x_ref| = {dev[0]:.3e} m, |x_dot - ref| = {dev[1]:.3e} m/s")
+    assert dev[0] <= 1e-12 and dev[1] <= 1e-9
+    assert dev[2] <= 1e-8          # u (V): the reference's own tolerance
+    assert stage.k == 120
+
+
+def test_the_switch_takes_effect_at_its_instant_not_at_the_tick():
+    # 0 -> 100 V arriving half-way: the stage moves less than with 100 V over the whole sample
+    # and more than with 0 V; at s = 0 it is the plain zero-order hold of the new command
+    whole, half, at_zero = Stage(), Stage(), Stage()
+    whole.step(100.0)
+    half.step_piecewise(0.0, [(0.5 * half._T, 100.0)])
+    at_zero.step_piecewise(0.0, [(0.0, 100.0)])
+    assert 0.0 < half.x < whole.x
+    assert at_zero.state == pytest.approx(whole.state, rel=1e-9, abs=1e-15)
+    assert half.ground_truth()["v_cmd"] == whole.ground_truth()["v_cmd"]
+
+
+def test_no_switch_is_the_zero_order_hold_bit_for_bit():
+    a, b = Stage(), Stage()
+    for k in range(300):
+        v = paper_like_command(k)
+        a.step(v)
+        b.step_piecewise(v, ())
+    assert a.state == b.state and a.measure() == b.measure()
+
+
+@pytest.mark.parametrize("s", [-1e-9, 1.0])
+def test_a_switch_outside_the_interval_is_refused(s):
+    with pytest.raises(ValueError, match="switch at"):
+        Stage().step_piecewise(0.0, [(s, 10.0)])
+
+
+def test_non_finite_switched_command_raises_naming_v_cmd():
+    with pytest.raises(PlantError, match="v_cmd"):
+        Stage().step_piecewise(0.0, [(1e-5, float("nan"))])
+
+
+def test_closed_form_transition_equals_the_matrix_exponential():
+    for params in (StageParams(), StageParams(b=50.0), StageParams(b=2.0 * math.sqrt(2e6 * 0.105))):
+        stage = Stage(params)
+        for s in (0.0, 1e-9, 1e-6, 1.7e-4, stage._T):
+            ref = stage._mech.phi(s)
+            got = stage._mech.transition(s)
+            assert got == pytest.approx(ref.ravel().tolist(), rel=1e-11, abs=1e-12)
+
+
+def test_command_delay_whole_samples_is_the_held_previous_command():
+    period = seconds(Stage().period_ns)
+    cmds = [paper_like_command(k) for k in range(200)]
+    for n in (1, 2):
+        ref, got = Stage(), Stage()
+        delay = CommandDelay(float(n), period)
+        for k, v in enumerate(cmds):
+            ref.step(cmds[k - n] if k >= n else 0.0)
+            delay.step(got, v)
+        assert got.state == ref.state
+
+
+def test_command_delay_fraction_switches_inside_the_interval():
+    period = seconds(Stage().period_ns)
+    cmds = [paper_like_command(k) for k in range(200)]
+    ref, got = Stage(), Stage()
+    delay = CommandDelay(1.25, period)
+    for k, v in enumerate(cmds):
+        old = cmds[k - 2] if k >= 2 else 0.0
+        new = cmds[k - 1] if k >= 1 else 0.0
+        ref.step_piecewise(old, [(0.25 * period, new)])
+        delay.step(got, v)
+    assert got.state == ref.state
+    assert CommandDelay(0.0, period).delay == 0.0
+    with pytest.raises(ValueError, match="command delay"):
+        CommandDelay(2.5, period)
 
 
 # --- static behaviour ---------------------------------------------------------------------------

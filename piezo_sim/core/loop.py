@@ -6,8 +6,9 @@ At each sample instant ``t_k = k * period_ns``:
 2. the reference is evaluated at ``t_k`` (``Trajectory.sample``),
 3. the controller computes ``v_in`` from that sample (``RobustAdaptiveController.update``),
 4. the stage holds the command over ``[t_k, t_k+1)`` (zero-order hold, ``Stage.step``);
-   with ``command_delay_samples = 1`` it holds the previous command instead, as a loop
-   whose computation takes one sample would.
+   with ``command_delay_samples = d`` (0..2) the command takes effect ``d`` periods after
+   ``t_k`` instead (``piezo_sim.core.hold.CommandDelay``), as in a loop whose computation and
+   transport take that long.
 
 The lockstep ROS graph performs exactly these calls in the same order with the same floats
 (times converted by ``piezo_control.core.timebase.seconds``), which is why it reproduces this loop
@@ -27,6 +28,7 @@ from piezo_control.core.metrics import tracking_metrics
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from, make_controller
 from piezo_control.core.timebase import period_ns, seconds
 from piezo_control.core.trajectory import Trajectory
+from piezo_sim.core.hold import CommandDelay
 from piezo_sim.core.plant import Stage, StageParams
 from piezo_sim.core.schema import PLANT, stage_from
 
@@ -38,7 +40,7 @@ class Config:
     stage: StageParams
     gains: Gains
     trajectory: Trajectory
-    command_delay_samples: int = 0
+    command_delay_samples: float = 0.0
     plant_values: dict = field(default_factory=dict)
     controller_values: dict = field(default_factory=dict)
     trajectory_values: dict = field(default_factory=dict)
@@ -109,7 +111,7 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     else:
         ctrl = RobustAdaptiveController(config.gains)
     traj_sample = config.trajectory.sample
-    delay = config.command_delay_samples
+    delay = CommandDelay(config.command_delay_samples, seconds(stage.period_ns))
     if period_ns(config.stage.fs) <= 0:  # pragma: no cover - guarded by validation
         raise ValueError("fs too high")
 
@@ -124,7 +126,6 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     terms = {name: np.empty(steps) for name in ctrl.TERM_NAMES} if record_terms else {}
 
     measure, step, update = stage.measure, stage.step, ctrl.update
-    v_prev = 0.0
     t0 = time.perf_counter()
     for k in range(steps):
         tk = seconds(stage.t_ns)
@@ -142,9 +143,8 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
         if record_terms:
             for name, value in ctrl.terms().items():
                 terms[name][k] = value
-        if delay:
-            step(v_prev)
-            v_prev = v
+        if delay.delay:
+            delay.step(stage, v)
         else:
             step(v)
         if progress is not None and k % 1000 == 0:

@@ -69,6 +69,11 @@ reference's own tolerance level (see ``test/test_plant.py``).
 Slow path: with ``gamma != 0``, a sample in which ``h`` crosses zero, and the sample in which a
 load step falls strictly inside, call a numpy matrix exponential for the fractional duration
 (~1 ms, once per crossing / step). All other samples cost a few microseconds of pure Python.
+
+A command that switches inside a sample (a real-time command arriving between two ticks, or a
+fractional ``command_delay_samples``) is integrated exactly in pieces by
+:meth:`Stage.step_piecewise` (``piezo_sim.core.hold``); the mechanics' closed forms live in
+``piezo_sim.core.mechanics``, the disturbance noise stream in ``piezo_sim.core.noise``.
 """
 
 from __future__ import annotations
@@ -81,10 +86,12 @@ import numpy as np
 
 from piezo_control.core.timebase import period_ns as _period_ns
 from piezo_control.core.timebase import seconds
+from piezo_sim.core.hold import SERIES_TOL, PiecewiseHold
+from piezo_sim.core.mechanics import Mechanics, series_terms
+from piezo_sim.core.noise import ARNoise
 
 HYSTERESIS_MODELS = ("bouc_wen", "none")
 BLOCK = 1024          # samples of disturbance/sensor noise made at once with numpy
-SERIES_TOL = 1e-10    # V, volt-scaled truncation bound of the Bouc-Wen series per sample
 _Q_LIMIT = 200.0      # (beta + |gamma|) * amplifier range: bounds the series length (~400 terms)
 
 
@@ -231,117 +238,8 @@ class StageParams:
 
 
 # ---------------------------------------------------------------------------------------------
-# init-time linear algebra (numpy; never in the per-sample path)
 
-def _expm(a: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a Taylor series (error ~1e-16 * ||e^a||)."""
-    norm = float(np.abs(a).sum(axis=0).max())
-    squarings = max(0, math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
-    x = a / (2.0 ** squarings)
-    eye = np.eye(a.shape[0])
-    out, term = eye.copy(), eye.copy()
-    for i in range(1, 20):  # ||x|| <= 1/4: the 20th term is below 1e-30
-        term = term @ x / i
-        out = out + term
-    for _ in range(squarings):
-        out = out @ out
-    return out
-
-
-class _Mechanics:
-    """Zero-order-hold responses of the mass-spring-damper ``[x, x_dot]`` (volt-scaled inside)."""
-
-    def __init__(self, m: float, b: float, k: float):
-        w0 = math.sqrt(k / m)
-        # X = k x, Y = sqrt(k m) x_dot: both in volts, entries of A of similar size
-        self.a = np.array([[0.0, w0], [-w0, -b / m]])
-        self.b = np.array([0.0, w0])
-        self.scale = np.array([k, math.sqrt(k * m)])
-
-    def phi(self, d: float) -> np.ndarray:
-        """State transition over ``d`` in physical units (x, x_dot)."""
-        ps = _expm(self.a * d)
-        s = self.scale
-        return ps * (1.0 / s)[:, None] * s[None, :]
-
-    def forced(self, gen: np.ndarray, c: np.ndarray, w0: np.ndarray, d: float,
-               scaled: bool = False) -> np.ndarray:
-        """Response at ``d`` from rest to input ``c . w(s)``, ``w' = gen w``, ``w(0) = w0``."""
-        n = gen.shape[0]
-        big = np.zeros((2 + n, 2 + n))
-        big[:2, :2] = self.a
-        big[:2, 2:] = np.outer(self.b, c)
-        big[2:, 2:] = gen
-        resp = _expm(big * d)[:2, 2:] @ w0
-        return resp if scaled else resp / self.scale
-
-    def exp_responses(self, rates, d: float):
-        """Scaled responses to each ``exp(rate s)`` over ``d``: array (len(rates), 2)."""
-        one = np.ones(1)
-        return np.array([self.forced(np.array([[r]]), one, one, d, scaled=True) for r in rates])
-
-    def exp_series(self, rates, coeffs, d: float) -> np.ndarray:
-        """Physical response to ``sum coeffs[n] exp(rates[n] s)`` over ``d`` (one expm)."""
-        return self.forced(np.diag(rates), np.asarray(coeffs, float), np.ones(len(rates)), d)
-
-
-def _series_terms(q: float) -> int:
-    """Terms of the Poisson series exp(-q) sum q^n/n! needed far past any tolerance."""
-    return int(q + 12.0 * math.sqrt(q) + 40.0)
-
-
-class _ARNoise:
-    """Band-limited disturbance noise: AR(1) at the sample instants, seeded, made in blocks.
-
-    ``block(b)`` holds ``n_{bB} .. n_{bB+B}`` (B+1 values: the last period needs its end point).
-    Older blocks are regenerated from the seed when asked for (only the ODE reference does).
-    """
-
-    def __init__(self, seed_seq, std: float, alpha: float, size: int):
-        self._ss = seed_seq
-        self._std = std
-        self._alpha = alpha
-        self._gain = std * math.sqrt(max(0.0, 1.0 - alpha * alpha))
-        self._size = size
-        self._cache = {}
-        self._gen, self._n, self._next = self._fresh()
-
-    def _fresh(self):
-        gen = np.random.Generator(np.random.PCG64(self._ss))
-        return gen, self._std * float(gen.standard_normal()), 0
-
-    def _make(self, gen, n):
-        xi = (self._gain * gen.standard_normal(self._size)).tolist()
-        out = [n]
-        alpha = self._alpha
-        for e in xi:
-            n = alpha * n + e
-            out.append(n)
-        return out, n
-
-    def block(self, b: int) -> list:
-        got = self._cache.get(b)
-        if got is not None:
-            return got
-        if b < self._next:  # an old block: replay the stream from the seed
-            gen, n, i = self._fresh()
-            while True:
-                out, n = self._make(gen, n)
-                if i == b:
-                    return out
-                i += 1
-        while self._next <= b:
-            out, self._n = self._make(self._gen, self._n)
-            self._cache[self._next] = out
-            self._next += 1
-            if len(self._cache) > 3:
-                del self._cache[min(self._cache)]
-        return self._cache[b]
-
-
-# ---------------------------------------------------------------------------------------------
-
-class Stage:
+class Stage(PiecewiseHold):
     """The simulated stage: ``measure()`` at ``t_ns``, then ``step(v_cmd)`` to ``t_ns + period``.
 
     State ``[x, x_dot, u, h]`` (m, m/s, V, V) starts at rest: ``x = x0``, ``x_dot = 0``, ``u = 0``,
@@ -379,12 +277,12 @@ class Stage:
         self._a, self._beta, self._gamma = p.bw_a, p.bw_beta, p.bw_gamma
         self._a_over_beta = p.bw_a / p.bw_beta if p.bw_beta > 0.0 else 0.0
         # mechanics: precomputed per-sample matrices
-        mech = self._mech = _Mechanics(p.m, p.b, p.k)
+        mech = self._mech = Mechanics(p.m, p.b, p.k)
         phi = mech.phi(T)
         self._p00, self._p01 = float(phi[0, 0]), float(phi[0, 1])
         self._p10, self._p11 = float(phi[1, 0]), float(phi[1, 1])
         q_max = (p.bw_beta + abs(p.bw_gamma)) * (p.amp_v_max - p.amp_v_min) if self._mode else 0.0
-        self._nmax = nmax = _series_terms(q_max) + 1
+        self._nmax = nmax = series_terms(q_max) + 1
         gs = mech.exp_responses([-n / tau for n in range(nmax + 1)], T)   # scaled
         gphys = gs / mech.scale[None, :]
         self._gx = gphys[:, 0].tolist()
@@ -404,6 +302,7 @@ class Stage:
             gsn = mech.forced(gen, np.array([0.0, 1.0]), w0, T)  # sin(w s)
             self._gcs.append((gc, gsn))
         self._alpha_n = math.exp(-2.0 * math.pi * p.v_dn_noise_cutoff_hz * T)
+        self._init_pieces(nmax)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -415,7 +314,7 @@ class Stage:
         self._x, self._v, self._u, self._h = p.x0, 0.0, 0.0, 0.0
         self._vq = 0.0
         ss_dist, ss_sens = np.random.SeedSequence(p.seed).spawn(2)
-        self._dnoise = _ARNoise(ss_dist, p.v_dn_noise_std, self._alpha_n, BLOCK)
+        self._dnoise = ARNoise(ss_dist, p.v_dn_noise_std, self._alpha_n, BLOCK)
         self._sgen = np.random.Generator(np.random.PCG64(ss_sens))
         self._load_block(0)
 
@@ -580,80 +479,16 @@ class Stage:
         else:
             self._j = j
 
-    # -- Bouc-Wen with gamma != 0 ----------------------------------------------------------------
-    def _branch_c(self, sigma: float, h: float) -> float:
-        """``c`` of ``dh/du = a - c h`` for motion direction ``sigma`` and the sign of ``h``."""
-        sh = sigma if h == 0.0 else (1.0 if h > 0.0 else -1.0)  # h = 0: h moves along with u
-        return self._beta * sigma + self._gamma * sh
+    def _next_sample(self) -> None:
+        """The state is at ``t_ns + period``: advance the time and the sample's streams."""
+        self.t_ns += self.period_ns
+        self.k += 1
+        j = self._j + 1
+        if j == BLOCK:
+            self._load_block(self._block + 1)
+        else:
+            self._j = j
 
-    def _h_coeffs(self, h0: float, c: float, d: float, nmax: int):
-        """Coefficients ``[e_0, e_1, ...]`` of ``h(s) = sum e_n E^n`` on one branch (``d = v_q - u_0``)."""
-        a = self._a
-        if c == 0.0:
-            return [h0 + a * d, -a * d]
-        q = c * d
-        K = h0 - a / c
-        em = math.expm1(-q)
-        out = [h0 + K * em]
-        coef = K * (em + 1.0)
-        for n in range(1, nmax):
-            coef *= q / n
-            out.append(coef)
-        return out
-
-    def _h_end(self, h0: float, c: float, d: float, om: float) -> float:
-        """``h`` after the amplifier moved by ``d * om`` on one branch."""
-        if c == 0.0:
-            return h0 + self._a * d * om
-        return h0 + (h0 - self._a / c) * math.expm1(-c * d * om)
-
-    def _step_general(self, x1, v1, vq, u0, h0, d):
-        sigma = 1.0 if d > 0.0 else -1.0
-        c1 = self._branch_c(sigma, h0)
-        a = self._a
-        gx, gv = self._gx, self._gv
-        if c1 == 0.0:                          # |gamma| = beta on this branch: h linear in u
-            ad = a * d
-            x1 -= (h0 + ad) * gx[0] - ad * gx[1]
-            v1 -= (h0 + ad) * gv[0] - ad * gv[1]
-        else:                                  # as in step() for gamma = 0, with this c
-            q = c1 * d
-            K = h0 - a / c1
-            em = math.expm1(-q)
-            c0 = h0 + K * em
-            coef = K * (em + 1.0) * q
-            x1 -= c0 * gx[0] + coef * gx[1]
-            v1 -= c0 * gv[0] + coef * gv[1]
-            gsup = self._gsup
-            for n in range(2, self._nmax):
-                coef *= q / n
-                if abs(coef) * gsup[n] <= 0.5 * SERIES_TOL and q + q <= n + 1:
-                    break
-                x1 -= coef * gx[n]
-                v1 -= coef * gv[n]
-        h1 = self._h_end(h0, c1, d, self._omET)
-        if not (a > 0.0 and h0 != 0.0 and (h0 > 0.0) != (sigma > 0.0) and h1 * h0 <= 0.0):
-            return x1, v1, h1
-        # h crosses zero inside the sample (it moves towards 0 and dh/du = a there): split at u*
-        w = -h0 / a if c1 == 0.0 else math.log1p(-c1 * h0 / a) / c1     # u* - u0
-        e_star = 1.0 - w / d                                            # E(t*)
-        t_star = -self._tau * math.log(e_star)
-        dur = max(0.0, self._T - t_star)   # rounding could put t* a hair past the end
-        d_star = d - w                                                  # v_q - u*
-        c2 = self._beta * sigma + self._gamma * sigma
-        n = _series_terms(max(c1 * d_star, c2 * d_star, 0.0)) + 1
-        old = self._h_coeffs(0.0, c1, d_star, n)   # branch 1 continued past t* (h(t*) = 0)
-        new = self._h_coeffs(0.0, c2, d_star, n)   # the true branch after t*
-        size = max(len(old), len(new))
-        old += [0.0] * (size - len(old))
-        new += [0.0] * (size - len(new))
-        delta = [o - nw for o, nw in zip(old, new)]   # g contains -h: input old - new from t*
-        rates = [-i / self._tau for i in range(size)]
-        corr = self._mech.exp_series(rates, delta, dur)
-        x1 += float(corr[0])
-        v1 += float(corr[1])
-        h1 = self._h_end(0.0, c2, d_star, -math.expm1(-dur / self._tau))
-        return x1, v1, h1
 
 
 __all__ = ["BLOCK", "HYSTERESIS_MODELS", "PlantError", "SERIES_TOL", "Stage", "StageParams"]

@@ -88,9 +88,12 @@ PLANT = Schema(
         Param("lockstep_timeout", 2.0, "lockstep: report an ERROR on /diagnostics when no "
               "command arrived for this long (wall time), and keep waiting", "s", **_POS,
               high=3600.0),
-        Param("command_delay_samples", 0, "0: the command computed from sample k is applied "
-              "from t_k on; 1: from t_(k+1) on (a one-sample computational delay)",
-              low=0, high=1, read_only=True),
+        Param("command_delay_samples", 0.0, "lockstep and in process: the command computed "
+              "from sample k takes effect this many sample periods after t_k (0: from t_k on; "
+              "1: from t_(k+1) on; fractions switch inside the interval, as a real-time "
+              "command does when it arrives), to predict real-time accuracy; real time "
+              "applies each command at its arrival instead", "samples",
+              low=0.0, high=2.0, read_only=True),
         Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
               high=2**62, read_only=True),
         Param("command_timeout", 0.02, "real time: with no command for this long the plant "
