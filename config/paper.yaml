@@ -36,11 +36,14 @@
     x0: 0.0  # initial position, at rest [m]
     lockstep: false  # advance one sample only when the command answering the previous one has arrived, and publish /clock (use with use_sim_time)
     lockstep_timeout: 2.0  # lockstep: report an ERROR on /diagnostics when no command arrived for this long (wall time), and keep waiting [s]
-    command_delay_samples: 0  # 0: the command computed from sample k is applied from t_k on; 1: from t_(k+1) on (a one-sample computational delay)
+    command_delay_samples: 0.0  # lockstep and in process: the command computed from sample k takes effect this many sample periods after t_k (0: from t_k on; 1: from t_(k+1) on; fractions switch inside the interval, as a real-time command does when it arrives), to predict real-time accuracy; real time applies each command at its arrival instead [samples]
     steps: 0  # stop after this many samples (0 = run forever)
-    command_timeout: 0.02  # real time: with no command for this long the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage) [s]
+    command_timeout: 0.2  # real time: after command_timeout * fs samples published with no command since, the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage); counted in samples the plant published, so a stall of the plant itself does not count [s]
     safe_voltage: 0.0  # voltage the plant ramps to on a command timeout [V]
     safe_ramp_rate: 1000.0  # slew rate of that ramp [V/s]
+    ground_truth_publish_rate: 2500.0  # real time: rate of ~/ground_truth, every round(fs/rate)-th sample; >= fs: every sample. Lockstep always publishes every sample [Hz]
+    thread_priority: 0  # real time: SCHED_FIFO priority of the process (1..99); 0 leaves the scheduler alone. Refused with one log line where the system does not permit it
+    cpu_affinity: ''  # real time: CPUs to pin the process to, comma-separated (e.g. '1'); empty: all. Refused with one log line where not permitted
 
 /**/trajectory_publisher:
   ros__parameters:
@@ -107,10 +110,15 @@
     b_hat: 3000.0  # nominal damping estimate for the stability check [V s/m]
     k_hat: 2000000.0  # nominal stiffness estimate for the stability check [V/m]
     safe_voltage: 0.0  # voltage published when disabled or in the safe state [V]
-    sensor_timeout: 0.004  # no position for this long puts the loop in its safe state (default ten sample periods) [s]
+    sensor_timeout: 0.004  # no position for this long: hold -- the last output stays, adaptation and integration are frozen, no jump; the first sample back is computed frozen, then the law continues bumplessly [s]
+    safe_timeout: 0.5  # no position for this long (longer than sensor_timeout): safe state -- the output ramps from the held voltage to safe_voltage at safe_ramp_rate, ERROR on /diagnostics [s]
+    safe_ramp_rate: 1000.0  # slew limit of the ramp to safe_voltage in the safe state [V/s]
+    state_publish_rate: 2500.0  # real time: rate of ~/state (as joint_trajectory_controller's), every round(fs/rate)-th computed sample; >= fs: every sample. Lockstep always publishes every sample [Hz]
     setpoint_timeout: 0.1  # no setpoint for this long holds the last position with zero velocity and acceleration [s]
     bumpless_start: true  # real time: the first output is safe_voltage (what a plant whose commands stopped ramps to) and the controller continues from it bumplessly, so a restarted controller takes over without a jump; false: the first output is the fresh controller's. Lockstep always starts fresh (it reproduces the in-process loop)
     clock_from_position: false  # use_sim_time only: the node clock follows the stamp of each accepted position sample instead of /clock. A lockstep plant publishes /clock = the stamp of the sample it sends, so the time is the same and the step has one message fewer; the sensor_timeout watchdog then sees time pass only while samples come (in lockstep the plant's lockstep_timeout reports a stalled loop). Off: rclpy's /clock time source
+    thread_priority: 0  # real time: SCHED_FIFO priority of the process (1..99); 0 leaves the scheduler alone. Refused with one log line where the system does not permit it
+    cpu_affinity: ''  # real time: CPUs to pin the process to, comma-separated (e.g. '1'); empty: all. Refused with one log line where not permitted
 
 /**/recorder:
   ros__parameters:

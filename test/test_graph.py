@@ -524,8 +524,9 @@ def test_bad_position_messages_are_ignored_and_counted(config, node_procs, ros_p
 def test_no_position_for_sensor_timeout_is_a_safe_state_left_bumplessly(config, node_procs,
                                                                       ros_probe):
     # real time: the watchdog runs on the wall clock; 50 ms so the probe's pace cannot trip it
-    node_procs(CONTROLLER_MOD, *ros_args(config, "sensor_timeout:=0.05",
-                                         "setpoint_timeout:=60.0"), name="controller")
+    node_procs(CONTROLLER_MOD, *ros_args(config, "sensor_timeout:=0.05", "safe_timeout:=0.1",
+                                         "safe_ramp_rate:=1e6", "setpoint_timeout:=60.0"),
+               name="controller")
     loop = FakeLoop(ros_probe, sim=False)
     loop.connect()
     k = 0
@@ -541,8 +542,8 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_left_bumplessly(config, 
         k += 1
     assert loop.state("v_in") > 1e-3 and loop.state("safe_state") == 0.0
     n = len(loop.voltages)
-    ros_probe.spin_until(lambda: len(loop.voltages) > n, what="the safe voltage")
-    assert loop.voltages[n] == 0.0                      # no position for 50 ms: safe voltage
+    ros_probe.spin_until(lambda: 0.0 in loop.voltages[n:], what="the safe voltage")
+    assert loop.voltages[n] > 1e-3                      # 50 ms: held; 100 ms: ramp from there
     first = loop.sample(k + 100, 5e-6, 6e-6)            # samples return
     assert abs(first) < 1e-9                            # continues from the safe voltage
     assert loop.state("safe_state") == 0.0

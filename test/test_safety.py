@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import ast
 import math
+import re
 from dataclasses import replace as dataclasses_replace
 import os
 import signal
@@ -273,9 +274,16 @@ def replay_with_safe_states(states, safe, gains=GAINS) -> list:
         args = (seconds(s["t_ns"]), s["x"], s["x_d"], s["x_d_dot"], s["x_d_ddot"])
         trial = copy.deepcopy(ctrl)
         if trial.update(*args) != s["v_in"]:
-            ctrl.set_enabled(False, safe)
+            # after a hold or a safe state the first sample is computed frozen at the held
+            # (or ramped) output, and the law continues from it bumplessly
+            held = s["v_in"]
+            prev = states[i - 1]["v_in"] if i else safe
+            assert min(prev, safe) - 1e-9 <= held <= max(prev, safe) + 1e-9, f"sample {i} jumped"
+            ctrl.set_enabled(False, held)
+            assert ctrl.update(*args) == held
             ctrl.set_enabled(True)
             after_safe.append(i)
+            continue
         assert ctrl.update(*args) == s["v_in"], f"sample {i} is not the law's"
     return after_safe
 
@@ -682,7 +690,8 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
         node_procs, ros_probe):
     safe = 10.0     # not 0 V, so that "the output is the safe voltage" cannot be a coincidence
     # 1 s: long enough that a probe slowed down by a loaded machine does not trip it
-    ctrl = controller(node_procs, "sensor_timeout:=1.0", "setpoint_timeout:=60.0",
+    ctrl = controller(node_procs, "sensor_timeout:=0.5", "safe_timeout:=1.0",
+                      "safe_ramp_rate:=1e6", "setpoint_timeout:=60.0",
                       f"safe_voltage:={safe}", sim=False)
     diag = Diag(ros_probe)
     loop = FakeLoop(ros_probe, sim=False)
@@ -695,22 +704,24 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
     before = len(loop.states)
     last = loop.states[-1]
     assert last["safe_state"] == 0.0
-    # no position for 1 s: the safe voltage on the voltage topic, ERROR on /diagnostics
+    # no position for 1 s: a ramp (here at 1e6 V/s) to the safe voltage, ERROR on /diagnostics
     nv = len(loop.voltages)
     ros_probe.spin_until(lambda: safe in loop.voltages[nv:], what="the safe voltage")
     level, message, values = diag.wait(CTRL, lambda lv, m, v: lv == 2, "ERROR")
-    assert message == "safe state: no position samples"
+    assert message == "safe state: no position samples, ramping to the safe voltage"
     assert values["safe_state"] == "True" and values["enabled"] == "False"
     assert int(values["safe_state_entries"]) == entries + 1
     # adaptation frozen: phi_hat is still what the last sample left
     ph = [last[n] for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k", "phi_hat_dc")]
     assert values["phi_hat"] == "[" + ", ".join(f"{p:.6g}" for p in ph) + "]"
-    assert set(loop.voltages[nv:]) == {safe}           # the watchdog repeats the safe voltage
+    # the ramp starts at the held output and the watchdog then repeats the safe voltage
+    assert loop.voltages[nv] == pytest.approx(last["v_in"]) and loop.voltages[-1] == safe
     assert len(loop.states) == before                  # and the law did not run
-    # samples return: the first output continues from the safe voltage (bumpless) ...
+    # samples return: the first is computed frozen at the safe voltage (no integration over
+    # the gap), and the law continues bumplessly from the next one ...
     first = loop.sample(k + 1000, x_d=6e-6)
     assert first["v_in"] == pytest.approx(safe, abs=1e-9)
-    assert first["safe_state"] == 0.0 and first["enabled"] == 1.0
+    assert first["safe_state"] == 0.0 and first["enabled"] == 1.0   # again from the next
     # ... and the law drives again: the in-process law, passed through the same safe state,
     # agrees to the last bit over the whole run
     for j in range(2, 6):
@@ -721,7 +732,8 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
     assert before - loop.first in after_safe and len(after_safe) <= entries + 1
     diag.wait(CTRL, lambda lv, m, v: lv == 0 and m == "running", "OK again")
     assert_clean_exit(ctrl)
-    assert "no position for 1 s: safe state" in ctrl.stderr()
+    assert re.search(r"no position for [0-9.]+ s: safe state \d+, ramping", ctrl.stderr())
+    assert re.search(r"back after [0-9.]+ s: leaving safe state \d+", ctrl.stderr())
 
 
 def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node_procs,

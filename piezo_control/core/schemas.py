@@ -36,6 +36,18 @@ def common_params(default_qos: str = "reliable") -> list:
     ]
 
 
+def realtime_params() -> list:
+    """``thread_priority`` and ``cpu_affinity``, as ros2_control's controller_manager has them."""
+    return [
+        Param("thread_priority", 0, "real time: SCHED_FIFO priority of the process (1..99); 0 "
+              "leaves the scheduler alone. Refused with one log line where the system does not "
+              "permit it", low=0, high=99, read_only=True),
+        Param("cpu_affinity", "", "real time: CPUs to pin the process to, comma-separated "
+              "(e.g. '1'); empty: all. Refused with one log line where not permitted",
+              read_only=True),
+    ]
+
+
 def _gain_params() -> list:
     g = _G
     pos = dict(low=0.0, low_open=True)
@@ -141,8 +153,19 @@ CONTROLLER = Schema(
               low=0.0, low_open=True),
         Param("safe_voltage", 0.0, "voltage published when disabled or in the safe state", "V",
               low=-20.0, high=120.0),
-        Param("sensor_timeout", 0.004, "no position for this long puts the loop in its safe "
-              "state (default ten sample periods)", "s", low=0.0, low_open=True, high=10.0),
+        Param("sensor_timeout", 0.004, "no position for this long: hold -- the last output "
+              "stays, adaptation and integration are frozen, no jump; the first sample back "
+              "is computed frozen, then the law continues bumplessly", "s", low=0.0,
+              low_open=True, high=10.0),
+        Param("safe_timeout", 0.5, "no position for this long (longer than sensor_timeout): "
+              "safe state -- the output ramps from the held voltage to safe_voltage at "
+              "safe_ramp_rate, ERROR on /diagnostics", "s", low=0.0, low_open=True, high=60.0),
+        Param("safe_ramp_rate", 1000.0, "slew limit of the ramp to safe_voltage in the safe "
+              "state", "V/s", low=0.0, low_open=True),
+        Param("state_publish_rate", 2500.0, "real time: rate of ~/state (as "
+              "joint_trajectory_controller's), every round(fs/rate)-th computed sample; "
+              ">= fs: every sample. Lockstep always publishes every sample", "Hz", low=0.0,
+              low_open=True, read_only=True),
         Param("setpoint_timeout", 0.1, "no setpoint for this long holds the last position with "
               "zero velocity and acceleration", "s", low=0.0, low_open=True, high=60.0),
         Param("bumpless_start", True, "real time: the first output is safe_voltage (what a "
@@ -156,7 +179,7 @@ CONTROLLER = Schema(
               "the step has one message fewer; the sensor_timeout watchdog then sees time pass "
               "only while samples come (in lockstep the plant's lockstep_timeout reports a "
               "stalled loop). Off: rclpy's /clock time source", read_only=True),
-    ],
+    ] + realtime_params(),
     _build_controller,
     "The paper's robust adaptive law (eq. 46) on each position sample.",
 )

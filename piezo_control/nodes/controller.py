@@ -39,10 +39,18 @@ in time order; missing
 velocities/accelerations are taken as 0) are ignored, counted and warned about at most once a
 second per reason; a measurement stamp that repeats or goes back is ignored and counted (the law
 never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
-overflow), or any arithmetic error, is counted and the last output is published again. No
-``position`` for ``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state --
-the safe voltage is published, adaptation frozen, ERROR on ``/diagnostics`` -- left bumplessly
-when samples return. In real time the controller also *starts* that way (``bumpless_start``):
+overflow), or any arithmetic error, is counted and the last output is published again.
+Sensor gaps (node clock, i.e. simulated time in lockstep) degrade in two steps, as a servo
+drive does: no ``position`` for ``sensor_timeout`` is a *hold* -- the last output stays (the
+plant's zero-order hold keeps it), adaptation and integration frozen, WARN on
+``/diagnostics``; the first sample back is computed frozen (no integration over the gap) and
+the law continues bumplessly from the next. Only no ``position`` for ``safe_timeout`` is the
+*safe state*: the output ramps from the held voltage to ``safe_voltage`` at
+``safe_ramp_rate``, ERROR on ``/diagnostics``, left bumplessly when samples return. One log
+line per safe-state episode at its start and end, with counts; hold episodes one line each
+(throttled); gap statistics (``position_gap_p99_us``/``max``) on ``/diagnostics``.
+``state_publish_rate`` thins ``~/state`` in real time; ``thread_priority`` and
+``cpu_affinity`` ask for SCHED_FIFO and a CPU set. In real time the controller also *starts* that way (``bumpless_start``):
 its first output is ``safe_voltage``, the voltage a plant whose commands stopped ramps to, so a
 controller restarted after a crash takes over without a jump.
 
@@ -76,9 +84,11 @@ from trajectory_msgs.msg import JointTrajectory
 from piezo_control.core.law import RobustAdaptiveController, check_stability
 from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
 from piezo_control.core.params import ParamError
-from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
-                                       SchemaParameters, SimClockFeed, guarded, loop_qos,
-                                       main as run_main, observe_qos, OBSERVE_DEPTH)
+from piezo_control.ros.realtime import apply_realtime
+from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
+                                       RateMeter, Rejects, SchemaParameters, SimClockFeed,
+                                       guarded, loop_qos, main as run_main, observe_qos,
+                                       OBSERVE_DEPTH)
 from piezo_control.core.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    TRAJECTORY, controller_gains_from, make_controller)
 from piezo_control.core.timebase import period_ns, seconds, to_ns
@@ -149,7 +159,15 @@ class ControllerNode(Node):
         self._sp_recent: deque = deque(maxlen=SETPOINT_BUFFER)   # real time: by stamp
         self._last_rx_ns = None         # node-clock time of the last good position
         self._user_enabled = True
-        self._safe_state = False
+        self._hold = False              # sensor gap > sensor_timeout: output held, frozen
+        self._safe_state = False        # sensor gap > safe_timeout: ramping to safe_voltage
+        self._thaw = False              # the first sample after a gap: computed frozen
+        self._ramp_v = 0.0
+        self._ramp_t = 0
+        self.hold_episodes = 0
+        self.gaps = LatencyHistogram()  # real time: intervals between good positions
+        self._state_every = 1 if self.sync else max(1, round(v["fs"] / v["state_publish_rate"]))
+        self._v_min, self._v_max = v["v_min"], v["v_max"]
         self._setpoint_stale = False
         self._waiting_setpoint = True
         # counters
@@ -187,6 +205,8 @@ class ControllerNode(Node):
         self._watchdog = None
         self._make_watchdog(v["sensor_timeout"])
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
+        if not self.sync:
+            apply_realtime(self.get_logger(), v["thread_priority"], v["cpu_affinity"])
         mode = "sim time (stamp-matched setpoints)" if self.sync else "real time"
         self.get_logger().info(f"ready: joint '{self.joint}', {mode}, "
                                f"QoS {v['qos_reliability']} depth {v['qos_depth']}")
@@ -213,6 +233,7 @@ class ControllerNode(Node):
         return rep
 
     def _apply(self, values: dict, changed: dict) -> None:
+        self._v_min, self._v_max = values["v_min"], values["v_max"]
         gains_changed = any(n in self._gain_names for n in changed)
         if gains_changed:
             self.ctrl.set_gains(controller_gains_from(values), bumpless=True)
@@ -222,7 +243,7 @@ class ControllerNode(Node):
             self.ctrl.set_enabled(False, values["safe_voltage"])
         elif "safe_voltage" in changed and self._bumpless_start_pending():
             self._start_from_safe_voltage(values["safe_voltage"])   # the new one is published
-        if "sensor_timeout" in changed:
+        if "sensor_timeout" in changed or "safe_timeout" in changed:
             self._make_watchdog(values["sensor_timeout"])
         if "setpoint_timeout" in changed:
             self._setpoint_timeout_ns = to_ns(values["setpoint_timeout"])
@@ -244,6 +265,7 @@ class ControllerNode(Node):
         if self._watchdog is not None:
             self.destroy_timer(self._watchdog)
         self._sensor_timeout_ns = to_ns(timeout_s)
+        self._safe_timeout_ns = max(to_ns(self.params["safe_timeout"]), self._sensor_timeout_ns)
         # node clock: simulated time in lockstep, so a loop waiting for its plant is not stale
         self._watchdog = self.create_timer(max(timeout_s / 2.0, 1e-4),
                                            guarded(self, self._on_watchdog))
@@ -275,10 +297,12 @@ class ControllerNode(Node):
             return
         self._sim_clock.set(t_ns)
         # fed from the samples, the node clock is t_ns now: no clock read per sample
-        self._last_rx_ns = (t_ns if self._sim_clock.active
-                            else self.get_clock().now().nanoseconds)
-        if self._safe_state:
-            self._leave_safe_state()
+        rx = t_ns if self._sim_clock.active else self.get_clock().now().nanoseconds
+        if self._last_rx_ns is not None and not self.sync:
+            self.gaps.add(rx - self._last_rx_ns)
+        if self._hold:
+            self._leave_hold(rx)
+        self._last_rx_ns = rx
         if self.sync:
             sp = self._sp_buf.get(t_ns)
             if sp is None:
@@ -369,6 +393,10 @@ class ControllerNode(Node):
                 self.get_logger().error(f"law refused the sample ({self.update_errors} so far), "
                                         f"holding {self.ctrl.last_output:g} V: {exc}")
             v = self.ctrl.last_output
+        if self._thaw:      # the sample after a gap was computed frozen: continue bumplessly
+            self._thaw = False
+            if self._user_enabled:
+                self.ctrl.set_enabled(True)
         self._last_t_ns = t_ns
         if self.sync:   # setpoints for this stamp and before are used up
             buf = self._sp_buf
@@ -379,6 +407,10 @@ class ControllerNode(Node):
         self.pub_voltage.publish(self._vmsg)
         self.samples += 1
         self._rate.tick()
+        if self.samples % self._state_every:   # ~/state thinned: no terms() dict
+            if self.ctrl.enabled and (v >= self._v_max or v <= self._v_min):
+                self.saturated += 1
+            return
         terms = self.ctrl.terms()
         if terms["saturated"]:
             self.saturated += 1
@@ -398,24 +430,51 @@ class ControllerNode(Node):
     def _on_watchdog(self) -> None:
         if self._last_rx_ns is None:
             return
-        if self._safe_state:
-            self._publish_safe()   # keep a (re)started plant at the safe voltage
-            return
         now = self.get_clock().now().nanoseconds
-        if now - self._last_rx_ns > self._sensor_timeout_ns:
-            self._safe_state = True
+        gap = now - self._last_rx_ns
+        if self._safe_state:
+            self._ramp(now)   # on to the safe voltage; keeps a (re)started plant there
+            return
+        if gap > self._safe_timeout_ns:
+            self._hold = self._safe_state = True
             self.safe_entries += 1
-            self.ctrl.set_enabled(False, self.params["safe_voltage"])
-            self._publish_safe()
+            self._ramp_v, self._ramp_t = self.ctrl.last_output, now
+            self.ctrl.set_enabled(False, self._ramp_v)
             self.get_logger().error(
-                f"no position for {self.params['sensor_timeout']:g} s: safe state, publishing "
-                f"{self.params['safe_voltage']:g} V, adaptation frozen")
+                f"no position for {gap * 1e-9:.3f} s: safe state {self.safe_entries}, ramping "
+                f"from {self._ramp_v:g} V to {self.params['safe_voltage']:g} V at "
+                f"{self.params['safe_ramp_rate']:g} V/s, adaptation frozen "
+                f"({self.hold_episodes} holds so far)")
+            self._ramp(now)
+        elif gap > self._sensor_timeout_ns and not self._hold:
+            self._hold = True       # the output stays where it is (the plant holds it)
+            self.hold_episodes += 1
+            self.ctrl.set_enabled(False, self.ctrl.last_output)
 
-    def _leave_safe_state(self) -> None:
-        self._safe_state = False
-        if self._user_enabled:
-            self.ctrl.set_enabled(True)
-        self.get_logger().info("position samples are back: leaving the safe state (bumpless)")
+    def _ramp(self, now: int) -> None:
+        """Safe state: move the output towards safe_voltage at safe_ramp_rate and publish it."""
+        target = self.params["safe_voltage"]
+        step = self.params["safe_ramp_rate"] * (now - self._ramp_t) * 1e-9
+        v = self._ramp_v
+        v = min(v + step, target) if v < target else max(v - step, target)
+        self._ramp_v, self._ramp_t = v, now
+        self.ctrl.set_enabled(False, v)
+        self._vmsg.data = v
+        self.pub_voltage.publish(self._vmsg)
+
+    def _leave_hold(self, now: int) -> None:
+        """A good sample after a gap: it is computed frozen, the law continues after it."""
+        gap = (now - self._last_rx_ns) * 1e-9
+        if self._safe_state:
+            self.get_logger().info(
+                f"position samples are back after {gap:.3f} s: leaving safe state "
+                f"{self.safe_entries} bumplessly from {self._ramp_v:g} V")
+        else:
+            self.get_logger().warning(
+                f"position gap of {gap * 1e3:.1f} ms: held {self.ctrl.last_output:g} V with "
+                f"adaptation frozen (hold {self.hold_episodes})", throttle_duration_sec=1.0)
+        self._hold = self._safe_state = False
+        self._thaw = True
 
     # -- services -------------------------------------------------------------------------------
     def _srv_reset(self, request, response):
@@ -428,10 +487,10 @@ class ControllerNode(Node):
     def _srv_enable(self, request, response):
         self._user_enabled = bool(request.data)
         if self._user_enabled:
-            if not self._safe_state:
+            if not self._hold:
                 self.ctrl.set_enabled(True)
             response.message = "enabled (bumpless)" + (
-                "; still in the safe state until positions return" if self._safe_state else "")
+                "; still holding until positions return" if self._hold else "")
         else:
             self.ctrl.set_enabled(False, self.params["safe_voltage"])
             response.message = f"disabled: publishing {self.params['safe_voltage']:g} V"
@@ -443,7 +502,9 @@ class ControllerNode(Node):
     def _report(self):
         rate = self._rate.rate()
         if self._safe_state:
-            level, message = ERROR, "safe state: no position samples"
+            level, message = ERROR, "safe state: no position samples, ramping to the safe voltage"
+        elif self._hold:
+            level, message = WARN, "hold: position gap, last output held, adaptation frozen"
         elif not self._user_enabled:
             level, message = WARN, "disabled: publishing the safe voltage"
         elif self._setpoint_stale:
@@ -463,7 +524,10 @@ class ControllerNode(Node):
             ("controller_type", self.params["controller_type"]),
             ("rate_hz", rate), ("samples", self.samples), ("saturated_samples", self.saturated),
             ("enabled", self.ctrl.enabled), ("safe_state", self._safe_state),
-            ("safe_state_entries", self.safe_entries),
+            ("safe_state_entries", self.safe_entries), ("hold", self._hold),
+            ("hold_episodes", self.hold_episodes),
+            ("position_gap_p99_us", self.gaps.percentile_us(99)),
+            ("position_gap_max_us", self.gaps.max_ns / 1000.0),
             ("bad_position", self.bad_position.total), ("bad_setpoint", self.bad_setpoint.total),
             ("rejects", dict(self.bad_position.counts, **{
                 "setpoint " + k: n for k, n in self.bad_setpoint.counts.items()})),

@@ -390,12 +390,16 @@ class Stage(PiecewiseHold):
 
     def ground_truth(self) -> dict:
         """True signals at ``t_ns``: x, x_dot, v_h, v_dn, v_amp (stack voltage), v_cmd, f_e."""
+        return dict(zip(("x", "x_dot", "v_h", "v_dn", "v_amp", "v_cmd", "f_e"),
+                        self.ground_truth_values(0.0)))
+
+    def ground_truth_values(self, x_measured: float) -> list:
+        """``ground_truth()``'s values in its key order, then ``x_measured`` (no dict)."""
         t = seconds(self.t_ns)
         v_dn = self._noise[self._j]
         for amp, w in zip(self._amp, self._omega):
             v_dn += amp * math.sin(w * t)
-        return {"x": self._x, "x_dot": self._v, "v_h": self._h, "v_dn": v_dn,
-                "v_amp": self._u, "v_cmd": self._vq, "f_e": self.f_e_at(t)}
+        return [self._x, self._v, self._h, v_dn, self._u, self._vq, self.f_e_at(t), x_measured]
 
     # -- dynamics ------------------------------------------------------------------------------
     def rhs(self, t: float, state, v_cmd_q: float) -> list:

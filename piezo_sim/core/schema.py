@@ -11,7 +11,7 @@ import dataclasses
 from typing import Any, Mapping
 
 from piezo_control.core.params import Param, Schema
-from piezo_control.core.schemas import common_params
+from piezo_control.core.schemas import common_params, realtime_params
 from piezo_sim.core.plant import StageParams
 
 _POS = dict(low=0.0, low_open=True)
@@ -96,13 +96,18 @@ PLANT = Schema(
               low=0.0, high=2.0, read_only=True),
         Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
               high=2**62, read_only=True),
-        Param("command_timeout", 0.02, "real time: with no command for this long the plant "
-              "ramps its voltage to safe_voltage (a dead controller must not hold the stage at a "
-              "stale voltage)", "s", **_POS, high=60.0),
+        Param("command_timeout", 0.2, "real time: after command_timeout * fs samples "
+              "published with no command since, the plant ramps its voltage to safe_voltage (a "
+              "dead controller must not hold the stage at a stale voltage); counted in samples "
+              "the plant published, so a stall of the plant itself does not count", "s", **_POS,
+              high=60.0),
         Param("safe_voltage", 0.0, "voltage the plant ramps to on a command timeout", "V",
               low=-20.0, high=120.0),
         Param("safe_ramp_rate", 1000.0, "slew rate of that ramp", "V/s", **_POS),
-    ],
+        Param("ground_truth_publish_rate", 2500.0, "real time: rate of ~/ground_truth, every "
+              "round(fs/rate)-th sample; >= fs: every sample. Lockstep always publishes every "
+              "sample", "Hz", **_POS, read_only=True),
+    ] + realtime_params(),
     stage_from,
     "The simulated piezo stage of eq. 2 with amplifier, hysteresis and strain-gauge sensor.",
 )

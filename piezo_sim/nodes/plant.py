@@ -9,17 +9,21 @@ Publishes ``position`` (sensor_msgs/JointState: ``header.stamp`` = sample time, 
 a named vector, same stamp: :data:`GROUND_TRUTH_NAMES`), ``~/done`` (std_msgs/Bool, latched:
 true once ``steps`` samples were made), ``/clock`` (lockstep only) and ``/diagnostics``;
 subscribes ``voltage`` (std_msgs/Float64, V). Service ``~/reset`` (std_srvs/Trigger): back to
-rest, hysteresis state cleared, noise streams re-seeded; stamps keep increasing. The physics is
-all in ``Stage``; this file only moves its inputs and outputs.
+rest, noise streams re-seeded; stamps keep increasing. The physics is all in ``Stage``.
 
-Real time (``lockstep: false``): a steady timer at ``fs``; each tick applies the latest command
-over the interval that just ended (zero-order hold; ``Stage.step``), then measures and publishes
-the new sample. Samples lie on a grid ``t_0 + k T`` of the node clock, as a DAQ's would: a tick
+Real time (``lockstep: false``): a steady timer at ``fs``; each tick integrates the interval
+that just ended with every command at the instant it arrived (node clock): the previous
+command from the tick to the arrival, the new one from there on (a piecewise zero-order hold,
+``Stage.step_piecewise``), then measures and publishes the new sample. Samples lie on a grid ``t_0 + k T`` of the node clock, as a DAQ's would: a tick
 the timer missed is integrated with the command held, and the sample then due is published, so
-the stamps the controller differentiates are always whole periods apart, like the stage's time. No command for ``command_timeout``: the applied
-voltage ramps to ``safe_voltage`` at ``safe_ramp_rate`` (a dead controller must not hold the
-stage at a stale voltage), WARN on ``/diagnostics``; it follows the commands again when they
-return.
+the stamps the controller differentiates are always whole periods apart, like the stage's time.
+No command for ``command_timeout * fs`` samples *published* (a stall of the plant itself
+publishes nothing and does not count): the applied voltage ramps to ``safe_voltage`` at
+``safe_ramp_rate`` (a dead controller must not hold the stage at a stale voltage), WARN on
+``/diagnostics``, one log line at the start and one at the end of the episode, with counts; it
+follows the commands again when they return. ``ground_truth_publish_rate`` thins
+``~/ground_truth`` in real time (lockstep: every sample); ``thread_priority`` and
+``cpu_affinity`` ask for SCHED_FIFO and a CPU set.
 
 Lockstep (``lockstep: true``, ``use_sim_time: true`` on every node): the plant is the clock.
 For sample ``k`` it publishes ``position`` at ``t_k``, then ``/clock`` = ``t_k`` and
@@ -43,31 +47,27 @@ A missing answer after ``lockstep_timeout`` (wall time)
 is an ERROR on ``/diagnostics``; the plant keeps waiting (timers and services keep running: no
 blocking wait anywhere). ``steps`` > 0 stops after that many samples and sets ``~/done``.
 
-Command timing (real time, on ``/diagnostics``): the first command that arrives after a sample
-is taken as its answer, and its arrival minus the instant the sample was published (both node
-clock; the stamp is the grid instant the sample is due at, which timer jitter moves up to a
-period either side of it) goes into a histogram (``command_latency_p50_us``/``p99``/``max``
-over the run); a sample after which no
-command came before the next one counts in ``samples_without_command``. Exact while the
-controller keeps up; when it falls behind, a late answer to an earlier sample is counted as
-the newer sample's (``bench/ros_loop.py`` also measures the controller's ``~/state``, which is
-stamped).
+Command timing (real time, on ``/diagnostics``): the first command after a sample is taken as
+its answer; its arrival minus the sample's publication (node clock) goes into a histogram
+(``command_latency_p50_us``/``p99``/``max``), and a sample with no command before the next one
+counts in ``samples_without_command`` (exact while the controller keeps up).
 
 Commands: a non-finite voltage is ignored (the previous one holds; in lockstep it still answers
 the sample), counted and warned about; one outside ``[amp_v_min, amp_v_max]`` is counted and
-clamped, as the amplifier would (``Stage.step`` clamps). ``command_delay_samples = 1`` applies
-the command of sample ``k`` from ``t_(k+1)`` on, as in the in-process loop. Stage parameters
+clamped, as the amplifier would (``Stage.step`` clamps). Lockstep: ``command_delay_samples``
+(0..2) applies the command of sample ``k`` that many periods after ``t_k``, as in the
+in-process loop (``piezo_sim.core.hold.CommandDelay``). Stage parameters
 changed at run time (validated like all parameters) take effect at the next ``~/reset``: the
 stage's state cannot be carried over to other physics without a jump.
 
-``~/ground_truth`` (``name[i]`` labels ``position[i]``; same stamp as the ``position`` sample):
-the names of ``piezo_sim.core.schema.GROUND_TRUTH_DOCS``, tabled in the README.
+``~/ground_truth``: ``name[i]`` labels ``position[i]`` (``GROUND_TRUTH_DOCS``, README table).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections import deque
 
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -81,11 +81,12 @@ from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, LatencyHist
                                        main as run_main, observe_qos, steady_clock,
                                        OBSERVE_DEPTH)
 from piezo_control.core.timebase import seconds, set_stamp
+from piezo_control.ros.realtime import apply_realtime
+from piezo_sim.core.hold import CommandDelay
 from piezo_sim.core.plant import Stage
 from piezo_sim.core.schema import GROUND_TRUTH_NAMES, PLANT, STAGE_NAMES, stage_from
 
 NODE_NAME = "piezo_plant"
-TRUTH_FROM_STAGE = GROUND_TRUTH_NAMES[:-1]      # Stage.ground_truth() keys; then x_measured
 LOCKSTEP_SETTLE_S = 0.5      # after the loop is connected, before sample 0 (endpoint matching)
 GATE_PERIOD_S = 0.02
 RESEND_S = 1.0               # lockstep: sample 0 unanswered this long -> /clock and position again
@@ -105,19 +106,23 @@ class PlantNode(Node):
         self.T = seconds(self.period_ns)
         self.lockstep = v["lockstep"]
         self.steps = v["steps"]
-        self.delay = v["command_delay_samples"]
+        self._delay = CommandDelay(v["command_delay_samples"], self.T)
         self._pending_stage = None
         self._reset_requested = False
         self._offset_ns = 0            # stamps keep increasing across ~/reset
         self.samples = 0               # samples published since start (and since a reset: k)
         self._k = 0
-        self._v_prev = 0.0             # command_delay_samples = 1: the command of sample k-1
         self._v_hold = 0.0             # last finite command
         self._applied = 0.0            # real time: what the stage gets (ramps on timeout)
-        self._cmd = 0.0
-        self._cmd_rx = None
+        self._cmd_rx = None            # real time: a command has been received (node clock)
+        self._arrivals = deque()       # real time: (arrival ns, value) not yet integrated
+        self._unanswered = 0           # samples published since the last command
+        self._timeout_samples = max(1, math.ceil(v["command_timeout"] * v["fs"] - 1e-9))
         self._timed_out = False
+        self._episode_samples = 0
         self.timeouts = 0
+        self._truth_every = 1 if self.lockstep else max(
+            1, round(v["fs"] / v["ground_truth_publish_rate"]))
         self.commands = 0
         self.clamped = 0
         self.unexpected = 0
@@ -169,6 +174,8 @@ class PlantNode(Node):
             self._timer = self.create_timer(self.T, guarded(self, self._on_tick),
                                             clock=steady_clock())
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
+        if not self.lockstep:
+            apply_realtime(self.get_logger(), v["thread_priority"], v["cpu_affinity"])
         self.get_logger().info(
             f"ready: joint '{self.joint}', {'lockstep' if self.lockstep else 'real time'} at "
             f"{v['fs']:g} Hz" + (f", {self.steps} steps" if self.steps else ""))
@@ -182,7 +189,7 @@ class PlantNode(Node):
                 + ", ".join(f"{k}={v!r}" for k, v in changed.items() if k in STAGE_NAMES) + ")")
 
     # -- publishing ---------------------------------------------------------------------------
-    def _publish_sample(self, t_ns: int) -> None:
+    def _publish_sample(self, t_ns: int, now_ns: int = 0) -> None:
         """Measure the stage and publish the sample (then, in lockstep, /clock), then the
         ground truth: the controller's input first, the rest while it computes."""
         stage = self.stage
@@ -197,15 +204,16 @@ class PlantNode(Node):
         if not self.lockstep:
             if self._awaiting is not None:    # no command came between the last sample and this
                 self.missed_commands += 1
-            self._awaiting = self.get_clock().now().nanoseconds   # the acquisition instant
+                self._unanswered += 1
+            self._awaiting = now_ns           # the acquisition instant
         self.pub_position.publish(p)
         if clock is not None:
             clock.publish(self._cmsg)
-        g = self._gmsg
-        g.header.stamp = p.header.stamp
-        gt = stage.ground_truth()
-        g.position = [gt[n] for n in TRUTH_FROM_STAGE] + [y]
-        self.pub_truth.publish(g)
+        if self._k % self._truth_every == 0:
+            g = self._gmsg
+            g.header.stamp = p.header.stamp
+            g.position = stage.ground_truth_values(y)
+            self.pub_truth.publish(g)
         self.samples += 1
         self._k += 1
         self._rate.tick()
@@ -235,12 +243,14 @@ class PlantNode(Node):
     def _on_voltage(self, msg) -> None:
         v = self._command(float(msg.data))
         if not self.lockstep:
-            self._cmd = v
-            self._cmd_rx = time.monotonic()
+            now = self.get_clock().now().nanoseconds
+            self._arrivals.append((now, v))   # takes effect at this instant (next tick)
+            self._cmd_rx = now
+            self._unanswered = 0
             if self._awaiting is not None:
                 # the first command since the last sample: taken as its answer (exact while the
                 # controller keeps up; a late answer to an earlier sample counts as this one's)
-                self.latency.add(self.get_clock().now().nanoseconds - self._awaiting)
+                self.latency.add(now - self._awaiting)
                 self._awaiting = None
             return
         if self._phase != "wait":
@@ -267,18 +277,12 @@ class PlantNode(Node):
         self._phase = "step"
         self._advance(v)
 
-    def _zoh(self, v: float) -> float:
-        """The command held over the coming interval (command_delay_samples)."""
-        if self.delay:
-            v, self._v_prev = self._v_prev, v
-        return v
-
     def _advance(self, v: float) -> None:
         """Lockstep: the answer to the last sample is here; step and publish the next one."""
         if self._reset_requested:
             self._do_reset()
         else:
-            self.stage.step(self._zoh(v))
+            self._delay.step(self.stage, v)
         if self.steps and self.samples >= self.steps:
             self._finish()
             return
@@ -364,32 +368,47 @@ class PlantNode(Node):
             n = max(1, (now - self._grid_ns) // self.period_ns - self._stage_k)
             if n > 1:
                 self.missed_ticks += n - 1
+        start = self._grid_ns + self._stage_k * self.period_ns
         for _ in range(n):
-            self.stage.step(self._zoh(self._realtime_command()))
+            self._step_interval(start, start + self.period_ns)
+            start += self.period_ns
         self._stage_k += n
-        self._publish_sample(self._grid_ns + self._stage_k * self.period_ns)
+        self._publish_sample(start, now)
         if self.steps and self.samples >= self.steps:
             self._finish()
 
-    def _realtime_command(self) -> float:
-        rx = self._cmd_rx
-        if rx is None or time.monotonic() - rx > self.params["command_timeout"]:
+    def _step_interval(self, start: int, end: int) -> None:
+        """Real time: integrate ``[start, end)`` (node clock) with each command from its arrival
+        on, or, after ``command_timeout`` in unanswered samples, ramp to the safe voltage."""
+        arr = self._arrivals
+        if arr and arr[0][0] < end:
+            switches = []
+            while arr and arr[0][0] < end:
+                a, v = arr.popleft()
+                switches.append((seconds(a - start) if a > start else 0.0, v))
+            self.stage.step_piecewise(self._applied, switches)
+            self._applied = switches[-1][1]
+            if self._timed_out:
+                self._timed_out = False
+                self.get_logger().info(
+                    f"commands are back after {self._episode_samples} samples without one: "
+                    f"following them again (command timeout {self.timeouts})")
+            return
+        if self._unanswered >= self._timeout_samples or self._cmd_rx is None:
             if not self._timed_out:
                 self._timed_out = True
-                if rx is not None:
+                self._episode_samples = self._unanswered
+                if self._cmd_rx is not None:
                     self.timeouts += 1
                     self.get_logger().warning(
-                        f"no command for {self.params['command_timeout']:g} s: ramping to "
-                        f"{self.params['safe_voltage']:g} V")
+                        f"command timeout {self.timeouts}: no command for {self._unanswered} "
+                        f"samples published: ramping to {self.params['safe_voltage']:g} V at "
+                        f"{self.params['safe_ramp_rate']:g} V/s")
             a, s = self._applied, self.params["safe_voltage"]
             step = self.params["safe_ramp_rate"] * self.T
             self._applied = min(a + step, s) if a < s else max(a - step, s)
-        else:
-            if self._timed_out:
-                self._timed_out = False
-                self.get_logger().info("commands are back")
-            self._applied = self._cmd
-        return self._applied
+            self._episode_samples = max(self._episode_samples, self._unanswered)
+        self.stage.step(self._applied)
 
     # -- reset --------------------------------------------------------------------------------
     def _do_reset(self) -> None:
@@ -403,8 +422,9 @@ class PlantNode(Node):
             self.stage.reset()
         self._k = 0
         self._stage_k = 0
-        self._v_prev = 0.0
+        self._delay = CommandDelay(self.params["command_delay_samples"], self.T)
         self._applied = 0.0
+        self._arrivals.clear()
 
     def _srv_reset(self, request, response):
         if self.lockstep and self._phase == "wait":
@@ -448,6 +468,8 @@ class PlantNode(Node):
             ("commands", self.commands), ("bad_commands", self.bad_command.total),
             ("clamped_commands", self.clamped), ("unexpected_commands", self.unexpected),
             ("command_timeouts", self.timeouts), ("lockstep_wait_s", waiting),
+            ("unanswered_samples", self._unanswered),
+            ("command_timeout_samples", self._timeout_samples),
             ("commands_before_next_sample", self.latency.n),
             ("samples_without_command", self.missed_commands),
             ("command_latency_p50_us", self.latency.percentile_us(50)),
