@@ -1,0 +1,207 @@
+"""Real-time degradation and thinning, as behaviour: the controller's hold and slew-limited safe
+ramp, the plant's command timeout counted in the samples it published, the observation topics'
+publish rates (every sample in lockstep), and the optional real-time scheduling refusals."""
+
+import os
+import signal
+
+import pytest
+
+from test_safety import (CTRL, PLANT, PLANT_MOD, Diag, FakeLoop, PlantProbe,
+                         assert_clean_exit, controller, replay_with_safe_states, ros_args,
+                         t_ns_of)
+from piezo_control.ros.realtime import apply_realtime
+
+
+class _Log:
+    def __init__(self):
+        self.lines = []
+
+    def info(self, text):
+        self.lines.append(("info", text))
+
+    def warning(self, text):
+        self.lines.append(("warning", text))
+
+
+# --- scheduling requests -----------------------------------------------------------------------
+
+def test_a_refused_fifo_priority_is_one_warning_and_nothing_else(monkeypatch):
+    def refuse(*_a):
+        raise PermissionError(1, "Operation not permitted")
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    log = _Log()
+    apply_realtime(log, 80, "")
+    assert len(log.lines) == 1 and log.lines[0][0] == "warning"
+    assert "thread_priority 80 (SCHED_FIFO) refused" in log.lines[0][1]
+
+
+def test_cpu_affinity_is_applied_or_refused_with_one_line(monkeypatch):
+    got = []
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cpus: got.append(list(cpus)))
+    log = _Log()
+    apply_realtime(log, 0, "0, 1")
+    assert got == [[0, 1]] and log.lines == [("info", "CPU affinity set to [0, 1]")]
+    log = _Log()
+    apply_realtime(log, 0, "one")
+    assert len(log.lines) == 1 and "not a comma-separated list" in log.lines[0][1]
+    log = _Log()
+    apply_realtime(log, 0, "")
+    assert log.lines == []
+
+
+# --- the controller: hold, then the safe ramp --------------------------------------------------
+
+def test_a_short_sensor_gap_holds_the_output_frozen_and_continues_without_a_jump(
+        node_procs, ros_probe):
+    # the hold after 0.3 s; the safe state only after 60 s (never here)
+    ctrl = controller(node_procs, "sensor_timeout:=0.3", "safe_timeout:=60.0",
+                      "setpoint_timeout:=60.0", sim=False)
+    diag = Diag(ros_probe)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = loop.start_realtime(0)
+    for _ in range(5):
+        loop.sample(k, x_d=6e-6)
+        k += 1
+    last = loop.states[-1]
+    nv = len(loop.voltages)
+    level, message, values = diag.wait(CTRL, lambda lv, m, v: m.startswith("hold"), "the hold")
+    assert level == 1 and values["safe_state"] == "False"
+    assert int(values["hold_episodes"]) >= 1 and int(values["safe_state_entries"]) == 0
+    ros_probe.spin_for(0.5)
+    assert loop.voltages[nv:] == []             # held: nothing new (the plant's ZOH keeps it)
+    # the first sample back is computed frozen: exactly the held output, phi_hat unchanged
+    first = loop.sample(k + 5000, x_d=6e-6)
+    assert first["v_in"] == last["v_in"]
+    for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k", "phi_hat_dc"):
+        assert first[n] == last[n]
+    for j in range(1, 6):
+        loop.sample(k + 5000 + j, x_d=6e-6)
+    assert loop.states[-1]["v_in"] != last["v_in"]   # the law drives again ...
+    replay_with_safe_states(loop.fresh_states(), 0.0)   # ... exactly as the law, bumplessly
+    assert_clean_exit(ctrl)
+    err = ctrl.stderr()
+    assert "held" in err and "safe state" not in err
+
+
+def test_a_long_sensor_gap_ramps_to_the_safe_voltage_at_the_slew_limit(node_procs, ros_probe):
+    safe = 0.0
+    ctrl = controller(node_procs, "sensor_timeout:=0.1", "safe_timeout:=0.3",
+                      "safe_ramp_rate:=20.0", "setpoint_timeout:=60.0", sim=False)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = loop.start_realtime(0, x=1e-6, x_d=20e-6)
+    for _ in range(20):      # a large error: the output moves well above 0 V
+        loop.sample(k, x=1e-6, x_d=20e-6)
+        k += 1
+    held = loop.states[-1]["v_in"]
+    assert held > 2.0
+    nv = len(loop.voltages)
+    ros_probe.spin_until(lambda: safe in loop.voltages[nv:], timeout=60, what="the safe voltage")
+    ramp = loop.voltages[nv:]
+    assert ramp[0] == pytest.approx(held)                 # it starts where the hold left it
+    assert all(b <= a for a, b in zip(ramp, ramp[1:]))     # monotone, towards safe
+    inner = [v for v in ramp if safe < v < held - 1e-9]
+    assert len(inner) >= 3                                # a ramp, not a jump
+    assert_clean_exit(ctrl)
+    assert ctrl.stderr().count("safe state 1, ramping") == 1    # one line per episode
+
+
+def test_state_publish_rate_thins_the_state_in_real_time_only(node_procs, ros_probe):
+    ctrl = controller(node_procs, "state_publish_rate:=500.0", "setpoint_timeout:=60.0",
+                      "sensor_timeout:=5.0", sim=False)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = 0
+    while len(loop.states) < 4:      # every 5th computed sample has a ~/state (2500 / 500)
+        n = len(loop.voltages)
+        loop.setpoint(k)
+        loop.position(k)
+        ros_probe.spin_until(lambda: len(loop.voltages) > n, what=f"an answer to {k}")
+        k += 1
+    ks = [s["t_ns"] // 400_000 for s in loop.states]
+    assert all(b - a == 5 for a, b in zip(ks, ks[1:]))
+    assert_clean_exit(ctrl)
+
+
+def test_lockstep_state_is_every_sample_whatever_the_rate(node_procs, ros_probe):
+    ctrl = controller(node_procs, "state_publish_rate:=100.0", sim=True)
+    loop = FakeLoop(ros_probe, sim=True)
+    loop.connect()
+    for k in range(6):
+        loop.sample(k)
+    assert [s["t_ns"] // 400_000 for s in loop.states] == list(range(6))
+    assert_clean_exit(ctrl)
+
+
+# --- the plant: command timeout in published samples; ground-truth rate -------------------------
+
+def test_the_plant_times_out_in_samples_it_published_not_in_its_own_stall(node_procs, ros_probe):
+    from sensor_msgs.msg import JointState
+    # 250 Hz, command_timeout 0.2 s = 50 samples; an answering "controller": each sample -> 60 V
+    plant = node_procs(PLANT_MOD, *ros_args("fs:=250.0", "command_timeout:=0.2",
+                                            "diagnostics_period:=0.1"), name="plant")
+    probe = PlantProbe(ros_probe)
+    answering = [True]
+    ros_probe.node.create_subscription(
+        JointState, "/position", lambda m: answering[0] and probe.send(60.0), 100)
+    probe.apply(60.0)
+    probe.after(20)
+    # the plant stalls itself for 1 s (five command timeouts of wall time): no ramp after it
+    plant.send(signal.SIGSTOP)
+    ros_probe.spin_for(1.0)
+    plant.send(signal.SIGCONT)
+    after = probe.after(30)
+    assert all(abs(g["v_cmd"] - 60.0) < 0.01 for g in after)
+    diag = Diag(ros_probe)
+    values = diag.wait(PLANT, lambda lv, m, v: True, "a report")[2]
+    assert int(values["command_timeouts"]) == 0
+    # the controller goes silent: the ramp starts only after 50 published, unanswered samples
+    answering[0] = False
+    n0 = len(probe.truth)
+    ros_probe.spin_until(lambda: any(abs(g["v_cmd"] - 60.0) > 0.01 for g in probe.truth[n0:]),
+                         timeout=30, what="the ramp")
+    first_ramp = next(i for i in range(n0, len(probe.truth))
+                      if abs(probe.truth[i]["v_cmd"] - 60.0) > 0.01)
+    assert first_ramp - n0 >= 49          # (one answer may still have been on its way)
+    ros_probe.spin_for(0.3)
+    assert_clean_exit(plant)
+    assert plant.stderr().count("command timeout 1: no command for") == 1
+
+
+def test_ground_truth_publish_rate_thins_real_time_and_lockstep_keeps_every_sample(
+        node_procs, ros_probe):
+    plant = node_procs(PLANT_MOD, *ros_args("fs:=250.0", "ground_truth_publish_rate:=50.0"),
+                       name="plant")
+    probe = PlantProbe(ros_probe)
+    probe.send(10.0)
+    got = probe.after(6)
+    ks = [g["t_ns"] for g in got]
+    assert all(b - a == 5 * 4_000_000 for a, b in zip(ks, ks[1:]))   # every 5th sample
+    assert_clean_exit(plant)
+
+
+def test_a_lockstep_plant_publishes_ground_truth_every_sample(node_procs, ros_probe):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    from trajectory_msgs.msg import JointTrajectory
+    plant = node_procs(PLANT_MOD, *ros_args("lockstep:=true", "ground_truth_publish_rate:=1.0",
+                                            sim=True), name="plant")
+    node = ros_probe.node
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    truth = []
+    node.create_subscription(JointState, f"/{PLANT}/ground_truth",
+                             lambda m: truth.append(t_ns_of(m.header.stamp)), qos)
+    pub = node.create_publisher(Float64, "/voltage", qos)
+    node.create_subscription(JointState, "/position", lambda m: pub.publish(Float64(data=5.0)),
+                             qos)
+    node.create_publisher(JointTrajectory, "/setpoint", 10)           # the loop is "connected"
+    node.create_subscription(JointTrajectory, "/setpoint", lambda m: None, 10)
+    from rosgraph_msgs.msg import Clock
+    node.create_subscription(Clock, "/clock", lambda m: None, qos)
+    ros_probe.spin_until(lambda: len(truth) >= 8, timeout=60, what="8 lockstep samples")
+    assert truth[:8] == [k * 400_000 for k in range(8)]
+    assert_clean_exit(plant)
