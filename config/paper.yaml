@@ -38,7 +38,7 @@
     lockstep_timeout: 2.0  # lockstep: report an ERROR on /diagnostics when no command arrived for this long (wall time), and keep waiting [s]
     command_delay_samples: 0.0  # lockstep and in process: the command computed from sample k takes effect this many sample periods after t_k (0: from t_k on; 1: from t_(k+1) on; fractions switch inside the interval, as a real-time command does when it arrives), to predict real-time accuracy; real time applies each command at its arrival instead [samples]
     steps: 0  # stop after this many samples (0 = run forever)
-    command_timeout: 0.2  # real time: after command_timeout * fs samples published with no command since, the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage); counted in samples the plant published, so a stall of the plant itself does not count [s]
+    command_timeout: 0.5  # real time: after command_timeout * fs samples published with no command since, the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage); counted in samples the plant published, so a stall of the plant itself does not count [s]
     safe_voltage: 0.0  # voltage the plant ramps to on a command timeout [V]
     safe_ramp_rate: 1000.0  # slew rate of that ramp [V/s]
     ground_truth_publish_rate: 2500.0  # real time: rate of ~/ground_truth, every round(fs/rate)-th sample; >= fs: every sample. Lockstep always publishes every sample [Hz]

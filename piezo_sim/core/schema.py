@@ -96,7 +96,7 @@ PLANT = Schema(
               low=0.0, high=2.0, read_only=True),
         Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
               high=2**62, read_only=True),
-        Param("command_timeout", 0.2, "real time: after command_timeout * fs samples "
+        Param("command_timeout", 0.5, "real time: after command_timeout * fs samples "
               "published with no command since, the plant ramps its voltage to safe_voltage (a "
               "dead controller must not hold the stage at a stale voltage); counted in samples "
               "the plant published, so a stall of the plant itself does not count", "s", **_POS,
