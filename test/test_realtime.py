@@ -39,6 +39,7 @@ def test_a_refused_fifo_priority_is_one_warning_and_nothing_else(monkeypatch):
 def test_cpu_affinity_is_applied_or_refused_with_one_line(monkeypatch):
     got = []
     monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cpus: got.append(list(cpus)))
+    monkeypatch.setattr("piezo_control.ros.realtime._threads", lambda: [0])
     log = _Log()
     apply_realtime(log, 0, "0, 1")
     assert got == [[0, 1]] and log.lines == [("info", "CPU affinity set to [0, 1]")]

@@ -248,8 +248,7 @@ class PlantNode(Node):
             self._cmd_rx = now
             self._unanswered = 0
             if self._awaiting is not None:
-                # the first command since the last sample: taken as its answer (exact while the
-                # controller keeps up; a late answer to an earlier sample counts as this one's)
+                # the first command since the last sample: taken as its answer (see the docstring)
                 self.latency.add(now - self._awaiting)
                 self._awaiting = None
             return
@@ -378,8 +377,7 @@ class PlantNode(Node):
             self._finish()
 
     def _step_interval(self, start: int, end: int) -> None:
-        """Real time: integrate ``[start, end)`` (node clock) with each command from its arrival
-        on, or, after ``command_timeout`` in unanswered samples, ramp to the safe voltage."""
+        """Real time: ``[start, end)`` with each command from its arrival on, or a ramp."""
         arr = self._arrivals
         if arr and arr[0][0] < end:
             switches = []
@@ -390,15 +388,17 @@ class PlantNode(Node):
             self._applied = switches[-1][1]
             if self._timed_out:
                 self._timed_out = False
-                self.get_logger().info(
-                    f"commands are back after {self._episode_samples} samples without one: "
-                    f"following them again (command timeout {self.timeouts})")
+                if self._episode_samples:     # an episode that began after a command
+                    self.get_logger().info(
+                        f"commands are back after {self._episode_samples} samples without "
+                        f"one: following them again (command timeout {self.timeouts})")
+                self._episode_samples = 0
             return
         if self._unanswered >= self._timeout_samples or self._cmd_rx is None:
             if not self._timed_out:
                 self._timed_out = True
-                self._episode_samples = self._unanswered
                 if self._cmd_rx is not None:
+                    self._episode_samples = self._unanswered
                     self.timeouts += 1
                     self.get_logger().warning(
                         f"command timeout {self.timeouts}: no command for {self._unanswered} "
@@ -407,7 +407,7 @@ class PlantNode(Node):
             a, s = self._applied, self.params["safe_voltage"]
             step = self.params["safe_ramp_rate"] * self.T
             self._applied = min(a + step, s) if a < s else max(a - step, s)
-            self._episode_samples = max(self._episode_samples, self._unanswered)
+            self._episode_samples = self._unanswered if self._episode_samples else 0
         self.stage.step(self._applied)
 
     # -- reset --------------------------------------------------------------------------------
