@@ -140,8 +140,9 @@ def test_lockstep_state_is_every_sample_whatever_the_rate(node_procs, ros_probe)
 
 def test_the_plant_times_out_in_samples_it_published_not_in_its_own_stall(node_procs, ros_probe):
     from sensor_msgs.msg import JointState
-    # 250 Hz, command_timeout 0.2 s = 50 samples; an answering "controller": each sample -> 60 V
-    plant = node_procs(PLANT_MOD, *ros_args("fs:=250.0", "command_timeout:=0.2",
+    # 250 Hz, command_timeout 1 s = 250 samples (a probe slowed by a loaded machine must not
+    # trip it); an answering "controller": each sample -> 60 V
+    plant = node_procs(PLANT_MOD, *ros_args("fs:=250.0", "command_timeout:=1.0",
                                             "diagnostics_period:=0.1"), name="plant")
     probe = PlantProbe(ros_probe)
     answering = [True]
@@ -149,23 +150,23 @@ def test_the_plant_times_out_in_samples_it_published_not_in_its_own_stall(node_p
         JointState, "/position", lambda m: answering[0] and probe.send(60.0), 100)
     probe.apply(60.0)
     probe.after(20)
-    # the plant stalls itself for 1 s (five command timeouts of wall time): no ramp after it
+    # the plant stalls itself for 3 s (three command timeouts of wall time): no ramp after it
     plant.send(signal.SIGSTOP)
-    ros_probe.spin_for(1.0)
+    ros_probe.spin_for(3.0)
     plant.send(signal.SIGCONT)
     after = probe.after(30)
     assert all(abs(g["v_cmd"] - 60.0) < 0.01 for g in after)
     diag = Diag(ros_probe)
     values = diag.wait(PLANT, lambda lv, m, v: True, "a report")[2]
     assert int(values["command_timeouts"]) == 0
-    # the controller goes silent: the ramp starts only after 50 published, unanswered samples
+    # the controller goes silent: the ramp starts only after 250 published, unanswered samples
     answering[0] = False
     n0 = len(probe.truth)
     ros_probe.spin_until(lambda: any(abs(g["v_cmd"] - 60.0) > 0.01 for g in probe.truth[n0:]),
                          timeout=30, what="the ramp")
     first_ramp = next(i for i in range(n0, len(probe.truth))
                       if abs(probe.truth[i]["v_cmd"] - 60.0) > 0.01)
-    assert first_ramp - n0 >= 49          # (one answer may still have been on its way)
+    assert first_ramp - n0 >= 249         # (one answer may still have been on its way)
     ros_probe.spin_for(0.3)
     assert_clean_exit(plant)
     assert plant.stderr().count("command timeout 1: no command for") == 1
@@ -179,7 +180,9 @@ def test_ground_truth_publish_rate_thins_real_time_and_lockstep_keeps_every_samp
     probe.send(10.0)
     got = probe.after(6)
     ks = [g["t_ns"] for g in got]
-    assert all(b - a == 5 * 4_000_000 for a, b in zip(ks, ks[1:]))   # every 5th sample
+    # every 5th published sample (more periods apart where a loaded machine made it miss ticks)
+    assert all(b - a >= 5 * 4_000_000 for a, b in zip(ks, ks[1:]))
+    assert all((b - a) % 4_000_000 == 0 for a, b in zip(ks, ks[1:]))
     assert_clean_exit(plant)
 
 

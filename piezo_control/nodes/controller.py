@@ -46,9 +46,8 @@ plant's zero-order hold keeps it), adaptation and integration frozen, WARN on
 ``/diagnostics``; the first sample back is computed frozen (no integration over the gap) and
 the law continues bumplessly from the next. Only no ``position`` for ``safe_timeout`` is the
 *safe state*: the output ramps from the held voltage to ``safe_voltage`` at
-``safe_ramp_rate``, ERROR on ``/diagnostics``, left bumplessly when samples return. One log
-line per safe-state episode at its start and end, with counts; hold episodes one line each
-(throttled); gap statistics (``position_gap_p99_us``/``max``) on ``/diagnostics``.
+``safe_ramp_rate``, ERROR on ``/diagnostics``, left bumplessly (``piezo_control.nodes.gaps``;
+one log line per episode, gap statistics ``position_gap_p99_us``/``max`` on ``/diagnostics``).
 ``state_publish_rate`` thins ``~/state`` in real time; ``thread_priority`` and
 ``cpu_affinity`` ask for SCHED_FIFO and a CPU set. In real time the controller also *starts* that way (``bumpless_start``):
 its first output is ``safe_voltage``, the voltage a plant whose commands stopped ramps to, so a
@@ -84,6 +83,7 @@ from trajectory_msgs.msg import JointTrajectory
 from piezo_control.core.law import RobustAdaptiveController, check_stability
 from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
 from piezo_control.core.params import ParamError
+from piezo_control.nodes.gaps import SensorGaps
 from piezo_control.ros.realtime import apply_realtime
 from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
                                        RateMeter, Rejects, SchemaParameters, SimClockFeed,
@@ -130,7 +130,7 @@ def check_gains_transfer(ctrl, old: dict, values: dict) -> None:
                          f"the law cannot take it at its last sample ({exc})") from None
 
 
-class ControllerNode(Node):
+class ControllerNode(SensorGaps, Node):
     """The controller node (see the module docstring)."""
 
     def __init__(self, **kwargs):
@@ -425,56 +425,6 @@ class ControllerNode(Node):
     def _publish_safe(self) -> None:
         self._vmsg.data = float(self.params["safe_voltage"])
         self.pub_voltage.publish(self._vmsg)
-
-    # -- safe state -----------------------------------------------------------------------------
-    def _on_watchdog(self) -> None:
-        if self._last_rx_ns is None:
-            return
-        now = self.get_clock().now().nanoseconds
-        gap = now - self._last_rx_ns
-        if self._safe_state:
-            self._ramp(now)   # on to the safe voltage; keeps a (re)started plant there
-            return
-        if gap > self._safe_timeout_ns:
-            self._hold = self._safe_state = True
-            self.safe_entries += 1
-            self._ramp_v, self._ramp_t = self.ctrl.last_output, now
-            self.ctrl.set_enabled(False, self._ramp_v)
-            self.get_logger().error(
-                f"no position for {gap * 1e-9:.3f} s: safe state {self.safe_entries}, ramping "
-                f"from {self._ramp_v:g} V to {self.params['safe_voltage']:g} V at "
-                f"{self.params['safe_ramp_rate']:g} V/s, adaptation frozen "
-                f"({self.hold_episodes} holds so far)")
-            self._ramp(now)
-        elif gap > self._sensor_timeout_ns and not self._hold:
-            self._hold = True       # the output stays where it is (the plant holds it)
-            self.hold_episodes += 1
-            self.ctrl.set_enabled(False, self.ctrl.last_output)
-
-    def _ramp(self, now: int) -> None:
-        """Safe state: move the output towards safe_voltage at safe_ramp_rate and publish it."""
-        target = self.params["safe_voltage"]
-        step = self.params["safe_ramp_rate"] * (now - self._ramp_t) * 1e-9
-        v = self._ramp_v
-        v = min(v + step, target) if v < target else max(v - step, target)
-        self._ramp_v, self._ramp_t = v, now
-        self.ctrl.set_enabled(False, v)
-        self._vmsg.data = v
-        self.pub_voltage.publish(self._vmsg)
-
-    def _leave_hold(self, now: int) -> None:
-        """A good sample after a gap: it is computed frozen, the law continues after it."""
-        gap = (now - self._last_rx_ns) * 1e-9
-        if self._safe_state:
-            self.get_logger().info(
-                f"position samples are back after {gap:.3f} s: leaving safe state "
-                f"{self.safe_entries} bumplessly from {self._ramp_v:g} V")
-        else:
-            self.get_logger().warning(
-                f"position gap of {gap * 1e3:.1f} ms: held {self.ctrl.last_output:g} V with "
-                f"adaptation frozen (hold {self.hold_episodes})", throttle_duration_sec=1.0)
-        self._hold = self._safe_state = False
-        self._thaw = True
 
     # -- services -------------------------------------------------------------------------------
     def _srv_reset(self, request, response):
