@@ -12,7 +12,7 @@ from typing import Any, Mapping
 
 from piezo_control.core.params import Param, Schema
 from piezo_control.core.rules import NONNEGATIVE, POSITIVE
-from piezo_control.core.schemas import common_params
+from piezo_control.core.schemas import common_params, realtime_params
 from piezo_sim.core.plant import StageParams
 
 _POS = POSITIVE
@@ -89,21 +89,29 @@ PLANT = Schema(
         Param("lockstep_timeout", 2.0, "lockstep: report an ERROR on /diagnostics when no "
               "command arrived for this long (wall time), and keep waiting", "s", **_POS,
               high=3600.0),
-        Param("command_delay_samples", 0, "0: the command computed from sample k is applied "
-              "from t_k on; 1: from t_(k+1) on (a one-sample computational delay)",
-              low=0, high=1, read_only=True),
+        Param("command_delay_samples", 0.0, "lockstep and in process: the command computed "
+              "from sample k takes effect this many sample periods after t_k (0: from t_k on; "
+              "1: from t_(k+1) on; fractions switch inside the interval, as a real-time "
+              "command does when it arrives), to predict real-time accuracy; real time "
+              "applies each command at its arrival instead", "samples",
+              low=0.0, high=2.0, read_only=True),
         Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
               high=2**62, read_only=True),
         Param("exit_when_done", False, "steps > 0: end the process once the steps are done "
               "(ros2 launch then shuts the loop down); false: stay up, ~/done true",
               read_only=True),
-        Param("command_timeout", 0.02, "real time: with no command for this long the plant "
-              "ramps its voltage to safe_voltage (a dead controller must not hold the stage at a "
-              "stale voltage)", "s", **_POS, high=60.0),
+        Param("command_timeout", 0.5, "real time: after command_timeout * fs samples "
+              "published with no command since, the plant ramps its voltage to safe_voltage (a "
+              "dead controller must not hold the stage at a stale voltage); counted in samples "
+              "the plant published, so a stall of the plant itself does not count", "s", **_POS,
+              high=60.0),
         Param("safe_voltage", 0.0, "voltage the plant ramps to on a command timeout", "V",
               low=-20.0, high=120.0),
         Param("safe_ramp_rate", 1000.0, "slew rate of that ramp", "V/s", **_POS),
-    ],
+        Param("ground_truth_publish_rate", 2500.0, "real time: rate of ~/ground_truth, every "
+              "round(fs/rate)-th sample; >= fs: every sample. Lockstep always publishes every "
+              "sample", "Hz", **_POS, read_only=True),
+    ] + realtime_params(),
     stage_from,
     "The simulated piezo stage of eq. 2 with amplifier, hysteresis and strain-gauge sensor.",
 )
