@@ -1,28 +1,13 @@
 """The ROS loop's timing: real time at 2.5 kHz, lockstep throughput, and the middleware's limit.
 
-Every ROS process here runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
-``ROS_DOMAIN_ID`` of the bench's own (121-140), each measurement in its own domain.
-
-* **Ping-pong** (the middleware's limit on this machine): two processes, ``pingpong-drive``
-  publishes a ``sensor_msgs/JointState`` on ``ping`` (the loop's ``position`` type) and waits;
-  ``pingpong-echo`` answers each with a ``std_msgs/Float64`` on ``pong`` (the loop's ``voltage``
-  type); one message in flight, the same QoS as the loop (reliable, KEEP_LAST 1). Round trips per
-  second = the fastest a lockstep plant <-> controller exchange can go.
-* **Real time**: the three node executables (``python -m piezo_sim.nodes.plant``,
-  ``python -m piezo_control.nodes.trajectory``, ``python -m piezo_control.nodes.controller``) with
-  ``config/paper.yaml`` at 2.5 kHz, plus a ``monitor`` process that records the arrival (wall
-  clock) of every controller ``~/state`` message (stamped with its sample's stamp, published
-  right after the command) and the nodes' ``/diagnostics``. Achieved rate and late ticks come
-  from the plant's own counters; latency = arrival of the controller's output minus the sample's
-  stamp (in real time the plant stamps with the system clock, the monitor's clock); a sample
-  *missed* its deadline unless an output for it arrived within one period of its stamp (see
-  :func:`analyse_realtime`). CPU per node from ``/proc/<pid>/stat`` (utime + stime over the
-  window, polled every 0.1 s).
-* **Lockstep**: the same graph with ``lockstep: true`` / ``use_sim_time: true``; steps per second
-  from the plant's sample counter in its diagnostics (the monitor subscribes to nothing of the
-  loop, so it cannot slow it down), until the plant's latched ``~/done``.
-
-If the node executables are not there (yet), the graph parts are skipped with the reason.
+:func:`bench` runs every ROS measurement of BENCHMARKS.md, each in its own ``ROS_DOMAIN_ID``
+(``domain_base`` + 0..3) with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: the ping-pongs
+(``bench.pingpong``), the graph in real time and in lockstep (``bench.graph_run``), and in
+lockstep the cost of recording, the gain of sending setpoints ahead and the three nodes in one
+process, in alternating rounds so that a change of the machine's load hits every variant. The
+:func:`monitor` process records what the graph publishes and never publishes itself;
+``python -m bench.ros_loop <subcommand>`` is the entry of every helper process. Graph parts
+are skipped, with the reason, when the node executables are not there.
 """
 
 from __future__ import annotations
@@ -30,314 +15,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 
-from bench.common import REPO
-from piezo_control.core.timebase import set_stamp, stamp_ns
-from piezo_sim.graph.runner import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
-                             node_command, params_file as params_file_of, recorded_counts)
+# run_graph, analyse_*, cpu_over, ros_env, cpu_seconds: also the API of other benchmarks
+from bench.graph_run import (NODE_MODULES, NODE_NAMES, analyse_lockstep,  # noqa: F401
+                             analyse_realtime, bag_count, cpu_over, nodes_available, run_graph)
+from bench.pingpong import (make_executor, null_subscribers, pingpong, pingpong_beside,
+                            pingpong_drive, pingpong_echo, pingpong_inprocess,
+                            pingpong_one_process)
+from bench.procs import cpu_seconds, ros_env  # noqa: F401
+from piezo_control.core.timebase import stamp_ns
+from piezo_sim.graph.runner import recorded_counts
 
-PY = sys.executable
-# the bench's short names for the graph's nodes (piezo_sim.graph.runner.NODES: node name, module)
-NODE_NAMES = {"plant": "piezo_plant", "trajectory": "trajectory_publisher",
-              "controller": "robust_adaptive_controller"}
-NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.items()},
-                    recorder=RECORDER_MODULE)
-DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3 (121-124; the test uses 131-134)
+DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
 # rclpy's SingleThreadedExecutor and its EventsExecutor (the nodes' default, see
 # piezo_control.ros.support.make_executor): the graph is compared with the same executor.
 PINGPONG_EXECUTORS = ("single", "events")
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
-
-def ros_env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env.pop("ROS_STATIC_PEERS", None)
-    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-def nodes_available() -> tuple:
-    """(True, "") when the three node modules exist, else (False, what is missing)."""
-    files = [os.path.join(*module.split(".")) + ".py" for module in NODE_MODULES.values()]
-    missing = [f for f in files if not os.path.exists(os.path.join(REPO, f))]
-    return (not missing, ", ".join(missing))
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """utime + stime of a process from /proc/<pid>/stat (None if it is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / CLK_TCK   # fields 14, 15 of stat(5)
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-def _stop(procs, timeout=5.0) -> dict:
-    """SIGINT every process we started, then SIGKILL stragglers; return exit codes."""
-    for p in procs.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    codes = {}
-    t_end = time.monotonic() + timeout
-    for name, p in procs.items():
-        try:
-            codes[name] = p.wait(max(0.1, t_end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            codes[name] = p.wait()
-    return codes
-
-
-def _pctl(values, q):
-    import numpy as np
-    return float(np.percentile(values, q)) if len(values) else float("nan")
-
-
-# =============================================================================================
-# ping-pong
-# =============================================================================================
-
-def _qos():
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                      reliability=ReliabilityPolicy.RELIABLE)
-
-
-def _executor(kind: str):
-    """rclpy's SingleThreadedExecutor ("single") or the EventsExecutor ("events")."""
-    if kind == "events":
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    from rclpy.executors import SingleThreadedExecutor
-    return SingleThreadedExecutor()
-
-
-def pingpong_echo(executor: str = "single") -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.task import Future
-    from std_msgs.msg import Float64
-    from sensor_msgs.msg import JointState
-    rclpy.init()
-    node = rclpy.create_node("bench_pong")
-    pub = node.create_publisher(Float64, "pong", _qos())
-    out = Float64()
-
-    def on_ping(msg):
-        out.data = msg.position[0] if msg.position else 0.0
-        pub.publish(out)
-
-    node.create_subscription(JointState, "ping", on_ping, _qos())
-    ex = _executor(executor)
-    ex.add_node(node)
-    never = Future()
-    try:
-        # spun in slices, as the nodes do (ros_support.spin): signals are handled in between
-        while rclpy.ok():
-            ex.spin_until_future_complete(never, timeout_sec=0.2)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
-class _PingDriver:
-    """The driving side of a ping-pong: one ``ping`` in flight, the next sent on each ``pong``;
-    ``warmup`` round trips first, then ``n`` timed ones (``done`` completes)."""
-
-    def __init__(self, pub, n: int, warmup: int):
-        from rclpy.task import Future
-        from sensor_msgs.msg import JointState
-        self.pub, self.n, self.warmup = pub, n, warmup
-        self.msg = JointState(name=["piezo"], position=[0.0])
-        self.k, self.t0, self.t_end = 0, None, None
-        self.done = Future()
-
-    def send(self):
-        set_stamp(self.msg.header.stamp, time.time_ns())
-        self.msg.position[0] = float(self.k)
-        self.pub.publish(self.msg)
-
-    def on_pong(self, _msg):
-        self.k += 1
-        if self.k == self.warmup:
-            self.t0 = time.perf_counter()
-        if self.k >= self.n + self.warmup:
-            if self.t_end is None:
-                self.t_end = time.perf_counter()
-                self.done.set_result(True)
-            return
-        self.send()
-
-    def result(self, **extra) -> dict:
-        res = dict({"round_trips": self.n, "ok": self.t_end is not None}, **extra)
-        if res["ok"]:
-            dt = self.t_end - self.t0
-            res.update({"seconds": dt, "round_trips_per_s": self.n / dt,
-                        "us_per_round_trip": 1e6 * dt / self.n})
-        return res
-
-
-def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int = 200,
-                   timeout: float = 30.0) -> int:
-    import rclpy
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64
-    rclpy.init()
-    node = rclpy.create_node("bench_ping")
-    driver = _PingDriver(node.create_publisher(JointState, "ping", _qos()), n, warmup)
-    node.create_subscription(Float64, "pong", driver.on_pong, _qos())
-    ex = _executor(executor)
-    ex.add_node(node)
-    # wait until the echo is matched both ways, then start
-    t_start = time.monotonic()
-    while driver.pub.get_subscription_count() < 1 or node.count_publishers("pong") < 1:
-        time.sleep(0.05)
-        if time.monotonic() - t_start > timeout:
-            break
-    time.sleep(0.5)
-    driver.send()
-    ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
-    res = driver.result(executor=executor)
-    with open(out_path, "w", encoding="utf-8") as fh:
-        json.dump(res, fh)
-    node.destroy_node()
-    rclpy.try_shutdown()
-    return 0 if res["ok"] else 1
-
-
-def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float = 60.0) -> int:
-    """The same ping-pong between two nodes of one process on one EventsExecutor (as
-    ``piezo_sim.nodes.composed`` runs the loop): the reference for the composed lockstep graph."""
-    import rclpy
-    from rclpy.experimental import EventsExecutor
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64
-    rclpy.init()
-    ping, pong = rclpy.create_node("bench_ping"), rclpy.create_node("bench_pong")
-    driver = _PingDriver(ping.create_publisher(JointState, "ping", _qos()), n, warmup)
-    pub_pong = pong.create_publisher(Float64, "pong", _qos())
-    out = Float64()
-
-    def on_ping(m):
-        out.data = m.position[0]
-        pub_pong.publish(out)
-
-    pong.create_subscription(JointState, "ping", on_ping, _qos())
-    ping.create_subscription(Float64, "pong", driver.on_pong, _qos())
-    ex = EventsExecutor()
-    ex.add_node(ping)
-    ex.add_node(pong)
-    t_start = time.monotonic()
-    while (driver.pub.get_subscription_count() < 1 or pub_pong.get_subscription_count() < 1) \
-            and time.monotonic() - t_start < timeout:
-        ex.spin_once(timeout_sec=0.05)
-    driver.send()
-    ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
-    res = driver.result(executor="events", in_process=True)
-    with open(out_path, "w", encoding="utf-8") as fh:
-        json.dump(res, fh)
-    sys.stdout.flush()
-    os._exit(0 if res["ok"] else 1)   # the EventsExecutor's teardown (see ros_support.main)
-
-
-def pingpong_one_process(n: int, tmp: str, domain: int) -> dict:
-    """:func:`pingpong_inprocess` in a process of its own; its result."""
-    out = os.path.join(tmp, "pingpong_inprocess.json")
-    r = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-inprocess", "--n", str(n),
-                        "--out", out], cwd=REPO, env=ros_env(domain), capture_output=True,
-                       text=True, timeout=180)
-    if r.returncode != 0 or not os.path.exists(out):
-        return {"ok": False, "reason": f"in-process ping-pong failed (rc {r.returncode}): "
-                f"{r.stderr[-400:]}"}
-    with open(out, encoding="utf-8") as fh:
-        return dict(json.load(fh), domain=domain)
-
-
-def pingpong(n: int, tmp: str, executor: str = "single", domain: int = DOMAIN_BASE) -> dict:
-    """Round trips per second between two processes (see the module docstring)."""
-    env = ros_env(domain)
-    out = os.path.join(tmp, f"pingpong_{executor}.json")
-    echo = subprocess.Popen([PY, "-m", "bench.ros_loop", "pingpong-echo", "--executor",
-                             executor], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    t0 = time.perf_counter()
-    c0 = cpu_seconds(echo.pid)
-    try:
-        drive = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-drive", "--n", str(n),
-                                "--out", out, "--executor", executor], cwd=REPO, env=env,
-                               capture_output=True, text=True, timeout=120)
-        c1 = cpu_seconds(echo.pid)
-    finally:
-        codes = _stop({"echo": echo})
-    wall = time.perf_counter() - t0
-    if drive.returncode != 0 or not os.path.exists(out):
-        return {"ok": False, "executor": executor, "reason": f"ping-pong failed (rc "
-                f"{drive.returncode}): {drive.stderr[-400:]}"}
-    with open(out, encoding="utf-8") as fh:
-        res = json.load(fh)
-    res["echo_exit_code"] = codes["echo"]
-    res["domain"] = domain
-    if c0 is not None and c1 is not None:
-        res["echo_cpu_share"] = (c1 - c0) / wall
-    return res
-
-
-def null_subscribers(topics: str) -> int:
-    """Subscriptions to ``topics`` (the recorder's defaults and ``/clock``) that are matched and
-    never taken: no executor, KEEP_LAST 1, raw. What the loop pays for delivering its messages
-    to one more process, whatever that process then does with them (the floor of any
-    recorder's cost)."""
-    import rclpy
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    rclpy.init()
-    node = rclpy.create_node("bench_null_subscribers")
-    qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-    types = _null_types()
-    subs = [node.create_subscription(types[t], t, lambda _m: None, qos, raw=True)
-            for t in topics.split(",")]
-    try:
-        while rclpy.ok():
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        del subs
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
-def _null_types() -> dict:
-    """Topic -> message class: the recorder's default topics (at the root) and ``/clock``."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64
-    from trajectory_msgs.msg import JointTrajectory
-    from piezo_control.nodes.recorder import DEFAULT_TOPICS
-    by_last = {"position": JointState, "setpoint": JointTrajectory, "voltage": Float64,
-               "state": JointState, "ground_truth": JointState, "diagnostics": DiagnosticArray}
-    out = {"/" + t.lstrip("/"): by_last[t.rsplit("/", 1)[-1]] for t in DEFAULT_TOPICS}
-    out["/clock"] = Clock
-    return out
-
-
-# =============================================================================================
-# the graph: monitor process + the three nodes
-# =============================================================================================
 
 def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: float = 10.0,
             executor: str = "events", topics: str = "state,diagnostics",
@@ -391,7 +87,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         node.create_subscription(Bool, "piezo_plant/done",
                                  lambda m: done.append(time.time_ns()) if m.data else None,
                                  latched)
-    ex = _executor(executor)
+    ex = make_executor(executor)
     ex.add_node(node)
     never = Future()
     t_start = time.monotonic()
@@ -439,187 +135,6 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
-
-
-def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: int = 0,
-              params_file: str | None = None, record: str | None = None,
-              sent_ahead: bool = True, null_subs: bool = False,
-              composed: bool = False) -> dict:
-    """Start monitor + the three nodes (+ ``piezo_control.nodes.recorder`` writing the bag
-    ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
-    ``piezo_sim.graph.runner.lockstep_params`` (``sent_ahead=False``: its plain design).
-    ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of their own
-    (lockstep). ``composed``: the three nodes in one process (``piezo_sim.nodes.composed``, as
-    ``piezo_sim.graph.runner --composed`` starts it: their parameters in a file, a section each)."""
-    params_file = params_file or os.path.join(REPO, "config", "paper.yaml")
-    env = ros_env(domain)
-    rec = os.path.join(tmp, f"monitor_{mode}.json")
-    lock = mode == "lockstep"
-    nodes = (("composed",) if composed else ("plant", "trajectory", "controller")) \
-        + (("recorder",) if record else ())
-    # each node's parameters besides the config file's and use_sim_time
-    extra = {short: (dict(lockstep_params(steps, sent_ahead=sent_ahead)[name]) if lock else {})
-             for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph.runner runs it
-    extra["trajectory"]["cycles"] = 1000
-    if lock:   # reports 4x a second: a short (--quick) run that goes fast still has two to time
-        extra["plant"]["diagnostics_period"] = 0.25
-    extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph.runner
-    logs = {}
-    procs = {}
-    mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
-               "--duration", str(0 if lock else duration),
-               "--topics", "diagnostics,done" if lock else "state,diagnostics",
-               "--wait-recorded", str(steps if (lock and record) else 0)]
-    procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.DEVNULL)
-    if null_subs:
-        procs["null_subscribers"] = subprocess.Popen(
-            [PY, "-m", "bench.ros_loop", "null-subscribers", "--topics",
-             ",".join(_null_types())], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL)
-    time.sleep(1.0)
-    cmds = {}
-    if record:
-        cmds["recorder"] = node_command(RECORDER_MODULE, [params_file], "", True,
-                                        extra["recorder"])
-    if composed:   # one process: each node's parameters in a file section, as the graph does
-        own = params_file_of({NODE_NAMES[k]: extra[k] for k in NODE_NAMES},
-                             os.path.join(tmp, f"{mode}_composed.yaml"))
-        cmds["composed"] = node_command(COMPOSED_MODULE, [params_file, own], "", lock)
-    else:   # the plant last: it starts sampling at once; the others must be listening
-        for short in ("controller", "trajectory", "plant"):
-            cmds[short] = node_command(NODE_MODULES[short], [params_file], "", lock,
-                                       extra[short])
-    for name, cmd in cmds.items():
-        logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
-        procs[name] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=logs[name],
-                                       stderr=subprocess.STDOUT)
-        if name not in ("plant", "composed"):   # the loop starts sampling at once
-            time.sleep(1.5)
-    t0 = time.perf_counter()
-    timeout = (duration + 60.0) if not lock else max(60.0, steps / 200.0)
-    cpu_trace = []          # (wall ns, {node: cpu s}) every 0.1 s, for the measurement window
-    while procs["monitor"].poll() is None and time.perf_counter() - t0 < timeout:
-        cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid) for n in nodes}))
-        time.sleep(0.1)
-    cpu_trace.append((time.time_ns(), {n: cpu_seconds(procs[n].pid) for n in nodes}))
-    wall = time.perf_counter() - t0
-    alive = {n: p.poll() is None for n, p in procs.items()}
-    codes = _stop(procs)
-    for fh in logs.values():
-        fh.close()
-    res = {"mode": mode, "domain": domain, "wall_s": wall, "exit_codes": codes,
-           "alive_at_end": alive, "cpu_trace": cpu_trace}
-    if not os.path.exists(rec):
-        res["ok"] = False
-        res["reason"] = "monitor wrote nothing"
-        return res
-    with open(rec, encoding="utf-8") as fh:
-        res["record"] = json.load(fh)
-    r_ = res["record"]
-    res["ok"] = (len(r_["state_stamp"]) > 10) if not lock else bool(r_["diagnostics"])
-    if not res["ok"]:
-        tails = {}
-        for name in ("composed",) if composed else ("plant", "trajectory", "controller"):
-            try:
-                with open(os.path.join(tmp, f"{mode}_{name}.log"), encoding="utf-8") as fh:
-                    tails[name] = fh.read()[-600:]
-            except OSError:
-                pass
-        res["reason"] = f"too few observations; node logs: {tails}"
-    return res
-
-
-def cpu_over(trace: list, w0_ns: int, w1_ns: int) -> dict:
-    """CPU share (of one core) of each node between two wall instants, from the 0.1 s trace."""
-    inside = [(t, c) for t, c in trace if w0_ns <= t <= w1_ns]
-    if len(inside) < 2:
-        return {}
-    (ta, ca), (tb, cb) = inside[0], inside[-1]
-    return {n: ((cb[n] - ca[n]) / ((tb - ta) * 1e-9) if ca.get(n) is not None
-                and cb.get(n) is not None else None) for n in ca}
-
-
-def _diag_rate(history: list, key_samples: str = "samples") -> float:
-    """Samples per second between the first and the last diagnostics report of a node."""
-    pts = [(h["arrival"], float(h["values"][key_samples])) for h in history
-           if key_samples in h["values"]]
-    if len(pts) < 2 or pts[-1][0] == pts[0][0]:
-        return float("nan")
-    return (pts[-1][1] - pts[0][1]) / ((pts[-1][0] - pts[0][0]) * 1e-9)
-
-
-def _node_history(rec: dict, key: str) -> list:
-    return next((v for k, v in rec.get("diagnostics", {}).items() if key in k), [])
-
-
-def analyse_realtime(res: dict, fs: float = 2500.0) -> dict:
-    """Rate, latency and deadline misses of a real-time run.
-
-    The window is the span of the plant's diagnostics reports; its samples and late ticks are
-    the differences of the plant's counters over it. Each controller output (``~/state``) whose
-    stamp falls inside is counted on time when it arrived within one period of its stamp;
-    ``missed`` = 1 - on-time outputs / plant samples (never computed, or late)."""
-    import numpy as np
-    rec = res["record"]
-    period_ns = int(round(1e9 / fs))
-    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
-    ctrl = _node_history(rec, "robust_adaptive_controller")
-    if len(plant) < 2:
-        return {"ok": False, "reason": "fewer than two plant diagnostics reports"}
-    a, b = plant[0], plant[-1]
-    w0, w1 = a["arrival"], b["arrival"]
-    span = (w1 - w0) * 1e-9
-    n_samples = float(b["values"]["samples"]) - float(a["values"]["samples"])
-    late = float(b["values"].get("deadline_misses", "nan")) - \
-        float(a["values"].get("deadline_misses", "nan"))
-    ss = np.asarray(rec["state_stamp"], dtype=np.int64)
-    sa = np.asarray(rec["state_arrival"], dtype=np.int64)
-    inside = (ss >= w0) & (ss < w1)
-    lat = (sa[inside] - ss[inside]) * 1e-9
-    _, first_idx = np.unique(ss[inside], return_index=True)
-    lat_first = lat[first_idx]
-    on_time = int(np.count_nonzero(lat_first <= period_ns * 1e-9))
-    out = {"ok": True, "span_s": span, "samples": int(n_samples),
-           "achieved_rate_hz": n_samples / span if span > 0 else float("nan"),
-           "target_rate_hz": fs,
-           "late_ticks_share": late / n_samples if n_samples else float("nan"),
-           "plant_max_interval_s": float(b["values"].get("max_interval_s", "nan")),
-           "outputs_in_window": int(len(lat_first)),
-           "controller_computed_share": len(lat_first) / n_samples if n_samples else float("nan"),
-           "latency_median_s": _pctl(lat_first, 50), "latency_p99_s": _pctl(lat_first, 99),
-           "latency_max_s": float(lat_first.max()) if len(lat_first) else float("nan"),
-           "missed_share": 1.0 - on_time / n_samples if n_samples else float("nan"),
-           "plant_diagnostics": b["values"],
-           "controller_diagnostics": ctrl[-1]["values"] if ctrl else {},
-           "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
-    return out
-
-
-def analyse_lockstep(res: dict, steps: int) -> dict:
-    """Steps per second from the plant's diagnostics (sample counter over wall time) while it
-    was stepping; the monitor subscribes to nothing of the loop, so it cannot slow it down."""
-    rec = res["record"]
-    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
-    running = [h for h in plant if 0 < float(h["values"]["samples"]) < steps]
-    if len(running) < 2:
-        return {"ok": False, "reason": f"fewer than two plant diagnostics reports while "
-                f"stepping ({len(running)}); run more steps"}
-    a, b = running[0], running[-1]
-    w0, w1 = a["arrival"], b["arrival"]
-    span = (w1 - w0) * 1e-9
-    n = float(b["values"]["samples"]) - float(a["values"]["samples"])
-    sps = n / span
-    return {"ok": True, "samples": int(n), "span_s": span, "steps_per_s": sps,
-            "real_time_factor_2500hz": sps / 2500.0, "finished": bool(rec.get("done")),
-            "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
-
-
-def pingpong_beside(tmp: str, domain: int, n: int = 5000) -> float | None:
-    """EventsExecutor ping-pong round trips/s, measured next to a lockstep run (the
-    middleware's limit at that moment: the load of this machine changes within minutes)."""
-    pp = pingpong(n, tmp, executor="events", domain=domain)
-    return pp["round_trips_per_s"] if pp.get("ok") else None
 
 
 def alternating(tmp: str, domain: int, steps: int, first: dict, pairs: int, variants: dict,
@@ -683,7 +198,7 @@ def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: 
                median_ratio=rec["median_ratio"], cost=1.0 - rec["median_ratio"],
                null_steps_per_s=null["steps_per_s"], null_ratios=null["ratios"],
                null_cost=1.0 - null["median_ratio"],
-               recorded_positions=[_bag_count(b, "/position") for b in bags],
+               recorded_positions=[bag_count(b, "/position") for b in bags],
                recorder_cpu_share=rec["last"]["cpu_share"].get("recorder"))
     return res
 
@@ -737,15 +252,6 @@ def composed_lockstep(tmp: str, domain: int, pp_domain: int, steps: int, pairs: 
             "median_ratio_to_pingpong_two_processes": statistics.median(r2) if r2 else None,
             "ratios_to_pingpong_one_process": r1,
             "median_ratio_to_pingpong_one_process": statistics.median(r1) if r1 else None}
-
-
-def _bag_count(bag: str, topic: str) -> int | None:
-    try:
-        from rosbags.rosbag2 import Reader
-        with Reader(bag) as r:
-            return sum(c.msgcount for c in r.connections if c.topic == topic)
-    except Exception:  # noqa: BLE001 - reported as missing, the bench goes on
-        return None
 
 
 def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> dict:

@@ -1,0 +1,257 @@
+"""The middleware's limit on this machine: a ping-pong between two rclpy processes (and between
+two nodes of one process), and subscribers that take nothing (the floor of any recorder's cost).
+
+``pingpong-drive`` publishes a ``sensor_msgs/JointState`` on ``ping`` (the loop's ``position``
+type) and waits; ``pingpong-echo`` answers each with a ``std_msgs/Float64`` on ``pong`` (the
+loop's ``voltage`` type); one message in flight, the QoS of the loop (reliable, KEEP_LAST 1).
+The process entry points are subcommands of ``python -m bench.ros_loop``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+from bench.common import REPO
+from bench.procs import PY, cpu_seconds, ros_env, stop
+from piezo_control.core.timebase import set_stamp
+
+
+def _qos():
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def make_executor(kind: str):
+    """rclpy's SingleThreadedExecutor ("single") or the EventsExecutor ("events")."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor()
+
+
+def pingpong_echo(executor: str = "single") -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.task import Future
+    from std_msgs.msg import Float64
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node("bench_pong")
+    pub = node.create_publisher(Float64, "pong", _qos())
+    out = Float64()
+
+    def on_ping(msg):
+        out.data = msg.position[0] if msg.position else 0.0
+        pub.publish(out)
+
+    node.create_subscription(JointState, "ping", on_ping, _qos())
+    ex = make_executor(executor)
+    ex.add_node(node)
+    never = Future()
+    try:
+        # spun in slices, as the nodes do (ros_support.spin): signals are handled in between
+        while rclpy.ok():
+            ex.spin_until_future_complete(never, timeout_sec=0.2)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+class _PingDriver:
+    """The driving side of a ping-pong: one ``ping`` in flight, the next sent on each ``pong``;
+    ``warmup`` round trips first, then ``n`` timed ones (``done`` completes)."""
+
+    def __init__(self, pub, n: int, warmup: int):
+        from rclpy.task import Future
+        from sensor_msgs.msg import JointState
+        self.pub, self.n, self.warmup = pub, n, warmup
+        self.msg = JointState(name=["piezo"], position=[0.0])
+        self.k, self.t0, self.t_end = 0, None, None
+        self.done = Future()
+
+    def send(self):
+        set_stamp(self.msg.header.stamp, time.time_ns())
+        self.msg.position[0] = float(self.k)
+        self.pub.publish(self.msg)
+
+    def on_pong(self, _msg):
+        self.k += 1
+        if self.k == self.warmup:
+            self.t0 = time.perf_counter()
+        if self.k >= self.n + self.warmup:
+            if self.t_end is None:
+                self.t_end = time.perf_counter()
+                self.done.set_result(True)
+            return
+        self.send()
+
+    def result(self, **extra) -> dict:
+        res = dict({"round_trips": self.n, "ok": self.t_end is not None}, **extra)
+        if res["ok"]:
+            dt = self.t_end - self.t0
+            res.update({"seconds": dt, "round_trips_per_s": self.n / dt,
+                        "us_per_round_trip": 1e6 * dt / self.n})
+        return res
+
+
+def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int = 200,
+                   timeout: float = 30.0) -> int:
+    import rclpy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    rclpy.init()
+    node = rclpy.create_node("bench_ping")
+    driver = _PingDriver(node.create_publisher(JointState, "ping", _qos()), n, warmup)
+    node.create_subscription(Float64, "pong", driver.on_pong, _qos())
+    ex = make_executor(executor)
+    ex.add_node(node)
+    # wait until the echo is matched both ways, then start
+    t_start = time.monotonic()
+    while driver.pub.get_subscription_count() < 1 or node.count_publishers("pong") < 1:
+        time.sleep(0.05)
+        if time.monotonic() - t_start > timeout:
+            break
+    time.sleep(0.5)
+    driver.send()
+    ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
+    res = driver.result(executor=executor)
+    with open(out_path, "w", encoding="utf-8") as fh:
+        json.dump(res, fh)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0 if res["ok"] else 1
+
+
+def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float = 60.0) -> int:
+    """The same ping-pong between two nodes of one process on one EventsExecutor (as
+    ``piezo_sim.nodes.composed`` runs the loop): the reference for the composed lockstep graph."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    rclpy.init()
+    ping, pong = rclpy.create_node("bench_ping"), rclpy.create_node("bench_pong")
+    driver = _PingDriver(ping.create_publisher(JointState, "ping", _qos()), n, warmup)
+    pub_pong = pong.create_publisher(Float64, "pong", _qos())
+    out = Float64()
+
+    def on_ping(m):
+        out.data = m.position[0]
+        pub_pong.publish(out)
+
+    pong.create_subscription(JointState, "ping", on_ping, _qos())
+    ping.create_subscription(Float64, "pong", driver.on_pong, _qos())
+    ex = EventsExecutor()
+    ex.add_node(ping)
+    ex.add_node(pong)
+    t_start = time.monotonic()
+    while (driver.pub.get_subscription_count() < 1 or pub_pong.get_subscription_count() < 1) \
+            and time.monotonic() - t_start < timeout:
+        ex.spin_once(timeout_sec=0.05)
+    driver.send()
+    ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
+    res = driver.result(executor="events", in_process=True)
+    with open(out_path, "w", encoding="utf-8") as fh:
+        json.dump(res, fh)
+    sys.stdout.flush()
+    os._exit(0 if res["ok"] else 1)   # the EventsExecutor's teardown (see ros_support.main)
+
+
+def pingpong_one_process(n: int, tmp: str, domain: int) -> dict:
+    """:func:`pingpong_inprocess` in a process of its own; its result."""
+    out = os.path.join(tmp, "pingpong_inprocess.json")
+    r = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-inprocess", "--n", str(n),
+                        "--out", out], cwd=REPO, env=ros_env(domain), capture_output=True,
+                       text=True, timeout=180)
+    if r.returncode != 0 or not os.path.exists(out):
+        return {"ok": False, "reason": f"in-process ping-pong failed (rc {r.returncode}): "
+                f"{r.stderr[-400:]}"}
+    with open(out, encoding="utf-8") as fh:
+        return dict(json.load(fh), domain=domain)
+
+
+def pingpong(n: int, tmp: str, domain: int, executor: str = "single") -> dict:
+    """Round trips per second between two processes (see the module docstring)."""
+    env = ros_env(domain)
+    out = os.path.join(tmp, f"pingpong_{executor}.json")
+    echo = subprocess.Popen([PY, "-m", "bench.ros_loop", "pingpong-echo", "--executor",
+                             executor], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.perf_counter()
+    c0 = cpu_seconds(echo.pid)
+    try:
+        drive = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-drive", "--n", str(n),
+                                "--out", out, "--executor", executor], cwd=REPO, env=env,
+                               capture_output=True, text=True, timeout=120)
+        c1 = cpu_seconds(echo.pid)
+    finally:
+        codes = stop({"echo": echo})
+    wall = time.perf_counter() - t0
+    if drive.returncode != 0 or not os.path.exists(out):
+        return {"ok": False, "executor": executor, "reason": f"ping-pong failed (rc "
+                f"{drive.returncode}): {drive.stderr[-400:]}"}
+    with open(out, encoding="utf-8") as fh:
+        res = json.load(fh)
+    res["echo_exit_code"] = codes["echo"]
+    res["domain"] = domain
+    if c0 is not None and c1 is not None:
+        res["echo_cpu_share"] = (c1 - c0) / wall
+    return res
+
+
+def null_subscribers(topics: str) -> int:
+    """Subscriptions to ``topics`` (the recorder's defaults and ``/clock``) that are matched and
+    never taken: no executor, KEEP_LAST 1, raw. What the loop pays for delivering its messages
+    to one more process, whatever that process then does with them (the floor of any
+    recorder's cost)."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    rclpy.init()
+    node = rclpy.create_node("bench_null_subscribers")
+    qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    types = null_types()
+    subs = [node.create_subscription(types[t], t, lambda _m: None, qos, raw=True)
+            for t in topics.split(",")]
+    try:
+        while rclpy.ok():
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        del subs
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def null_types() -> dict:
+    """Topic -> message class: the recorder's default topics (at the root) and ``/clock``."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    from trajectory_msgs.msg import JointTrajectory
+    from piezo_control.nodes.recorder import DEFAULT_TOPICS
+    by_last = {"position": JointState, "setpoint": JointTrajectory, "voltage": Float64,
+               "state": JointState, "ground_truth": JointState, "diagnostics": DiagnosticArray}
+    out = {"/" + t.lstrip("/"): by_last[t.rsplit("/", 1)[-1]] for t in DEFAULT_TOPICS}
+    out["/clock"] = Clock
+    return out
+
+
+
+def pingpong_beside(tmp: str, domain: int, n: int = 5000) -> float | None:
+    """EventsExecutor ping-pong round trips/s, measured next to a lockstep run (the
+    middleware's limit at that moment: the load of this machine changes within minutes)."""
+    pp = pingpong(n, tmp, domain, executor="events")
+    return pp["round_trips_per_s"] if pp.get("ok") else None
