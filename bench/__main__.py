@@ -1,12 +1,10 @@
-"""python -m bench [--quick] [--out DIR] [--write-md] [--md PATH] [--no-ros] [--retune]
+"""python -m bench [--quick | --smoke] [--out DIR] [--write-md] [--md PATH] [--no-ros] [--retune]
 
-Runs every benchmark of issue 6 and writes ``DIR/benchmarks.json`` (always),
-``DIR/robustness.png`` and, in full mode (or with ``--write-md``), ``BENCHMARKS.md``.
-
-* ``--quick``: small N and short runs (about a minute); the tuning runs with a tiny budget into
-  the JSON only (the stored ``config/tuned_*.yaml`` are used for the tables either way).
-* full mode also re-runs the seeded tuning and states whether it reproduces the stored sets
-  (skip with ``--no-retune``).
+Runs every benchmark and writes ``DIR/benchmarks.json`` (always), ``DIR/robustness.png`` and, in
+full mode (or with ``--write-md``), ``BENCHMARKS.md``. ``--quick`` runs small sizes and a tiny
+tuning budget; ``--smoke`` the smallest run through every part (the harness test's); full mode
+also re-runs the seeded tuning and states whether it reproduces the stored sets. The stored
+tuned sets are what the tables use in every mode.
 """
 
 from __future__ import annotations
@@ -83,9 +81,19 @@ def _point_of(which: str, g) -> dict:
     return x
 
 
-def main(argv=None) -> int:
+# each mode's sizes of the in-process parts: plants of the sweep, steps of the throughput run,
+# samples checked against solve_ivp
+SIZES = {"full": {"n_plants": 300, "throughput": 25000, "accuracy": 1506},
+         "quick": {"n_plants": 16, "throughput": 5000, "accuracy": 200},
+         "smoke": {"n_plants": 4, "throughput": 1000, "accuracy": 30}}
+
+
+def _arguments(argv):
     ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small N, short runs (~1 minute)")
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="small N, short runs (~2 minutes)")
+    size.add_argument("--smoke", action="store_true",
+                      help="the smallest run through every part (checks the harness only)")
     ap.add_argument("--out", default=os.path.join(common.REPO, "bench", "results"),
                     help="output directory (JSON, PNG, logs)")
     ap.add_argument("--write-md", action="store_true", help="write BENCHMARKS.md in quick mode")
@@ -94,60 +102,48 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ros", action="store_true", help="skip the ROS measurements")
     ap.add_argument("--no-retune", action="store_true", help="full mode: skip the re-tuning")
     ap.add_argument("--ros-domain-base", type=int, default=ros_loop.DOMAIN_BASE,
-                    help="first of the 4 ROS_DOMAIN_IDs used (default 121)")
+                    help=f"first of the 4 ROS_DOMAIN_IDs used (default {ros_loop.DOMAIN_BASE})")
     ap.add_argument("--md-from", default=None, metavar="JSON",
                     help="only re-render BENCHMARKS.md from a benchmarks.json of an earlier run")
     ap.add_argument("--n-plants", type=int, default=None,
-                    help="robustness sweep size (default 300, quick 16)")
-    args = ap.parse_args(argv)
-    if args.md_from:
-        with open(args.md_from, encoding="utf-8") as fh:
-            res = _unclean(json.load(fh))
-        png = res["sections"]["robustness"].get("png") or os.path.join(args.out, "robustness.png")
-        with open(args.md, "w", encoding="utf-8") as fh:
-            fh.write(report.markdown(res, png_path=png, md_path=args.md))
-        print(f"wrote {args.md} from {args.md_from}")
-        return 0
-    quick = args.quick
-    os.makedirs(args.out, exist_ok=True)
-    t_all = time.perf_counter()
-    argv_s = argv if argv is not None else sys.argv[1:]
-    command = "python -m bench" + ("" if not argv_s else " " + " ".join(argv_s))
+                    help="robustness sweep size (default 300, quick 16, smoke 4)")
+    return ap.parse_args(argv)
 
-    def log(s):
-        print(f"[{time.perf_counter() - t_all:6.1f} s] {s}", flush=True)
 
-    res = {"command": command, "mode": "quick" if quick else "full",
-           "machine": common.machine(), "stable_rule": common.STABLE_RULE, "sections": {}}
-    S = res["sections"]
+def _render_only(args) -> int:
+    """``--md-from``: BENCHMARKS.md from a stored benchmarks.json."""
+    with open(args.md_from, encoding="utf-8") as fh:
+        res = _unclean(json.load(fh))
+    png = res["sections"]["robustness"].get("png") or os.path.join(args.out, "robustness.png")
+    with open(args.md, "w", encoding="utf-8") as fh:
+        fh.write(report.markdown(res, png_path=png, md_path=args.md))
+    print(f"wrote {args.md} from {args.md_from}")
+    return 0
 
-    # --- controllers -------------------------------------------------------------------------
-    stored = {"law": None, "law_proof": None, "pid": None, "pid_ff": None}
+
+def _stored_sets(log) -> dict:
+    """The stored tuned gains (None where a file is missing)."""
+    stored = {}
     for which, loader, path in (("law", common.load_tuned_law, common.TUNED_LAW_YAML),
                                 ("law_proof", common.load_tuned_law,
                                  common.TUNED_LAW_PROOF_YAML),
                                 ("pid", common.load_tuned_pid, common.TUNED_PID_YAML),
                                 ("pid_ff", common.load_tuned_pid, common.TUNED_PID_FF_YAML)):
-        if os.path.exists(path):
-            stored[which] = loader(path)
-        else:
+        stored[which] = loader(path) if os.path.exists(path) else None
+        if stored[which] is None:
             log(f"missing {path}: run `python -m bench.tune --write` first")
-    cands = common.candidates(stored["law"], stored["pid"], stored["pid_ff"],
-                              stored["law_proof"])
-    res["controllers"] = {c.name: {"kind": c.kind, "gains": _clean(vars(c.gains)
-                                                                   if hasattr(c.gains, "__dict__")
-                                                                   else {})}
-                          for c in cands}
+    return stored
 
-    # --- 1. tracking --------------------------------------------------------------------------
-    S["tracking"] = tracking.table(cands, log=log)
 
-    # --- tuning: stored sets checked; quick: tiny search; full: reproducibility re-run ---------
-    S["tuning"] = {"check": _tune_check(stored, log), "procedure": tune.__doc__,
-                   "spaces": tune.SPACES, "start": tune.START}
-    if quick:
-        S["tuning"]["quick_search"] = {w: tune.tune(w, quick=True) for w in ("law", "pid")}
-    elif not args.no_retune:
+def _tuning(stored: dict, mode: str, retune: bool, log) -> dict:
+    """The stored sets checked; quick/smoke: a tiny search; full: the reproducibility re-run."""
+    out = {"check": _tune_check(stored, log), "procedure": tune.__doc__,
+           "spaces": tune.SPACES, "start": tune.START}
+    if mode != "full":
+        n_random = 12 if mode == "quick" else 2
+        out["quick_search"] = {w: tune.tune(w, quick=True, n_random=n_random)
+                               for w in ("law", "pid")}
+    elif retune:
         rerun = {}
         for w in ("law", "law_proof", "pid", "pid_ff"):
             r = tune.tune(w, log=log)
@@ -157,45 +153,62 @@ def main(argv=None) -> int:
                         "seconds": r.get("seconds"), "x": r.get("x"),
                         "identical_to_stored": bool(same)}
             log(f"[retune] {w}: identical to stored: {same}")
-        S["tuning"]["rerun"] = rerun
+        out["rerun"] = rerun
+    return out
 
-    # --- 2. robustness ------------------------------------------------------------------------
-    n = args.n_plants or (16 if quick else 300)
-    rob = robustness.sweep(cands, n=n, log=log)
+
+def _ros(args, mode: str, log) -> dict:
+    if args.no_ros:
+        return {"skipped": True, "reason": "--no-ros"}
+    with tempfile.TemporaryDirectory(prefix="bench_ros_") as tmp:
+        try:
+            return ros_loop.bench(tmp, mode, log=log, domain_base=args.ros_domain_base)
+        except Exception as exc:  # noqa: BLE001 - report, do not lose the other sections
+            return {"skipped": True, "reason": f"ROS bench failed: {exc!r}"}
+
+
+def main(argv=None) -> int:
+    args = _arguments(argv)
+    if args.md_from:
+        return _render_only(args)
+    mode = "smoke" if args.smoke else "quick" if args.quick else "full"
+    size = SIZES[mode]
+    os.makedirs(args.out, exist_ok=True)
+    t_all = time.perf_counter()
+    argv_s = argv if argv is not None else sys.argv[1:]
+    command = "python -m bench" + ("" if not argv_s else " " + " ".join(argv_s))
+
+    def log(s):
+        print(f"[{time.perf_counter() - t_all:6.1f} s] {s}", flush=True)
+
+    res = {"command": command, "mode": mode, "machine": common.machine(),
+           "stable_rule": common.STABLE_RULE, "sections": {}}
+    S = res["sections"]
+    stored = _stored_sets(log)
+    cands = common.candidates(stored["law"], stored["pid"], stored["pid_ff"],
+                              stored["law_proof"])
+    res["controllers"] = {c.name: {"kind": c.kind, "gains": _clean(
+        vars(c.gains) if hasattr(c.gains, "__dict__") else {})} for c in cands}
+    S["tracking"] = tracking.table(cands, log=log)
+    S["tuning"] = _tuning(stored, mode, not args.no_retune, log)
+    rob = robustness.sweep(cands, n=args.n_plants or size["n_plants"], log=log)
     png = os.path.join(args.out, "robustness.png")
     robustness.plot(rob, png)
-    S["robustness"] = rob
-    S["robustness"]["png"] = png
-
-    # --- 5. simulator -------------------------------------------------------------------------
+    S["robustness"] = dict(rob, png=png)
     log("[simulator] throughput and accuracy")
-    S["simulator"] = {
-        "throughput": simulator.throughput(5000 if quick else 25000,
-                                           stored["pid"] or common.PidGains()),
-        "accuracy": simulator.accuracy(200 if quick else 1506),
-    }
-
-    # --- 3./4. ROS ----------------------------------------------------------------------------
-    if args.no_ros:
-        S["ros"] = {"skipped": True, "reason": "--no-ros"}
-    else:
-        with tempfile.TemporaryDirectory(prefix="bench_ros_") as tmp:
-            try:
-                S["ros"] = ros_loop.bench(tmp, quick, log=log,
-                                          domain_base=args.ros_domain_base)
-            except Exception as exc:  # noqa: BLE001 - report, do not lose the other sections
-                S["ros"] = {"skipped": True, "reason": f"ROS bench failed: {exc!r}"}
-
+    S["simulator"] = {"throughput": simulator.throughput(size["throughput"],
+                                                         stored["pid"] or common.PidGains()),
+                      "accuracy": simulator.accuracy(size["accuracy"])}
+    S["ros"] = _ros(args, mode, log)
     res["goals"] = report.goals(res)
     res["seconds"] = time.perf_counter() - t_all
     path = os.path.join(args.out, "benchmarks.json")
     with open(path, "w", encoding="utf-8") as fh:
         json.dump(_clean(res), fh, indent=1)
     log(f"wrote {path}")
-    if not quick or args.write_md:
-        md = report.markdown(res, png_path=png, md_path=args.md)
+    if mode == "full" or args.write_md:
         with open(args.md, "w", encoding="utf-8") as fh:
-            fh.write(md)
+            fh.write(report.markdown(res, png_path=png, md_path=args.md))
         log(f"wrote {args.md}")
     for g in res["goals"]:
         log(f"goal: {g['goal']}: {'MET' if g['met'] else 'NOT MET'} ({g['detail']})")

@@ -60,8 +60,8 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     extra = {short: (dict(lockstep_params(steps, sent_ahead=sent_ahead)[name]) if lock else {})
              for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph.runner runs it
     extra["trajectory"]["cycles"] = 1000
-    if lock:   # reports 4x a second: a short (--quick) run that goes fast still has two to time
-        extra["plant"]["diagnostics_period"] = 0.25
+    if lock:   # reports often: a short run that goes fast still spans several to time
+        extra["plant"]["diagnostics_period"] = 0.25 if steps >= 20000 else 0.05
     extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph.runner
     logs = {}
     procs = {}
@@ -93,8 +93,8 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
         logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
         procs[name] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=logs[name],
                                        stderr=subprocess.STDOUT)
-        if name not in ("plant", "composed"):   # the loop starts sampling at once
-            time.sleep(1.5)
+        if name not in ("plant", "composed") and not lock:   # real time: the plant samples
+            time.sleep(1.5)                                      # at once; in lockstep it waits
     t0 = time.perf_counter()
     timeout = (duration + 60.0) if not lock else max(60.0, steps / 200.0)
     cpu_trace = []          # (wall ns, {node: cpu s}) every 0.1 s, for the measurement window

@@ -221,7 +221,7 @@ def sent_ahead_gain(tmp: str, domain: int, steps: int, first: dict, pairs: int,
 
 
 def composed_lockstep(tmp: str, domain: int, pp_domain: int, steps: int, pairs: int,
-                      log=None) -> dict:
+                      log=None, n_pingpong: int = 5000) -> dict:
     """The lockstep graph with its three nodes in one process (``piezo_sim.nodes.composed``),
     ``pairs`` runs, each followed by the two-process and the in-process ping-pong."""
     import statistics
@@ -234,8 +234,8 @@ def composed_lockstep(tmp: str, domain: int, pp_domain: int, steps: int, pairs: 
         if not q.get("ok"):
             return {"ok": False, "reason": q.get("reason")}
         log("[ros] ping-pong beside it: two processes, then one")
-        two = pingpong_beside(tmp, pp_domain)
-        one = pingpong_one_process(5000, tmp, pp_domain)
+        two = pingpong_beside(tmp, pp_domain, n_pingpong)
+        one = pingpong_one_process(n_pingpong, tmp, pp_domain)
         runs.append({"steps_per_s": q["steps_per_s"], "pingpong_two_processes": two,
                      "pingpong_one_process": one.get("round_trips_per_s"),
                      "cpu_share": q["cpu_share"].get("composed"),
@@ -254,15 +254,76 @@ def composed_lockstep(tmp: str, domain: int, pp_domain: int, steps: int, pairs: 
             "median_ratio_to_pingpong_one_process": statistics.median(r1) if r1 else None}
 
 
-def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> dict:
-    """Everything of the module docstring; graph parts skipped when the nodes are missing."""
+# each mode's sizes: ping-pong round trips, seconds of real time, lockstep steps, alternating
+# pairs, steps of the composed graph (a fast one must still span two plant reports), round trips
+# of a ping-pong beside a lockstep run
+SIZES = {
+    "full": {"pingpong": 20000, "realtime_s": 20.0, "steps": 30000, "pairs": 3,
+             "composed_steps": 30000, "beside": 5000, "composed_beside": 5000},
+    "quick": {"pingpong": 2000, "realtime_s": 4.0, "steps": 5000, "pairs": 1,
+              "composed_steps": 20000, "beside": 2000, "composed_beside": 5000},
+    "smoke": {"pingpong": 300, "realtime_s": 2.5, "steps": 1500, "pairs": 1,
+              "composed_steps": 5000, "beside": 300, "composed_beside": 300},
+}
+
+
+def _measured(run: dict, analysis) -> dict:
+    """``analysis(run)`` with the run's exit codes, or the failed run without its raw record."""
+    if not run["ok"]:
+        return {k: v for k, v in run.items() if k not in ("record", "cpu_trace")}
+    return dict(analysis(run), exit_codes=run["exit_codes"])
+
+
+def _realtime(tmp: str, domain: int, seconds: float, log) -> dict:
+    """The graph in real time at 2.5 kHz: three processes, then the three nodes in one."""
+    out = {}
+    for key, composed, what in (("realtime", False, ""),
+                                ("realtime_composed", True, ", the three nodes in one process")):
+        log(f"[ros] real time at 2.5 kHz for {seconds:g} s{what}")
+        out[key] = _measured(run_graph(tmp, domain, "realtime", duration=seconds,
+                                       composed=composed), analyse_realtime)
+    return out
+
+
+def _lockstep(tmp: str, dom: dict, size: dict, log) -> dict:
+    """The lockstep graph, then its variants (recording, plain design, composed) beside it."""
+    steps, pairs = size["steps"], size["pairs"]
+    log(f"[ros] lockstep, {steps} steps")
+    lso = _measured(run_graph(tmp, dom["lockstep"], "lockstep", steps=steps),
+                    lambda r: analyse_lockstep(r, steps))
+    out = {"lockstep": lso}
+
+    def beside():
+        log(f"[ros] ping-pong (events executor) beside it, {size['beside']} round trips")
+        return pingpong_beside(tmp, dom["pingpong_events"], size["beside"])
+    near = [(lso["steps_per_s"], beside())] if lso.get("ok") else []
+    out["recording"] = recording_cost(tmp, dom["lockstep"], steps, lso, pairs=pairs, log=log,
+                                      beside=beside)
+    out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, lso, pairs=pairs, log=log,
+                                        beside=beside)
+    out["composed"] = composed_lockstep(tmp, dom["lockstep"], dom["pingpong_events"],
+                                        size["composed_steps"], pairs=pairs, log=log,
+                                        n_pingpong=size["composed_beside"])
+    if out["composed"].get("ok") and lso.get("ok"):
+        out["composed"]["ratio_to_three_processes"] = (out["composed"]["median_steps_per_s"]
+                                                       / lso["steps_per_s"])
+    if lso.get("ok"):
+        lso["beside"] = pingpong_pairs(
+            near + [x for k in ("recording", "sent_ahead") for x in out[k].get("beside", [])])
+    return out
+
+
+def bench(tmp: str, mode: str = "quick", log=None, domain_base: int = DOMAIN_BASE) -> dict:
+    """Everything of the module docstring at the sizes of ``mode`` (:data:`SIZES`); graph parts
+    skipped when the nodes are missing."""
     log = log or (lambda s: None)
+    size = SIZES[mode]
     dom = {k: domain_base + v for k, v in DOMAINS.items()}
     out = {}
-    n_pp = 2000 if quick else 20000
     for ex in PINGPONG_EXECUTORS:
-        log(f"[ros] ping-pong ({ex} executor), {n_pp} round trips")
-        out[f"pingpong_{ex}"] = pingpong(n_pp, tmp, executor=ex, domain=dom[f"pingpong_{ex}"])
+        log(f"[ros] ping-pong ({ex} executor), {size['pingpong']} round trips")
+        out[f"pingpong_{ex}"] = pingpong(size["pingpong"], tmp, executor=ex,
+                                         domain=dom[f"pingpong_{ex}"])
     ok, missing = nodes_available()
     if not ok:
         reason = f"SKIPPED: node executables not available ({missing})"
@@ -270,44 +331,13 @@ def bench(tmp: str, quick: bool, log=None, domain_base: int = DOMAIN_BASE) -> di
         out["lockstep"] = {"ok": False, "skipped": True, "reason": reason}
         log(f"[ros] {reason}")
         return out
-    dur = 4.0 if quick else 20.0
-    log(f"[ros] real time at 2.5 kHz for {dur:g} s")
-    rt = run_graph(tmp, dom["realtime"], "realtime", duration=dur)
-    out["realtime"] = dict(analyse_realtime(rt), exit_codes=rt["exit_codes"]) if rt["ok"] \
-        else {k: v for k, v in rt.items() if k not in ("record", "cpu_trace")}
-    log(f"[ros] real time at 2.5 kHz for {dur:g} s, the three nodes in one process")
-    rc = run_graph(tmp, dom["realtime"], "realtime", duration=dur, composed=True)
-    out["realtime_composed"] = dict(analyse_realtime(rc), exit_codes=rc["exit_codes"]) \
-        if rc["ok"] else {k: v for k, v in rc.items() if k not in ("record", "cpu_trace")}
-    steps = 5000 if quick else 30000
-    log(f"[ros] lockstep, {steps} steps")
-    ls = run_graph(tmp, dom["lockstep"], "lockstep", steps=steps)
-    out["lockstep"] = dict(analyse_lockstep(ls, steps), exit_codes=ls["exit_codes"]) if ls["ok"] \
-        else {k: v for k, v in ls.items() if k not in ("record", "cpu_trace")}
+    out.update(_realtime(tmp, dom["realtime"], size["realtime_s"], log))
+    out.update(_lockstep(tmp, dom, size, log))
     lso = out["lockstep"]
-    n_near = 2000 if quick else 5000
-
-    def beside():
-        log(f"[ros] ping-pong (events executor) beside it, {n_near} round trips")
-        return pingpong_beside(tmp, dom["pingpong_events"], n_near)
-    near = [(lso["steps_per_s"], beside())] if lso.get("ok") else []
-    out["recording"] = recording_cost(tmp, dom["lockstep"], steps, lso,
-                                      pairs=1 if quick else 3, log=log, beside=beside)
-    out["sent_ahead"] = sent_ahead_gain(tmp, dom["lockstep"], steps, lso,
-                                        pairs=1 if quick else 3, log=log, beside=beside)
-    # at least 20000 steps: a quick run at 5000 steps/s must still span two plant reports
-    out["composed"] = composed_lockstep(tmp, dom["lockstep"], dom["pingpong_events"],
-                                        max(steps, 20000), pairs=1 if quick else 3, log=log)
-    if out["composed"].get("ok") and lso.get("ok"):
-        out["composed"]["ratio_to_three_processes"] = (out["composed"]["median_steps_per_s"]
-                                                       / lso["steps_per_s"])
     for ex in PINGPONG_EXECUTORS:
         pp = out[f"pingpong_{ex}"]
         if lso.get("ok") and pp.get("ok"):
             lso[f"ratio_to_pingpong_{ex}"] = lso["steps_per_s"] / pp["round_trips_per_s"]
-    if lso.get("ok"):
-        lso["beside"] = pingpong_pairs(
-            near + [x for k in ("recording", "sent_ahead") for x in out[k].get("beside", [])])
     return out
 
 

@@ -375,14 +375,16 @@ def yaml_text(which: str, result: dict, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def tune(which: str, seed: int = 1, quick: bool = False, log=None, n_random: int = 1500,
+def tune(which: str, seed: int = 1, quick: bool = False, log=None, n_random: int | None = None,
          n_starts: int = 3) -> dict:
-    """Run the tuning of one controller kind (quick: a small budget, for the harness test)."""
+    """Run the tuning of one controller kind (quick: a tiny budget, ``n_random`` candidates
+    (default 12), one start, one sweep at factor 2: a check of the harness, not a tuning)."""
     if quick:
-        t = Tuner(which, seed=seed, n_random=12, n_starts=1, factors=(2.0,), max_sweeps=1,
-                  log=log)
+        t = Tuner(which, seed=seed, n_random=12 if n_random is None else n_random, n_starts=1,
+                  factors=(2.0,), max_sweeps=1, log=log)
     else:
-        t = Tuner(which, seed=seed, n_random=n_random, n_starts=n_starts, log=log)
+        t = Tuner(which, seed=seed, n_random=1500 if n_random is None else n_random,
+                  n_starts=n_starts, log=log)
     return t.search()
 
 
@@ -396,11 +398,11 @@ def main(argv=None) -> int:
                     "config/tuned_pid.yaml and "
                     "bench/tuned_pid_ff.yaml")
     ap.add_argument("--json", default=None, help="write all results to this JSON file")
-    ap.add_argument("--n-random", type=int, default=1500,
+    ap.add_argument("--n-random", type=int, default=None,
                     help="phase 1 candidates (a larger budget: does a result depend on it?)")
     ap.add_argument("--n-starts", type=int, default=3, help="phase 2 start points")
     args = ap.parse_args(argv)
-    if args.n_random < 1 or args.n_starts < 1:
+    if (args.n_random is not None and args.n_random < 1) or args.n_starts < 1:
         ap.error("--n-random and --n-starts must be >= 1")
     which = tuple(_FILES) if args.which == "all" else (args.which,)
     cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])

@@ -29,10 +29,12 @@ if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":  # never reach be
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 _counter = itertools.count()
+# away from the low domains other ROS work on a machine tends to use; Fast DDS allows 0..232
+DEFAULT_DOMAINS = "150-229"
 
 
 def _domain_range() -> tuple:
-    text = os.environ.get("PIEZO_TEST_DOMAINS", "1-101")
+    text = os.environ.get("PIEZO_TEST_DOMAINS", DEFAULT_DOMAINS)
     lo, _, hi = text.partition("-")
     lo, hi = int(lo), int(hi or lo)
     if not 0 <= lo <= hi <= 232:
@@ -40,14 +42,34 @@ def _domain_range() -> tuple:
     return lo, hi
 
 
-def allocate_domain() -> int:
-    """A domain id for one test: this worker's block of the range, round robin."""
+def _block() -> tuple:
+    """(first domain, size) of this pytest-xdist worker's block of the range."""
     lo, hi = _domain_range()
     workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1))
     worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
     index = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
     size = max(1, (hi - lo + 1) // workers)
-    return lo + (index % workers) * size + next(_counter) % size
+    return lo + (index % workers) * size, size
+
+
+def allocate_domain() -> int:
+    """A domain id for one test: this worker's block of the range, round robin."""
+    first, size = _block()
+    return first + next(_counter) % size
+
+
+def allocate_domains(n: int) -> int:
+    """The first of ``n`` consecutive domain ids of this worker's block, for a program that
+    numbers its own domains from a base (``python -m bench --ros-domain-base``)."""
+    first, size = _block()
+    if n > size:
+        raise ValueError(f"PIEZO_TEST_DOMAINS gives each worker {size} domains, {n} needed")
+    k = next(_counter) % size
+    if k + n > size:                 # would run past the block: start again at its first
+        k = 0
+    for _ in range(n - 1):
+        next(_counter)
+    return first + k
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,6 @@
-"""The benchmark harness runs end to end (`python -m bench --quick`) and writes its JSON and
-Markdown; no timing is asserted (timings on a shared machine are results, not requirements)."""
+"""The benchmark harness runs end to end at its smallest size (`python -m bench --smoke`: every
+part, few steps, plants and candidates, a tiny tuning budget) and writes its JSON and Markdown.
+No timing is asserted: timings on a shared machine are results, not requirements."""
 
 import json
 import os
@@ -13,12 +14,14 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    """``python -m bench --smoke`` (every part of the harness at its smallest size), once."""
+    from conftest import allocate_domains
     out = tmp_path_factory.mktemp("bench")
     md = out / "BENCHMARKS.md"
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     proc = subprocess.run(
-        [sys.executable, "-m", "bench", "--quick", "--out", str(out), "--write-md",
-         "--md", str(md), "--ros-domain-base", "131"],
+        [sys.executable, "-m", "bench", "--smoke", "--out", str(out), "--write-md",
+         "--md", str(md), "--ros-domain-base", str(allocate_domains(4))],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     with open(out / "benchmarks.json", encoding="utf-8") as fh:
@@ -38,8 +41,8 @@ def measured(quick_run, part):
 
 def test_json_states_command_machine_and_date(quick_run):
     _, _, r = quick_run
-    assert r["command"].startswith("python -m bench --quick")
-    assert r["mode"] == "quick"
+    assert r["command"].startswith("python -m bench --smoke")
+    assert r["mode"] == "smoke"
     for key in ("date", "cores", "python", "rclpy"):
         assert key in r["machine"]
 
@@ -59,8 +62,10 @@ def test_tracking_table_has_every_controller_with_its_metrics(quick_run):
 def test_robustness_section_has_distributions_and_a_plot(quick_run):
     out, _, r = quick_run
     rob = r["sections"]["robustness"]
-    assert rob["n"] >= 10
-    for c in rob["controllers"].values():
+    assert rob["n"] == len(rob["plants"]) == 4                  # the smoke run's sweep
+    assert set(rob["controllers"]) == set(r["sections"]["tracking"])
+    for name, c in rob["controllers"].items():
+        assert len(rob["per_plant"][name]["stable"]) == rob["n"]
         assert 0.0 <= c["share_stable"] <= 1.0
         assert set(c["max_error_motion_m"]) >= {"median", "p95", "max"}
         assert set(c["max_error_steady_m"]) >= {"median", "p95", "max"}
