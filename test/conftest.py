@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import ast
 import itertools
 import os
 import sys
@@ -21,6 +22,8 @@ import time
 
 import pytest
 
+from piezo_control.core.timebase import set_stamp, stamp_ns
+from piezo_control.interfaces import names
 from piezo_sim.graph.runner import Child, lockstep_params, param_assignments
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -235,3 +238,169 @@ def ros_probe(ros_domain):
     probe = Probe(ros_domain)
     yield probe
     probe.close()
+
+
+# --- the test in place of the plant and the trajectory, and a /diagnostics listener -----------
+
+PERIOD_NS = 400_000                 # 2.5 kHz: sample k is stamped k * PERIOD_NS
+
+
+class FakeLoop:
+    """Stands in for the plant and the trajectory of one controller (namespace ``ns``):
+    publishes ``position`` and ``setpoint`` messages of any shape for sample k (stamped
+    ``k * PERIOD_NS``) and collects the controller's ``voltage`` values and its ``~/state``
+    messages, as dicts of their terms with ``t_ns`` (the sample they answer)."""
+
+    def __init__(self, probe, sim: bool = True, ns: str = ""):
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+        self.probe = probe
+        self.ns = ns
+        self.JointState, self.JointTrajectory = JointState, JointTrajectory
+        self.Point = JointTrajectoryPoint
+        node = probe.node
+        # sim time: the controller's writers are transient-local (a reader of ours that matched
+        # a little late still gets everything); real time: volatile, as the reader must be
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if sim
+                         else DurabilityPolicy.VOLATILE)
+        self.pub_pos = node.create_publisher(JointState, names.topic(ns, names.POSITION), 10)
+        self.pub_sp = node.create_publisher(JointTrajectory, names.topic(ns, names.SETPOINT), 10)
+        self.voltages: list = []
+        self.states: list = []
+        self.sub_v = node.create_subscription(Float64, names.topic(ns, names.VOLTAGE),
+                                              lambda m: self.voltages.append(m.data), qos)
+        self.sub_s = node.create_subscription(
+            JointState, names.node_topic(ns, names.CONTROLLER, names.STATE), self._on_state, qos)
+
+    def _on_state(self, m):
+        d = dict(zip(m.name, m.position))
+        d["t_ns"] = stamp_ns(m.header.stamp)
+        self.states.append(d)
+
+    def connect(self):
+        self.probe.spin_until(lambda: self.pub_pos.get_subscription_count() >= 1
+                              and self.pub_sp.get_subscription_count() >= 1
+                              and self.sub_v.get_publisher_count() >= 1
+                              and self.sub_s.get_publisher_count() >= 1,
+                              what="the controller's topics")
+
+    def position(self, k, positions=(5e-6,), names=("piezo",)):
+        """A ``position`` message for sample k (``positions``: one value or a sequence)."""
+        values = [positions] if isinstance(positions, (int, float)) else list(positions)
+        m = self.JointState(name=list(names), position=[float(p) for p in values])
+        set_stamp(m.header.stamp, k * PERIOD_NS)
+        self.pub_pos.publish(m)
+
+    def setpoint(self, k, positions=(6e-6,), velocities=(0.0,), accelerations=(0.0,),
+                 names=("piezo",), points=True):
+        """A ``setpoint`` message for sample k with one point (or none: ``points=False``)."""
+        def seq(v):
+            return [float(v)] if isinstance(v, (int, float)) else [float(x) for x in v]
+        m = self.JointTrajectory(joint_names=list(names))
+        set_stamp(m.header.stamp, k * PERIOD_NS)
+        if points:
+            m.points = [self.Point(positions=seq(positions), velocities=seq(velocities),
+                                   accelerations=seq(accelerations))]
+        self.pub_sp.publish(m)
+
+    def setpoints(self, k, xs):
+        """One message: a point at rest for each of samples k, k + 1, ... at x_d = xs[i]."""
+        m = self.JointTrajectory(joint_names=["piezo"])
+        set_stamp(m.header.stamp, k * PERIOD_NS)
+        for i, x_d in enumerate(xs):
+            p = self.Point(positions=[x_d], velocities=[0.0], accelerations=[0.0])
+            p.time_from_start.nanosec = i * PERIOD_NS
+            m.points.append(p)
+        self.pub_sp.publish(m)
+
+    def wait_state(self, k):
+        """The ~/state of the sample stamped k (it answers that sample)."""
+        t = k * PERIOD_NS
+        self.probe.spin_until(lambda: any(s["t_ns"] == t for s in self.states[-3:]),
+                              what=f"the answer to sample {k}")
+        return next(s for s in self.states if s["t_ns"] == t)
+
+    def sample(self, k, x=5e-6, x_d=6e-6, v=0.0, a=0.0) -> dict:
+        """Setpoint and position for stamp k; the ~/state that answered them."""
+        self.setpoint(k, (x_d,), (v,), (a,))
+        self.position(k, (x,))
+        return self.wait_state(k)
+
+    def start_realtime(self, k=0, x=5e-6, x_d=6e-6) -> int:
+        """Real time: until a setpoint is there the controller answers with the safe voltage
+        and publishes no state; send pairs until a state comes. Its writers are volatile and
+        may match our readers a little after ours matched them, so the first states can be
+        lost: once one has come, ``~/reset`` the law and answer one more pair, so that
+        :meth:`fresh_states` start from a fresh law. Returns the next free k."""
+        while not self.states:
+            nv = len(self.voltages)
+            self.setpoint(k, (x_d,))
+            self.position(k, (x,))
+            self.probe.spin_until(lambda: len(self.voltages) > nv,
+                                  what=f"an answer to sample {k}")
+            k += 1
+        self.reset_law()
+        self.sample(k, x, x_d)
+        return k + 1
+
+    def reset_law(self):
+        """``~/reset`` the controller's law once a state has come (so our state reader is
+        matched at both ends); :meth:`fresh_states` are those computed after it."""
+        from std_srvs.srv import Trigger
+        self.probe.spin_for(0.2)    # a state still on its way arrives
+        service = names.node_topic(self.ns, names.CONTROLLER, names.RESET)
+        assert self.probe.call(Trigger, service, Trigger.Request()).success
+        self.first = len(self.states)
+
+    def fresh_states(self) -> list:
+        """The states since :meth:`start_realtime`'s reset (all of them in sim time)."""
+        return self.states[getattr(self, "first", 0):]
+
+
+class Diagnostics:
+    """The latest ``/diagnostics`` status of every node, by status name (e.g.
+    ``robust_adaptive_controller`` or ``x/piezo_plant``), and every (level, message) seen."""
+
+    def __init__(self, probe):
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.probe = probe
+        self.latest: dict = {}      # name -> (level, message, {key: value})
+        self.levels: dict = {}      # name -> every (level, message) seen, in order
+        probe.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, self._on, 100)
+
+    def _on(self, msg):
+        for s in msg.status:
+            level = s.level[0] if isinstance(s.level, bytes) else int(s.level)  # a byte field
+            self.latest[s.name] = (level, s.message, {kv.key: kv.value for kv in s.values})
+            self.levels.setdefault(s.name, []).append((level, s.message))
+
+    def get(self, name):
+        return self.latest.get(name)
+
+    def value(self, name, key, default=None):
+        st_ = self.latest.get(name)
+        return st_[2].get(key, default) if st_ else default
+
+    def wait(self, name, pred, what, timeout=20.0):
+        """Spin until ``pred(level, message, values)`` holds for ``name``'s latest status."""
+        self.probe.spin_until(lambda: name in self.latest and pred(*self.latest[name]),
+                              timeout, f"{what} (last /diagnostics of {name}: "
+                              f"{self.latest.get(name)})")
+        return self.latest[name]
+
+    def wait_count(self, name, key, n, timeout=20.0):
+        return self.wait(name, lambda lv, m, v: v.get(key) == str(n), f"{key} == {n}", timeout)
+
+    def rejects(self, name) -> dict:
+        return ast.literal_eval(self.value(name, "rejects", "{}"))
+
+    def fresh_report(self, name, timeout=20.0) -> dict:
+        """The values of a report of ``name`` made after this call (the second to arrive: the
+        first may have been on its way)."""
+        n = len(self.levels.get(name, ()))
+        self.probe.spin_until(lambda: len(self.levels.get(name, ())) > n + 1, timeout,
+                              f"a new report of {name}")
+        return self.latest[name][2]

@@ -7,11 +7,9 @@ the bad-input and stale-input rules of issue 5 (the exhaustive fault tests live 
 
 from __future__ import annotations
 
-import math
 import os
 import py_compile
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -219,36 +217,6 @@ def test_a_failed_stability_check_is_a_warning_at_run_time(config, node_procs, r
     assert "stability conditions (32)/(34) not met" in err and "m* = m - m_eq > 0" in err
 
 
-@pytest.mark.parametrize("module,param,expected", [
-    (CONTROLLER_MOD, "epsilon:=-1.0",
-     "robust_adaptive_controller: invalid parameter epsilon=-1.0: must be > 0"),
-    (CONTROLLER_MOD, "d:=10.0", "robust_adaptive_controller: invalid parameter d=10.0: must be "
-                                ">= delta_v_hd + epsilon_robust = 31.0 (eq. 20)"),
-    (CONTROLLER_MOD, "k_p:=abc",
-     "robust_adaptive_controller: invalid parameter k_p='abc': must be a number (float)"),
-    (CONTROLLER_MOD, "k_pp:=1.0", "robust_adaptive_controller: invalid parameter k_pp=1.0: "
-                                  "unknown parameter of this node"),
-    (PLANT_MOD, "safe_voltage:=500.0",
-     "piezo_plant: invalid parameter safe_voltage=500.0: must be in [-20, 120]"),
-    (TRAJECTORY_MOD, "move_durations:=[0.051]",
-     "trajectory_publisher: invalid parameter move_durations=[0.051]: has 1 entries, must have "
-     "len(waypoints) - 1 = 2"),
-    # three nodes in one process: -p is for all of them, node:name:=value for one
-    (COMPOSED_MOD, "steps:=3", "piezo_loop: robust_adaptive_controller: invalid parameter "
-                               "steps=3: unknown parameter of this node"),
-    (COMPOSED_MOD, "piezo_plant:safe_voltage:=500.0",
-     "piezo_loop: piezo_plant: invalid parameter safe_voltage=500.0: must be in [-20, 120]"),
-])
-def test_an_invalid_start_parameter_is_one_line_and_exit_code_2(config, node_procs, module,
-                                                                 param, expected):
-    p = node_procs(module, *ros_args(config, param))
-    assert p.wait_exit() == 2
-    lines = [line for line in p.stderr().splitlines() if line.strip()]
-    if module == COMPOSED_MOD:   # the nodes built before the refused one said "ready"
-        lines = [line for line in lines if not line.startswith("[INFO]")]
-    assert lines == [expected]
-
-
 def test_an_integer_for_a_float_parameter_is_taken_at_start(config, node_procs, ros_probe):
     node_procs(CONTROLLER_MOD, *ros_args(config, "k_p:=5500"), name="controller")
     ros_probe.wait_for_node("robust_adaptive_controller")
@@ -344,208 +312,6 @@ def test_the_launch_file_starts_the_three_nodes_or_one_composed_process(monkeypa
         assert yaml.safe_load(fh) == {f"/**/{name}": {"ros__parameters": values}
                                       for name, values in lp.items()}
     os.unlink(own)
-
-
-# --- a probe that stands in for the plant and the trajectory -----------------------------------
-
-class FakeLoop:
-    """Publishes setpoint + position pairs (same stamp) and collects voltage and ~/state."""
-
-    def __init__(self, probe, ns="", sim=True):
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float64
-        from trajectory_msgs.msg import JointTrajectory
-        self.probe = probe
-        node = probe.node
-        # sim time: the controller's writers are transient-local, so a reader of ours that
-        # matched a little late still gets what was published before (discovery may lag)
-        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL if sim
-                         else DurabilityPolicy.VOLATILE)
-        self.JointState, self.JointTrajectory = JointState, JointTrajectory
-        self.pub_pos = node.create_publisher(JointState, f"{ns}/position", 10)
-        self.pub_sp = node.create_publisher(JointTrajectory, f"{ns}/setpoint", 10)
-        self.voltages = []
-        self.states = []
-        self.sub_v = node.create_subscription(Float64, f"{ns}/voltage",
-                                              lambda m: self.voltages.append(m.data), qos)
-        self.sub_s = node.create_subscription(JointState, f"{ns}{CTRL}/state",
-                                              lambda m: self.states.append(m), qos)
-
-    def connect(self):
-        self.probe.spin_until(lambda: self.pub_pos.get_subscription_count() >= 1
-                              and self.pub_sp.get_subscription_count() >= 1
-                              and self.sub_v.get_publisher_count() >= 1
-                              and self.sub_s.get_publisher_count() >= 1,
-                              what="the controller's topics")
-
-    def setpoint(self, k, x_d, v=0.0, a=0.0):
-        from trajectory_msgs.msg import JointTrajectoryPoint
-        m = self.JointTrajectory(joint_names=["piezo"])
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
-        m.points = [JointTrajectoryPoint(positions=[x_d], velocities=[v], accelerations=[a])]
-        self.pub_sp.publish(m)
-
-    def setpoints(self, k, xs):
-        """One message: a point for each of samples k, k + 1, ... at x_d = xs[i] (at rest)."""
-        from trajectory_msgs.msg import JointTrajectoryPoint
-        m = self.JointTrajectory(joint_names=["piezo"])
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
-        for i, x_d in enumerate(xs):
-            p = JointTrajectoryPoint(positions=[x_d], velocities=[0.0], accelerations=[0.0])
-            p.time_from_start.nanosec = i * PERIOD_NS
-            m.points.append(p)
-        self.pub_sp.publish(m)
-
-    def position(self, k, x, names=("piezo",)):
-        m = self.JointState(name=list(names), position=[x] if not isinstance(x, list) else x)
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * PERIOD_NS, 1_000_000_000)
-        self.pub_pos.publish(m)
-
-    def sample(self, k, x, x_d) -> float:
-        """One sample; returns the voltage answering it (the v_in of its ~/state)."""
-        nv, ns = len(self.voltages), len(self.states)
-        self.setpoint(k, x_d)
-        self.position(k, x)
-        self.probe.spin_until(lambda: len(self.voltages) > nv and len(self.states) > ns,
-                              what=f"the answer to sample {k}")
-        return self.state("v_in")
-
-    def state(self, name):
-        m = self.states[-1]
-        return m.position[list(m.name).index(name)]
-
-
-@pytest.mark.parametrize("sim", [True, False], ids=["sim_time", "real_time"])
-def test_the_controller_takes_every_point_of_a_setpoint_message(config, node_procs, ros_probe,
-                                                                 sim):
-    """One message with the points of samples 2500..2599 (1, 2, 3, ... um at rest): each
-    sample's ~/state shows its own point's x_d (real time: the newest point at or before the
-    sample, here the one at its stamp)."""
-    node_procs(CONTROLLER_MOD, *ros_args(config, sim=sim), name="controller")
-    loop = FakeLoop(ros_probe, sim=sim)
-    loop.connect()
-    xs = [(i + 1) * 1e-6 for i in range(100)]
-    k = 2500
-    deadline = time.monotonic() + 30.0
-    # a reader that matched late may miss the first messages (volatile): the setpoints go
-    # again until a state shows they are in (an accepted copy is refused as a repeat), and
-    # the samples go on until three states came
-    while len(loop.states) < 3 and time.monotonic() < deadline and k < 2600:
-        if not loop.states:
-            loop.setpoints(2500, xs)
-        loop.position(k, 0.5e-6)
-        k += 1
-        ros_probe.spin_for(0.1)
-    assert len(loop.states) >= 3, "no answers from the controller"
-    for m in loop.states:
-        j = (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec) // PERIOD_NS - 2500
-        assert m.position[list(m.name).index("x_d")] == xs[j]
-
-
-def test_enable_false_publishes_the_safe_voltage_and_enabling_is_bumpless(config, node_procs,
-                                                                        ros_probe):
-    from std_srvs.srv import SetBool
-    node_procs(CONTROLLER_MOD, *ros_args(config, sim=True), name="controller")
-    loop = FakeLoop(ros_probe)
-    loop.connect()
-    v = [loop.sample(k, 5e-6, 6e-6) for k in range(5)]
-    assert all(x > 0.0 for x in v)      # 1 um below the setpoint: pushing up
-    assert ros_probe.call(SetBool, f"{CTRL}/enable", SetBool.Request(data=False)).success
-    assert loop.sample(5, 5e-6, 6e-6) == 0.0            # the safe voltage, exactly
-    assert loop.voltages[-1] == 0.0
-    assert loop.state("enabled") == 0.0
-    ros_probe.call(SetBool, f"{CTRL}/enable", SetBool.Request(data=True))
-    first = loop.sample(6, 5e-6, 6e-6)
-    assert abs(first - 0.0) < 1e-9      # continues from the applied safe voltage (bumpless)
-    assert loop.state("enabled") == 1.0
-    assert loop.sample(7, 5e-6, 6e-6) > 1e-3            # and the law drives again
-
-
-def test_reset_sets_phi_hat_back_to_phi_hat_0(config, node_procs, ros_probe):
-    from std_srvs.srv import Trigger
-    node_procs(CONTROLLER_MOD, *ros_args(config, sim=True), name="controller")
-    loop = FakeLoop(ros_probe)
-    loop.connect()
-    for k in range(5):
-        loop.sample(k, 5e-6, 6e-6)
-    assert loop.state("phi_hat_dc") != 0.0            # adapting (x_d != 0, sigma != 0)
-    res = ros_probe.call(Trigger, f"{CTRL}/reset", Trigger.Request())
-    assert res.success
-    loop.sample(5, 5e-6, 6e-6)                           # a first update again: no adaptation
-    assert [loop.state(n) for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k", "phi_hat_dc")] == \
-        [0.0, 0.0, 0.0, 0.0]
-    assert loop.state("x_dot_hat") == 0.0              # estimator history cleared too
-
-
-def _diagnostics(probe, node_suffix):
-    """Latest /diagnostics values of the node whose status name ends with ``node_suffix``."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    latest = {}
-
-    def on(msg):
-        for st in msg.status:
-            if st.name.endswith(node_suffix):
-                latest.clear()
-                latest.update({kv.key: kv.value for kv in st.values}, _level=st.level)
-    probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
-    return latest
-
-
-def test_bad_position_messages_are_ignored_and_counted(config, node_procs, ros_probe):
-    ctrl = node_procs(CONTROLLER_MOD, *ros_args(config, "diagnostics_period:=0.05", sim=True),
-                      name="controller")
-    diag = _diagnostics(ros_probe, "robust_adaptive_controller")
-    loop = FakeLoop(ros_probe)
-    loop.connect()
-    loop.sample(0, 5e-6, 6e-6)
-    loop.setpoint(1, 6e-6)
-    bad = [(math.nan, ("piezo",)), (5e-6, ("other",)), ([5e-6, 6e-6], ("piezo", "b")),
-           ([], ())]
-    for i, (x, names) in enumerate(bad, 1):   # one at a time: the reader keeps the newest only
-        loop.position(1, x, names=names)
-        ros_probe.spin_until(lambda: diag.get("bad_position") == str(i),
-                             what=f"bad position {i} counted")
-    assert len(loop.voltages) == 1                      # none of them was answered
-    n = len(loop.voltages)
-    loop.position(0, 5e-6)      # a copy of the sample answered last: answered again, same value
-    ros_probe.spin_until(lambda: len(loop.voltages) > n, what="the repeated answer")
-    assert loop.voltages[-1] == loop.voltages[0]
-    v = loop.sample(2, 5e-6, 6e-6)
-    assert math.isfinite(v) and v != loop.voltages[0]
-    assert ctrl.stop()[0] == 0
-    err = ctrl.stderr()
-    for reason in ("non-finite position", "another joint", "several joints",
-                   "empty position array"):
-        assert f"position ignored: {reason}" in err
-
-
-def test_no_position_for_sensor_timeout_is_a_safe_state_left_bumplessly(config, node_procs,
-                                                                      ros_probe):
-    # real time: the watchdog runs on the wall clock; 50 ms so the probe's pace cannot trip it
-    node_procs(CONTROLLER_MOD, *ros_args(config, "sensor_timeout:=0.05",
-                                         "setpoint_timeout:=60.0"), name="controller")
-    loop = FakeLoop(ros_probe, sim=False)
-    loop.connect()
-    k = 0
-    while not loop.states:      # real time: until a setpoint is there the answer is safe
-        n = len(loop.voltages)
-        loop.setpoint(k, 6e-6)
-        loop.position(k, 5e-6)
-        ros_probe.spin_until(lambda: len(loop.voltages) > n, what=f"an answer to sample {k}")
-        k += 1
-    # (its first output is the safe voltage too: bumpless_start) the law moves off it
-    for _ in range(5):
-        loop.sample(k, 5e-6, 6e-6)
-        k += 1
-    assert loop.state("v_in") > 1e-3 and loop.state("safe_state") == 0.0
-    n = len(loop.voltages)
-    ros_probe.spin_until(lambda: len(loop.voltages) > n, what="the safe voltage")
-    assert loop.voltages[n] == 0.0                      # no position for 50 ms: safe voltage
-    first = loop.sample(k + 100, 5e-6, 6e-6)            # samples return
-    assert abs(first) < 1e-9                            # continues from the safe voltage
-    assert loop.state("safe_state") == 0.0
 
 
 def test_trajectory_restart_starts_again_from_the_current_time(config, node_procs, ros_probe):
@@ -679,33 +445,6 @@ def test_trajectory_points_per_message_sends_the_lead_in_batches(config, node_pr
     assert drv.after(t0 + 3 * T, 3)[0] == [t0 + 5 * T, t0 + 6 * T, t0 + 7 * T]
 
 
-def test_clock_from_position_the_controller_takes_its_time_from_the_samples(config, node_procs,
-                                                                          ros_probe):
-    """No /clock reader; the node clock (its /diagnostics stamp) is the last sample's stamp."""
-    node_procs(CONTROLLER_MOD, *ros_args(config, "clock_from_position:=true",
-                                         "diagnostics_period:=0.05", sim=True),
-               name="controller")
-    from diagnostic_msgs.msg import DiagnosticArray
-    stamps = []
-
-    def on(msg):
-        if any(st.name.endswith("robust_adaptive_controller") for st in msg.status):
-            stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
-    ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on, 10)
-    loop = FakeLoop(ros_probe)
-    loop.connect()
-    # the controller is the only node here and its other endpoints are matched: a /clock
-    # reader would be its time source's (node names may not be discovered yet: count them)
-    assert ros_probe.node.count_subscribers("/clock") == 0
-    for k in (2500, 2501):                   # 1.0 s and 1.0004 s of simulated time
-        loop.sample(k, 5e-6, 6e-6)
-    # a report sent before sample 2501 may still arrive after its answer (another topic):
-    # wait for one stamped with sample 2501, and no report may carry any other time
-    ros_probe.spin_until(lambda: 2501 * PERIOD_NS in stamps,
-                         what="a report stamped with the last sample")
-    assert set(stamps) <= {0, 2500 * PERIOD_NS, 2501 * PERIOD_NS}, stamps
-
-
 def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
@@ -777,31 +516,6 @@ def test_the_plant_times_the_commands_that_answer_its_samples(config, node_procs
     ros_probe.spin_until(lambda: len(got) >= n + 20, what="20 unanswered samples")
     ros_probe.spin_until(lambda: int(diag["samples_without_command"]) >= missed + 19,
                          what="the unanswered samples counted")
-
-
-def test_a_non_finite_voltage_is_ignored_by_the_plant(config, node_procs, ros_probe):
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64
-    plant = node_procs(PLANT_MOD, *ros_args(config, "command_timeout:=60.0", "fs:=250.0"),
-                       name="plant")
-    truth = []
-    sub = ros_probe.node.create_subscription(
-        JointState, "/piezo_plant/ground_truth",
-        lambda m: truth.append(dict(zip(m.name, m.position))), 1000)
-    pub = ros_probe.node.create_publisher(Float64, "/voltage", 10)
-    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
-                         and pub.get_subscription_count() >= 1, what="the plant")
-    pub.publish(Float64(data=50.0))
-    ros_probe.spin_until(lambda: truth and abs(truth[-1]["v_cmd"] - 50.0) < 0.01,
-                         what="50 V applied")
-    pub.publish(Float64(data=math.nan))
-    pub.publish(Float64(data=math.inf))
-    n = len(truth)
-    ros_probe.spin_until(lambda: len(truth) > n + 50, what="samples after the bad commands")
-    assert all(abs(g["v_cmd"] - 50.0) < 0.01 for g in truth[n:])   # 50 V still holds
-    assert all(math.isfinite(v) for g in truth for v in g.values())
-    assert plant.stop()[0] == 0
-    assert "voltage ignored: non-finite voltage" in plant.stderr()
 
 
 def test_a_command_timeout_ramps_the_plant_to_the_safe_voltage(config, node_procs, ros_probe):

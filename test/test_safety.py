@@ -1,4 +1,4 @@
-"""Issue 5: the loop stays safe under bad input and faults.
+"""The loop stays safe under bad input and faults.
 
 Every fault is injected into the real nodes, each running as a separate process as in a user's
 graph (``conftest.node_procs``); this test process stands in for the parts it replaces (the
@@ -26,7 +26,6 @@ in ``~/state``, and must match bit for bit (so an ignored message provably chang
 
 from __future__ import annotations
 
-import ast
 import math
 from dataclasses import replace as dataclasses_replace
 import os
@@ -40,11 +39,12 @@ pytest.importorskip("rclpy")
 
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st  # noqa: E402
 
-from conftest import ROOT, lockstep_args  # noqa: E402
+from conftest import (PERIOD_NS, ROOT, Diagnostics, FakeLoop,  # noqa: E402
+                      lockstep_args)
 from piezo_control.core.law import Gains, RobustAdaptiveController  # noqa: E402
 from piezo_control.core.params import ParamError  # noqa: E402
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from  # noqa: E402
-from piezo_control.core.timebase import seconds  # noqa: E402
+from piezo_control.core.timebase import seconds, stamp_ns  # noqa: E402
 from piezo_control.core.trajectory import Trajectory  # noqa: E402
 from piezo_sim.graph.runner import lockstep_setpoints, recorded_counts  # noqa: E402
 from piezo_sim.core.loop import Config, run  # noqa: E402
@@ -56,10 +56,11 @@ CONTROLLER_MOD = "piezo_control.nodes.controller"
 TRAJECTORY_MOD = "piezo_control.nodes.trajectory"
 PLANT_MOD = "piezo_sim.nodes.plant"
 RECORDER_MOD = "piezo_control.nodes.recorder"
+COMPOSED_MOD = "piezo_sim.nodes.composed"
+COMPOSED = "piezo_loop"
 CTRL = "robust_adaptive_controller"
 PLANT = "piezo_plant"
 TRAJ = "trajectory_publisher"
-PERIOD_NS = 400_000                 # 2.5 kHz
 DAC_LSB = 140.0 / 65535             # 16-bit D/A over [-20, 120] V
 
 if not os.path.exists(CONFIG):  # pragma: no cover - the lead generates it
@@ -90,161 +91,6 @@ def assert_clean_exit(*procs):
         err = p.stderr()
         assert code == 0, (p.name, code, err)
         assert "Traceback" not in err, (p.name, err)
-
-
-def set_time(stamp, t_ns: int) -> None:
-    stamp.sec, stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
-
-
-def t_ns_of(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
-# --- /diagnostics -----------------------------------------------------------------------------
-
-class Diag:
-    """The latest ``/diagnostics`` status of every node, by status name."""
-
-    def __init__(self, probe):
-        from diagnostic_msgs.msg import DiagnosticArray
-        self.probe = probe
-        self.latest: dict = {}
-        self.levels: dict = {}      # name -> every (level, message) seen, in order
-        probe.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, 100)
-
-    def _on(self, msg):
-        for s in msg.status:
-            level = s.level[0] if isinstance(s.level, bytes) else int(s.level)  # a byte field
-            self.latest[s.name] = (level, s.message, {kv.key: kv.value for kv in s.values})
-            self.levels.setdefault(s.name, []).append((level, s.message))
-
-    def get(self, name):
-        return self.latest.get(name)
-
-    def value(self, name, key, default=None):
-        st_ = self.latest.get(name)
-        return st_[2].get(key, default) if st_ else default
-
-    def wait(self, name, pred, what, timeout=20.0):
-        """Spin until ``pred(level, message, values)`` holds for ``name``'s latest status."""
-        self.probe.spin_until(lambda: name in self.latest and pred(*self.latest[name]),
-                              timeout, f"{what} (last /diagnostics of {name}: "
-                              f"{self.latest.get(name)})")
-        return self.latest[name]
-
-    def wait_count(self, name, key, n, timeout=20.0):
-        return self.wait(name, lambda lv, m, v: v.get(key) == str(n), f"{key} == {n}", timeout)
-
-    def rejects(self, name) -> dict:
-        return ast.literal_eval(self.value(name, "rejects", "{}"))
-
-
-def fresh_report(diag, name, timeout=20.0) -> dict:
-    """The values of a ``/diagnostics`` report of ``name`` made after this call (the second to
-    arrive: the first may have been on its way)."""
-    n = len(diag.levels.get(name, ()))
-    diag.probe.spin_until(lambda: len(diag.levels.get(name, ())) > n + 1, timeout,
-                          f"a new report of {name}")
-    return diag.latest[name][2]
-
-
-# --- the test in place of the plant and the trajectory ----------------------------------------
-
-class FakeLoop:
-    """Publishes ``position`` and ``setpoint`` messages of any shape; collects the controller's
-    ``voltage`` and ``~/state`` (as dicts, with ``t_ns``)."""
-
-    def __init__(self, probe, sim: bool):
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float64
-        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-        self.probe = probe
-        self.JointState, self.JointTrajectory = JointState, JointTrajectory
-        self.Point = JointTrajectoryPoint
-        node = probe.node
-        # sim time: the controller's writers are transient-local (a reader of ours that matched
-        # a little late still gets everything); real time: volatile, as the reader must be
-        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL if sim
-                         else DurabilityPolicy.VOLATILE)
-        self.pub_pos = node.create_publisher(JointState, "/position", 10)
-        self.pub_sp = node.create_publisher(JointTrajectory, "/setpoint", 10)
-        self.voltages: list = []
-        self.states: list = []
-        self.sub_v = node.create_subscription(Float64, "/voltage",
-                                              lambda m: self.voltages.append(m.data), qos)
-        self.sub_s = node.create_subscription(JointState, f"/{CTRL}/state", self._on_state, qos)
-
-    def _on_state(self, m):
-        d = dict(zip(m.name, m.position))
-        d["t_ns"] = t_ns_of(m.header.stamp)
-        self.states.append(d)
-
-    def connect(self):
-        self.probe.spin_until(lambda: self.pub_pos.get_subscription_count() >= 1
-                              and self.pub_sp.get_subscription_count() >= 1
-                              and self.sub_v.get_publisher_count() >= 1
-                              and self.sub_s.get_publisher_count() >= 1,
-                              what="the controller's topics")
-
-    def position(self, k, positions=(5e-6,), names=("piezo",)):
-        m = self.JointState(name=list(names), position=[float(p) for p in positions])
-        set_time(m.header.stamp, k * PERIOD_NS)
-        self.pub_pos.publish(m)
-
-    def setpoint(self, k, positions=(6e-6,), velocities=(0.0,), accelerations=(0.0,),
-                 names=("piezo",), points=True):
-        m = self.JointTrajectory(joint_names=list(names))
-        set_time(m.header.stamp, k * PERIOD_NS)
-        if points:
-            m.points = [self.Point(positions=[float(v) for v in positions],
-                                   velocities=[float(v) for v in velocities],
-                                   accelerations=[float(v) for v in accelerations])]
-        self.pub_sp.publish(m)
-
-    def wait_state(self, k):
-        """The ~/state of the sample stamped k (it answers that sample)."""
-        t = k * PERIOD_NS
-        self.probe.spin_until(lambda: any(s["t_ns"] == t for s in self.states[-3:]),
-                              what=f"the answer to sample {k}")
-        return next(s for s in self.states if s["t_ns"] == t)
-
-    def sample(self, k, x=5e-6, x_d=6e-6, v=0.0, a=0.0) -> dict:
-        """Setpoint and position for stamp k; the ~/state that answered them."""
-        self.setpoint(k, (x_d,), (v,), (a,))
-        self.position(k, (x,))
-        return self.wait_state(k)
-
-    def start_realtime(self, k=0, x=5e-6, x_d=6e-6) -> int:
-        """Real time: until a setpoint is there the controller answers with the safe voltage
-        and publishes no state; send pairs until a state comes. Its writers are volatile and
-        may match our readers a little after ours matched them, so the first states can be
-        lost: once one has come, ``~/reset`` the law and answer one more pair, so that
-        ``states[first:]`` start from a fresh law, as :func:`replay` assumes. Returns the next
-        free k."""
-        while not self.states:
-            nv = len(self.voltages)
-            self.setpoint(k, (x_d,))
-            self.position(k, (x,))
-            self.probe.spin_until(lambda: len(self.voltages) > nv,
-                                  what=f"an answer to sample {k}")
-            k += 1
-        self.reset_law()
-        self.sample(k, x, x_d)
-        return k + 1
-
-    def reset_law(self):
-        """``~/reset`` the controller's law once a state has come (so our state reader is
-        matched at both ends); :meth:`fresh_states` are those computed after it."""
-        from std_srvs.srv import Trigger
-        self.probe.spin_for(0.2)    # a state still on its way arrives
-        assert self.probe.call(Trigger, f"/{CTRL}/reset", Trigger.Request()).success
-        self.first = len(self.states)
-
-    def fresh_states(self) -> list:
-        """The states since :meth:`start_realtime`'s reset (all of them in sim time)."""
-        return self.states[getattr(self, "first", 0):]
 
 
 def replay(states, gains=GAINS, events=None) -> list:
@@ -303,7 +149,7 @@ BAD_POSITIONS = [   # (reason counted, positions, names)
 
 def test_bad_position_messages_are_ignored_counted_and_change_nothing(node_procs, ros_probe):
     ctrl = controller(node_procs)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
     loop.connect()
     loop.sample(0)
@@ -335,7 +181,7 @@ def test_a_burst_of_bad_positions_is_counted_in_full_and_warned_about_once_a_sec
         node_procs, ros_probe):
     # a deep reader so that none of the burst is dropped before it is counted
     ctrl = controller(node_procs, "qos_depth:=1000")
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
     loop.connect()
     loop.sample(0)
@@ -459,7 +305,7 @@ BAD_SETPOINTS = [   # (reason counted, setpoint() keyword arguments)
 
 def test_bad_setpoint_messages_are_ignored_and_counted(node_procs, ros_probe):
     ctrl = controller(node_procs)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
     loop.connect()
     first = loop.sample(0)
@@ -485,7 +331,7 @@ def test_bad_setpoint_messages_are_ignored_and_counted(node_procs, ros_probe):
 
 def test_missing_velocities_and_accelerations_are_taken_as_zero(node_procs, ros_probe):
     ctrl = controller(node_procs)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
     loop.connect()
     states = [loop.sample(0)]
@@ -507,13 +353,13 @@ def test_missing_velocities_and_accelerations_are_taken_as_zero(node_procs, ros_
 
 def test_real_time_repeated_and_backward_stamps_are_ignored_and_counted(node_procs, ros_probe):
     ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=60.0", sim=False)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=False)
     loop.connect()
     k = loop.start_realtime(0)
     last = loop.states[-1]["t_ns"] // PERIOD_NS
     nv = len(loop.voltages)
-    samples = int(fresh_report(diag, CTRL)["samples"])   # every update so far
+    samples = int(diag.fresh_report(CTRL)["samples"])   # every update so far
     for i, bad_k in enumerate((last, last - 1, 0), 1):   # the same stamp, one back, far back
         loop.position(bad_k, (9e-6,))
         diag.wait_count(CTRL, "bad_position", i)
@@ -534,7 +380,7 @@ def test_lockstep_repeated_stamp_is_answered_again_without_an_update(node_procs,
     # in lockstep the plant sends sample 0 again when its answer may have been lost: the
     # controller answers a copy of the last sample with the same voltage and no new update
     ctrl = controller(node_procs)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
     loop.connect()
     states = [loop.sample(0), loop.sample(1, x=5.2e-6)]
@@ -565,7 +411,7 @@ class PlantProbe:
         self.sub = probe.node.create_subscription(
             JointState, f"/{PLANT}/ground_truth",
             lambda m: self.truth.append(dict(zip(m.name, m.position),
-                                             t_ns=t_ns_of(m.header.stamp))), 10000)
+                                             t_ns=stamp_ns(m.header.stamp))), 10000)
         self.pub = probe.node.create_publisher(Float64, "/voltage", 10)
         probe.spin_until(lambda: self.sub.get_publisher_count() >= 1
                          and self.pub.get_subscription_count() >= 1, what="the plant")
@@ -598,7 +444,7 @@ def plant_realtime(node_procs, *params):
 
 def test_a_non_finite_voltage_is_ignored_and_the_previous_one_holds(node_procs, ros_probe):
     plant = plant_realtime(node_procs, "command_timeout:=60.0")
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     pp = PlantProbe(ros_probe)
     pp.apply(50.0)
     for i, bad in enumerate((math.nan, math.inf, -math.inf), 1):
@@ -616,7 +462,7 @@ def test_a_non_finite_voltage_is_ignored_and_the_previous_one_holds(node_procs, 
 
 def test_an_out_of_range_voltage_is_clamped_as_the_amplifier_would(node_procs, ros_probe):
     plant = plant_realtime(node_procs, "command_timeout:=60.0")
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     pp = PlantProbe(ros_probe)
     for i, (v, clamped) in enumerate(((500.0, 120.0), (-300.0, -20.0), (1e308, 120.0),
                                       (-1e308, -20.0)), 1):
@@ -644,7 +490,7 @@ def test_in_lockstep_a_non_finite_voltage_still_answers_the_sample(node_procs, r
     steps = 7
     plant = node_procs(PLANT_MOD, *ros_args("lockstep:=true", f"steps:={steps}",
                                             "diagnostics_period:=0.05", sim=True), name="plant")
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     node = ros_probe.node
     durable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -653,7 +499,7 @@ def test_in_lockstep_a_non_finite_voltage_still_answers_the_sample(node_procs, r
     pub_v = node.create_publisher(Float64, "/voltage", 10)
 
     def on_position(m):     # the controller: one answer per sample, by stamp
-        k = t_ns_of(m.header.stamp) // PERIOD_NS
+        k = stamp_ns(m.header.stamp) // PERIOD_NS
         seen.append(k)
         pub_v.publish(Float64(data=answers[k]))
     node.create_subscription(JointState, "/position", on_position, durable)
@@ -684,7 +530,7 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
     # 1 s: long enough that a probe slowed down by a loaded machine does not trip it
     ctrl = controller(node_procs, "sensor_timeout:=1.0", "setpoint_timeout:=60.0",
                       f"safe_voltage:={safe}", sim=False)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=False)
     loop.connect()
     k = loop.start_realtime(0)
@@ -728,7 +574,7 @@ def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node
                                                                            ros_probe):
     from piezo_control.nodes.controller import reference_at
     ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=0.05", sim=False)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=False)
     loop.connect()
     x, v, a = 6e-6, 1e-3, 0.5           # a moving setpoint, so that extrapolation shows
@@ -814,17 +660,17 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
     plant = node_procs(PLANT_MOD, *ros_args("command_timeout:=0.25", "diagnostics_period:=0.1"),
                        name="plant")
     ctrl = controller(node_procs, *ctrl_args, sim=False)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     node = ros_probe.node
     x_d = 30e-6
     truth, states = [], []
     node.create_subscription(
         JointState, f"/{PLANT}/ground_truth",
-        lambda m: truth.append(dict(zip(m.name, m.position), t_ns=t_ns_of(m.header.stamp))),
+        lambda m: truth.append(dict(zip(m.name, m.position), t_ns=stamp_ns(m.header.stamp))),
         10000)
     sub_state = node.create_subscription(
         JointState, f"/{CTRL}/state",
-        lambda m: states.append(dict(zip(m.name, m.position), t_ns=t_ns_of(m.header.stamp))),
+        lambda m: states.append(dict(zip(m.name, m.position), t_ns=stamp_ns(m.header.stamp))),
         10000)
     pub_sp = node.create_publisher(JointTrajectory, "/setpoint", 10)
     holding = [True]
@@ -985,6 +831,12 @@ START_CASES = [
     ("yaml-missing", CONTROLLER_MOD, CTRL, lambda t: ["--params-file", f"{t}/nowhere.yaml"],
      lambda t: f"invalid arguments: Couldn't parse params file: '--params-file "
                f"{t}/nowhere.yaml'. Error: Error opening YAML file"),
+    ("p-string", CONTROLLER_MOD, CTRL, lambda t: ["-p", "k_p:=abc"],
+     "invalid parameter k_p='abc': must be a number (float)"),
+    ("p-unknown", CONTROLLER_MOD, CTRL, lambda t: ["-p", "k_pp:=1.0"],
+     "invalid parameter k_pp=1.0: unknown parameter of this node"),
+    ("plant-p-safe-voltage", PLANT_MOD, PLANT, lambda t: ["-p", "safe_voltage:=500.0"],
+     "invalid parameter safe_voltage=500.0: must be in [-20, 120]"),
     ("plant-p-range", PLANT_MOD, PLANT, lambda t: ["-p", "amp_v_min:=130.0"],
      "invalid parameter amp_v_min=130.0: must be < amp_v_max=120.0"),
     ("plant-p-int", PLANT_MOD, PLANT, lambda t: ["-p", "dac_bits:=0"],
@@ -1006,36 +858,32 @@ START_CASES = [
      lambda t: ["--params-file", _yaml(t, "t2", TRAJ, "move_durations: [0.051]")],
      "invalid parameter move_durations=[0.051]: has 1 entries, must have "
      "len(waypoints) - 1 = 2"),
+    # the three nodes in one process: -p is for all of them, node:name:=value for one
+    ("composed-p-all", COMPOSED_MOD, COMPOSED, lambda t: ["-p", "steps:=3"],
+     "robust_adaptive_controller: invalid parameter steps=3: unknown parameter of this node"),
+    ("composed-p-one", COMPOSED_MOD, COMPOSED, lambda t: ["-p", "piezo_plant:safe_voltage:=500.0"],
+     "piezo_plant: invalid parameter safe_voltage=500.0: must be in [-20, 120]"),
 ]
 
 
-@pytest.fixture(scope="module")
-def start_failures(tmp_path_factory, domain_allocator):
-    """Every START_CASES process at once (they end by themselves within a second or two)."""
-    from conftest import NodeProcess
-    tmp = tmp_path_factory.mktemp("start")
-    domain = domain_allocator()
-    procs = {}
-    for case, module, node, args, _ in START_CASES:
-        procs[case] = NodeProcess(module, ["--ros-args", "--params-file", CONFIG, *args(tmp)],
-                                  domain, tmp, case)
-    out = {}
-    for case, p in procs.items():
-        code = p.wait_exit(timeout=60)
-        out[case] = (code, p.stderr(), p.stdout())
-    return tmp, out
-
-
-@pytest.mark.parametrize("case,module,node,args,expected", START_CASES,
-                         ids=[c[0] for c in START_CASES])
-def test_an_invalid_start_parameter_ends_the_node_with_one_line(start_failures, case, module,
-                                                                node, args, expected):
-    tmp, results = start_failures
-    code, err, out = results[case]
-    line = expected(tmp) if callable(expected) else expected
-    assert code == 2, (code, err)
-    assert [x for x in err.splitlines() if x.strip()] == [f"{node}: {line}"]
-    assert out == ""
+def test_every_invalid_start_parameter_ends_the_node_with_one_line(node_procs, tmp_path):
+    """Every START_CASES process at once (each ends by itself within a second or two): exit
+    code 2, nothing on stdout, and on stderr the one line naming the node, the parameter, the
+    value and the rule (one test, so that the processes start once, on one worker)."""
+    procs = {case: node_procs(module, "--ros-args", "--params-file", CONFIG, *args(tmp_path),
+                              name=case) for case, module, _, args, _ in START_CASES}
+    got, want = {}, {}
+    for case, module, node, _, expected in START_CASES:
+        p = procs[case]
+        code = p.wait_exit(timeout=180)   # ~30 starts at once on a loaded machine
+        lines = [x for x in p.stderr().splitlines() if x.strip()]
+        if module == COMPOSED_MOD:   # the nodes built before the refused one said "ready"
+            lines = [x for x in lines if not x.startswith("[INFO]")]
+        got[case] = (code, lines, p.stdout())
+        line = expected(tmp_path) if callable(expected) else expected
+        want[case] = (2, [f"{node}: {line}"], "")
+    assert {c: g for c, g in got.items() if g != want[c]} == {}, \
+        {c: want[c] for c in got if got[c] != want[c]}
 
 
 def test_override_files_of_the_same_or_an_integer_type_are_taken(node_procs, ros_probe,
@@ -1345,7 +1193,7 @@ def test_values_the_trajectory_cannot_evaluate_are_refused_at_run_time(node_proc
 def test_fuzzed_run_time_parameters_of_the_controller(node_procs, ros_probe):
     from piezo_control.nodes.controller import _check_safe_voltage, check_gains_transfer
     ctrl = controller(node_procs)
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     loop = FakeLoop(ros_probe, sim=True)
     loop.connect()
     states = [loop.sample(k) for k in range(3)]   # a last state for set_gains' transfer
@@ -1381,7 +1229,7 @@ def test_fuzzed_run_time_parameters_of_the_controller(node_procs, ros_probe):
 def test_fuzzed_run_time_parameters_of_the_plant(node_procs, ros_probe):
     from std_srvs.srv import Trigger
     plant = plant_realtime(node_procs)      # real time at 250 Hz: its timer keeps running
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     start = dict(PLANT_SCHEMA.load_yaml(CONFIG), fs=250.0, diagnostics_period=0.05)
     state = fuzz_parameters(ros_probe, PLANT, PLANT_SCHEMA, start)
     assert state["accepted"] > 0 and state["refused"] > 0
@@ -1402,7 +1250,7 @@ def test_fuzzed_run_time_parameters_of_the_trajectory(node_procs, ros_probe):
     from trajectory_msgs.msg import JointTrajectory
     traj = node_procs(TRAJECTORY_MOD, *ros_args("fs:=100.0", "diagnostics_period:=0.05"),
                       name="trajectory")
-    diag = Diag(ros_probe)
+    diag = Diagnostics(ros_probe)
     start = dict(TRAJECTORY.load_yaml(CONFIG), fs=100.0, diagnostics_period=0.05)
     state = fuzz_parameters(ros_probe, TRAJ, TRAJECTORY, start)
     assert state["accepted"] > 0 and state["refused"] > 0
@@ -1478,14 +1326,6 @@ def test_without_anti_windup_and_projection_the_estimate_winds_up_and_recovery_f
 
 # --- load: three axes in lockstep with a recorder each ----------------------------------------
 
-GATED_PLANT = """
-import os, sys
-import piezo_sim.nodes.plant as plant_node
-gate = os.environ["PIEZO_TEST_GATE"]
-connected = plant_node.PlantNode._loop_connected
-plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
-sys.exit(plant_node.main())
-"""
 AXES = ("x", "y", "z")
 LOOP_TOPICS = ("position", "setpoint", "voltage", f"{CTRL}/state", f"{PLANT}/ground_truth")
 
@@ -1499,15 +1339,15 @@ def rss_kib(pid) -> int:
 
 
 def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
-    """3 axes x (plant, controller, trajectory, recorder) in lockstep, ``steps`` samples each.
-    The plants start when every recorder is ready (a gate file). RSS of every node is read at
-    ``warm`` samples (all axes) and when all are done; then every node must answer a
-    GetParameters request, and the bags must hold every message."""
+    """3 axes x (recorder, controller, trajectory, plant) in lockstep, ``steps`` samples each,
+    started as ``python -m piezo_sim.graph --record`` starts them: the recorders first, and
+    nothing waits for them (the lockstep writers are transient-local, so a recorder matched a
+    little late still gets every message). RSS of every node is read at ``warm`` samples (all
+    axes) and when all are done; then every node must answer a GetParameters request, and the
+    bags must hold every message."""
     from std_msgs.msg import Bool
     from piezo_control.ros.support import latched_qos
-    diag = Diag(ros_probe)
-    gate = tmp_path / "gate"
-    (tmp_path / "gated_plant.py").write_text(GATED_PLANT)
+    diag = Diagnostics(ros_probe)
     procs = {}
     ready, done = {}, {}
     for ns in AXES:
@@ -1519,22 +1359,17 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
             *lockstep_args(CTRL), sim=True, remaps=remaps), name=f"controller_{ns}")
         procs[f"{ns}/{TRAJ}"] = node_procs(TRAJECTORY_MOD, *ros_args(
             *lockstep_args(TRAJ), sim=True, remaps=remaps), name=f"trajectory_{ns}")
-        with pytest.MonkeyPatch.context() as mp:   # only the plant gets the gate
-            mp.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            mp.setenv("PIEZO_TEST_GATE", str(gate))
-            procs[f"{ns}/{PLANT}"] = node_procs("gated_plant", *ros_args(
-                *lockstep_args(PLANT, steps), sim=True, remaps=remaps),
-                name=f"plant_{ns}")
+        procs[f"{ns}/{PLANT}"] = node_procs(PLANT_MOD, *ros_args(
+            *lockstep_args(PLANT, steps), sim=True, remaps=remaps), name=f"plant_{ns}")
         ros_probe.node.create_subscription(Bool, f"/{ns}/recorder/ready",
                                            lambda m, ns=ns: ready.__setitem__(ns, m.data),
                                            latched_qos())
         ros_probe.node.create_subscription(Bool, f"/{ns}/{PLANT}/done",
                                            lambda m, ns=ns: done.__setitem__(ns, m.data),
                                            latched_qos())
+    t0 = time.monotonic()
     ros_probe.spin_until(lambda: all(ready.get(ns) for ns in AXES), timeout=120,
                          what="every recorder ready")
-    gate.write_text("go")
-    t0 = time.monotonic()
 
     def samples(ns):
         return int(diag.value(f"{ns}/{PLANT}", "samples", "0"))
