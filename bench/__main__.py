@@ -1,4 +1,4 @@
-"""python -m bench [--quick | --smoke] [--out DIR] [--write-md] [--md PATH] [--no-ros] [--retune]
+"""python -m bench [--quick | --smoke] [--out DIR] [--write-md] [--md PATH] [--no-ros] [--no-retune]
 
 Runs every benchmark and writes ``DIR/benchmarks.json`` (always), ``DIR/robustness.png`` and, in
 full mode (or with ``--write-md``), ``BENCHMARKS.md``. ``--quick`` runs small sizes and a tiny

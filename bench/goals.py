@@ -113,8 +113,6 @@ def _recording(ros: dict) -> list:
     return out
 
 
-
-
 def lockstep_goals_met(ls: dict) -> tuple:
     """(>= 1x real time at 2.5 kHz, >= 0.6 of the EventsExecutor ping-pong) of a lockstep run:
     the ratio is the median over the runs each measured next to a ping-pong (``beside``), as

@@ -205,7 +205,6 @@ def analyse_lockstep(res: dict, steps: int) -> dict:
             "cpu_share": cpu_over(res["cpu_trace"], w0, w1)}
 
 
-
 def bag_count(bag: str, topic: str) -> int | None:
     """Messages of ``topic`` in the bag ``bag`` (None if it cannot be read)."""
     try:

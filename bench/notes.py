@@ -23,7 +23,6 @@ def _composed_realtime(rc: dict) -> str:
                ": one executor thread does not keep up with the three nodes' work either. "))
 
 
-
 def _plant_side(pd: dict) -> str:
     """The plant's own command timing (its /diagnostics), as a clause of the real-time note."""
     if "command_latency_p50_us" not in pd:
@@ -209,9 +208,6 @@ def _lockstep(res: dict, ros: dict) -> list:
                 "processes (the three nodes in one, section 4: no step crosses a process) or "
                 "nodes in a compiled language, not a different executor.")
     return lines
-
-
-
 
 
 def _goals_sentence(real_time: bool, pingpong: bool) -> str:

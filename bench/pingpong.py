@@ -249,7 +249,6 @@ def null_types() -> dict:
     return out
 
 
-
 def pingpong_beside(tmp: str, domain: int, n: int = 5000) -> float | None:
     """EventsExecutor ping-pong round trips/s, measured next to a lockstep run (the
     middleware's limit at that moment: the load of this machine changes within minutes)."""

@@ -42,7 +42,7 @@ def _header(w, res: dict) -> None:
       f"{m['python']}, numpy {m['numpy']}, rclpy {m['rclpy'] or 'not installed'}, "
       f"{m['platform']}; load average at start {m.get('load_average_at_start')}.")
     w("The machine is shared with other work: every timing is one run's ratio or distribution, "
-      "not a guarantee (the test suite runs `python -m bench --quick` only to check the harness, "
+      "not a guarantee (the test suite runs `python -m bench --smoke` only to check the harness, "
       "with no timing assertion). Regenerate with `python -m bench` (full) from the repository "
       "root; the JSON with every number is `bench/results/benchmarks.json`.")
     w("")

@@ -91,7 +91,6 @@ def _realtime_rows(rt: dict) -> list:
     return rows
 
 
-
 def lockstep(w, ros: dict) -> None:
     """Section 4: the ping-pongs, the lockstep graph against them, what sending ahead buys."""
     w("## 4. Lockstep throughput against a bare rclpy ping-pong")

@@ -35,7 +35,6 @@ def numbered_rows(w, head: str, columns: list, fmts: str) -> None:
         w(f"| {i} | " + " | ".join(f.format(v) for f, v in zip(fmt, row)) + " |")
 
 
-
 def rel(path: str, md_path: str) -> str:
     """``path`` relative to the folder of ``md_path`` (a link in the Markdown)."""
     return os.path.relpath(path, os.path.dirname(os.path.abspath(md_path)))

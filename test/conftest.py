@@ -1,15 +1,11 @@
-"""Shared fixtures of the ROS tests: a ROS domain of its own per test, node processes, a probe node.
-
-* ``ros_domain`` (and ``ros_env``, its environment variables) gives each test a ``ROS_DOMAIN_ID`` nobody else in this pytest run uses at the
-  same time: pytest-xdist worker ``gwN`` of ``W`` workers owns a block of the range, and a
-  counter walks through the block (a test's processes are gone before its domain comes round
-  again). The range is ``PIEZO_TEST_DOMAINS`` (``lo-hi``, default ``1-101``), so two test runs on
-  one machine can be kept apart. ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` always.
-* ``node_procs`` starts executables (``python -m module --ros-args ...``) in the test's domain,
-  output to files, and stops them with SIGINT/SIGTERM, giving back exit code, output and the
-  time the exit took; whatever is still running at teardown is killed (only our own pids).
-* ``ros_probe`` is an rclpy node in the test process on that domain (its own ``Context``),
-  with helpers to spin until something happened, call services and set/get parameters.
+"""Shared fixtures and stand-ins of the ROS tests. Each test gets a ``ROS_DOMAIN_ID`` no other
+test of the run uses at the same time (``ros_domain``; each pytest-xdist worker owns a block of
+the range ``PIEZO_TEST_DOMAINS=lo-hi``, default ``150-229``, away from the low domains other ROS
+work tends to use; Fast DDS allows up to 232), always with
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``. ``node_procs`` starts node executables in it and
+stops them (exit code, output, time to exit; leftovers of ours are killed), ``ros_probe`` is an
+rclpy node of the test on that domain, ``FakeLoop`` stands in for the plant and the trajectory
+of a controller under test, and ``Diagnostics`` follows every node's ``/diagnostics``.
 """
 
 from __future__ import annotations
