@@ -1,9 +1,8 @@
-"""Shared pieces of the benchmarks: the controllers under test, one evaluation, the machine.
-
-Every in-process number of the bench comes from :func:`evaluate`: one closed-loop run of
-``piezo_sim.core.loop.run`` (the loop the lockstep ROS graph reproduces bit for bit) of a controller
-on a stage, with the tracking metrics of ``piezo_control.core.metrics`` and the bench's definition of
-*stable* (:data:`STABLE_RULE`).
+"""Shared pieces of the benchmarks: the controllers under test (:class:`Candidate`, the stored
+tuned sets, the ablations), the machine a run was on, and :func:`evaluate`, from which every
+in-process number comes: one closed-loop run of ``piezo_sim.core.loop.run`` (the loop the
+lockstep graph reproduces bit for bit) with the metrics of ``piezo_control.core.metrics`` and
+the bench's definition of *stable* (:data:`STABLE_RULE`).
 """
 
 from __future__ import annotations
@@ -103,7 +102,7 @@ def load_tuned_pid(path: str = TUNED_PID_YAML) -> PidGains:
 
 
 def ablations(base: Gains, label: str = "paper") -> list:
-    """The paper's law with one part removed at a time (issue: adaptation, robust term, sat)."""
+    """The paper's law with one part removed at a time: adaptation, robust term, boundary layer."""
     return [
         Candidate(f"{label} law, adaptation off (K^-1 = 0)", "law",
                   replace(base, adaptation=False)),

@@ -1,26 +1,10 @@
-"""Robustness sweep: the same gains on N seeded random plants (issue 6, item 2).
-
-Each plant draws, independently and uniformly (``numpy.random.default_rng(seed)``, plant i's
-noise seed ``1000 + i``), within the bounds of :data:`BOUNDS`:
-
-* m, b, k each within +-50 % of nominal (0.105 V s^2/m, 3000 V s/m, 2e6 V/m);
-* Bouc-Wen a and beta each within +-50 % of nominal (0.3, 0.03 1/V);
-* a constant disturbance v_dc, a constant load f_e and a load step f_e_step at a random time;
-* two sinusoidal disturbances of random amplitude and frequency and a band-limited noise.
-
-The controllers run the paper's Fig. 3 trajectory with fixed gains (nobody re-tunes per plant).
-*Stable* is ``bench.common.STABLE_RULE``. Statistics are over all plants (an unstable run counts
-with the error it produced -- ``inf`` when the controller overflowed).
-
-Two facts of the sweep are reported rather than hidden:
-
-* m within +-50 % of 0.105 puts m below the law's m_eq = 0.1 for almost half of the plants,
-  so m* = m - m_eq < 0 there and the proof's Lyapunov function (31) is not positive definite:
-  results are split by the sign of m*;
-* with k up to 3e6 V/m and the hysteresis up to a/beta = 30 V, some plants need more than the
-  amplifier's 120 V to hold 35 um: no controller can track them. They are flagged
-  ("beyond the amplifier", :func:`required_voltage`) and the statistics are also given without
-  them.
+"""Robustness sweep: the same fixed gains on N seeded random plants (:func:`random_plants`, each
+parameter drawn uniformly within :data:`BOUNDS`: m, b, k and the hysteresis within +-50 % of
+nominal, constant and stepped loads, two sinusoidal disturbances and a band-limited noise), the
+paper's Fig. 3 trajectory, *stable* as ``bench.common.STABLE_RULE``. Statistics are over all
+plants (an overflowed run counts as ``inf``), also split by the sign of m* = m - m_eq (the
+proof needs m* > 0) and without the plants that need more than the amplifier's voltage
+(:func:`required_voltage`). The results are in BENCHMARKS.md, section 2.
 """
 
 from __future__ import annotations

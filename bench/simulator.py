@@ -1,12 +1,8 @@
-"""The in-process simulator: steps per second and accuracy against ``solve_ivp`` (item 5).
-
-* Throughput: ``piezo_sim.core.loop.run`` (stage + controller + trajectory + recording) for the law
-  and the PID, and the stage alone (``measure`` + ``step``) and the law alone (``update``).
-* Accuracy: the voltages the law commanded in a closed-loop run of the paper scenario are
-  replayed into a fresh ``Stage`` and into an independent ``scipy.integrate.solve_ivp``
-  (DOP853, rtol 1e-11) integration of ``Stage.rhs``, restarted at every sample boundary with
-  the same D/A output (the approach of ``test/test_plant.py``); the table gives the largest
-  deviation of x and x_dot over the run.
+"""The in-process simulator's throughput (steps per second of the loop with the law and the
+PID, of the stage alone and of the law alone) and accuracy: the voltages of a closed-loop run
+of the paper scenario replayed into a fresh ``Stage`` and into ``scipy.integrate.solve_ivp``
+(DOP853, rtol 1e-11) of ``Stage.rhs``, restarted at every sample with the same D/A output, as
+``test/test_plant.py`` does; the largest deviations of the state over the run.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
-"""Tracking on the paper scenario at the nominal stage (issue 6, item 1).
-
-Every controller of ``bench.common.candidates`` runs the Fig. 3 trajectory on ``StageParams()``
-(the stage ``config/paper.yaml`` describes) with the metrics of ``piezo_control.core.metrics``:
-max and RMS |x - x_d| during motion (true position), max at steady state, max voltage,
-saturated samples. The paper reports 0.5 um during motion and 0.03 um at steady state.
+"""Tracking on the paper scenario at the nominal stage: every controller of
+``bench.common.candidates`` on the Fig. 3 trajectory and ``StageParams()`` (the stage of
+``config/paper.yaml``), with the metrics of ``piezo_control.core.metrics`` (max and RMS error
+during motion, max at steady state, voltages, saturated samples). BENCHMARKS.md, section 1.
 """
 
 from __future__ import annotations

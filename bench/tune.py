@@ -1,43 +1,16 @@
-"""Reproducible gain tuning in the in-process simulator (the PID and a "tuned" set of the law).
-
-    python -m bench.tune [--which law|law_proof|pid|pid_ff|all] [--seed 1] [--quick] [--write]
-                         [--n-random 1500] [--n-starts 3]
-
-Procedure (the same for every controller; everything seeded, so the same command gives the same
-gains on any machine whose floating point is IEEE-754):
-
-* **Scenario**: the paper's Fig. 3 trajectory on the nominal simulated stage
-  (``StageParams()``: m = 0.105, b = 3000, k = 2e6, Bouc-Wen, v_dc = 2 V, noise seed 1).
-* **Objective**: the maximum |x - x_d| during motion (``piezo_control.core.metrics``), minimised.
-* **Constraints** (a candidate failing any is infeasible):
-  1. nominal run: *stable* (``bench.common.STABLE_RULE``), **no** saturated sample, and the
-     steady-state error at most ``STEADY_MAX_M`` (0.1 um: a set that only moves well is no use);
-  2. stability margin: the same gains on the 8 plants with m, b, k each at 0.7x or 1.3x nominal
-     (every corner of the +-30 % box) must each be stable, never saturate, and keep their max
-     error during motion within ``MARGIN_RATIO`` (2x) of the nominal one;
-  3. ``law_proof`` only: the paper's own gain conditions (32), (34) and m* > 0 hold at the
-     nominal plant (``law.check_stability``). ``law``, the tuned law the bench compares with
-     the PID, is held to constraints 1 and 2 only, as the PID is: the PID has no such
-     condition to meet, and the proof's are sufficient, far from necessary (BENCHMARKS.md:
-     with the paper's gains they hold on 10 % of the sweep's plants, the law is stable on
-     98 %). ``law_proof`` is the set for a user who wants them to hold.
-* **Search**: numbers are searched on a log scale inside the box of :data:`SPACES` (the
-  velocity estimator is a choice of two), and every candidate is rounded to 3 significant
-  digits *before* it is evaluated (so the stored numbers are exactly the evaluated ones).
-  Phase 1: ``n_random`` (1500) log-uniform candidates drawn with
-  ``numpy.random.default_rng(seed)``, plus the start point of :data:`START`; candidates are
-  checked for feasibility in order of objective (so the 8-run margin check is only paid by
-  contenders) until ``n_starts`` (3) feasible ones are found; the start point is added if
-  feasible. Phase 2, from each of them: coordinate search -- for step factors 4, 2, 1.41,
-  1.19, 1.09, each coordinate is multiplied and divided by the factor (or switched to the other
-  choice) in turn, and a change is kept when it is feasible and lowers the objective; a factor
-  is repeated while its sweep improved (at most 3 sweeps). The best end point wins.
-* ``d`` of the law is searched with ``delta_v_hd = d - epsilon_robust`` (eq. 20 with equality).
-
-``--write`` stores the result in ``config/tuned_law.yaml`` / ``config/tuned_law_proof.yaml``
-/ ``config/tuned_pid.yaml`` (ROS parameter files holding only the overridden
-``/**/robust_adaptive_controller`` parameters); ``pid_ff`` (the PID with feed-forward, an extra
-baseline of the bench) goes to ``bench/tuned_pid_ff.yaml``.
+"""Reproducible gain tuning in the in-process simulator: the PID baseline and the law, by one
+seeded procedure for every controller (``python -m bench.tune [--which law|law_proof|pid|pid_ff|all]
+[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3]``). Objective: the max |x - x_d|
+during motion of the Fig. 3 trajectory on the nominal stage. Constraints: the nominal run
+stable, unsaturated, with steady error <= ``STEADY_MAX_M``; the same gains on the 8 corner
+plants of the +-``MARGIN_SCALE`` (m, b, k) box stable, unsaturated and within ``MARGIN_RATIO``
+of the nominal error; ``law_proof`` also meets the paper's (32), (34) and m* > 0 at the nominal
+plant. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
+digits before evaluation, so the stored numbers are the evaluated ones) from
+``numpy.random.default_rng(seed)`` plus :data:`START`, then a coordinate search with the step
+factors :data:`FACTORS` from the ``n_starts`` best feasible ones. ``--write`` stores the results
+as ROS parameter files (``config/tuned_*.yaml``, ``bench/tuned_pid_ff.yaml``); BENCHMARKS.md
+states the procedure and the results.
 """
 
 from __future__ import annotations
