@@ -23,13 +23,14 @@
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- rosbags (recorder, analyze) has no rosdep key: pip install rosbags -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-scipy</test_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <test_depend>python3-hypothesis</test_depend>
 
   <export>

@@ -18,12 +18,13 @@ import time
 from bench.common import REPO
 from bench.pingpong import null_types
 from bench.procs import PY, cpu_seconds, ros_env, stop
-from piezo_sim.graph.runner import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
-                                    node_command, params_file as params_file_of)
+from piezo_control.interfaces import names
+from piezo_sim.graph.commands import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
+                                      node_command, params_file as params_file_of)
 
-# the bench's short names for the graph's nodes (piezo_sim.graph.runner.NODES: node name, module)
-NODE_NAMES = {"plant": "piezo_plant", "trajectory": "trajectory_publisher",
-              "controller": "robust_adaptive_controller"}
+# the bench's short names for the graph's nodes (piezo_sim.graph.commands.NODES: name, module)
+NODE_NAMES = {"plant": names.PLANT, "trajectory": names.TRAJECTORY,
+              "controller": names.CONTROLLER}
 NODE_MODULES = dict({short: dict(NODES)[name] for short, name in NODE_NAMES.items()},
                     recorder=RECORDER_MODULE)
 
@@ -46,7 +47,7 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
               composed: bool = False) -> dict:
     """Start monitor + the three nodes (+ ``piezo_control.nodes.recorder`` writing the bag
     ``record``, lockstep only); return the monitor's record and CPU per node. Lockstep with
-    ``piezo_sim.graph.runner.lockstep_params`` (``sent_ahead=False``: its plain design).
+    ``piezo_sim.graph.commands.lockstep_params`` (``sent_ahead=False``: its plain design).
     ``null_subs``: :func:`null_subscribers` to the recorder's topics in a process of their own
     (lockstep). ``composed``: the three nodes in one process (``piezo_sim.nodes.composed``, as
     ``piezo_sim.graph.runner --composed`` starts it: their parameters in a file, a section each)."""
@@ -153,8 +154,8 @@ def analyse_realtime(res: dict, fs: float = 2500.0) -> dict:
     import numpy as np
     rec = res["record"]
     period_ns = int(round(1e9 / fs))
-    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
-    ctrl = _node_history(rec, "robust_adaptive_controller")
+    plant = [h for h in _node_history(rec, names.PLANT) if "samples" in h["values"]]
+    ctrl = _node_history(rec, names.CONTROLLER)
     if len(plant) < 2:
         return {"ok": False, "reason": "fewer than two plant diagnostics reports"}
     a, b = plant[0], plant[-1]
@@ -190,7 +191,7 @@ def analyse_lockstep(res: dict, steps: int) -> dict:
     """Steps per second from the plant's diagnostics (sample counter over wall time) while it
     was stepping; the monitor subscribes to nothing of the loop, so it cannot slow it down."""
     rec = res["record"]
-    plant = [h for h in _node_history(rec, "piezo_plant") if "samples" in h["values"]]
+    plant = [h for h in _node_history(rec, names.PLANT) if "samples" in h["values"]]
     running = [h for h in plant if 0 < float(h["values"]["samples"]) < steps]
     if len(running) < 2:
         return {"ok": False, "reason": f"fewer than two plant diagnostics reports while "

@@ -8,7 +8,7 @@ import os
 from bench.common import TUNED_LAW_PROOF, um
 from bench.goals import lockstep_goals_met
 from bench.text import PAPER_LAW, TUNED_LAW, TUNED_PID, num, pct
-from piezo_sim.graph.runner import LOCKSTEP_BATCH
+from piezo_sim.graph.commands import LOCKSTEP_BATCH
 
 
 def _composed_realtime(rc: dict) -> str:

@@ -18,6 +18,7 @@ import time
 from bench.common import REPO
 from bench.procs import PY, cpu_seconds, ros_env, stop
 from piezo_control.core.timebase import set_stamp
+from piezo_control.interfaces import names
 
 
 def _qos():
@@ -242,10 +243,11 @@ def null_types() -> dict:
     from std_msgs.msg import Float64
     from trajectory_msgs.msg import JointTrajectory
     from piezo_control.nodes.recorder import DEFAULT_TOPICS
-    by_last = {"position": JointState, "setpoint": JointTrajectory, "voltage": Float64,
-               "state": JointState, "ground_truth": JointState, "diagnostics": DiagnosticArray}
+    by_last = {names.POSITION: JointState, names.SETPOINT: JointTrajectory,
+               names.VOLTAGE: Float64, names.STATE: JointState, names.GROUND_TRUTH: JointState,
+               names.DIAGNOSTICS.lstrip("/"): DiagnosticArray}
     out = {"/" + t.lstrip("/"): by_last[t.rsplit("/", 1)[-1]] for t in DEFAULT_TOPICS}
-    out["/clock"] = Clock
+    out[names.CLOCK] = Clock
     return out
 
 

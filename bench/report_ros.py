@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 
 from bench.text import num, numbered_rows, pct
-from piezo_sim.graph.runner import LOCKSTEP_BATCH, LOCKSTEP_LEAD
+from piezo_sim.graph.commands import LOCKSTEP_BATCH, LOCKSTEP_LEAD
 
 
 def realtime(w, ros: dict) -> None:

@@ -26,7 +26,7 @@ from bench.pingpong import (make_executor, null_subscribers, pingpong, pingpong_
                             pingpong_one_process)
 from bench.procs import cpu_seconds, ros_env  # noqa: F401
 from piezo_control.core.timebase import stamp_ns
-from piezo_sim.graph.runner import recorded_counts
+from piezo_control.interfaces import messages, names
 
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
@@ -42,7 +42,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
     monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
     the end, wait (at most 30 s) until the recorder reports that many positions, so that the
-    writers are not stopped before it holds them (as ``piezo_sim.graph.runner --record`` waits)."""
+    writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits)."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -74,19 +74,24 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     wanted = set(topics.split(","))
     done = []
     if "position" in wanted:
-        node.create_subscription(JointState, "position", on_pos, deep)
+        node.create_subscription(JointState, names.POSITION, on_pos, deep)
     if "state" in wanted:
-        node.create_subscription(JointState, "robust_adaptive_controller/state", on_state, deep)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+        node.create_subscription(JointState, f"{names.CONTROLLER}/{names.STATE}", on_state, deep)
+    node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on_diag, 100)
+    from rclpy.qos import DurabilityPolicy
+    latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
     if "done" in wanted:
         from std_msgs.msg import Bool
-        from rclpy.qos import DurabilityPolicy
-        latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        node.create_subscription(Bool, "piezo_plant/done",
+        node.create_subscription(Bool, f"{names.PLANT}/{names.DONE}",
                                  lambda m: done.append(time.time_ns()) if m.data else None,
                                  latched)
+    counts = []   # the recorder's ~/recorded messages
+    if wait_recorded:
+        from std_msgs.msg import UInt64MultiArray
+        node.create_subscription(UInt64MultiArray, f"{names.RECORDER}/{names.RECORDED_COUNTS}",
+                                 counts.append, latched)
     ex = make_executor(executor)
     ex.add_node(node)
     never = Future()
@@ -123,9 +128,7 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         ex.spin_until_future_complete(never, timeout_sec=0.1)
 
     def recorded() -> int:
-        last = {name: (h[-1]["level"], h[-1]["message"], h[-1]["values"])
-                for name, h in diags.items()}
-        return recorded_counts(last).get("position", 0)
+        return messages.recorded_counts(counts[-1]).get(names.POSITION, 0) if counts else 0
     t_end = time.monotonic() + 30.0
     while wait_recorded and recorded() < wait_recorded and time.monotonic() < t_end:
         ex.spin_until_future_complete(never, timeout_sec=0.1)
@@ -198,7 +201,7 @@ def recording_cost(tmp: str, domain: int, steps: int, plain_first: dict, pairs: 
                median_ratio=rec["median_ratio"], cost=1.0 - rec["median_ratio"],
                null_steps_per_s=null["steps_per_s"], null_ratios=null["ratios"],
                null_cost=1.0 - null["median_ratio"],
-               recorded_positions=[bag_count(b, "/position") for b in bags],
+               recorded_positions=[bag_count(b, names.topic("", names.POSITION)) for b in bags],
                recorder_cpu_share=rec["last"]["cpu_share"].get("recorder"))
     return res
 

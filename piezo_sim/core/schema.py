@@ -11,11 +11,12 @@ import dataclasses
 from typing import Any, Mapping
 
 from piezo_control.core.params import Param, Schema
+from piezo_control.core.rules import NONNEGATIVE, POSITIVE
 from piezo_control.core.schemas import common_params
 from piezo_sim.core.plant import StageParams
 
-_POS = dict(low=0.0, low_open=True)
-_NONNEG = dict(low=0.0)
+_POS = POSITIVE
+_NONNEG = NONNEGATIVE
 
 # name: (description, unit, rules, read_only)
 _DOCS = {
@@ -93,6 +94,9 @@ PLANT = Schema(
               low=0, high=1, read_only=True),
         Param("steps", 0, "stop after this many samples (0 = run forever)", low=0,
               high=2**62, read_only=True),
+        Param("exit_when_done", False, "steps > 0: end the process once the steps are done "
+              "(ros2 launch then shuts the loop down); false: stay up, ~/done true",
+              read_only=True),
         Param("command_timeout", 0.02, "real time: with no command for this long the plant "
               "ramps its voltage to safe_voltage (a dead controller must not hold the stage at a "
               "stale voltage)", "s", **_POS, high=60.0),
