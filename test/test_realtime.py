@@ -7,9 +7,10 @@ import signal
 
 import pytest
 
-from test_safety import (CTRL, PLANT, PLANT_MOD, Diag, FakeLoop, PlantProbe,
-                         assert_clean_exit, controller, replay_with_safe_states, ros_args,
-                         t_ns_of)
+from conftest import Diagnostics as Diag, FakeLoop
+from test_safety import (CTRL, PLANT, PLANT_MOD, PlantProbe, assert_clean_exit, controller,
+                         replay_with_safe_states, ros_args)
+from piezo_control.core.timebase import stamp_ns
 from piezo_control.ros.realtime import apply_realtime
 
 
@@ -198,7 +199,7 @@ def test_a_lockstep_plant_publishes_ground_truth_every_sample(node_procs, ros_pr
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
     truth = []
     node.create_subscription(JointState, f"/{PLANT}/ground_truth",
-                             lambda m: truth.append(t_ns_of(m.header.stamp)), qos)
+                             lambda m: truth.append(stamp_ns(m.header.stamp)), qos)
     pub = node.create_publisher(Float64, "/voltage", qos)
     node.create_subscription(JointState, "/position", lambda m: pub.publish(Float64(data=5.0)),
                              qos)
