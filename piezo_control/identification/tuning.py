@@ -19,7 +19,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from piezo_control.core.law import Gains, RobustAdaptiveController, check_stability
+from piezo_control.core.law import Gains, RobustAdaptiveController
+from piezo_control.core.stability import check_stability
 from piezo_control.core.metrics import tracking_metrics
 from piezo_control.core.timebase import seconds
 from piezo_control.core.trajectory import Trajectory

@@ -14,7 +14,8 @@ import os
 
 import yaml
 
-from piezo_control.core.law import Gains, check_stability
+from piezo_control.core.law import Gains
+from piezo_control.core.stability import check_stability
 from piezo_control.identification.fit import FitResult, IdentificationError
 from piezo_control.identification.model import NAMES
 
