@@ -26,7 +26,7 @@ from bench.robustness import random_plants
 from piezo_control.identification.excitation import Design, Limits, design
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.model import Model, loop_area
-from piezo_control.identification.tuning import Tuner
+from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
 from piezo_sim.core.plant import Stage
 
 
@@ -62,9 +62,8 @@ def one(i, p, args, v):
                                         / loop_area(true, args.v_lo, args.v_hi) - 1),
                 "rms_residual_m": r.rms_residual_m,
                 "undetermined": [n for n, d in r.determined.items() if not d]})
-    box = {n: (r.low[n], r.high[n]) for n in ("m", "b", "k")}
-    rel = {n: r.high[n] / getattr(mdl, n) - 1 for n in ("m", "b", "k")}
-    budget = dict(n_random=args.n_random, n_starts=1, factors=(2.0, 1.41), max_sweeps=1)
+    box, rel = uncertainty(r)
+    budget = {**BUDGET, "n_random": args.n_random}
     out = {}
     for name, model, bx, rl in (("identified", mdl, box, rel),
                                 ("true", true, {n: (getattr(true, n),) * 2 for n in box},
@@ -114,8 +113,9 @@ def markdown(res) -> str:
               f"no feasible set: identified {sum(1 for r in rows if not r.get('tuned', {}).get('identified', {}).get('ok'))}, "
               f"true {sum(1 for r in rows if not r.get('tuned', {}).get('true', {}).get('ok'))}; "
               f"unstable on the true stage with gains from the identified model: {unstable}. "
-              f"Tuning budget: {res['n_random']} random candidates, factors 2 and 1.41, one sweep "
-              "(the bench's tune uses 1500 and 4 .. 1.09)."]
+              f"Tuning budget, the same for both: {res['n_random']} random candidates, "
+              f"{BUDGET['n_starts']} start, factors {BUDGET['factors']}, {BUDGET['max_sweeps']} "
+              "sweep (the bench's tune uses 1500, 3 starts, 4 .. 1.09, 3 sweeps)."]
     return "\n".join(lines) + "\n"
 
 
@@ -138,7 +138,15 @@ def main(argv=None) -> int:
         print(json.dumps({k: row.get(k) for k in ("plant", "k_err", "b_err", "m_err",
                                                    "area_err_0_100", "ratio", "error")}),
               flush=True)
-    res = {"machine": machine(), "n": args.n, "seed": args.seed, "n_random": args.n_random,
+        _save(args, v, rows, t0)
+    md = _save(args, v, rows, t0)
+    print(md)
+    return 0
+
+
+def _save(args, v, rows, t0) -> str:
+    """Write the JSON and the table of the stages done so far (a cut run keeps its results)."""
+    res = {"machine": machine(), "n": len(rows), "seed": args.seed, "n_random": args.n_random,
            "v_lo": args.v_lo, "v_hi": args.v_hi, "samples": len(v),
            "seconds": time.perf_counter() - t0, "rows": rows}
     with open(args.json, "w", encoding="utf-8") as fh:
@@ -146,8 +154,7 @@ def main(argv=None) -> int:
     md = markdown(res)
     with open(args.md, "w", encoding="utf-8") as fh:
         fh.write(md)
-    print(md)
-    return 0
+    return md
 
 
 if __name__ == "__main__":

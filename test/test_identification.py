@@ -93,8 +93,10 @@ def test_the_simulated_stage_is_identified(simulated):
     assert abs(loop_area(r.model, 0, 100) / loop_area(true, 0, 100) - 1) < 0.10
     assert r.low["k"] < p.k < r.high["k"]
     assert r.low["m"] < p.m < r.high["m"]
-    # the mass is honestly reported as not determined by 2.5 kHz data
-    assert not r.determined["m"] and any(n.startswith("m is not determined") for n in r.notes)
+    # the mass is reported as not determined exactly when its interval is too wide; the chirp
+    # up to fs/2 for 1.5 s bounds it within about -25 % .. +40 % on this stage
+    assert r.determined["m"] == (not any(n.startswith("m is not determined") for n in r.notes))
+    assert r.high["m"] / r.low["m"] < 2.5
 
 
 def test_no_parameters_from_gains_that_break_the_proof(simulated):
@@ -104,4 +106,4 @@ def test_no_parameters_from_gains_that_break_the_proof(simulated):
         yaml_text(r, Gains(), "sim")   # the paper's m_eq = 0.1 is above the mass's lower bound
     ok = replace(Gains(), m_eq=0.5 * r.low["m"], k_p=6.6e6, k_v=156.0, alpha=0.001)
     text = yaml_text(r, ok, "sim")
-    assert "k_hat:" in text and "NOT DETERMINED" in text
+    assert "k_hat:" in text and ("NOT DETERMINED" in text) == (not r.determined["m"])

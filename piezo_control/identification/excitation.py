@@ -57,8 +57,8 @@ class Design:
     loops: int = 2
     step_hold_s: float = 0.025
     chirp_f0_hz: float = 2.0
-    chirp_f1_hz: float = 600.0
-    chirp_s: float = 0.5
+    chirp_f1_hz: float = 1250.0
+    chirp_s: float = 1.5
 
 
 def predicted_range(v, limits: Limits) -> tuple:

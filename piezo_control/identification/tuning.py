@@ -101,6 +101,18 @@ def margin_models(model: Model, rel: dict) -> list:
             for fk in (1 - s["k"], 1 + s["k"])]
 
 
+# the budget of ``identify`` and ``bench.identify`` (both tunings of the comparison use it)
+BUDGET = {"n_random": 30, "n_starts": 1, "factors": (2.0, 1.41), "max_sweeps": 1}
+
+
+def uncertainty(fit) -> tuple:
+    """``(box, rel)`` of an identification: the 95 % intervals of m, b, k (where the proof's
+    conditions must hold) and their relative half-widths (which widen the margin box)."""
+    box = {n: (fit.low[n], fit.high[n]) for n in ("m", "b", "k")}
+    rel = {n: fit.high[n] / getattr(fit.model, n) - 1 for n in ("m", "b", "k")}
+    return box, rel
+
+
 class Tuner:
     """The search of the module docstring on one model (``box``: (low, high) of m, b, k)."""
 
@@ -226,4 +238,4 @@ class Tuner:
         return best, best_J
 
 
-__all__ = ["Tuner", "closed_loop", "margin_models", "to_gains"]
+__all__ = ["BUDGET", "Tuner", "closed_loop", "margin_models", "to_gains", "uncertainty"]
