@@ -42,6 +42,7 @@ setup(
             "piezo_graph = piezo_sim.graph.runner:main",
             "piezo_simulate = piezo_sim.simulate:main",
             "piezo_loop = piezo_sim.nodes.composed:main",
+            "identify = piezo_control.nodes.identify:main",
         ],
     },
 )

@@ -1,28 +1,101 @@
-"""A recorded response from a bag: the commanded ``voltage`` and the measured ``position``
-per sample, via the analysis's bag reader; :class:`IdentificationError` if the bag lacks them."""
+"""A recorded response from a bag: the commanded ``voltage`` and the measured ``position`` per
+sample, read with rosbags (no rclpy, no analysis); :class:`IdentificationError` naming what is
+missing when the bag cannot give them.
+
+Position samples are keyed by their stamp (a repeated stamp keeps the first); the commands
+(``std_msgs/Float64``, no stamp) are matched in order when there is one per sample (lockstep,
+or the identify node's own bag, which writes each command with the stamp of the sample it
+answers), else each takes the latest sample received before it (zero-order hold).
+"""
 
 from __future__ import annotations
+
+import bisect
+import math
+import os
 
 import numpy as np
 
 from piezo_control.identification.fit import IdentificationError
+from piezo_control.interfaces import names
+from piezo_control.interfaces.messages import BadInput, parse_position
+
+POSITION_TYPE = "sensor_msgs/msg/JointState"
+VOLTAGE_TYPE = "std_msgs/msg/Float64"
 
 
-def load_response(path: str, namespace: str | None = None) -> tuple:
-    """``(t, v, x)`` of a bag with the loop's position and voltage topics."""
-    from piezo_control.analysis.analyze import AnalysisError, load_bag
+def _find(topics: dict, leaf: str, msgtype: str, path: str):
+    found = [t for t, ty in topics.items() if ty == msgtype and t.rsplit("/", 1)[-1] == leaf]
+    if len(found) > 1:
+        raise IdentificationError(f"{path}: several '{leaf}' topics ({', '.join(found)}): "
+                                  "record one stage per bag")
+    return found[0] if found else None
+
+
+def load_response(path: str, joint: str | None = None) -> tuple:
+    """``(t, v, x)`` (s from the first sample, V, m) of a bag with ``position`` and ``voltage``."""
+    from pathlib import Path
+
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not os.path.isdir(path):
+        raise IdentificationError(f"{path}: no such bag folder")
     try:
-        data = load_bag(path, namespace)
-    except AnalysisError as exc:
-        raise IdentificationError(f"{path}: {exc} (identification needs the 'position' and "
-                                  "'voltage' topics)") from None
+        reader = Reader(Path(path))
+        reader.open()
+        deser = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
     except Exception as exc:  # noqa: BLE001 - an unreadable bag is bad input, said plainly
         raise IdentificationError(f"{path}: cannot read the bag ({exc}); identification needs "
-                                  "the 'position' and 'voltage' topics") from None
-    if data.voltage is None or data.x_measured is None:
-        raise IdentificationError(f"{path}: no 'voltage' or no measured 'position' per sample")
-    return (np.asarray(data.t, float), np.asarray(data.voltage, float),
-            np.asarray(data.x_measured, float))
+                                  f"the '{names.POSITION}' and '{names.VOLTAGE}' topics") from None
+    try:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        pos_t = _find(topics, names.POSITION, POSITION_TYPE, path)
+        volt_t = _find(topics, names.VOLTAGE, VOLTAGE_TYPE, path)
+        missing = [f"'{n}' ({ty})" for n, ty, t in ((names.POSITION, POSITION_TYPE, pos_t),
+                                                    (names.VOLTAGE, VOLTAGE_TYPE, volt_t))
+                   if t is None]
+        if missing:
+            raise IdentificationError(f"{path}: the bag lacks {' and '.join(missing)}; it has: "
+                                      f"{', '.join(sorted(topics)) or 'no topics'}")
+        position, order, volts = {}, [], []
+        conns = [c for c in reader.connections if c.topic in (pos_t, volt_t)]
+        for conn, bag_t, raw in reader.messages(connections=conns):
+            msg = deser(raw, conn.msgtype)
+            if conn.topic == pos_t:
+                try:
+                    k, xk = parse_position(msg, joint)
+                except BadInput:
+                    continue
+                if k not in position:
+                    position[k] = xk
+                    order.append((bag_t, k))
+            else:
+                volts.append((bag_t, float(msg.data)))
+    finally:
+        reader.close()
+    if not position or not volts:
+        raise IdentificationError(f"{path}: {len(position)} position samples and {len(volts)} "
+                                  "voltage commands: the response is empty")
+    stamps = sorted(position)
+    if len(volts) == len(order):
+        by_stamp = {k: v for (_, k), (_, v) in zip(order, volts)}
+    else:   # each command answers the latest sample received before it
+        rx = [b for b, _ in order]
+        by_stamp = {}
+        for bag_t, v in volts:
+            i = bisect.bisect_right(rx, bag_t) - 1
+            if i >= 0:
+                by_stamp[order[i][1]] = v
+    v = np.array([by_stamp.get(k, math.nan) for k in stamps])
+    if np.isnan(v[0]):
+        v[0] = 0.0
+    for i in range(1, len(v)):          # a sample no command answered: the previous one holds
+        if np.isnan(v[i]):
+            v[i] = v[i - 1]
+    t = (np.array(stamps, dtype=np.int64) - stamps[0]) * 1e-9
+    x = np.array([position[k] for k in stamps])
+    return t, v, x
 
 
 __all__ = ["load_response"]

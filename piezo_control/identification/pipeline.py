@@ -1,0 +1,81 @@
+"""From a recorded response to the controller's parameter file: fit, tune, write, draw.
+
+:func:`identify` fits eq. (2) + Bouc-Wen (:func:`~piezo_control.identification.fit.fit`), tunes
+the law's gains on the identified model within its intervals
+(:class:`~piezo_control.identification.tuning.Tuner`, budget :data:`~piezo_control.
+identification.tuning.BUDGET` with ``n_random`` random candidates), writes the YAML (refused
+unless (32)/(34) and m* > 0 hold over the intervals) and the two PNGs. Every failure is an
+:class:`~piezo_control.identification.fit.IdentificationError` raised before anything is
+written. :func:`cli` is the offline entry (``identify --bag BAG``,
+``python -m piezo_control.identification``). No rclpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from piezo_control.identification.fit import IdentificationError, fit
+from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
+from piezo_control.identification.write import yaml_text
+
+PROG = "identify"
+
+
+def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
+             source: str = "the stage", n_random: int = 30, log=None) -> dict:
+    """Fit, tune and write; returns ``{"fit", "tuning", "params_file", "figures"}``."""
+    say = log or (lambda s: None)
+    r = fit(t, v, x, tau=tau)
+    for n in r.notes:
+        say(n)
+    box, rel = uncertainty(r)
+    try:
+        res = Tuner(r.model, box, rel, fs=r.fs, tau=tau,
+                    **{**BUDGET, "n_random": n_random}).search()
+    except ValueError as exc:
+        raise IdentificationError(f"no gains: {exc}") from None
+    if not res.get("ok"):
+        raise IdentificationError(f"no gains: {res.get('reason')}; no parameters written")
+    text = yaml_text(r, res["gains"], source)       # refuses failed checks before any write
+    paths = []
+    if figures:
+        from piezo_control.identification.plots import draw
+        paths = draw(r, t, v, x, figures)
+    with open(params_file, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    say(f"wrote {params_file}" + (f", {', '.join(paths)}" if paths else ""))
+    return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
+
+
+def cli(argv=None) -> int:
+    """``identify --bag BAG [--params-file F] [--figures P] [--amplifier-bandwidth-hz HZ]``."""
+    ap = argparse.ArgumentParser(prog=PROG, description="identify a stage from a recorded bag "
+                                 "and write controller parameters (eq. 2 + Bouc-Wen)")
+    ap.add_argument("--bag", required=True, help="bag with 'position' and 'voltage'")
+    ap.add_argument("--params-file", default="identified.yaml")
+    ap.add_argument("--figures", default="identified", help="PNG prefix ('' for none)")
+    ap.add_argument("--amplifier-bandwidth-hz", type=float, default=5000.0,
+                    help="the amplifier's bandwidth (0: ideal)")
+    ap.add_argument("--joint", default=None)
+    ap.add_argument("--source", default=None)
+    ap.add_argument("--n-random", type=int, default=30)
+    a = ap.parse_args(argv)
+    from piezo_control.identification.data import load_response
+    tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
+    try:
+        t, v, x = load_response(a.bag, a.joint)
+        out = identify(t, v, x, tau=tau, params_file=a.params_file, figures=a.figures,
+                       source=a.source or a.bag, n_random=a.n_random,
+                       log=lambda s: print(f"{PROG}: {s}", file=sys.stderr))
+    except IdentificationError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    m = out["fit"].model
+    print(f"{PROG}: k = {m.k:.6g} V/m, b = {m.b:.6g} V s/m, m = {m.m:.4g} V s^2/m "
+          f"(determined: {out['fit'].determined['m']}), gains in {a.params_file}")
+    return 0
+
+
+__all__ = ["cli", "identify"]

@@ -1,0 +1,113 @@
+"""The ``identify`` node's parameters: one :class:`~piezo_control.core.params.Schema`, the single
+source of their names, defaults, ranges and descriptions. Building it checks the excitation
+against the safe range (:func:`piezo_control.identification.excitation.design`), so a refused
+excitation is a parameter error before the node publishes anything. No ROS import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from piezo_control.core.params import Param, ParamError, Schema
+from piezo_control.identification.excitation import Design, ExcitationError, Limits, design
+
+NODE_NAME = "identify"
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """The identify node's validated settings (built by :data:`IDENTIFY`)."""
+
+    joint_name: str
+    fs: float
+    limits: Limits
+    design: Design
+    excitation: np.ndarray
+    tau: float
+    output: str
+    params_file: str
+    figures: str
+    source: str
+    n_random: int
+    start_timeout: float
+    sample_timeout: float
+
+
+def _build(values: Mapping[str, Any]) -> IdentifyConfig:
+    try:
+        limits = Limits(v_min=values["v_min"], v_max=values["v_max"], x_min=values["x_min"],
+                        x_max=values["x_max"], gain_min=values["gain_min"],
+                        gain_max=values["gain_max"], offset_max=values["offset_max"])
+        d = Design(v_lo=values["v_lo"], v_hi=values["v_hi"], v_rest=values["v_rest"],
+                   loop_hz=values["loop_hz"], loops=values["loops"],
+                   step_hold_s=values["step_hold_s"], chirp_f1_hz=values["chirp_f1_hz"],
+                   chirp_s=values["chirp_s"])
+        v = design(d, values["fs"], limits)
+    except ExcitationError as exc:
+        raise ParamError("v_lo/v_hi", (values["v_lo"], values["v_hi"]), str(exc)) from None
+    bw = values["amplifier_bandwidth_hz"]
+    tau = 0.0 if bw == 0.0 else 1.0 / (2.0 * math.pi * bw)
+    return IdentifyConfig(values["joint_name"], values["fs"], limits, d, v, tau,
+                          values["output"], values["params_file"], values["figures"],
+                          values["source"], values["n_random"], values["start_timeout"],
+                          values["sample_timeout"])
+
+
+IDENTIFY = Schema(NODE_NAME, [
+    Param("joint_name", "piezo", "the position message's joint", read_only=True),
+    Param("fs", 2500.0, "the stage's sample rate (one command answers each position sample)",
+          unit="Hz", low=1.0, high=1e6, low_open=True, read_only=True),
+    Param("v_min", 0.0, "lowest voltage the excitation may command", unit="V",
+          low=-1000.0, high=1000.0, read_only=True),
+    Param("v_max", 100.0, "highest voltage the excitation may command", unit="V",
+          low=-1000.0, high=1000.0, read_only=True),
+    Param("x_min", -50e-6, "lowest displacement the stage may reach", unit="m",
+          low=-1.0, high=1.0, read_only=True),
+    Param("x_max", 45e-6, "highest displacement the stage may reach", unit="m",
+          low=-1.0, high=1.0, read_only=True),
+    Param("gain_min", 0.0, "lowest static gain the stage can have (for the predicted range)",
+          unit="m/V", low=0.0, high=1.0, read_only=True),
+    Param("gain_max", 1.0e-6, "highest static gain the stage can have (for the predicted "
+          "range)", unit="m/V", low=0.0, high=1.0, low_open=True, read_only=True),
+    Param("offset_max", 5e-6, "largest |v_dc + f_e| / k of the stage", unit="m", low=0.0,
+          high=1.0, read_only=True),
+    Param("v_lo", 20.0, "the excitation's lower voltage", unit="V", low=-1000.0, high=1000.0,
+          read_only=True),
+    Param("v_hi", 34.0, "the excitation's upper voltage", unit="V", low=-1000.0, high=1000.0,
+          read_only=True),
+    Param("v_rest", 0.0, "voltage before and after the excitation", unit="V", low=-1000.0,
+          high=1000.0, read_only=True),
+    Param("loop_hz", 5.0, "frequency of the quasi-static hysteresis loops", unit="Hz",
+          low=0.01, high=1000.0, read_only=True),
+    Param("loops", 2, "full-amplitude loops (then one of half, one of quarter amplitude)",
+          low=1, high=100, read_only=True),
+    Param("step_hold_s", 0.025, "hold of each step of the staircase", unit="s", low=0.001,
+          high=10.0, read_only=True),
+    Param("chirp_f1_hz", 1250.0, "end frequency of the chirp (from 2 Hz; at most fs/2)", unit="Hz", low=3.0,
+          high=1e5, read_only=True),
+    Param("chirp_s", 1.5, "duration of the chirp", unit="s", low=0.01, high=100.0,
+          read_only=True),
+    Param("amplifier_bandwidth_hz", 5000.0, "the amplifier's -3 dB bandwidth (datasheet; a "
+          "known first-order lag, not identified; 0: ideal)", unit="Hz", low=0.0, high=1e7,
+          read_only=True),
+    Param("output", "", "bag folder to create (must not exist); empty: "
+          "identify_YYYY_MM_DD-HH_MM_SS in the working directory", read_only=True),
+    Param("params_file", "identified.yaml", "the controller parameter YAML to write",
+          read_only=True),
+    Param("figures", "identified", "prefix of the two PNGs (<prefix>_response.png, "
+          "<prefix>_loop.png); empty: none", read_only=True),
+    Param("source", "the stage", "the stage's name, for the YAML's header", read_only=True),
+    Param("n_random", 30, "random candidates of the gain search (the bench's tune: 1500)",
+          low=0, high=100000, read_only=True),
+    Param("start_timeout", 30.0, "the longest wait for the stage's first position sample",
+          unit="s", low=0.1, high=3600.0, read_only=True),
+    Param("sample_timeout", 5.0, "the longest gap between position samples during the run",
+          unit="s", low=0.01, high=3600.0, read_only=True),
+], _build, description="identifies a stage open loop and writes controller parameters")
+
+
+__all__ = ["IDENTIFY", "IdentifyConfig", "NODE_NAME"]
