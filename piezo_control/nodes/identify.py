@@ -36,8 +36,10 @@ from piezo_control.identification.schema import IDENTIFY, NODE_NAME
 from piezo_control.interfaces import names
 from piezo_control.interfaces.messages import BadInput, parse_position
 from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos
-from piezo_control.ros.support import (SchemaParameters, StartupError, guarded, loop_qos,
-                                       steady_clock)
+from piezo_control.ros.clock import steady_clock
+from piezo_control.ros.diagnostics import guarded
+from piezo_control.ros.parameters import SchemaParameters, StartupError
+from piezo_control.ros.qos import loop_qos
 
 
 def _say(text: str) -> None:
