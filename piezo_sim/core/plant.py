@@ -1,79 +1,8 @@
-"""The simulated piezo stage: plant eq. (2), Bouc-Wen hysteresis, amplifier, sensor, disturbances.
-
-Plant, eq. (2) of the paper, in volt units (``u`` is the stack voltage)::
-
-    m x_ddot + b x_dot + k x + v_h + f_e + v_dc + v_dn = u
-
-Signal chain of one sample ``k`` (period ``T = seconds(period_ns(fs))``):
-
-* D/A: the command is clamped to ``[amp_v_min, amp_v_max]`` and rounded (half up) to the nearest
-  of the ``2**dac_bits`` codes spread evenly over that range, both ends included, so one LSB is
-  ``(amp_v_max - amp_v_min) / (2**dac_bits - 1)`` (140/65535 V for the defaults). The D/A
-  output ``v_q`` is held over ``[t_k, t_k + T)``.
-* Amplifier: first-order lag of bandwidth ``amp_bandwidth_hz``, ``u_dot = (v_q - u)/tau``,
-  ``tau = 1/(2 pi amp_bandwidth_hz)``. (The paper's x10 gain is absorbed: ``v_cmd`` is already
-  the stack voltage the controller asks for.)
-* Hysteresis (``hysteresis="bouc_wen"``), driven by the stack voltage, ``v_h = h`` (volts)::
-
-      h_dot = a u_dot - beta |u_dot| h - gamma u_dot |h|
-
-  The defaults ``a = 0.3, beta = 0.03 1/V, gamma = 0`` give a hysteresis of 14.0 % (largest loop
-  width over peak-to-peak displacement of the periodic quasi-static 0 -> 100 -> 0 V loop; closed
-  form with ``A = a/beta``, ``E = exp(-100 beta)``: width ``2A (1 - sqrt(E))^2/(1 + E)`` = 11.50 V
-  at 50 V, peak-to-peak ``100 - 2A (1 - E)/(1 + E)`` = 81.90 V, both over ``k``), and 100 V from
-  rest gives ``(100 - A (1 - E))/k = (100 - 9.502)/2e6 = 45.2 um``: the paper's "45 um at
-  100 V" (the default ``v_dc = 2 V`` takes another 1 um off). ``"none"`` sets ``v_h = 0``.
-* Disturbances: ``v_dc`` constant; ``v_dn(t) = sum A_i sin(2 pi f_i t) + n(t)`` where ``n`` is a
-  first-order low-pass (discrete AR(1), ``n_{k+1} = alpha n_k + std sqrt(1-alpha^2) xi_k``,
-  ``alpha = exp(-2 pi f_c T)``, stationary start) Gaussian noise made at the sample instants
-  and linearly interpolated between them, so ``v_dn`` is a continuous function of ``t``
-  (:meth:`Stage.v_dn_at`); ``f_e(t) = f_e + f_e_step [t >= f_e_step_time]``.
-* Sensor: ``measure()`` returns ``x(t_k) + N(0, sensor_noise_std)`` clipped to
-  ``[sensor_min, sensor_max]`` and rounded (half up) to one of ``2**adc_bits`` evenly spread codes
-  (LSB ``(sensor_max - sensor_min)/(2**adc_bits - 1)`` = 0.687 nm for the defaults).
-  The sensor noise and the disturbance noise are independent streams spawned from ``seed``;
-  sample ``k`` always gets the ``k``-th draw, so every sequence depends only on ``seed`` and ``k``.
-
-Discretisation (why the stage is exact and cheap)
--------------------------------------------------
-Over one sample the D/A output ``v_q`` is constant, so with ``E(s) = exp(-s/tau)`` (``s`` the
-time since ``t_k``) and ``D = v_q - u_k``:
-
-1. the amplifier is exact: ``u(s) = v_q - D E(s)``; ``u_dot`` has the sign of ``D`` all sample long;
-2. hence ``dh/du = a - c h`` along the monotone path of ``u``, with ``c = beta sgn(D) + gamma sgn(h)``
-   constant while ``h`` keeps its sign, and
-   ``h = h_k + K (exp(-c (u - u_k)) - 1)``, ``K = h_k - a/c`` (``h_k + a (u - u_k)`` if ``c = 0``).
-   ``|gamma| <= beta`` makes ``q = c D >= 0``. For ``gamma != 0`` a zero crossing of ``h`` inside
-   the sample is located exactly (``u* = u_k + log1p(-c h_k/a)/c``) and the sample is split there
-   (rare slow path, below);
-3. as a function of time, ``exp(-c (u - u_k)) = exp(-q) exp(q E) = exp(-q) sum_n q^n/n! E^n``:
-   ``h(s)`` is an exact, positive-term (Poisson-weight) series of the exponentials
-   ``exp(-n s/tau)``;
-4. the mechanics ``[x, x_dot]`` are linear, driven by ``g = u - h - f_e - v_dc - v_dn``, and every
-   part of ``g`` is a sum of inputs whose zero-order-hold responses over ``T`` are precomputed
-   once (``exp(-n s/tau)`` for ``n = 0..N``, the noise ramp ``s/T``, ``cos``/``sin`` of each
-   sinusoid) from matrix exponentials of augmented systems (scaling-and-squaring Taylor, in
-   volt-scaled coordinates ``X = k x``, ``Y = sqrt(k m) x_dot``, valid for any damping,
-   including critical and underdamped). The state-independent disturbance part of each sample
-   is computed with numpy in blocks of :data:`BLOCK` samples.
-
-Error bound: steps 1, 2 and 4 are exact up to rounding (~1e-16 relative). The only truncation
-is the series of step 3, stopped when the remaining terms (bounded by twice the next one, since
-``q/(n+1) <= 1/2`` is required, times the largest precomputed response of the higher
-exponentials) change the volt-scaled state by less than :data:`SERIES_TOL` = 1e-10 V, i.e.
-``|dx| <= 1e-10/k = 5e-17 m`` and ``|dx_dot| <= 1e-10/sqrt(k m) = 2e-13 m/s`` per sample for
-the defaults. The stage is stable, so these do not accumulate beyond a few samples' worth.
-Measured against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-11) the deviation is at the
-reference's own tolerance level (see ``test/test_plant.py``).
-
-Slow path: with ``gamma != 0``, a sample in which ``h`` crosses zero, and the sample in which a
-load step falls strictly inside, call a numpy matrix exponential for the fractional duration
-(~1 ms, once per crossing / step). All other samples cost a few microseconds of pure Python.
-
-A command that switches inside a sample (a real-time command arriving between two ticks, or a
-fractional ``command_delay_samples``) is integrated exactly in pieces by
-:meth:`Stage.step_piecewise` (``piezo_sim.core.hold``); the mechanics' closed forms live in
-``piezo_sim.core.mechanics``, the disturbance noise stream in ``piezo_sim.core.noise``.
+"""The simulated piezo stage of eq. (2): Bouc-Wen hysteresis, amplifier, 16-bit D/A and A/D,
+strain-gauge noise and disturbances, integrated exactly over each sample (a zero-order hold,
+or pieces of one when a command switches inside the sample). :class:`StageParams` holds every
+constant with its rule, :class:`Stage` steps the model and states the discretisation and its
+error bound; the README tables the parameters.
 """
 
 from __future__ import annotations
@@ -238,8 +167,83 @@ class Stage(PiecewiseHold):
     """The simulated stage: ``measure()`` at ``t_ns``, then ``step(v_cmd)`` to ``t_ns + period``.
 
     State ``[x, x_dot, u, h]`` (m, m/s, V, V) starts at rest: ``x = x0``, ``x_dot = 0``, ``u = 0``,
-    ``h = 0``, ``t_ns = 0``, ``k = 0``. See the module docstring for the model and the exact
-    per-sample discretisation.
+    ``h = 0``, ``t_ns = 0``, ``k = 0``.
+
+    The simulated piezo stage: plant eq. (2), Bouc-Wen hysteresis, amplifier, sensor, disturbances.
+
+    Plant, eq. (2) of the paper, in volt units (``u`` is the stack voltage)::
+
+        m x_ddot + b x_dot + k x + v_h + f_e + v_dc + v_dn = u
+
+    Signal chain of one sample ``k`` (period ``T = seconds(period_ns(fs))``):
+
+    * D/A: the command is clamped to ``[amp_v_min, amp_v_max]`` and rounded (half up) to the nearest
+      of the ``2**dac_bits`` codes spread evenly over that range, both ends included, so one LSB is
+      ``(amp_v_max - amp_v_min) / (2**dac_bits - 1)`` (140/65535 V for the defaults). The D/A
+      output ``v_q`` is held over ``[t_k, t_k + T)``.
+    * Amplifier: first-order lag of bandwidth ``amp_bandwidth_hz``, ``u_dot = (v_q - u)/tau``,
+      ``tau = 1/(2 pi amp_bandwidth_hz)``. (The paper's x10 gain is absorbed: ``v_cmd`` is already
+      the stack voltage the controller asks for.)
+    * Hysteresis (``hysteresis="bouc_wen"``), driven by the stack voltage, ``v_h = h`` (volts)::
+
+          h_dot = a u_dot - beta |u_dot| h - gamma u_dot |h|
+
+      The defaults ``a = 0.3, beta = 0.03 1/V, gamma = 0`` give a hysteresis of 14.0 % (largest loop
+      width over peak-to-peak displacement of the periodic quasi-static 0 -> 100 -> 0 V loop; closed
+      form with ``A = a/beta``, ``E = exp(-100 beta)``: width ``2A (1 - sqrt(E))^2/(1 + E)`` = 11.50 V
+      at 50 V, peak-to-peak ``100 - 2A (1 - E)/(1 + E)`` = 81.90 V, both over ``k``), and 100 V from
+      rest gives ``(100 - A (1 - E))/k = (100 - 9.502)/2e6 = 45.2 um``: the paper's "45 um at
+      100 V" (the default ``v_dc = 2 V`` takes another 1 um off). ``"none"`` sets ``v_h = 0``.
+    * Disturbances: ``v_dc`` constant; ``v_dn(t) = sum A_i sin(2 pi f_i t) + n(t)`` where ``n`` is a
+      first-order low-pass (discrete AR(1), ``n_{k+1} = alpha n_k + std sqrt(1-alpha^2) xi_k``,
+      ``alpha = exp(-2 pi f_c T)``, stationary start) Gaussian noise made at the sample instants
+      and linearly interpolated between them, so ``v_dn`` is a continuous function of ``t``
+      (:meth:`Stage.v_dn_at`); ``f_e(t) = f_e + f_e_step [t >= f_e_step_time]``.
+    * Sensor: ``measure()`` returns ``x(t_k) + N(0, sensor_noise_std)`` clipped to
+      ``[sensor_min, sensor_max]`` and rounded (half up) to one of ``2**adc_bits`` evenly spread codes
+      (LSB ``(sensor_max - sensor_min)/(2**adc_bits - 1)`` = 0.687 nm for the defaults).
+      The sensor noise and the disturbance noise are independent streams spawned from ``seed``;
+      sample ``k`` always gets the ``k``-th draw, so every sequence depends only on ``seed`` and ``k``.
+
+    Discretisation (why the stage is exact and cheap)
+    -------------------------------------------------
+    Over one sample the D/A output ``v_q`` is constant, so with ``E(s) = exp(-s/tau)`` (``s`` the
+    time since ``t_k``) and ``D = v_q - u_k``:
+
+    1. the amplifier is exact: ``u(s) = v_q - D E(s)``; ``u_dot`` has the sign of ``D`` all sample long;
+    2. hence ``dh/du = a - c h`` along the monotone path of ``u``, with ``c = beta sgn(D) + gamma sgn(h)``
+       constant while ``h`` keeps its sign, and
+       ``h = h_k + K (exp(-c (u - u_k)) - 1)``, ``K = h_k - a/c`` (``h_k + a (u - u_k)`` if ``c = 0``).
+       ``|gamma| <= beta`` makes ``q = c D >= 0``. For ``gamma != 0`` a zero crossing of ``h`` inside
+       the sample is located exactly (``u* = u_k + log1p(-c h_k/a)/c``) and the sample is split there
+       (the slow path, below);
+    3. as a function of time, ``exp(-c (u - u_k)) = exp(-q) exp(q E) = exp(-q) sum_n q^n/n! E^n``:
+       ``h(s)`` is an exact, positive-term (Poisson-weight) series of the exponentials
+       ``exp(-n s/tau)``;
+    4. the mechanics ``[x, x_dot]`` are linear, driven by ``g = u - h - f_e - v_dc - v_dn``, and every
+       part of ``g`` is a sum of inputs whose zero-order-hold responses over ``T`` are precomputed
+       once (``exp(-n s/tau)`` for ``n = 0..N``, the noise ramp ``s/T``, ``cos``/``sin`` of each
+       sinusoid) from matrix exponentials of augmented systems (scaling-and-squaring Taylor, in
+       volt-scaled coordinates ``X = k x``, ``Y = sqrt(k m) x_dot``, valid for any damping,
+       including critical and underdamped). The state-independent disturbance part of each sample
+       is computed with numpy in blocks of :data:`BLOCK` samples.
+
+    Error bound: steps 1, 2 and 4 are exact up to rounding (~1e-16 relative). The only truncation
+    is the series of step 3, stopped when the remaining terms (bounded by twice the next one, since
+    ``q/(n+1) <= 1/2`` is required, times the largest precomputed response of the higher
+    exponentials) change the volt-scaled state by less than :data:`SERIES_TOL` = 1e-10 V, i.e.
+    ``|dx| <= 1e-10/k = 5e-17 m`` and ``|dx_dot| <= 1e-10/sqrt(k m) = 2e-13 m/s`` per sample for
+    the defaults. The stage is stable, so these do not accumulate beyond a few samples' worth.
+    ``test/test_plant.py`` holds it against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-11).
+
+    Slow path: with ``gamma != 0``, a sample in which ``h`` crosses zero, and the sample in which a
+    load step falls strictly inside, call a numpy matrix exponential for the fractional duration
+    (once per crossing / step); every other sample is a few lines of pure Python.
+
+    A command that switches inside a sample (a real-time command arriving between two ticks, or a
+    fractional ``command_delay_samples``) is integrated exactly in pieces by
+    :meth:`Stage.step_piecewise` (``piezo_sim.core.hold``); the mechanics' closed forms live in
+    ``piezo_sim.core.mechanics``, the disturbance noise stream in ``piezo_sim.core.noise``.
     """
 
     def __init__(self, params: StageParams = StageParams()):
