@@ -501,7 +501,7 @@ def test_bad_position_messages_are_ignored_and_counted(config, node_procs, ros_p
     loop.connect()
     loop.sample(0, 5e-6, 6e-6)
     loop.setpoint(1, 6e-6)
-    bad = [(math.nan, ("piezo",)), (5e-6, ("other",)), ([5e-6, 6e-6], ("piezo", "b")),
+    bad = [(math.nan, ("piezo",)), (5e-6, ("other",)), ([5e-6, 6e-6], ("piezo",)),
            ([], ())]
     for i, (x, names) in enumerate(bad, 1):   # one at a time: the reader keeps the newest only
         loop.position(1, x, names=names)
@@ -516,7 +516,7 @@ def test_bad_position_messages_are_ignored_and_counted(config, node_procs, ros_p
     assert math.isfinite(v) and v != loop.voltages[0]
     assert ctrl.stop()[0] == 0
     err = ctrl.stderr()
-    for reason in ("non-finite position", "another joint", "several joints",
+    for reason in ("non-finite position", "another joint", "length mismatch",
                    "empty position array"):
         assert f"position ignored: {reason}" in err
 

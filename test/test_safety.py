@@ -295,9 +295,9 @@ BAD_POSITIONS = [   # (reason counted, positions, names)
     ("empty position array", (), ()),
     ("another joint", (5e-6,), ("other",)),
     ("missing joint name", (5e-6,), ()),
-    ("several joints", (5e-6, 6e-6), ("piezo", "b")),
-    ("several joints", (5e-6, 6e-6), ("piezo",)),        # two values for one name
-    ("several joints", (5e-6,), ("piezo", "b")),         # two names for one value
+    ("another joint", (5e-6, 6e-6), ("a", "b")),         # several joints, not its own
+    ("length mismatch", (5e-6, 6e-6), ("piezo",)),       # two values for one name
+    ("length mismatch", (5e-6,), ("piezo", "b")),        # two names for one value
 ]
 
 
@@ -402,7 +402,7 @@ def test_parse_setpoints_takes_every_point_at_its_own_time():
     (dict(names=("x",)), "piezo", "joint mismatch"),
     (dict(names=("piezo", "x")), None, "joint mismatch"),
     (dict(points=0), "piezo", "no points"),
-    (dict(positions=(1e-6, 2e-6)), "piezo", "positions must hold one value"),
+    (dict(positions=(1e-6, 2e-6)), "piezo", "positions must hold one value per joint"),
     (dict(positions=(math.nan,)), "piezo", "non-finite setpoint"),
     (dict(accelerations=(math.inf,)), "piezo", "non-finite setpoint"),
     (dict(points=2), "piezo", "points not in time order"),   # two points for the same time
@@ -436,8 +436,10 @@ def test_one_set_of_decoding_rules_for_controller_graph_and_analysis():
     from piezo_control.interfaces import messages
     from piezo_control.nodes import controller as controller_node
     from piezo_sim.graph import runner as graph
-    for mod in (controller_node, analyze, graph):
+    assert controller_node.parse_trajectory is messages.parse_trajectory
+    for mod in (analyze, graph):
         assert mod.parse_setpoints is messages.parse_setpoints, mod.__name__
+    for mod in (controller_node, analyze, graph):
         assert mod.parse_position is messages.parse_position, mod.__name__
 
 
@@ -449,11 +451,11 @@ BAD_SETPOINTS = [   # (reason counted, setpoint() keyword arguments)
     ("non-finite setpoint", dict(velocities=(math.inf,))),
     ("non-finite setpoint", dict(accelerations=(-math.nan,))),
     ("no points", dict(points=False)),
-    ("positions must hold one value", dict(positions=())),
-    ("positions must hold one value", dict(positions=(6e-6, 7e-6))),
+    ("positions must hold one value per joint", dict(positions=())),
+    ("positions must hold one value per joint", dict(positions=(6e-6, 7e-6))),
     ("joint mismatch", dict(names=("other",))),
     ("joint mismatch", dict(names=())),
-    ("joint mismatch", dict(names=("piezo", "other"))),
+    ("joint mismatch", dict(names=("a", "other"), positions=(6e-6, 7e-6))),
 ]
 
 
@@ -726,7 +728,6 @@ def test_no_position_for_sensor_timeout_is_a_safe_state_reported_and_left_bumple
 
 def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node_procs,
                                                                            ros_probe):
-    from piezo_control.nodes.controller import reference_at
     ctrl = controller(node_procs, "sensor_timeout:=10.0", "setpoint_timeout:=0.05", sim=False)
     diag = Diag(ros_probe)
     loop = FakeLoop(ros_probe, sim=False)
@@ -748,14 +749,11 @@ def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node
         s = loop.wait_state(kk)
         return s["x_d"], s["x_d_dot"], s["x_d_ddot"]
 
-    sp = (last_sp, x, v, a)
-    # one period after the last setpoint: extrapolated with its velocity and acceleration
-    # (x + v dt + a dt^2/2, v + a dt, a)
-    first = ref(k)
-    assert first == reference_at(sp, k * PERIOD_NS, 2 * PERIOD_NS)
-    assert first[1] == v + a * 4e-4 and first[2] == a
-    # 10 periods (4 ms) later: held with zero velocity and acceleration, not stale yet
-    assert ref(k + 9) == (x, 0.0, 0.0)
+    assert last_sp > 0
+    # after the last point it is held as it is (joint_trajectory_controller's rule): one and
+    # ten periods later, not stale yet
+    assert ref(k) == (x, v, a)
+    assert ref(k + 9) == (x, v, a)
     assert diag.wait(CTRL, lambda lv, m, vals: True, "a report")[2][
         "stale_setpoint_samples"] == "0"
     # 80 ms > setpoint_timeout later: the same hold, reported as WARN
@@ -773,7 +771,8 @@ def test_no_setpoint_for_setpoint_timeout_holds_the_last_position_and_warns(node
     assert loop.wait_state(k + 201)["x_d"] == 7e-6
     diag.wait(CTRL, lambda lv, m, vals: lv == 0, "OK again")
     assert_clean_exit(ctrl)
-    assert "no setpoint for more than 0.05 s: holding x_d = 6e-06 m" in ctrl.stderr()
+    assert "no setpoint for more than 0.05 s in the middle of a motion: holding x_d = 6e-06 m" \
+        in ctrl.stderr()
 
 
 def test_a_real_time_controller_starts_from_the_safe_voltage_set_before_its_first_sample(

@@ -1,73 +1,110 @@
-"""The loop's messages as numbers: ``position`` and ``setpoint`` decoded and checked (issue 5).
+"""The loop's messages as numbers: ``position`` and ``setpoint`` decoded and checked.
 
 One set of rules for everything that reads them -- the controller node, the graph runner's
 collector and the bag analysis -- so that what the analysis counts as a sample or a setpoint is
-what the controller took. Duck-typed: rclpy messages and the rosbags library's deserialised
-ones have the same fields. No rclpy import.
+what the controller took. A JointState or JointTrajectory may carry several joints: the reader
+takes its own by name (as robot_state_publisher and joint_trajectory_controller do) and ignores
+the rest. Duck-typed: rclpy messages and the rosbags library's deserialised ones have the same
+fields. No rclpy import.
 """
 
 from __future__ import annotations
 
 import math
 
+from piezo_control.core.joint_trajectory import JointTrajectory, Point, Refused
 from piezo_control.core.timebase import stamp_ns
 
 
-class BadInput(ValueError):
+class BadInput(Refused):
     """A message that is ignored: ``reason`` (the counter key) and ``detail``."""
-
-    def __init__(self, reason: str, detail: str = ""):
-        self.reason = reason
-        self.detail = detail
-        super().__init__(f"{reason}: {detail}" if detail else reason)
 
 
 def parse_position(msg, joint: str | None) -> tuple:
     """``(t_ns, x)`` of a ``position`` sensor_msgs/JointState, or :class:`BadInput`.
 
-    One joint, named ``joint`` (``None``: any one name), one finite position."""
+    The position of the joint named ``joint`` among the message's names (one value per name);
+    ``joint=None``: the message must hold exactly one joint, whatever its name."""
     pos = msg.position
     names = msg.name
     if len(pos) == 0:
         raise BadInput("empty position array")
-    if len(pos) > 1 or len(names) > 1:
-        raise BadInput("several joints", f"names={list(names)}, {len(pos)} positions")
     if len(names) == 0:
         raise BadInput("missing joint name", f"expected '{joint}'")
-    if joint is not None and names[0] != joint:
-        raise BadInput("another joint", f"'{names[0]}' (expected '{joint}')")
-    x = float(pos[0])
+    if len(pos) != len(names):
+        raise BadInput("several joints" if joint is None else "length mismatch",
+                       f"names={list(names)}, {len(pos)} positions")
+    if joint is None:
+        if len(names) > 1:
+            raise BadInput("several joints", f"names={list(names)}, {len(pos)} positions")
+        i = 0
+    elif len(names) == 1:
+        if names[0] != joint:
+            raise BadInput("another joint", f"'{names[0]}' (expected '{joint}')")
+        i = 0
+    else:
+        try:
+            i = list(names).index(joint)
+        except ValueError:
+            raise BadInput("another joint", f"{list(names)} (expected '{joint}')") from None
+    x = float(pos[i])
     if not math.isfinite(x):
         raise BadInput("non-finite position", repr(x))
     return stamp_ns(msg.header.stamp), x
 
 
-def parse_setpoints(msg, joint: str | None) -> list:
-    """``[(t_ns, x_d, x_d_dot, x_d_ddot), ...]`` of a ``setpoint`` trajectory_msgs/JointTrajectory,
-    one per point, or :class:`BadInput` (the whole message is refused).
+def _joint_index(names, joint):
+    if joint is None:
+        if len(names) != 1:
+            raise BadInput("joint mismatch", f"joint_names={list(names)} (expected one joint)")
+        return 0
+    try:
+        return list(names).index(joint)
+    except ValueError:
+        raise BadInput("joint mismatch",
+                       f"joint_names={list(names)} (no '{joint}')") from None
 
-    Point ``i`` is for ``header.stamp + points[i].time_from_start``, strictly later than point
-    ``i - 1``; one joint, named ``joint`` (``None``: any one name); missing
-    velocities/accelerations are 0; all values finite.
-    """
+
+def parse_trajectory(msg, joint: str | None) -> JointTrajectory:
+    """The :class:`~piezo_control.core.joint_trajectory.JointTrajectory` of joint ``joint`` in a
+    ``setpoint`` trajectory_msgs/JointTrajectory, or :class:`BadInput` (the whole message is
+    refused): ``joint`` among ``joint_names`` (``None``: exactly one joint), at least one point,
+    per point ``positions`` as long as ``joint_names`` and ``velocities``/``accelerations``
+    empty or as long, times from start >= 0 and strictly increasing, every value finite. A
+    velocity or acceleration not given is ``None`` (it selects the interpolation)."""
     names = msg.joint_names
-    if len(names) != 1 or (joint is not None and names[0] != joint):
-        raise BadInput("joint mismatch", f"joint_names={list(names)} (expected ['{joint}'])")
-    if len(msg.points) == 0:
-        raise BadInput("no points")
-    t0 = stamp_ns(msg.header.stamp)
-    out = []
-    for i, p in enumerate(msg.points):
-        if len(p.positions) != 1:
-            raise BadInput("positions must hold one value", f"point {i}: {len(p.positions)} values")
-        x = float(p.positions[0])
-        v = float(p.velocities[0]) if len(p.velocities) else 0.0
-        a = float(p.accelerations[0]) if len(p.accelerations) else 0.0
-        if not (math.isfinite(x) and math.isfinite(v) and math.isfinite(a)):
-            raise BadInput("non-finite setpoint", f"point {i}: ({x!r}, {v!r}, {a!r})")
-        t_ns = t0 + stamp_ns(p.time_from_start)
-        if out and t_ns <= out[-1][0]:
-            raise BadInput("points not in time order",
-                           f"point {i} at {t_ns} ns <= point {i - 1} at {out[-1][0]} ns")
-        out.append((t_ns, x, v, a))
-    return out
+    n = len(names)
+    i = _joint_index(names, joint)
+    points = []
+    for k, p in enumerate(msg.points):
+        pos, vel, acc = p.positions, p.velocities, p.accelerations
+        if len(pos) != n:
+            raise BadInput("positions must hold one value per joint",
+                           f"point {k}: {len(pos)} values for {n} joints")
+        for field, seq in (("velocities", vel), ("accelerations", acc)):
+            if len(seq) not in (0, n):
+                raise BadInput(f"{field} must be empty or one per joint",
+                               f"point {k}: {len(seq)} values for {n} joints")
+        for seq in (pos, vel, acc):
+            for val in seq:
+                if not math.isfinite(val):
+                    raise BadInput("non-finite setpoint",
+                                   f"point {k}: {list(pos)}, {list(vel)}, {list(acc)}")
+        points.append(Point(stamp_ns(p.time_from_start), float(pos[i]),
+                            float(vel[i]) if len(vel) else None,
+                            float(acc[i]) if len(acc) else None))
+    try:
+        return JointTrajectory(stamp_ns(msg.header.stamp), points)
+    except Refused as exc:
+        raise BadInput(exc.reason, exc.detail) from None
+
+
+def parse_setpoints(msg, joint: str | None) -> list:
+    """``[(t_ns, x_d, x_d_dot, x_d_ddot), ...]`` of a ``setpoint`` message, one per point:
+    :func:`parse_trajectory`'s rules, point ``i`` at ``header.stamp +
+    points[i].time_from_start`` (the stamp as it is: 0 is not resolved to a time here),
+    velocities and accelerations not given as 0."""
+    traj = parse_trajectory(msg, joint)
+    t0 = traj.start_ns
+    return [(t0 + p.t_ns, p.x, 0.0 if p.v is None else p.v, 0.0 if p.a is None else p.a)
+            for p in traj.points]

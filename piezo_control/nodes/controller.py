@@ -10,34 +10,38 @@ converts messages, owns the parameters (``schemas.CONTROLLER``), the timing and 
 rules; no control mathematics lives here.
 
 Timing. The law runs on each ``position`` message (no timer: chained timers add latency), at the
-measurement's stamp ``t_k``, with the reference *for that stamp*:
+measurement's stamp ``t_k``, with the reference *for that stamp*: every ``setpoint`` message is
+decoded for this node's joint (``interfaces.messages.parse_trajectory``: other joints are
+ignored) and given to a :class:`piezo_control.core.joint_trajectory.Reference`, which applies
+joint_trajectory_controller's rules (stamp 0 = start now, a future stamp holds the reference in
+force until then, the first segment starts from the reference in force, linear / cubic /
+quintic by what the points carry, points in the past dropped, the last point held; the README
+tables them). The reference is ``Reference.sample(t_k)``; no trajectory mathematics lives here.
 
-* lockstep / sim time (``use_sim_time: true``): the setpoint whose stamp equals ``t_k``.
-  Setpoints are buffered by stamp; a position that arrives before its setpoint is kept pending
-  and computed when the setpoint arrives, so the arrival order of the two topics cannot change
-  the result. Exactly one ``voltage`` is published per accepted ``position`` (the plant pairs
-  them by count); a copy of the last answered sample (the plant sends sample 0 again when its
-  answer did not come) is answered again with the same voltage, without a new update. If the
-  matching setpoint never comes (a bag without it), the pending sample is computed as in real
-  time as soon as a later setpoint or position shows it will not. Every point of a message
-  counts (point ``i`` is for ``header.stamp + time_from_start``), so a trajectory publisher may
-  send its points ahead of the clock (``lead_samples``) and several in one message
-  (``points_per_message``); the reader keeps :data:`SETPOINT_READER_DEPTH` messages.
-  ``clock_from_position``: the node clock follows the stamps of the accepted samples instead
-  of ``/clock`` (see the parameter).
-* real time: the newest setpoint point with time <= ``t_k`` (of all the points received; a
-  message whose first point is earlier than the last one held is refused, one at the same
-  time replaces it), extrapolated to ``t_k`` with its velocity and acceleration
-  (``x + v dt + a dt^2/2``) over at most two sample periods; an older one is held (its
-  position, zero velocity and acceleration). Older than ``setpoint_timeout``: the same hold,
-  reported as WARN. Before the first setpoint the safe voltage is published and the law
-  is not run.
+"Now" (for points in the past) is the last sample's stamp, the time base of the reference.
 
-Safety (issue 5). Bad ``position`` (non-finite, empty, several joints, another or no joint name)
-and bad ``setpoint`` messages (non-finite, no point, no position, joint mismatch, points not
-in time order; missing
-velocities/accelerations are taken as 0) are ignored, counted and warned about at most once a
-second per reason; a measurement stamp that repeats or goes back is ignored and counted (the law
+* lockstep / sim time (``use_sim_time: true``): a position
+  waits (kept pending, computed when the setpoint comes, so the arrival order of the two topics
+  cannot change the result) while no trajectory has come, and, for a stream of per-sample
+  stamped points (points one sample apart, or a point with ``time_from_start`` 0), while its
+  stamp is after the last point. Exactly one ``voltage`` is published per accepted
+  ``position`` (the plant pairs them by count); a copy of the last answered sample (the plant
+  sends sample 0 again when its answer did not come) is answered again with the same voltage,
+  without a new update. A pending sample is computed with the reference in force when a later
+  position shows its point will not come. ``clock_from_position``: the node clock follows the
+  stamps of the accepted samples instead of ``/clock`` (see the parameter).
+* real time: before the first trajectory the safe voltage is published and the law is not run.
+  With no reference in force a trajectory starts from the measured position at rest. After the
+  last point: "at goal" (OK). A last point with a velocity or an acceleration older than
+  ``setpoint_timeout`` is a stream stopped mid-motion: its position is held with zero velocity
+  and acceleration, reported as WARN.
+
+Safety. Bad ``position`` (non-finite, empty, names and positions of different lengths, its
+joint not among the names) and bad ``setpoint`` messages (non-finite, no point, arrays whose
+lengths do not match ``joint_names``, its joint missing, points not in time order, wholly in
+the past) are refused whole, counted and warned about at most once a second per reason; the
+reference in force stays. When most positions of a diagnostics period are refused,
+``/diagnostics`` is WARN with the reason; a measurement stamp that repeats or goes back is ignored and counted (the law
 never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
 overflow), or any arithmetic error, is counted and the last output is published again. No
 ``position`` for ``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state --
@@ -65,7 +69,6 @@ from __future__ import annotations
 
 import copy
 from array import array
-from collections import deque
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -73,8 +76,10 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from piezo_control.core.joint_trajectory import (AT_GOAL, MOVING, NONE, WAITING, Reference,
+                                                 Refused)
 from piezo_control.core.law import RobustAdaptiveController, check_stability
-from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.interfaces.messages import BadInput, parse_position, parse_trajectory
 from piezo_control.core.params import ParamError
 from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, RateMeter, Rejects,
                                        SchemaParameters, SimClockFeed, guarded, loop_qos,
@@ -82,12 +87,10 @@ from piezo_control.ros.support import (ERROR, OK, WARN, Diagnostics, RateMeter, 
 from piezo_control.core.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
                                    TRAJECTORY, controller_gains_from, make_controller)
 from piezo_control.core.timebase import period_ns, seconds, to_ns
-from piezo_control.core.trajectory import reference_at
 
 NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
-SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
 # sync mode: room for two of the largest bursts of a publisher that sends each point of its
 # window (lead_samples + 1, and the same again on a repeated tick) as a message of its own
 SETPOINT_READER_DEPTH = 2 * (int(TRAJECTORY.by_name["lead_samples"].high) + 1)
@@ -130,7 +133,6 @@ class ControllerNode(Node):
         v = self.params.values
         self.joint = v["joint_name"]
         self.period_ns = period_ns(v["fs"])
-        self.horizon_ns = 2 * self.period_ns
         self._setpoint_timeout_ns = to_ns(v["setpoint_timeout"])   # read per sample
         self.ctrl = make_controller(v)
         self.is_law = isinstance(self.ctrl, RobustAdaptiveController)
@@ -143,10 +145,13 @@ class ControllerNode(Node):
         # input state
         self._last_t_ns = None          # stamp of the last sample answered
         self._pending = None            # sync mode: (t_ns, x, stamp msg) waiting for its setpoint
-        # sync mode: stamp -> setpoint, oldest first (a dict keeps the order stamps came in;
-        # a stamp sent again keeps its place)
-        self._sp_buf: dict = {}
-        self._sp_recent: deque = deque(maxlen=SETPOINT_BUFFER)   # real time: by stamp
+        self.ref = Reference()          # the reference in force (joint_trajectory_controller's rules)
+        self._stream = False            # sync mode: the last trajectory is a per-sample stream
+        self._last_x = None             # the last measured position (a first trajectory's start)
+        self._status = NONE             # of the last sample's reference
+        self._period_good = 0           # positions taken / refused since the last diagnostics
+        self._period_bad = 0
+        self._period_reason = ""
         self._last_rx_ns = None         # node-clock time of the last good position
         self._user_enabled = True
         self._safe_state = False
@@ -175,9 +180,9 @@ class ControllerNode(Node):
         self._smsg = JointState()
         self._smsg.name = list(self.ctrl.TERM_NAMES) + list(STATE_EXTRA)
         self.create_subscription(JointState, "position", guarded(self, self._on_position), qos)
-        # sync mode: points sent ahead of the clock arrive in bursts; none may be dropped
-        sp_qos = loop_qos(v["qos_reliability"], max(v["qos_depth"], SETPOINT_READER_DEPTH)) \
-            if self.sync else qos
+        # points sent ahead of the clock arrive in bursts, a planner's trajectory in one
+        # message: none may be dropped
+        sp_qos = loop_qos(v["qos_reliability"], max(v["qos_depth"], SETPOINT_READER_DEPTH))
         self.create_subscription(JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
                                  sp_qos)
         # clock_from_position: the samples' stamps are the time; rclpy's /clock reader goes
@@ -187,7 +192,7 @@ class ControllerNode(Node):
         self._watchdog = None
         self._make_watchdog(v["sensor_timeout"])
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
-        mode = "sim time (stamp-matched setpoints)" if self.sync else "real time"
+        mode = "sim time" if self.sync else "real time"
         self.get_logger().info(f"ready: joint '{self.joint}', {mode}, "
                                f"QoS {v['qos_reliability']} depth {v['qos_depth']}")
 
@@ -253,7 +258,7 @@ class ControllerNode(Node):
         try:
             t_ns, x = parse_position(msg, self.joint)
         except BadInput as exc:
-            self.bad_position(exc.reason, exc.detail)
+            self._refuse_position(exc.reason, exc.detail)
             return
         pend = self._pending
         if pend is not None:
@@ -271,92 +276,89 @@ class ControllerNode(Node):
                 self._vmsg.data = self._last_answer
                 self.pub_voltage.publish(self._vmsg)
                 return
-            self.bad_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
+            self._refuse_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
             return
+        self._period_good += 1
+        self._last_x = x
         self._sim_clock.set(t_ns)
         # fed from the samples, the node clock is t_ns now: no clock read per sample
         self._last_rx_ns = (t_ns if self._sim_clock.active
                             else self.get_clock().now().nanoseconds)
         if self._safe_state:
             self._leave_safe_state()
-        if self.sync:
-            sp = self._sp_buf.get(t_ns)
-            if sp is None:
-                self._pending = (t_ns, x, msg.header.stamp)
-                return
-            self._compute(t_ns, x, msg.header.stamp, (sp[1], sp[2], sp[3]))
+        if self.sync and self._must_wait(t_ns):
+            self._pending = (t_ns, x, msg.header.stamp)
             return
-        ref = self._reference_realtime(t_ns)
-        if ref is None:
-            self.no_setpoint += 1
-            self._publish_safe()
-            self._last_t_ns = t_ns
-            return
-        self._compute(t_ns, x, msg.header.stamp, ref)
+        self._compute_at(t_ns, x, msg.header.stamp)
+
+    def _refuse_position(self, reason: str, detail: str) -> None:
+        self._period_bad += 1
+        self._period_reason = reason
+        self.bad_position(reason, detail)
+
+    def _must_wait(self, t_ns: int) -> bool:
+        """Sync mode: the sample's reference may still come (see the module docstring)."""
+        ref = self.ref
+        if ref.empty:
+            return True
+        return self._stream and ref.last_point_ns is not None and t_ns > ref.last_point_ns
+
+    def _now_ns(self) -> int:
+        """"Now" for a trajectory: the last sample's stamp, in the time base the reference is
+        evaluated in (simulated time in lockstep, the stage's clock in real time)."""
+        return 0 if self._last_t_ns is None else self._last_t_ns
 
     def _on_setpoint(self, msg) -> None:
         try:
-            points = parse_setpoints(msg, self.joint)
-        except BadInput as exc:
+            traj = parse_trajectory(msg, self.joint)
+            current = None if self._last_x is None else (self._last_x, 0.0, 0.0)
+            self.ref.accept(traj, self._now_ns(), current)
+        except Refused as exc:           # BadInput too: refused whole, the reference stays
             self.bad_setpoint(exc.reason, exc.detail)
             return
+        pts = traj.points
+        gap = self.ref.last_gap_ns
+        self._stream = (gap == self.period_ns) if gap is not None else (
+            len(pts) == 1 and pts[0].t_ns == 0)
         self._waiting_setpoint = False
-        if self.sync:
-            buf = self._sp_buf
-            for sp in points:
-                buf[sp[0]] = sp
-            while len(buf) > SETPOINT_BUFFER:      # the oldest go first
-                del buf[next(iter(buf))]
-            pend = self._pending
-            if pend is not None:
-                sp = buf.get(pend[0])
-                if sp is not None:
-                    self._pending = None
-                    self._compute(pend[0], pend[1], pend[2], (sp[1], sp[2], sp[3]))
-                elif points[-1][0] > pend[0]:
-                    self._compute_pending_fallback()
-            return
-        recent = self._sp_recent
-        first = points[0][0]
-        if recent and first <= recent[-1][0]:
-            if first != recent[-1][0]:
-                self.bad_setpoint("stamp not increasing", f"{first} ns <= {recent[-1][0]} ns")
-                return
-            recent.pop()                     # the same instant again: the newer one counts
-        recent.extend(points)
+        pend = self._pending
+        if self.sync and pend is not None and not self._must_wait(pend[0]):
+            self._pending = None
+            self._compute_at(pend[0], pend[1], pend[2])
 
-    def _reference_realtime(self, t_ns: int):
-        recent = self._sp_recent
-        if not recent:
-            return None
-        while len(recent) > 1 and recent[1][0] <= t_ns:   # the newest at or before t_k stays
-            recent.popleft()
-        best = recent[0]
-        stale = t_ns - best[0] > self._setpoint_timeout_ns
-        if stale:
-            self.stale_samples += 1
-            if not self._setpoint_stale:
-                self.get_logger().warning(
-                    f"no setpoint for more than {self.params['setpoint_timeout']:g} s: holding "
-                    f"x_d = {best[1]:.6g} m with zero velocity and acceleration")
-        self._setpoint_stale = stale
-        return reference_at(best, t_ns, self.horizon_ns)
-
-    def _compute_pending_fallback(self) -> None:
-        """Sync mode: the pending sample's own setpoint did not come; use the nearest one."""
-        pend, self._pending = self._pending, None
-        t_ns = pend[0]
-        buf = self._sp_buf
-        best = next((buf[t] for t in reversed(buf) if t <= t_ns), None)
-        if best is None and buf:
-            best = buf[next(iter(buf))]
-        self.unmatched += 1
-        if best is None:
+    def _compute_at(self, t_ns: int, x: float, stamp) -> None:
+        """The law at ``t_ns`` with the reference in force then (safe voltage before any)."""
+        x_d, x_d_dot, x_d_ddot, status = self.ref.sample(t_ns)
+        if status is AT_GOAL and t_ns == self.ref.last_point_ns:
+            status = MOVING            # on its last point (a stream of points): following it
+        self._status = status
+        if status is NONE:
             self.no_setpoint += 1
             self._publish_safe()
             self._last_t_ns = t_ns
             return
-        self._compute(t_ns, pend[1], pend[2], reference_at(best, t_ns, self.horizon_ns))
+        if status is AT_GOAL and not self.sync:
+            stale = ((x_d_dot != 0.0 or x_d_ddot != 0.0)
+                     and t_ns - self.ref.last_point_ns > self._setpoint_timeout_ns)
+            if stale:
+                self.stale_samples += 1
+                if not self._setpoint_stale:
+                    self.get_logger().warning(
+                        f"no setpoint for more than {self.params['setpoint_timeout']:g} s in the "
+                        f"middle of a motion: holding x_d = {x_d:.6g} m with zero velocity and "
+                        "acceleration")
+                x_d_dot = x_d_ddot = 0.0
+            self._setpoint_stale = stale
+        else:
+            self._setpoint_stale = False
+        self._compute(t_ns, x, stamp, (x_d, x_d_dot, x_d_ddot))
+
+    def _compute_pending_fallback(self) -> None:
+        """Sync mode: the pending sample's own setpoint did not come; use the reference in
+        force."""
+        pend, self._pending = self._pending, None
+        self.unmatched += 1
+        self._compute_at(pend[0], pend[1], pend[2])
 
     # -- the law --------------------------------------------------------------------------------
     def _compute(self, t_ns: int, x: float, stamp, ref: tuple) -> None:
@@ -370,10 +372,6 @@ class ControllerNode(Node):
                                         f"holding {self.ctrl.last_output:g} V: {exc}")
             v = self.ctrl.last_output
         self._last_t_ns = t_ns
-        if self.sync:   # setpoints for this stamp and before are used up
-            buf = self._sp_buf
-            while buf and (t := next(iter(buf))) <= t_ns:
-                del buf[t]
         self._vmsg.data = v
         self._last_answer = v
         self.pub_voltage.publish(self._vmsg)
@@ -442,8 +440,13 @@ class ControllerNode(Node):
     # -- diagnostics ----------------------------------------------------------------------------
     def _report(self):
         rate = self._rate.rate()
+        good, bad, self._period_good, self._period_bad = (self._period_good, self._period_bad,
+                                                          0, 0)
         if self._safe_state:
             level, message = ERROR, "safe state: no position samples"
+        elif bad > good:      # never OK while blind
+            level, message = WARN, (f"most position samples refused ({bad} of {bad + good}): "
+                                    f"{self._period_reason}")
         elif not self._user_enabled:
             level, message = WARN, "disabled: publishing the safe voltage"
         elif self._setpoint_stale:
@@ -452,6 +455,10 @@ class ControllerNode(Node):
             level, message = OK, "waiting for position samples"
         elif self._waiting_setpoint:
             level, message = WARN, "no setpoint received yet"
+        elif self._status is AT_GOAL:
+            level, message = OK, "at goal"
+        elif self._status is WAITING:
+            level, message = OK, "waiting for the trajectory's start"
         else:
             level, message = OK, "running"
         if self.is_law:
@@ -471,6 +478,7 @@ class ControllerNode(Node):
             ("repeated_samples", self.duplicates),
             ("stale_setpoint_samples", self.stale_samples),
             ("no_setpoint_samples", self.no_setpoint), ("callback_errors", self.callback_errors),
+            ("trajectories", self.ref.accepted), ("reference", self._status),
             state,
             ("max_interval_s", self._rate.max_interval), ("late_samples", self._rate.late),
         ]
