@@ -31,6 +31,7 @@ READY = "ready"                  # the recorder's subscriptions exist, std_msgs/
 RESET = "reset"                  # std_srvs/Trigger (controller, plant)
 ENABLE = "enable"                # std_srvs/SetBool (controller)
 RESTART = "restart"              # std_srvs/Trigger (trajectory)
+ORIGIN = "origin"                # the trajectory's time origin, builtin_interfaces/Time, latched
 
 
 def private(name: str) -> str:

@@ -1,51 +1,56 @@
-"""``trajectory_publisher``: streams the quintic trajectory's setpoints, a point per sample.
+"""``trajectory_publisher``: sends the quintic trajectory as a planner does, as its knots.
 
     ros2 run piezo_control trajectory_publisher --ros-args --params-file config/paper.yaml
     python -m piezo_control.nodes.trajectory --ros-args --params-file config/paper.yaml
 
-Publishes ``setpoint`` (trajectory_msgs/JointTrajectory; each point's ``positions``,
-``velocities``, ``accelerations`` = x_d, x_d_dot, x_d_ddot, for the time ``header.stamp +
-time_from_start``: one point with ``time_from_start`` 0 in real time, several in lockstep when
-they are sent ahead) and ``/diagnostics``. The values come from
-:meth:`piezo_control.core.trajectory.Trajectory.sample`; no trajectory mathematics lives here.
+Publishes ``setpoint`` (trajectory_msgs/JointTrajectory), ``~/origin``
+(builtin_interfaces/Time, reliable, transient-local, depth 1: the time origin of the trajectory
+in force, at start and after every ``~/restart``) and ``/diagnostics``. The values come from
+:class:`piezo_control.core.trajectory.Trajectory` (``knots_of``: its piece ends with position,
+velocity and acceleration); no trajectory mathematics lives here.
 
-* Real time (``use_sim_time: false``): a timer at ``fs`` publishes ``sample(now - origin)``
-  stamped ``now``; ``origin`` is the node's start (or the last ``~/restart``).
+* Real time (``use_sim_time: false``): the knots, stamped with the trajectory's start (the
+  origin: when the first subscriber is there, or the last ``~/restart``), a handful of points
+  per message; a controller with joint_trajectory_controller's rules interpolates them with the
+  trajectory's own quintics. The whole run is one message when it has at most
+  :data:`MAX_POINTS` points, else blocks of cycles, each stamped with its own start and sent
+  one block ahead. No message per sample.
 * Lockstep (``use_sim_time: true``): on each ``/clock`` message (its own reliable subscription,
   not the time source's best-effort one, which is detached: this one sets the node clock) the
-  point for that time is published, stamped with it;
-  ``origin`` is 0 so the point for ``t_k`` is ``sample(seconds(t_k))``, bit for bit the value the
-  in-process loop uses. With ``lead_samples = L`` > 0 the points for ``t_k + T .. t_k + L T``
-  (``T = 1/fs``) are out too: on the first tick all of them, then on ticks of the ``T`` grid
-  the new ones, ``points_per_message = N`` at a time in one message (every ``N`` ticks; N = 1:
-  the one point ``t_k + L T`` on each tick). The controller then holds sample ``k``'s setpoint
-  before the sample comes, the step is only the plant-controller round trip, and with ``N``
-  > 1 the controller takes a setpoint message only every ``N`` samples (BENCHMARKS.md, "What
-  that buys"). A tick off that grid, repeated (the plant's resent sample 0: a late reader may
-  have missed the points) or going back publishes its own point and the next ``L`` again, in
-  one message (``timebase.lead_stamps``). The last points of a run (``L`` to ``L - N + 1``,
-  ``timebase.lead_points_out``) are for samples that never come.
+  point for that time is published, stamped with it -- the dense stamped points that are one
+  case of the same rules, evaluated at the sample's stamp, bit for bit the value of the
+  in-process loop (``Trajectory.sample``). With ``lead_samples = L`` > 0 the points for ``t_k
+  + T .. t_k + L T`` (``T = 1/fs``) are out too, ``points_per_message = N`` at a time
+  (``timebase.lead_stamps``); a tick off that grid, repeated or going back publishes its own
+  point and the next ``L`` again.
 * ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time (lockstep
-  with a lead: from the first point not yet published; those already out stay).
+  with a lead: from the first point not yet published); the new message replaces the rest of
+  the old one from the new origin on.
 * Parameter changes are validated like every node's; a new trajectory takes effect at the next
   ``~/restart`` (switching in the middle of a move would make the setpoint jump).
 """
 
 from __future__ import annotations
 
+from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezo_control.ros.support import (OK, WARN, Diagnostics, RateMeter, SchemaParameters,
-                                       SimClockFeed, guarded, loop_qos, main as run_main,
-                                       steady_clock)
+from piezo_control.core.joint_trajectory import knots_of
 from piezo_control.core.schemas import TRAJECTORY, TRAJECTORY_NAMES
-from piezo_control.core.timebase import lead_stamps, period_ns, seconds, set_stamp, stamp_ns
+from piezo_control.core.timebase import (lead_stamps, period_ns, seconds, set_stamp, stamp_ns,
+                                         to_ns)
+from piezo_control.interfaces import names
+from piezo_control.ros.support import (OK, Diagnostics, RateMeter, SchemaParameters,
+                                       SimClockFeed, guarded, latched_qos, loop_qos,
+                                       main as run_main, steady_clock)
 
 NODE_NAME = "trajectory_publisher"
+MAX_POINTS = 1000        # real time: points in one message (the whole run, or a block of cycles)
+POLL_S = 0.02            # real time: how often the next block and the first subscriber are seen
 
 
 class TrajectoryNode(Node):
@@ -67,35 +72,42 @@ class TrajectoryNode(Node):
         self.lead = v["lead_samples"]
         self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
+        self._blocks = None            # real time: [(start from origin ns, points)], to send
+        self._sent_start = 0           # ... the start of the last one sent
+        self._waiting_subscriber = not self.sync
 
         self.pub = self.create_publisher(
-            JointTrajectory, "setpoint",
+            JointTrajectory, names.SETPOINT,
             loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync,
                      samples_per_message=self.batch))
-        self._msg = JointTrajectory()          # one point (real time, and single points)
+        self.pub_origin = self.create_publisher(Time, names.private(names.ORIGIN), latched_qos())
+        self._msg = JointTrajectory()          # one point (lockstep, single points)
         self._msg.joint_names = [self.joint]
         self._point = JointTrajectoryPoint()
         self._msg.points = [self._point]
-        self._batch_msg = JointTrajectory()    # several points sent ahead (lockstep)
+        self._batch_msg = JointTrajectory()    # several points in one message
         self._batch_msg.joint_names = [self.joint]
         if self.sync:
             self.origin_ns = 0
             clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                                    reliability=ReliabilityPolicy.RELIABLE,
                                    durability=DurabilityPolicy.VOLATILE)
-            self.create_subscription(Clock, "/clock", guarded(self, self._on_clock), clock_qos)
+            self.create_subscription(Clock, names.CLOCK, guarded(self, self._on_clock),
+                                     clock_qos)
             # this subscription moves the node clock too: rclpy's time source would take every
             # /clock a second time (best effort, another callback per step)
             self._sim_clock = SimClockFeed(self)
             self._timer = None
+            self._publish_origin()
         else:
-            self.origin_ns = self.get_clock().now().nanoseconds
+            self.origin_ns = None      # set when the first subscriber is there
             # steady timer: ticks even if a user sets use_sim_time later; stamps use the clock
-            self._timer = self.create_timer(seconds(self.period_ns), guarded(self, self._on_tick),
+            self._timer = self.create_timer(POLL_S, guarded(self, self._on_poll),
                                             clock=steady_clock())
-        self.create_service(Trigger, "~/restart", guarded(self, self._srv_restart))
+        self.create_service(Trigger, names.private(names.RESTART),
+                            guarded(self, self._srv_restart))
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
-        mode = "on /clock" if self.sync else f"{v['fs']:g} Hz timer"
+        mode = "on /clock" if self.sync else "knots"
         self.get_logger().info(
             f"ready: joint '{self.joint}', {self.traj.duration:g} s trajectory, {mode}")
 
@@ -104,6 +116,67 @@ class TrajectoryNode(Node):
             self._next_traj = TRAJECTORY.build(values)
             self.get_logger().info("new trajectory accepted: it takes effect at ~/restart")
 
+    def _publish_origin(self) -> None:
+        t = Time()
+        set_stamp(t, self.origin_ns)
+        self.pub_origin.publish(t)
+
+    # -- real time: the knots -------------------------------------------------------------------
+    def _plan_blocks(self) -> list:
+        """The messages of the run: ``[(start from origin, points from that start)]``, the whole
+        run in one if it has at most MAX_POINTS knots, else blocks of whole cycles."""
+        tr = self.traj
+        per_cycle = len(knots_of(tr, range(1))) - 1 or 1
+        n = max(1, min(tr.cycles, (MAX_POINTS - 1) // per_cycle))
+        blocks = []
+        for c0 in range(0, tr.cycles, n):
+            pts = knots_of(tr, range(c0, min(tr.cycles, c0 + n)))
+            t0 = pts[0].t_ns
+            blocks.append((t0, [p._replace(t_ns=p.t_ns - t0) for p in pts]))
+        return blocks
+
+    def _start_knots(self, now_ns: int) -> None:
+        self.origin_ns = now_ns
+        self._blocks = self._plan_blocks()
+        self._publish_origin()
+        self._send_due(now_ns, first=True)
+
+    def _send_due(self, now_ns: int, first: bool = False) -> None:
+        """Send the first block, and each next one once the one before it has started."""
+        t0 = self.origin_ns + to_ns(self.traj.start_time)
+        blocks = self._blocks
+        while blocks and (first or now_ns >= t0 + self._sent_start):
+            start, points = blocks.pop(0)
+            self._sent_start = start
+            self._send_knots(t0 + start, points)
+            first = False
+
+    def _send_knots(self, stamp_ns_: int, points) -> None:
+        m = self._batch_msg
+        set_stamp(m.header.stamp, stamp_ns_)
+        msg_points = []
+        for p in points:
+            q = JointTrajectoryPoint()
+            q.positions = [p.x]
+            q.velocities = [p.v]
+            q.accelerations = [p.a]
+            set_stamp(q.time_from_start, p.t_ns)
+            msg_points.append(q)
+        m.points = msg_points
+        self._send(m, len(msg_points))
+
+    def _on_poll(self) -> None:
+        now = self.get_clock().now().nanoseconds
+        if self._waiting_subscriber:
+            if self.pub.get_subscription_count() == 0:
+                return
+            self._waiting_subscriber = False
+            self._start_knots(now)
+            return
+        if self._blocks:
+            self._send_due(now)
+
+    # -- lockstep: the dense stamped points -----------------------------------------------------
     def _fill(self, p, t_ns: int) -> None:
         """Point ``p`` = the trajectory at ``t_ns`` (trajectory time ``t_ns - origin``)."""
         x, v, a = self.traj.sample(seconds(t_ns - self.origin_ns))
@@ -147,19 +220,20 @@ class TrajectoryNode(Node):
         if stamps:
             self.publish_points(stamps)
 
-    def _on_tick(self) -> None:
-        self.publish_at(self.get_clock().now().nanoseconds)
-
     def _srv_restart(self, request, response):
         if self._next_traj is not None:
             self.traj, self._next_traj = self._next_traj, None
         if self.sync:   # points already out for later ticks stay: start after them
             now = 0 if self._next_ns is None else self._next_ns - self.period_ns
+            self.origin_ns = now
+            self._publish_origin()
         else:
             now = self.get_clock().now().nanoseconds
-        self.origin_ns = now
+            self._waiting_subscriber = False
+            self._start_knots(now)
         response.success = True
-        response.message = f"restarted at t = {seconds(now):.9f} s ({self.traj.duration:g} s)"
+        response.message = (f"restarted at t = {seconds(self.origin_ns):.9f} s "
+                            f"({self.traj.duration:g} s)")
         self.get_logger().info(response.message)
         return response
 
@@ -167,7 +241,10 @@ class TrajectoryNode(Node):
         rate = self._rate.rate()
         level, message = OK, "publishing"
         if self.published == 0:
-            level, message = (OK, "waiting for /clock") if self.sync else (WARN, "not publishing")
+            level, message = ((OK, "waiting for /clock") if self.sync
+                              else (OK, "waiting for a subscriber"))
+        elif not self.sync and not self._blocks:
+            message = "trajectory sent"
         return level, message, [
             ("rate_hz", rate), ("published", self.published),
             ("max_interval_s", self._rate.max_interval), ("late_ticks", self._rate.late),
