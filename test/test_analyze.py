@@ -215,12 +215,12 @@ def test_messages_the_controller_ignores_are_ignored_and_noted(tmp_path):
     assert any("2 position/setpoint messages ignored" in n for n in data.notes), data.notes
 
 
-def test_real_time_stamps_take_the_latest_setpoint_extrapolated(tmp_path):
+def test_real_time_stamps_take_the_setpoints_interpolated_as_the_controller_does(tmp_path):
     # Setpoints at 0 and 0.4 ms; samples at 0.1, 0.5 and 0.9 ms (another clock, real time).
-    # Horizon = 2 sample periods = 0.8 ms. Constant-acceleration extrapolation (reference_at):
-    #   0.1 ms from sp0 (x=1 um, v=1 mm/s, a=0):   x_d = 1 um + 1e-4 s * 1e-3 m/s = 1.1 um
-    #   0.5 ms from sp1 (x=2 um, v=0, a=10 m/s^2): x_d = 2 um + 0.5 * 10 * (1e-4)^2 = 2.05 um
-    #   0.9 ms from sp1 is 0.5 ms away (< 0.8 ms): x_d = 2 um + 0.5 * 10 * (5e-4)^2 = 3.25 um
+    # joint_trajectory_controller's rules: a quintic between the two points (both carry v, a):
+    #   T = 4e-4 s, h = 1 um: c3 = 131250, c4 = -5.234375e8, c5 = 5.46875e11, so at 0.1 ms
+    #   x_d = 1 um + 1e-3 * 1e-4 + c3 1e-12 + c4 1e-16 + c5 1e-20 = 1.184375 um;
+    #   after the last point it is held: 2 um at 0.5 and 0.9 ms
     with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
         cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
         cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
@@ -231,7 +231,7 @@ def test_real_time_stamps_take_the_latest_setpoint_extrapolated(tmp_path):
     data = analyze.load_bag(str(tmp_path / "b"))
     assert data.t_ns.tolist() == [100_000, 500_000, 900_000]
     assert data.t.tolist() == pytest.approx([0.0, 4e-4, 8e-4], abs=1e-15)  # from the 1st sample
-    assert data.x_d.tolist() == pytest.approx([1.1e-6, 2.05e-6, 3.25e-6], abs=1e-15)
+    assert data.x_d.tolist() == pytest.approx([1.184375e-6, 2e-6, 2e-6], abs=1e-15)
     assert any("real time" in n for n in data.notes)
 
 

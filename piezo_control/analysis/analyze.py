@@ -33,7 +33,6 @@ bag or no sample to analyse (one line on stderr, no traceback).
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import math
 import os
@@ -336,25 +335,16 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
     inside = [k for k in source if sp_stamps[0] <= k <= sp_stamps[-1]]
     if exact and len(exact) == len(inside):
         return exact, np.array([setpoint[k] for k in exact], dtype=float)
-    try:
-        from piezo_control.core.trajectory import reference_at  # the controller's own rule
-    except ImportError as exc:  # no rclpy here
-        raise AnalysisError("setpoint stamps differ from the sample stamps (a real-time bag): "
-                            f"evaluating them needs piezo_control.nodes.controller ({exc})"
-                            ) from None
+    from piezo_control.core.joint_trajectory import reference_of_points
 
     stamps = sorted(k for k in source if k >= sp_stamps[0])
     if len(stamps) < 2:
         return [], np.empty((0, 3))
-    horizon = 2 * int(np.median(np.diff(np.array(stamps, dtype=np.int64))))
-    refs = []
-    for k in stamps:
-        i = bisect.bisect_right(sp_stamps, k) - 1
-        s0 = sp_stamps[i]
-        refs.append(reference_at((s0, *setpoint[s0]), k, horizon))
-    notes.append(f"setpoint stamps differ from the sample stamps (real time): the reference at "
-                 f"each sample is the latest setpoint extrapolated as the controller does "
-                 f"(horizon {horizon * 1e-6:g} ms)")
+    ref = reference_of_points((k, *setpoint[k]) for k in sp_stamps)
+    refs = [ref.sample(k)[:3] for k in stamps]
+    notes.append("setpoint stamps differ from the sample stamps (real time, or a planner's "
+                 "knots): the reference at each sample interpolates the points with "
+                 "joint_trajectory_controller's rules, as the controller does")
     return stamps, np.array(refs, dtype=float)
 
 

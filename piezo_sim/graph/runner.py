@@ -37,7 +37,6 @@ Exit code: 0 when the run completed and every node exited 0, 1 otherwise, 2 for 
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import math
 import os
@@ -58,7 +57,7 @@ from piezo_control.core.metrics import format_table, tracking_metrics
 from piezo_control.core.params import ParamError
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
 from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
-from piezo_control.core.timebase import lead_points_out, period_ns, seconds, stamp_ns
+from piezo_control.core.timebase import lead_points_out, seconds, stamp_ns
 from piezo_sim.core.loop import Config
 from piezo_sim.core.schema import PLANT
 
@@ -413,19 +412,17 @@ def _lockstep_result(c: _Collector, axis: Axis, cfg: Config, steps: int) -> Axis
 
 
 def _realtime_result(c: _Collector, axis: Axis, cfg: Config) -> AxisResult:
-    from piezo_control.core.trajectory import reference_at
+    from piezo_control.core.joint_trajectory import reference_of_points
     if not c.truth or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
-    horizon = 2 * period_ns(cfg.stage.fs)
-    sps = sorted((k,) + v for k, v in c.setpoint.items())
-    sp_t = [s[0] for s in sps]
+    sps = sorted((k,) + v for k, v in c.setpoint.items() if k >= c.restart_ns)
+    ref = reference_of_points(sps)     # the knots (or points) as the controller follows them
     pos = c.position
     rows = []
     for k, row in c.truth:
-        i = bisect.bisect_right(sp_t, k) - 1
-        if i < 0 or k < c.restart_ns or sps[i][0] < c.restart_ns:
+        if not sps or k < sps[0][0]:
             continue            # before the (re)start of the trajectory
-        rows.append((k, row, reference_at(sps[i], k, horizon), pos.get(k, math.nan)))
+        rows.append((k, row, ref.sample(k)[:3], pos.get(k, math.nan)))
     names = c.truth_names
     ix, ixd = names.index("x"), names.index("x_dot")
     t_ns = np.array([r[0] for r in rows], dtype=np.int64)
