@@ -42,6 +42,8 @@ setup(
             "piezo_graph = piezo_sim.graph.runner:main",
             "piezo_simulate = piezo_sim.simulate:main",
             "piezo_loop = piezo_sim.nodes.composed:main",
+            "xyz_planner = piezo_control.examples.planner:main",
+            "piezo_xyz = piezo_sim.examples.xyz:main",
         ],
     },
 )

@@ -155,7 +155,8 @@ def test_a_single_point_at_its_own_stamp_is_exact_there():
     # the dense stream of stamped points (one per sample): each is exact at its stamp
     r = Reference()
     for k in range(5):
-        r.accept(JointTrajectory(1000 + k * 400, [(0, float(k), 0.5 * k, 0.25 * k)]), 1000 + k * 400)
+        t = 1000 + k * 400
+        r.accept(JointTrajectory(t, [(0, float(k), 0.5 * k, 0.25 * k)]), t)
         assert r.sample(1000 + k * 400) == (float(k), 0.5 * k, 0.25 * k, AT_GOAL)
 
 

@@ -189,7 +189,7 @@ def _check_needed(topics: Topics, path: str, topic_types: dict) -> None:
                             + "; ".join(missing) + f" (it has: {have})")
 
 
-def load_bag(path: str, namespace: str | None = None) -> BagData:
+def load_bag(path: str, namespace: str | None = None, joint: str | None = None) -> BagData:
     """Read ``path`` and rebuild the per-sample arrays; raise :class:`AnalysisError` if it can't."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -223,7 +223,7 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
             msg = deser(raw, conn.msgtype)
             if role in parsers:
                 try:     # the controller's rules: what it ignored is no sample here either
-                    got = parsers[role](msg, None)
+                    got = parsers[role](msg, joint)    # joint None: the one joint there is
                 except BadInput:
                     ignored += 1
                     continue

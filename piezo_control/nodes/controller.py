@@ -41,8 +41,8 @@ joint not among the names) and bad ``setpoint`` messages (non-finite, no point, 
 lengths do not match ``joint_names``, its joint missing, points not in time order, wholly in
 the past) are refused whole, counted and warned about at most once a second per reason; the
 reference in force stays. When most positions of a diagnostics period are refused,
-``/diagnostics`` is WARN with the reason; a measurement stamp that repeats or goes back is ignored and counted (the law
-never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
+``/diagnostics`` is WARN with the reason. A measurement stamp that repeats or goes back is
+ignored and counted (the law never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
 overflow), or any arithmetic error, is counted and the last output is published again. No
 ``position`` for ``sensor_timeout`` (node clock, i.e. simulated time in lockstep): safe state --
 the safe voltage is published, adaptation frozen, ERROR on ``/diagnostics`` -- left bumplessly
@@ -145,7 +145,7 @@ class ControllerNode(Node):
         # input state
         self._last_t_ns = None          # stamp of the last sample answered
         self._pending = None            # sync mode: (t_ns, x, stamp msg) waiting for its setpoint
-        self.ref = Reference()          # the reference in force (joint_trajectory_controller's rules)
+        self.ref = Reference()          # the reference in force (JTC's rules)
         self._stream = False            # sync mode: the last trajectory is a per-sample stream
         self._last_x = None             # the last measured position (a first trajectory's start)
         self._status = NONE             # of the last sample's reference
