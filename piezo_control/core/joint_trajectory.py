@@ -30,6 +30,7 @@ __all__ = ["Refused", "Point", "JointTrajectory", "Reference", "knots_of",
 NONE, WAITING, MOVING, AT_GOAL = "no trajectory", "waiting for start", "in motion", "at goal"
 
 _INF = float("inf")
+_NO_SAMPLE = (0.0, 0.0, 0.0, NONE)
 
 
 class Refused(ValueError):
@@ -112,12 +113,20 @@ def _evaluate(seg: tuple, t_ns: int) -> tuple:
     """``(x, v, a)`` of segment ``seg`` at ``t_ns`` (clamped to its start)."""
     t0, _, h, k, _ = seg
     if k is not None:
-        return k
+        return k[:3]
     tau = seconds(t_ns - t0) if t_ns > t0 else 0.0
     c0, c1, c2, c3, c4, c5, d1, d2, d3, d4, d5, e2, e3, e4, e5 = h
     return (c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
             d1 + tau * (d2 + tau * (d3 + tau * (d4 + tau * d5))),
             e2 + tau * (e3 + tau * (e4 + tau * e5)))
+
+
+def _segment(t0: int, t1: int, coef: tuple) -> tuple:
+    """A moving segment; one whose coefficients beyond c0 are all 0 (a dwell between equal
+    points at rest) is stored as its constant, the same floats without the Horner steps."""
+    if not any(coef[1:]):
+        return (t0, t1, None, (coef[0], 0.0, 0.0, MOVING), MOVING)
+    return (t0, t1, coef, None, MOVING)
 
 
 def _held(p: Point) -> tuple:
@@ -167,7 +176,7 @@ class Reference:
         ts = max(start_ns, now_ns)                         # the splice: the new start, or now
         segs = [s for s in self._segs if s[0] < ts]        # the reference in force before it
         if not segs and current is not None:
-            segs = [(-_INF, _INF, None, tuple(current), WAITING)]
+            segs = [(-_INF, _INF, None, tuple(current[:3]) + (WAITING,), WAITING)]
         new = []
         t_first, p_first = keep[0]
         if segs:
@@ -176,16 +185,15 @@ class Reference:
             segs[-1] = (last[0], ts) + last[2:]
             if t_first > ts:          # from the reference in force to the first point
                 T = seconds(t_first - ts)
-                new.append((ts, t_first, _coefficients(state[0], state[1], state[2], p_first.x,
-                                                       p_first.v, p_first.a, T), None, MOVING))
+                new.append(_segment(ts, t_first, _coefficients(
+                    state[0], state[1], state[2], p_first.x, p_first.v, p_first.a, T)))
         else:                         # nothing in force: the first point is held until then
-            new.append((-_INF, t_first, None, _held(p_first), WAITING))
+            new.append((-_INF, t_first, None, _held(p_first) + (WAITING,), WAITING))
         for (ta, pa), (tb, pb) in zip(keep[:-1], keep[1:]):
             T = seconds(tb - ta)
-            new.append((ta, tb, _coefficients(pa.x, pa.v, pa.a, pb.x, pb.v, pb.a, T), None,
-                        MOVING))
+            new.append(_segment(ta, tb, _coefficients(pa.x, pa.v, pa.a, pb.x, pb.v, pb.a, T)))
         t_last, p_last = keep[-1]
-        new.append((t_last, _INF, None, _held(p_last), AT_GOAL))
+        new.append((t_last, _INF, None, _held(p_last) + (AT_GOAL,), AT_GOAL))
         segs += new
         segs = [s for s in segs if s[1] > now_ns or s is segs[-1]]   # the past is not sampled
         self._segs = segs
@@ -201,7 +209,10 @@ class Reference:
         if not segs:
             return None
         j = bisect_right(self._starts, t_ns) - 1
-        cur = segs[max(j, 0)]
+        if j < 0:     # before the first segment kept: its start value, not cached
+            first = segs[0]
+            return (t_ns, first[0], None, _evaluate(first, first[0]) + (first[4],), first[4])
+        cur = segs[j]
         self._cur = cur
         return cur
 
@@ -214,19 +225,19 @@ class Reference:
                 self._splice(traj, t_ns, t_ns, current)
             except Refused:            # pragma: no cover - a start at now keeps every point
                 pass
-        t0, t1, h, k, status = self._cur
-        if not (t0 <= t_ns < t1):
+        cur = self._cur
+        if not (cur[0] <= t_ns < cur[1]):
             cur = self._seek(t_ns)
             if cur is None:
-                return 0.0, 0.0, 0.0, NONE
-            t0, t1, h, k, status = cur
+                return _NO_SAMPLE
+        k = cur[3]
         if k is not None:
-            return k[0], k[1], k[2], status
-        tau = seconds(t_ns - t0) if t_ns > t0 else 0.0
-        c0, c1, c2, c3, c4, c5, d1, d2, d3, d4, d5, e2, e3, e4, e5 = h
+            return k
+        tau = (t_ns - cur[0]) * 1e-9           # timebase.seconds, inlined
+        c0, c1, c2, c3, c4, c5, d1, d2, d3, d4, d5, e2, e3, e4, e5 = cur[2]
         return (c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
                 d1 + tau * (d2 + tau * (d3 + tau * (d4 + tau * d5))),
-                e2 + tau * (e3 + tau * (e4 + tau * e5)), status)
+                e2 + tau * (e3 + tau * (e4 + tau * e5)), cur[4])
 
 
 def knots_of(trajectory, cycles=None) -> list:
