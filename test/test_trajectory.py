@@ -674,3 +674,42 @@ def test_every_accepted_rest_to_rest_trajectory_samples_finite(wp, md, s):
         return
     for f in s:
         assert all(math.isfinite(v) for v in t.sample(t.start_time + f * t.duration))
+
+
+# --- the trajectory node in real time: the knots, once, stamped with ~/origin ----------------
+
+def test_the_real_time_node_sends_the_knots_once_stamped_with_its_origin(node_procs, ros_probe,
+                                                                          tmp_path):
+    from builtin_interfaces.msg import Time
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory
+
+    from piezo_control.core.joint_trajectory import knots_of
+
+    node_procs("piezo_control.nodes.trajectory", "--ros-args", "-p", "use_sim_time:=false",
+               name="trajectory")
+    got, origins = [], []
+    ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 10)
+    latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros_probe.node.create_subscription(Time, "/trajectory_publisher/origin", origins.append,
+                                       latched)
+    ros_probe.spin_until(lambda: got and origins, timeout=120.0, what="the knots and the origin")
+    ros_probe.spin_for(1.0)
+    assert len(got) == 1                   # not a message per sample: the whole run, once
+    m = got[0]
+    assert (m.header.stamp.sec, m.header.stamp.nanosec) == (origins[-1].sec,
+                                                            origins[-1].nanosec)
+    want = knots_of(Trajectory.paper())
+    pts = [(p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec,
+            p.positions[0], p.velocities[0], p.accelerations[0]) for p in m.points]
+    assert pts == [tuple(k) for k in want]
+    # ~/restart: the knots again, from a later origin, announced on ~/origin
+    first = origins[-1].sec * 1_000_000_000 + origins[-1].nanosec
+    assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
+    ros_probe.spin_until(lambda: len(got) == 2 and len(origins) >= 2, what="the restart")
+    again = origins[-1].sec * 1_000_000_000 + origins[-1].nanosec
+    assert again > first
+    assert got[1].header.stamp.sec * 1_000_000_000 + got[1].header.stamp.nanosec == again

@@ -7,8 +7,8 @@ The path (joints ``x``, ``y``, ``z``, metres): a Z approach, a square in XY, a Z
 leg rest to rest with positions and velocities (cubic segments under
 joint_trajectory_controller's rules). :func:`square_path` gives its points; the node publishes
 them once on each topic of ``topics`` (default ``/x/setpoint``, ``/y/setpoint``,
-``/z/setpoint``: one controller per axis, each taking its own joint) when every topic has a
-subscriber, stamped ``now + start_delay`` (``start_delay`` 0: stamp 0, "start now", which in
+``/z/setpoint``: one controller per axis, each taking its own joint) when every topic has
+``min_subscribers`` subscribers (a recorder counts: it may match before the controller), stamped ``now + start_delay`` (``start_delay`` 0: stamp 0, "start now", which in
 lockstep is the first sample of every axis), then publishes ``~/done`` (std_msgs/Bool, latched).
 """
 
@@ -58,6 +58,7 @@ class PlannerNode(Node):
         topics = self.declare_parameter("topics", ["/x/setpoint", "/y/setpoint",
                                                     "/z/setpoint"]).value
         self.start_delay = float(self.declare_parameter("start_delay", 0.0).value)
+        self.min_subscribers = int(self.declare_parameter("min_subscribers", 1).value)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -71,7 +72,8 @@ class PlannerNode(Node):
         self.get_logger().info(f"ready: {len(square_path())} points on {list(topics)}")
 
     def _on_timer(self) -> None:
-        if self.sent or any(p.get_subscription_count() == 0 for p in self.pubs):
+        if self.sent or any(p.get_subscription_count() < self.min_subscribers
+                            for p in self.pubs):
             return
         stamp = 0 if self.start_delay <= 0.0 else (
             self.get_clock().now().nanoseconds + to_ns(self.start_delay))

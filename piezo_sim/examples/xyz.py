@@ -66,7 +66,8 @@ def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0) -
             dict(joint, **({"lockstep": True, "steps": steps} if lockstep else {})),
             remaps), env, logs))
     children.append(Child("/planner", node_command(
-        PLANNER, [], "", False, {"start_delay": 0.0 if lockstep else 0.2}), env, logs))
+        PLANNER, [], "", False, {"start_delay": 0.0 if lockstep else 0.2,
+                                 "min_subscribers": 2}), env, logs))   # controller, recorder
     codes = {}
     try:
         _wait_done(children, lockstep, steps, timeout)
