@@ -3,7 +3,8 @@
     ros2 run piezo_control xyz_planner
     python -m piezo_control.examples.planner --ros-args -p start_delay:=0.2
 
-The path (joints ``x``, ``y``, ``z``, metres): a Z approach, a square in XY, a Z retract, each
+The path (joints ``x``, ``y``, ``z``, metres): a dwell at the start (``SETTLE_S``: the stage
+settles on the first point, as in the paper's first dwell), a Z approach, a square in XY, a Z retract, each
 leg rest to rest with positions and velocities (cubic segments under
 joint_trajectory_controller's rules). :func:`square_path` gives its points; the node publishes
 them once on each topic of ``topics`` (default ``/x/setpoint``, ``/y/setpoint``,
@@ -25,15 +26,17 @@ from piezo_control.ros.support import main as run_main
 NODE_NAME = "xyz_planner"
 JOINTS = ("x", "y", "z")
 LEG_S = 0.05                 # each leg (s)
+SETTLE_S = 0.1               # the dwell at the first point (s)
 LOW, HIGH = 5e-6, 25e-6      # square corners in XY (m)
 Z_UP, Z_DOWN = 5e-6, 15e-6   # Z retracted / approached (m)
 
 
 def square_path() -> list:
-    """``[(time_from_start s, (x, y, z))]``: approach, the square, retract, all legs of LEG_S."""
+    """``[(time_from_start s, (x, y, z))]``: the dwell, approach, the square, retract, all legs
+    of LEG_S."""
     corners = [(LOW, LOW, Z_UP), (LOW, LOW, Z_DOWN), (HIGH, LOW, Z_DOWN), (HIGH, HIGH, Z_DOWN),
                (LOW, HIGH, Z_DOWN), (LOW, LOW, Z_DOWN), (LOW, LOW, Z_UP)]
-    return [(i * LEG_S, c) for i, c in enumerate(corners)]
+    return [(0.0, corners[0])] + [(SETTLE_S + i * LEG_S, c) for i, c in enumerate(corners)]
 
 
 def trajectory_message(stamp_ns: int, joints=JOINTS) -> JointTrajectory:

@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 
-from piezo_control.examples.planner import JOINTS, LEG_S, square_path
+from piezo_control.examples.planner import JOINTS, LEG_S, SETTLE_S, square_path
 from piezo_sim.graph.runner import Child, child_env, node_command
 
 PLANT, CONTROLLER = "piezo_sim.nodes.plant", "piezo_control.nodes.controller"
@@ -124,13 +124,15 @@ def _wait_done(children, lockstep: bool, steps: int, timeout: float) -> None:
 
 
 def xy_figure(dx, dy, path: str) -> dict:
-    """The XY path, desired against actual, as a PNG; its numbers (max XY error, µm)."""
+    """The XY path, desired against actual, as a PNG; its numbers (max and RMS XY error in µm,
+    from the end of the settling dwell on)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    common = sorted(set(dx.t_ns.tolist()) & set(dy.t_ns.tolist()))
+    t0 = min(dx.t_ns[0], dy.t_ns[0]) + int(SETTLE_S * 1e9)   # after the settling dwell
+    common = sorted(k for k in set(dx.t_ns.tolist()) & set(dy.t_ns.tolist()) if k >= t0)
     ix = {k: i for i, k in enumerate(dx.t_ns.tolist())}
     iy = {k: i for i, k in enumerate(dy.t_ns.tolist())}
     xd = np.array([dx.x_d[ix[k]] for k in common]) * 1e6
