@@ -42,7 +42,7 @@ class Rig:
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         args = ["-p", f"use_sim_time:={'true' if sim else 'false'}",
                 "-p", f"joint_name:='{joint}'",          # quoted: YAML reads y as true
-                "-p", "sensor_timeout:=30.0", "-p", "setpoint_timeout:=10.0",
+                "-p", "sensor_timeout:=10.0", "-p", "setpoint_timeout:=10.0",
                 "-p", "diagnostics_period:=0.1", "-p", "bumpless_start:=false"]
         for e in extra:
             args += ["-p", e]
@@ -82,7 +82,8 @@ class Rig:
     def _on_diag(self, m):
         for st in m.status:
             if "robust_adaptive_controller" in st.name:
-                self.diags.append((st.level, st.message, {kv.key: kv.value for kv in st.values}))
+                level = st.level[0] if isinstance(st.level, bytes) else int(st.level)
+                self.diags.append((level, st.message, {kv.key: kv.value for kv in st.values}))
 
     def spin(self, s):
         end = time.monotonic() + s
@@ -93,6 +94,7 @@ class Rig:
         end = time.monotonic() + timeout
         while not pred():
             assert time.monotonic() < end, f"timed out waiting for {what}"
+            assert self.proc.poll() is None, f"the controller exited ({self.proc.returncode})"
             self.ex.spin_once(timeout_sec=0.01)
 
     def send(self, stamp_ns, points, names=None):

@@ -199,7 +199,9 @@ class Reference:
         self._segs = segs
         self._starts = [s[0] for s in segs]
         self._cur = (_INF, -_INF, None, None, NONE)   # the next sample seeks
-        prev = keep[-2][0] if len(keep) > 1 else None
+        prev = keep[-2][0] if len(keep) > 1 else (        # (across messages: a stream)
+            self.last_point_ns if segs and self.last_point_ns is not None
+            and self.last_point_ns < t_last else None)
         self.last_gap_ns = None if prev is None else t_last - prev
         self.last_point_ns = t_last
         self.goal = _held(p_last)

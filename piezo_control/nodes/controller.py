@@ -23,8 +23,8 @@ tables them). The reference is ``Reference.sample(t_k)``; no trajectory mathemat
 * lockstep / sim time (``use_sim_time: true``): a position
   waits (kept pending, computed when the setpoint comes, so the arrival order of the two topics
   cannot change the result) while no trajectory has come, and, for a stream of per-sample
-  stamped points (points one sample apart, or a point with ``time_from_start`` 0), while its
-  stamp is after the last point. Exactly one ``voltage`` is published per accepted
+  stamped points (its last two points one sample apart, or a first single point at stamp 0),
+  while its stamp is after the last point. Exactly one ``voltage`` is published per accepted
   ``position`` (the plant pairs them by count); a copy of the last answered sample (the plant
   sends sample 0 again when its answer did not come) is answered again with the same voltage,
   without a new update. A pending sample is computed with the reference in force when a later
@@ -318,8 +318,10 @@ class ControllerNode(Node):
             return
         pts = traj.points
         gap = self.ref.last_gap_ns
+        # a stream of per-sample points: its last two points one sample apart (in one message
+        # or across), or a first single point at stamp 0 (a lockstep stream's first tick)
         self._stream = (gap == self.period_ns) if gap is not None else (
-            len(pts) == 1 and pts[0].t_ns == 0)
+            len(pts) == 1 and pts[0].t_ns == 0 and traj.start_ns == 0)
         self._waiting_setpoint = False
         pend = self._pending
         if self.sync and pend is not None and not self._must_wait(pend[0]):
