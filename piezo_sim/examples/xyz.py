@@ -131,14 +131,15 @@ def xy_figure(dx, dy, path: str) -> dict:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    t0 = min(dx.t_ns[0], dy.t_ns[0]) + int(SETTLE_S * 1e9)   # after the settling dwell
-    common = sorted(k for k in set(dx.t_ns.tolist()) & set(dy.t_ns.tolist()) if k >= t0)
-    ix = {k: i for i, k in enumerate(dx.t_ns.tolist())}
-    iy = {k: i for i, k in enumerate(dy.t_ns.tolist())}
-    xd = np.array([dx.x_d[ix[k]] for k in common]) * 1e6
-    yd = np.array([dy.x_d[iy[k]] for k in common]) * 1e6
-    xa = np.array([dx.x[ix[k]] for k in common]) * 1e6
-    ya = np.array([dy.x[iy[k]] for k in common]) * 1e6
+    # x's samples from the end of the settling dwell on; y at the same instants (lockstep:
+    # the same stamps; real time: the two stages' own clocks, y interpolated)
+    t0 = max(dx.t_ns[0], dy.t_ns[0]) + int(SETTLE_S * 1e9)
+    keep = (dx.t_ns >= t0) & (dx.t_ns <= dy.t_ns[-1])
+    tx = dx.t_ns[keep].astype(float)
+    ty = dy.t_ns.astype(float)
+    xd, xa = dx.x_d[keep] * 1e6, dx.x[keep] * 1e6
+    yd, ya = np.interp(tx, ty, dy.x_d) * 1e6, np.interp(tx, ty, dy.x) * 1e6
+    common = tx
     err = np.hypot(xa - xd, ya - yd)
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     ax.plot(xd, yd, "k--", lw=1.0, label="desired")
