@@ -1408,8 +1408,12 @@ def test_fuzzed_run_time_parameters_of_the_trajectory(node_procs, ros_probe):
     # the accepted trajectory takes effect at ~/restart; its points are finite
     got = []
     ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 100)
-    assert ros_probe.call(Trigger, f"/{TRAJ}/restart", Trigger.Request()).success
-    ros_probe.spin_until(lambda: len(got) > 20, what="setpoints after the restart")
+    # (real time sends the knots once per restart: again until this late reader has them)
+    deadline = time.monotonic() + 60.0
+    while not got and time.monotonic() < deadline:
+        assert ros_probe.call(Trigger, f"/{TRAJ}/restart", Trigger.Request()).success
+        ros_probe.spin_for(0.5)
+    assert got and len(got[-1].points) >= 2, "no knots after the restart"
     assert all(math.isfinite(v) for m in got for p in m.points
                for v in (*p.positions, *p.velocities, *p.accelerations))
     _assert_survived(traj, diag, TRAJ)

@@ -72,8 +72,9 @@ class TrajectoryNode(Node):
         self.lead = v["lead_samples"]
         self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
-        self._blocks = None            # real time: [(start from origin ns, points)], to send
-        self._sent_start = 0           # ... the start of the last one sent
+        self._next_cycle = 0           # real time: the first cycle not sent yet
+        self._per_block = 1            # ... cycles per message
+        self._sent_start = 0           # ... the start of the last message sent
         self._waiting_subscriber = not self.sync
 
         self.pub = self.create_publisher(
@@ -122,33 +123,28 @@ class TrajectoryNode(Node):
         self.pub_origin.publish(t)
 
     # -- real time: the knots -------------------------------------------------------------------
-    def _plan_blocks(self) -> list:
-        """The messages of the run: ``[(start from origin, points from that start)]``, the whole
-        run in one if it has at most MAX_POINTS knots, else blocks of whole cycles."""
+    def _start_knots(self, now_ns: int) -> None:
+        """The run as messages of whole cycles: all in one if it has at most MAX_POINTS knots,
+        else blocks, each built when it is sent (a run of a million cycles costs one block)."""
         tr = self.traj
         per_cycle = len(knots_of(tr, range(1))) - 1 or 1
-        n = max(1, min(tr.cycles, (MAX_POINTS - 1) // per_cycle))
-        blocks = []
-        for c0 in range(0, tr.cycles, n):
-            pts = knots_of(tr, range(c0, min(tr.cycles, c0 + n)))
-            t0 = pts[0].t_ns
-            blocks.append((t0, [p._replace(t_ns=p.t_ns - t0) for p in pts]))
-        return blocks
-
-    def _start_knots(self, now_ns: int) -> None:
+        self._per_block = max(1, min(tr.cycles, (MAX_POINTS - 1) // per_cycle))
+        self._next_cycle = 0
         self.origin_ns = now_ns
-        self._blocks = self._plan_blocks()
         self._publish_origin()
         self._send_due(now_ns, first=True)
 
     def _send_due(self, now_ns: int, first: bool = False) -> None:
         """Send the first block, and each next one once the one before it has started."""
-        t0 = self.origin_ns + to_ns(self.traj.start_time)
-        blocks = self._blocks
-        while blocks and (first or now_ns >= t0 + self._sent_start):
-            start, points = blocks.pop(0)
+        tr = self.traj
+        t0 = self.origin_ns + to_ns(tr.start_time)
+        while self._next_cycle < tr.cycles and (first or now_ns >= t0 + self._sent_start):
+            c0 = self._next_cycle
+            pts = knots_of(tr, range(c0, min(tr.cycles, c0 + self._per_block)))
+            start = pts[0].t_ns
+            self._next_cycle = c0 + self._per_block
             self._sent_start = start
-            self._send_knots(t0 + start, points)
+            self._send_knots(t0 + start, [p._replace(t_ns=p.t_ns - start) for p in pts])
             first = False
 
     def _send_knots(self, stamp_ns_: int, points) -> None:
@@ -173,7 +169,7 @@ class TrajectoryNode(Node):
             self._waiting_subscriber = False
             self._start_knots(now)
             return
-        if self._blocks:
+        if self._next_cycle < self.traj.cycles:
             self._send_due(now)
 
     # -- lockstep: the dense stamped points -----------------------------------------------------
@@ -243,7 +239,7 @@ class TrajectoryNode(Node):
         if self.published == 0:
             level, message = ((OK, "waiting for /clock") if self.sync
                               else (OK, "waiting for a subscriber"))
-        elif not self.sync and not self._blocks:
+        elif not self.sync and self._next_cycle >= self.traj.cycles:
             message = "trajectory sent"
         return level, message, [
             ("rate_hz", rate), ("published", self.published),
