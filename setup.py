@@ -43,6 +43,8 @@ setup(
             "piezo_simulate = piezo_sim.simulate:main",
             "piezo_loop = piezo_sim.nodes.composed:main",
             "identify = piezo_control.nodes.identify:main",
+            "xyz_planner = piezo_control.examples.planner:main",
+            "piezo_xyz = piezo_sim.examples.xyz:main",
         ],
     },
 )

@@ -14,7 +14,6 @@ analysed raises :class:`AnalysisError` with the one line to print.
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_control.core.timebase import seconds, stamp_ns
-from piezo_control.core.trajectory import reference_at
+from piezo_control.core.joint_trajectory import reference_of_points
 from piezo_control.interfaces import names
 from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
 
@@ -157,7 +156,7 @@ def _check_needed(topics: Topics, path: str, topic_types: dict) -> None:
                             + "; ".join(missing) + f" (it has: {have})")
 
 
-def load_bag(path: str, namespace: str | None = None) -> BagData:
+def load_bag(path: str, namespace: str | None = None, joint: str | None = None) -> BagData:
     """Read ``path`` and rebuild the per-sample arrays; raise :class:`AnalysisError` if it can't."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -191,7 +190,7 @@ def load_bag(path: str, namespace: str | None = None) -> BagData:
             msg = deser(raw, conn.msgtype)
             if role in parsers:
                 try:     # the controller's rules: what it ignored is no sample here either
-                    got = parsers[role](msg, None)
+                    got = parsers[role](msg, joint)    # joint None: the one joint there is
                 except BadInput:
                     ignored += 1
                     continue
@@ -291,10 +290,9 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
 
     Lockstep: every sample stamp has a setpoint of the same stamp (the graph evaluates the
     trajectory at the measurement's stamp) and the samples are exactly those. Real time (or
-    a real stage): stamps differ; each sample at or after the first setpoint takes the latest
-    setpoint at or before it, evaluated at the sample's stamp the way the controller does
-    (``trajectory.reference_at``: constant acceleration within two sample periods, held
-    beyond).
+    a real stage, or a planner's knots): stamps differ; the points are interpolated at each
+    sample's stamp with joint_trajectory_controller's rules, as the controller does
+    (``core.joint_trajectory``).
     """
     exact = sorted(set(source) & set(setpoint))
     sp_stamps = sorted(setpoint)
@@ -307,15 +305,11 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
     stamps = sorted(k for k in source if k >= sp_stamps[0])
     if len(stamps) < 2:
         return [], np.empty((0, 3))
-    horizon = 2 * int(np.median(np.diff(np.array(stamps, dtype=np.int64))))
-    refs = []
-    for k in stamps:
-        i = bisect.bisect_right(sp_stamps, k) - 1
-        s0 = sp_stamps[i]
-        refs.append(reference_at((s0, *setpoint[s0]), k, horizon))
-    notes.append(f"setpoint stamps differ from the sample stamps (real time): the reference at "
-                 f"each sample is the latest setpoint extrapolated as the controller does "
-                 f"(horizon {horizon * 1e-6:g} ms)")
+    ref = reference_of_points((k, *setpoint[k]) for k in sp_stamps)
+    refs = [ref.sample(k)[:3] for k in stamps]
+    notes.append("setpoint stamps differ from the sample stamps (real time, or a planner's "
+                 "knots): the reference at each sample interpolates the points with "
+                 "joint_trajectory_controller's rules, as the controller does")
     return stamps, np.array(refs, dtype=float)
 
 

@@ -1,78 +1,23 @@
-"""``robust_adaptive_controller``: the paper's law (eq. 46) as a ROS 2 node.
+"""``robust_adaptive_controller``: the paper's law (eq. 46), or the PID baseline, as a ROS 2 node.
 
     ros2 run piezo_control robust_adaptive_controller --ros-args --params-file config/paper.yaml
-    python -m piezo_control.nodes.controller --ros-args --params-file config/paper.yaml
 
-A thin shell around :class:`piezo_control.core.law.RobustAdaptiveController` -- or, with
-``controller_type: pid``, the baseline :class:`piezo_control.core.pid.Pid` (same topics and safety
-rules; ``~/state`` then carries the PID's terms, ``Pid.TERM_NAMES``, before the same extras): it
-converts messages, owns the parameters (``schemas.CONTROLLER``), the timing and the safety
-rules; no control mathematics lives here.
-
-Timing. The law runs on each ``position`` message (no timer: chained timers add latency), at the
-measurement's stamp ``t_k``, with the reference *for that stamp*:
-
-* lockstep / sim time (``use_sim_time: true``): the setpoint whose stamp equals ``t_k``.
-  Setpoints are buffered by stamp; a position that arrives before its setpoint is kept pending
-  and computed when the setpoint arrives, so the arrival order of the two topics cannot change
-  the result. Exactly one ``voltage`` is published per accepted ``position`` (the plant pairs
-  them by count); a copy of the last answered sample (the plant sends sample 0 again when its
-  answer did not come) is answered again with the same voltage, without a new update. If the
-  matching setpoint never comes (a bag without it), the pending sample is computed as in real
-  time as soon as a later setpoint or position shows it will not. Every point of a message
-  counts (point ``i`` is for ``header.stamp + time_from_start``), so a trajectory publisher may
-  send its points ahead of the clock (``lead_samples``) and several in one message
-  (``points_per_message``); the reader keeps :data:`SETPOINT_READER_DEPTH` messages.
-  ``clock_from_position``: the node clock follows the stamps of the accepted samples instead
-  of ``/clock`` (see the parameter).
-* real time: the newest setpoint point with time <= ``t_k`` (of all the points received; a
-  message whose first point is earlier than the last one held is refused, one at the same
-  time replaces it), extrapolated to ``t_k`` with its velocity and acceleration
-  (``x + v dt + a dt^2/2``) over at most two sample periods; an older one is held (its
-  position, zero velocity and acceleration). Older than ``setpoint_timeout``: the same hold,
-  reported as WARN. Before the first setpoint the safe voltage is published and the law
-  is not run.
-
-Safety (issue 5). Bad ``position`` (non-finite, empty, several joints, another or no joint name)
-and bad ``setpoint`` messages (non-finite, no point, no position, joint mismatch, points not
-in time order; missing
-velocities/accelerations are taken as 0) are ignored, counted and warned about at most once a
-second per reason; a measurement stamp that repeats or goes back is ignored and counted (the law
-never sees ``dt <= 0``). A ``ValueError`` of the law (it refuses non-finite values or an
-overflow), or any arithmetic error, is counted and the last output is published again.
-Sensor gaps (node clock, i.e. simulated time in lockstep) degrade in two steps, as a servo
-drive does: no ``position`` for ``sensor_timeout`` is a *hold* -- the last output stays (the
-plant's zero-order hold keeps it), adaptation and integration frozen, WARN on
-``/diagnostics``; the first sample back is computed frozen (no integration over the gap) and
-the law continues bumplessly from the next. Only no ``position`` for ``safe_timeout`` is the
-*safe state*: the output ramps from the held voltage to ``safe_voltage`` at
-``safe_ramp_rate``, ERROR on ``/diagnostics``, left bumplessly (``piezo_control.nodes.gaps``;
-one log line per episode, gap statistics ``position_gap_p99_us``/``max`` on ``/diagnostics``).
-``state_publish_rate`` thins ``~/state`` in real time; ``thread_priority`` and
-``cpu_affinity`` ask for SCHED_FIFO and a CPU set. In real time the controller also *starts* that way (``bumpless_start``):
-its first output is ``safe_voltage``, the voltage a plant whose commands stopped ramps to, so a
-controller restarted after a crash takes over without a jump.
-
-Topics: subscribes ``position`` (sensor_msgs/JointState), ``setpoint``
-(trajectory_msgs/JointTrajectory); publishes ``voltage`` (std_msgs/Float64), ``~/state``
-(sensor_msgs/JointState, a stamped named vector), ``/diagnostics``. Services: ``~/reset``
-(std_srvs/Trigger: phi_hat back to phi_hat(0), velocity estimator and history cleared),
-``~/enable`` (std_srvs/SetBool: disabled publishes ``safe_voltage`` and freezes adaptation;
-enabling is bumpless). Parameter changes are validated (refused with the reason; gains that the
-law's bumpless transfer cannot take at its last sample are refused too), applied with
-``set_gains(bumpless=True)``; a change of a gain or of ``m_hat``/``b_hat``/``k_hat`` re-runs the
-(32)/(34) check and logs a warning when it fails or cannot be evaluated (at start too).
-
-``~/state`` (one message per computed sample, ``header.stamp`` = the measurement's stamp;
-``name[i]`` labels ``position[i]``): the controller's ``TERM_DOCS`` (``law.py`` or ``pid.py``),
-then ``schemas.STATE_EXTRA_DOCS``; the README tables them.
+A thin shell around :class:`piezo_control.core.law.RobustAdaptiveController` (or, with
+``controller_type: pid``, :class:`piezo_control.core.pid.Pid`): on each ``position`` sample it
+evaluates the reference in force at the sample's stamp (``setpoint`` messages applied with
+joint_trajectory_controller's rules by :class:`piezo_control.core.joint_trajectory.Reference`,
+``nodes.setpoints``), runs the law and publishes one ``voltage`` and, at
+``state_publish_rate``, ``~/state``; it owns the parameters (``schemas.CONTROLLER``), the timing
+(lockstep answers every sample exactly once, matched by stamp; real time answers what arrives)
+and the safety rules (bad input refused whole and counted, sensor gaps held then ramped to the
+safe voltage by ``nodes.gaps``, a bumpless start and re-enable). The README states the message
+semantics, the fault behaviour and the ``~/state`` vector; no control mathematics lives here.
 """
 
 from __future__ import annotations
 
 import copy
 from array import array
-from collections import deque
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -82,9 +27,10 @@ from trajectory_msgs.msg import JointTrajectory
 
 from piezo_control.core.law import RobustAdaptiveController
 from piezo_control.core.stability import check_stability
-from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.interfaces.messages import BadInput, parse_position
 from piezo_control.core.params import ParamError
 from piezo_control.nodes.gaps import SensorGaps
+from piezo_control.nodes.setpoints import SETPOINT_READER_DEPTH, SetpointInput
 from piezo_control.ros.clock import SimClockFeed
 from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
                                            RateMeter, Rejects, guarded)
@@ -93,17 +39,13 @@ from piezo_control.ros.process import main as run_main
 from piezo_control.ros.qos import OBSERVE_DEPTH, loop_qos, observe_qos
 from piezo_control.ros.realtime import apply_realtime
 from piezo_control.core.schemas import (CONTROLLER, GAIN_NAMES, PID_GAIN_NAMES, STATE_EXTRA_DOCS,
-                                   TRAJECTORY, controller_gains_from, make_controller)
+                                   controller_gains_from, make_controller)
 from piezo_control.core.timebase import period_ns, seconds, to_ns
-from piezo_control.core.trajectory import reference_at
+from piezo_control.core.joint_trajectory import AT_GOAL, NONE, WAITING, Reference
 
 NODE_NAME = "robust_adaptive_controller"
 STATE_EXTRA = tuple(name for name, _, _ in STATE_EXTRA_DOCS)
 NOMINAL_NAMES = ("m_hat", "b_hat", "k_hat")
-SETPOINT_BUFFER = 10000   # sync mode: setpoints kept for samples not yet measured
-# sync mode: room for two of the largest bursts of a publisher that sends each point of its
-# window (lead_samples + 1, and the same again on a repeated tick) as a message of its own
-SETPOINT_READER_DEPTH = 2 * (int(TRAJECTORY.by_name["lead_samples"].high) + 1)
 
 
 def _check_safe_voltage(values: dict) -> None:
@@ -133,7 +75,7 @@ def check_gains_transfer(ctrl, old: dict, values: dict) -> None:
                          f"the law cannot take it at its last sample ({exc})") from None
 
 
-class ControllerNode(SensorGaps, Node):
+class ControllerNode(SetpointInput, SensorGaps, Node):
     """The controller node (see the module docstring)."""
 
     def __init__(self, **kwargs):
@@ -143,7 +85,6 @@ class ControllerNode(SensorGaps, Node):
         v = self.params.values
         self.joint = v["joint_name"]
         self.period_ns = period_ns(v["fs"])
-        self.horizon_ns = 2 * self.period_ns
         self._setpoint_timeout_ns = to_ns(v["setpoint_timeout"])   # read per sample
         self.ctrl = make_controller(v)
         self.is_law = isinstance(self.ctrl, RobustAdaptiveController)
@@ -156,10 +97,13 @@ class ControllerNode(SensorGaps, Node):
         # input state
         self._last_t_ns = None          # stamp of the last sample answered
         self._pending = None            # sync mode: (t_ns, x, stamp msg) waiting for its setpoint
-        # sync mode: stamp -> setpoint, oldest first (a dict keeps the order stamps came in;
-        # a stamp sent again keeps its place)
-        self._sp_buf: dict = {}
-        self._sp_recent: deque = deque(maxlen=SETPOINT_BUFFER)   # real time: by stamp
+        self.ref = Reference()          # the reference in force (JTC's rules)
+        self._stream = False            # sync mode: the last trajectory is a per-sample stream
+        self._last_x = None             # the last measured position (a first trajectory's start)
+        self._status = NONE             # of the last sample's reference
+        self._period_good = 0           # positions taken / refused since the last diagnostics
+        self._period_bad = 0
+        self._period_reason = ""
         self._last_rx_ns = None         # node-clock time of the last good position
         self._user_enabled = True
         self._hold = False              # sensor gap > sensor_timeout: output held, frozen
@@ -196,9 +140,9 @@ class ControllerNode(SensorGaps, Node):
         self._smsg = JointState()
         self._smsg.name = list(self.ctrl.TERM_NAMES) + list(STATE_EXTRA)
         self.create_subscription(JointState, "position", guarded(self, self._on_position), qos)
-        # sync mode: points sent ahead of the clock arrive in bursts; none may be dropped
-        sp_qos = loop_qos(v["qos_reliability"], max(v["qos_depth"], SETPOINT_READER_DEPTH)) \
-            if self.sync else qos
+        # points sent ahead of the clock arrive in bursts, a planner's trajectory in one
+        # message: none may be dropped
+        sp_qos = loop_qos(v["qos_reliability"], max(v["qos_depth"], SETPOINT_READER_DEPTH))
         self.create_subscription(JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
                                  sp_qos)
         # clock_from_position: the samples' stamps are the time; rclpy's /clock reader goes
@@ -210,7 +154,7 @@ class ControllerNode(SensorGaps, Node):
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
         if not self.sync:
             apply_realtime(self.get_logger(), v["thread_priority"], v["cpu_affinity"])
-        mode = "sim time (stamp-matched setpoints)" if self.sync else "real time"
+        mode = "sim time" if self.sync else "real time"
         self.get_logger().info(f"ready: joint '{self.joint}', {mode}, "
                                f"QoS {v['qos_reliability']} depth {v['qos_depth']}")
 
@@ -278,7 +222,7 @@ class ControllerNode(SensorGaps, Node):
         try:
             t_ns, x = parse_position(msg, self.joint)
         except BadInput as exc:
-            self.bad_position(exc.reason, exc.detail)
+            self._refuse_position(exc.reason, exc.detail)
             return
         pend = self._pending
         if pend is not None:
@@ -296,8 +240,10 @@ class ControllerNode(SensorGaps, Node):
                 self._vmsg.data = self._last_answer
                 self.pub_voltage.publish(self._vmsg)
                 return
-            self.bad_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
+            self._refuse_position("stamp not increasing", f"{t_ns} ns <= {last} ns")
             return
+        self._period_good += 1
+        self._last_x = x
         self._sim_clock.set(t_ns)
         # fed from the samples, the node clock is t_ns now: no clock read per sample
         rx = t_ns if self._sim_clock.active else self.get_clock().now().nanoseconds
@@ -306,84 +252,10 @@ class ControllerNode(SensorGaps, Node):
         if self._hold:
             self._leave_hold(rx)
         self._last_rx_ns = rx
-        if self.sync:
-            sp = self._sp_buf.get(t_ns)
-            if sp is None:
-                self._pending = (t_ns, x, msg.header.stamp)
-                return
-            self._compute(t_ns, x, msg.header.stamp, (sp[1], sp[2], sp[3]))
+        if self.sync and self._must_wait(t_ns):
+            self._pending = (t_ns, x, msg.header.stamp)
             return
-        ref = self._reference_realtime(t_ns)
-        if ref is None:
-            self.no_setpoint += 1
-            self._publish_safe()
-            self._last_t_ns = t_ns
-            return
-        self._compute(t_ns, x, msg.header.stamp, ref)
-
-    def _on_setpoint(self, msg) -> None:
-        try:
-            points = parse_setpoints(msg, self.joint)
-        except BadInput as exc:
-            self.bad_setpoint(exc.reason, exc.detail)
-            return
-        self._waiting_setpoint = False
-        if self.sync:
-            buf = self._sp_buf
-            for sp in points:
-                buf[sp[0]] = sp
-            while len(buf) > SETPOINT_BUFFER:      # the oldest go first
-                del buf[next(iter(buf))]
-            pend = self._pending
-            if pend is not None:
-                sp = buf.get(pend[0])
-                if sp is not None:
-                    self._pending = None
-                    self._compute(pend[0], pend[1], pend[2], (sp[1], sp[2], sp[3]))
-                elif points[-1][0] > pend[0]:
-                    self._compute_pending_fallback()
-            return
-        recent = self._sp_recent
-        first = points[0][0]
-        if recent and first <= recent[-1][0]:
-            if first != recent[-1][0]:
-                self.bad_setpoint("stamp not increasing", f"{first} ns <= {recent[-1][0]} ns")
-                return
-            recent.pop()                     # the same instant again: the newer one counts
-        recent.extend(points)
-
-    def _reference_realtime(self, t_ns: int):
-        recent = self._sp_recent
-        if not recent:
-            return None
-        while len(recent) > 1 and recent[1][0] <= t_ns:   # the newest at or before t_k stays
-            recent.popleft()
-        best = recent[0]
-        stale = t_ns - best[0] > self._setpoint_timeout_ns
-        if stale:
-            self.stale_samples += 1
-            if not self._setpoint_stale:
-                self.get_logger().warning(
-                    f"no setpoint for more than {self.params['setpoint_timeout']:g} s: holding "
-                    f"x_d = {best[1]:.6g} m with zero velocity and acceleration")
-        self._setpoint_stale = stale
-        return reference_at(best, t_ns, self.horizon_ns)
-
-    def _compute_pending_fallback(self) -> None:
-        """Sync mode: the pending sample's own setpoint did not come; use the nearest one."""
-        pend, self._pending = self._pending, None
-        t_ns = pend[0]
-        buf = self._sp_buf
-        best = next((buf[t] for t in reversed(buf) if t <= t_ns), None)
-        if best is None and buf:
-            best = buf[next(iter(buf))]
-        self.unmatched += 1
-        if best is None:
-            self.no_setpoint += 1
-            self._publish_safe()
-            self._last_t_ns = t_ns
-            return
-        self._compute(t_ns, pend[1], pend[2], reference_at(best, t_ns, self.horizon_ns))
+        self._compute_at(t_ns, x, msg.header.stamp)
 
     # -- the law --------------------------------------------------------------------------------
     def _compute(self, t_ns: int, x: float, stamp, ref: tuple) -> None:
@@ -401,10 +273,6 @@ class ControllerNode(SensorGaps, Node):
             if self._user_enabled:
                 self.ctrl.set_enabled(True)
         self._last_t_ns = t_ns
-        if self.sync:   # setpoints for this stamp and before are used up
-            buf = self._sp_buf
-            while buf and (t := next(iter(buf))) <= t_ns:
-                del buf[t]
         self._vmsg.data = v
         self._last_answer = v
         self.pub_voltage.publish(self._vmsg)
@@ -454,10 +322,15 @@ class ControllerNode(SensorGaps, Node):
     # -- diagnostics ----------------------------------------------------------------------------
     def _report(self):
         rate = self._rate.rate()
+        good, bad, self._period_good, self._period_bad = (self._period_good, self._period_bad,
+                                                          0, 0)
         if self._safe_state:
             level, message = ERROR, "safe state: no position samples, ramping to the safe voltage"
         elif self._hold:
             level, message = WARN, "hold: position gap, last output held, adaptation frozen"
+        elif bad > good:      # never OK while blind
+            level, message = WARN, (f"most position samples refused ({bad} of {bad + good}): "
+                                    f"{self._period_reason}")
         elif not self._user_enabled:
             level, message = WARN, "disabled: publishing the safe voltage"
         elif self._setpoint_stale:
@@ -466,6 +339,10 @@ class ControllerNode(SensorGaps, Node):
             level, message = OK, "waiting for position samples"
         elif self._waiting_setpoint:
             level, message = WARN, "no setpoint received yet"
+        elif self._status is AT_GOAL:
+            level, message = OK, "at goal"
+        elif self._status is WAITING:
+            level, message = OK, "waiting for the trajectory's start"
         else:
             level, message = OK, "running"
         if self.is_law:
@@ -488,6 +365,7 @@ class ControllerNode(SensorGaps, Node):
             ("repeated_samples", self.duplicates),
             ("stale_setpoint_samples", self.stale_samples),
             ("no_setpoint_samples", self.no_setpoint), ("callback_errors", self.callback_errors),
+            ("trajectories", self.ref.accepted), ("reference", self._status),
             state,
             ("max_interval_s", self._rate.max_interval), ("late_samples", self._rate.late),
         ]

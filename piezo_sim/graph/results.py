@@ -11,14 +11,13 @@ in force at its stamp.
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from piezo_control.core.metrics import tracking_metrics
-from piezo_control.core.timebase import period_ns, seconds
+from piezo_control.core.timebase import seconds
 from piezo_sim.core.loop import Config
 from piezo_sim.graph.collector import Collector
 from piezo_sim.graph.commands import Axis, lockstep_setpoints
@@ -86,19 +85,17 @@ def lockstep_result(c: Collector, axis: Axis, cfg: Config, steps: int) -> AxisRe
 
 
 def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
-    from piezo_control.core.trajectory import reference_at
+    from piezo_control.core.joint_trajectory import reference_of_points
     if not c.truth or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
-    horizon = 2 * period_ns(cfg.stage.fs)
-    sps = sorted((k,) + v for k, v in c.setpoint.items())
-    sp_t = [s[0] for s in sps]
+    sps = sorted((k,) + v for k, v in c.setpoint.items() if k >= c.restart_ns)
+    ref = reference_of_points(sps)     # the knots (or points) as the controller follows them
     pos = c.position
     rows = []
     for k, row in c.truth:
-        i = bisect.bisect_right(sp_t, k) - 1
-        if i < 0 or k < c.restart_ns or sps[i][0] < c.restart_ns:
+        if not sps or k < sps[0][0]:
             continue            # before the (re)start of the trajectory
-        rows.append((k, row, reference_at(sps[i], k, horizon), pos.get(k, math.nan)))
+        rows.append((k, row, ref.sample(k)[:3], pos.get(k, math.nan)))
     names = c.truth_names
     ix, ixd = names.index("x"), names.index("x_dot")
     t_ns = np.array([r[0] for r in rows], dtype=np.int64)
