@@ -1,67 +1,17 @@
 """``piezo_plant``: the simulated stage (:class:`piezo_sim.core.plant.Stage`) as a ROS 2 node.
 
     ros2 run piezo_control piezo_plant --ros-args --params-file config/paper.yaml
-    python -m piezo_sim.nodes.plant --ros-args --params-file config/paper.yaml \
-        -p lockstep:=true -p use_sim_time:=true
 
-Publishes ``position`` (sensor_msgs/JointState: ``header.stamp`` = sample time, ``name =
-[joint_name]``, ``position = [measured x in m]``), ``~/ground_truth`` (sensor_msgs/JointState as
-a named vector, same stamp: :data:`GROUND_TRUTH_NAMES`), ``~/done`` (std_msgs/Bool, latched:
-true once ``steps`` samples were made), ``/clock`` (lockstep only) and ``/diagnostics``;
-subscribes ``voltage`` (std_msgs/Float64, V). Service ``~/reset`` (std_srvs/Trigger): back to
-rest, noise streams re-seeded; stamps keep increasing. The physics is all in ``Stage``.
-
-Real time (``lockstep: false``): a steady timer at ``fs``; each tick integrates the interval
-that just ended with every command at the instant it arrived (node clock): the previous
-command from the tick to the arrival, the new one from there on (a piecewise zero-order hold,
-``Stage.step_piecewise``), then measures and publishes the new sample. Samples lie on a grid ``t_0 + k T`` of the node clock, as a DAQ's would: a tick
-the timer missed is integrated with the command held, and the sample then due is published, so
-the stamps the controller differentiates are always whole periods apart, like the stage's time.
-No command for ``command_timeout * fs`` samples *published* (a stall of the plant itself
-publishes nothing and does not count): the applied voltage ramps to ``safe_voltage`` at
-``safe_ramp_rate`` (a dead controller must not hold the stage at a stale voltage), WARN on
-``/diagnostics``, one log line at the start and one at the end of the episode, with counts; it
-follows the commands again when they return. ``ground_truth_publish_rate`` thins
-``~/ground_truth`` in real time (lockstep: every sample); ``thread_priority`` and
-``cpu_affinity`` ask for SCHED_FIFO and a CPU set.
-
-Lockstep (``lockstep: true``, ``use_sim_time: true`` on every node): the plant is the clock.
-For sample ``k`` it publishes ``position`` at ``t_k``, then ``/clock`` = ``t_k`` and
-``~/ground_truth``: the sample first, as it is the one the controller waits for (the trajectory
-node has sent its setpoint ahead, ``lead_samples``, or sends it on this ``/clock``: the
-controller matches the two by stamp, whichever comes first). The controller answers each
-position with exactly one ``voltage``, so *the first voltage
-received after publishing sample k is the answer to sample k* (one message in flight per topic,
-reliable QoS: nothing can overtake or be lost once the endpoints are matched). Only then does
-the stage step and sample ``k+1`` go out: the run is the in-process loop
-(``piezo_sim.core.loop.run``) call for call, float for float, as fast as the graph allows. Before
-sample 0 the plant waits until the loop is connected (a subscriber of ``position``, a publisher
-of ``voltage``, both ends of ``setpoint``, a subscriber of ``/clock`` other than itself) and then
-:data:`LOCKSTEP_SETTLE_S` more, so that every endpoint has matched (a message published before its
-reader matched would be lost for good). Discovery can still lag by seconds on a loaded
-machine (an endpoint matching after sample 0 went out would never see it), so an unanswered
-sample 0 is sent again every :data:`RESEND_S` (``/clock`` and ``position``; the controller
-answers a repeated stamp again) and, if that happened, the plant waits :data:`QUIET_S` after the
-first answer so that the answers to the copies cannot be taken for the answer to sample 1.
-A missing answer after ``lockstep_timeout`` (wall time)
-is an ERROR on ``/diagnostics``; the plant keeps waiting (timers and services keep running: no
-blocking wait anywhere). ``steps`` > 0 stops after that many samples and sets ``~/done``; with
-``exit_when_done`` the process then ends with code 0 (``ros2 launch`` shuts the loop down).
-
-Command timing (real time, on ``/diagnostics``): the first command after a sample is taken as
-its answer; its arrival minus the sample's publication (node clock) goes into a histogram
-(``command_latency_p50_us``/``p99``/``max``), and a sample with no command before the next one
-counts in ``samples_without_command`` (exact while the controller keeps up).
-
-Commands: a non-finite voltage is ignored (the previous one holds; in lockstep it still answers
-the sample), counted and warned about; one outside ``[amp_v_min, amp_v_max]`` is counted and
-clamped, as the amplifier would (``Stage.step`` clamps). Lockstep: ``command_delay_samples``
-(0..2) applies the command of sample ``k`` that many periods after ``t_k``, as in the
-in-process loop (``piezo_sim.core.hold.CommandDelay``). Stage parameters
-changed at run time (validated like all parameters) take effect at the next ``~/reset``: the
-stage's state cannot be carried over to other physics without a jump.
-
-``~/ground_truth``: ``name[i]`` labels ``position[i]`` (``GROUND_TRUTH_DOCS``, README table).
+Publishes ``position`` (one joint, ``joint_name``), ``~/ground_truth`` (the true state as a
+named vector), ``~/done`` (latched, true once ``steps`` samples were made), ``/clock`` (lockstep)
+and ``/diagnostics``; subscribes ``voltage``; ``~/reset`` puts the stage back to rest. In real
+time a steady timer samples on a grid of the node clock and every command takes effect at the
+instant it arrived (a piecewise zero-order hold); commands missing for ``command_timeout * fs``
+published samples ramp the stage to ``safe_voltage``. In lockstep the plant is the clock: it
+publishes sample ``k`` and steps only once the controller's one answer has come, so the run
+is the in-process loop float for float. Bad commands are ignored or clamped and counted. The
+README ("The plant node") states the protocol and its guarantees; the physics is all in
+``Stage``.
 """
 
 from __future__ import annotations
