@@ -1,33 +1,15 @@
 """``trajectory_publisher``: sends the quintic trajectory as a planner does, as its knots.
 
     ros2 run piezo_control trajectory_publisher --ros-args --params-file config/paper.yaml
-    python -m piezo_control.nodes.trajectory --ros-args --params-file config/paper.yaml
 
-Publishes ``setpoint`` (trajectory_msgs/JointTrajectory), ``~/origin``
-(builtin_interfaces/Time, reliable, transient-local, depth 1: the time origin of the trajectory
-in force, at start and after every ``~/restart``) and ``/diagnostics``. The values come from
-:class:`piezo_control.core.trajectory.Trajectory` (``knots_of``: its piece ends with position,
-velocity and acceleration); no trajectory mathematics lives here.
-
-* Real time (``use_sim_time: false``): the knots, stamped with the trajectory's start (the
-  origin: when the first subscriber is there, or the last ``~/restart``), a handful of points
-  per message; a controller with joint_trajectory_controller's rules interpolates them with the
-  trajectory's own quintics. The whole run is one message when it has at most
-  :data:`MAX_POINTS` points, else blocks of cycles, each stamped with its own start and sent
-  one block ahead. No message per sample.
-* Lockstep (``use_sim_time: true``): on each ``/clock`` message (its own reliable subscription,
-  not the time source's best-effort one, which is detached: this one sets the node clock) the
-  point for that time is published, stamped with it -- the dense stamped points that are one
-  case of the same rules, evaluated at the sample's stamp, bit for bit the value of the
-  in-process loop (``Trajectory.sample``). With ``lead_samples = L`` > 0 the points for ``t_k
-  + T .. t_k + L T`` (``T = 1/fs``) are out too, ``points_per_message = N`` at a time
-  (``timebase.lead_stamps``); a tick off that grid, repeated or going back publishes its own
-  point and the next ``L`` again.
-* ``~/restart`` (std_srvs/Trigger): the trajectory starts again from the current time (lockstep
-  with a lead: from the first point not yet published); the new message replaces the rest of
-  the old one from the new origin on.
-* Parameter changes are validated like every node's; a new trajectory takes effect at the next
-  ``~/restart`` (switching in the middle of a move would make the setpoint jump).
+Publishes ``setpoint`` (trajectory_msgs/JointTrajectory), the latched ``~/origin``
+(builtin_interfaces/Time: the origin of the trajectory in force) and ``/diagnostics``; the values
+come from :class:`piezo_control.core.trajectory.Trajectory`. In real time it sends the
+trajectory's knots, stamped with its origin, once (or in blocks of cycles, one block ahead); in
+lockstep it sends on each ``/clock`` the stamped point for that sample (and ``lead_samples``
+ahead), the dense case of the same rules. ``~/restart`` starts the trajectory again; a new
+trajectory set by parameters takes effect there. The README ("Setpoints as planners send
+them") states the rules.
 """
 
 from __future__ import annotations
