@@ -61,10 +61,13 @@ class TrajectoryNode(Node):
         self._sent_start = 0           # ... the start of the last message sent
         self._waiting_subscriber = not self.sync
 
+        # real time: the knots go out once (or a block ahead), so they are latched: a reader
+        # that joins later (a recorder, a second controller) still gets the trajectory in force
         self.pub = self.create_publisher(
             JointTrajectory, names.SETPOINT,
-            loop_qos(v["qos_reliability"], v["qos_depth"], durable=self.sync,
-                     samples_per_message=self.batch))
+            loop_qos(v["qos_reliability"], v["qos_depth"], durable=True,
+                     samples_per_message=self.batch) if self.sync
+            else latched_qos(max(2, v["qos_depth"])))
         self.pub_origin = self.create_publisher(Time, names.private(names.ORIGIN), latched_qos())
         self._msg = JointTrajectory()          # one point (lockstep, single points)
         self._msg.joint_names = [self.joint]

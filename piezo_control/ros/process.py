@@ -22,6 +22,7 @@ import traceback
 from typing import Any, Callable, Sequence
 
 import rclpy
+from rclpy.task import Future
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
@@ -54,12 +55,31 @@ def make_executor(context=None):
     return SingleThreadedExecutor(context=context)
 
 
-def spin(executor, context=None, until: Callable[[], bool] | None = None) -> None:
-    """Spin in slices of at most :data:`SPIN_SLICE_S` until the context shuts down or
-    ``until()`` becomes true."""
+def spin(executor, context=None, until: Callable[[], bool] | None = None, node=None) -> None:
+    """Spin until the context shuts down or ``until()`` becomes true.
+
+    With ``node``, the executor stays in its own loop (``spin_until_future_complete``: no
+    return to Python between callbacks, which ``spin_once`` costs at every event) and a timer of
+    ``node`` every :data:`SPIN_SLICE_S` completes the future from the executor's thread once
+    ``until()`` holds; the slices' timeout still bounds the wait should the timer not run.
+    Without ``node``: ``spin_once`` slices."""
     ok = (context.ok if context is not None else rclpy.ok)
-    while ok() and not (until is not None and until()):
-        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+    if node is None:
+        while ok() and not (until is not None and until()):
+            executor.spin_once(timeout_sec=SPIN_SLICE_S)
+        return
+    done = Future()
+
+    def check() -> None:
+        if until is not None and until() and not done.done():
+            done.set_result(True)
+
+    timer = node.create_timer(SPIN_SLICE_S, check)
+    try:
+        while ok() and not done.done() and not (until is not None and until()):
+            executor.spin_until_future_complete(done, timeout_sec=10 * SPIN_SLICE_S)
+    finally:
+        node.destroy_timer(timer)
 
 
 def wants_help(argv: Sequence[str]) -> bool:
@@ -152,7 +172,7 @@ def _run(node_factory, node_name: str, context, watcher) -> int:
             executor = watcher.executor = make_executor(context)
             for node in nodes:
                 executor.add_node(node)
-            spin(executor, context, until=lambda: bool(stop))
+            spin(executor, context, until=lambda: bool(stop), node=nodes[0])
     except StartupError as exc:
         print(f"{node_name}: {exc}", file=sys.stderr, flush=True)
         code = 2

@@ -50,8 +50,9 @@ def _lifespan(durable: bool) -> Duration:
     return Duration(seconds=LOCKSTEP_LIFESPAN_S) if durable else Duration()
 
 
-def latched_qos() -> QoSProfile:
-    """Reliable, transient-local, depth 1: a late subscriber still gets the last message."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """Reliable, transient-local, KEEP_LAST ``depth``: a late subscriber still gets the last
+    ``depth`` messages."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
