@@ -38,9 +38,9 @@ def take_serialized(subscription) -> tuple | None:
     """One queued message of a raw subscription as ``(bytes, message info dict)``, or None
     when its queue is empty, without an executor: ``Subscription.handle.take_message(type,
     raw=True)`` of rclpy's C extension, called with the handle held."""
-    handle = subscription.handle
+    handle = getattr(subscription, "handle", None)
     take = getattr(handle, "take_message", None)
-    if take is None:
-        raise CompatError("rclpy subscription handle has no take_message")
+    if take is None or not hasattr(handle, "__enter__"):
+        raise CompatError("rclpy subscription has no handle with take_message")
     with handle:
         return take(subscription.msg_type, True)
