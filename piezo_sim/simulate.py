@@ -5,7 +5,7 @@
 
 The loop is ``piezo_sim.core.loop.run``: the very sampled-data loop the lockstep ROS graph runs.
 Each node gets the values of the parameter file that the node would get in ``--namespace``
-(the matcher of ``piezo_control.ros.params_files``, the one the nodes use). Exit code 0 on
+(the matcher of ``piezo_control.interfaces.params_files``, the one the nodes use). Exit code 0 on
 success, 2 on a bad configuration (one line naming the parameter and the rule).
 """
 
@@ -20,7 +20,7 @@ import yaml
 from piezo_control.core.metrics import format_table, meets_paper
 from piezo_control.core.params import ParamError
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
-from piezo_control.ros import params_files
+from piezo_control.interfaces import params_files
 from piezo_sim.core.loop import Config, run
 from piezo_sim.core.schema import PLANT
 
@@ -29,20 +29,8 @@ _SCHEMAS = {"plant": PLANT, "controller": CONTROLLER, "trajectory": TRAJECTORY}
 
 def file_values(config_path: str, namespace: str = "") -> dict:
     """Node key -> validated values a parameter file gives each node in ``namespace``."""
-    try:
-        doc = params_files.read(config_path)
-        out = {}
-        for key, schema in _SCHEMAS.items():
-            fqn = "/" + "/".join(t for t in (namespace.strip("/"), schema.node_name) if t)
-            given = params_files.node_values([doc], fqn)
-            # as the node: another node's name from a wildcard section is none of its business
-            out[key] = schema.validate({
-                name: (params_files.yaml_number(schema.by_name[name].kind, value)
-                       if name in schema else value)
-                for name, (value, named) in given.items() if named or name in schema})
-        return out
-    except params_files.ParamsFileError as exc:
-        raise ParamError("--config", config_path, str(exc).removeprefix(f"{config_path}: "))
+    return {key: params_files.load_schema_values(schema, config_path, namespace)
+            for key, schema in _SCHEMAS.items()}
 
 
 def load(config_path: str | None, overrides: list, namespace: str = "") -> Config:

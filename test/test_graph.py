@@ -24,6 +24,7 @@ from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, make_controller  
 from piezo_control.core.timebase import seconds  # noqa: E402
 from piezo_control.interfaces import names  # noqa: E402
 from piezo_control.interfaces.messages import recorded_counts  # noqa: E402
+from piezo_control.interfaces.params_files import load_schema_values  # noqa: E402
 from piezo_sim.graph.commands import Axis, axis_config  # noqa: E402
 from piezo_sim.graph.runner import run_graph  # noqa: E402
 from piezo_sim.core.loop import run  # noqa: E402
@@ -699,7 +700,7 @@ def test_trajectory_lead_samples_sends_the_points_ahead_of_the_clock(config, nod
     from std_srvs.srv import Trigger
     node_procs(TRAJECTORY_MOD, *ros_args(config, "lead_samples:=3", sim=True), name="trajectory")
     drv = ClockDriver(ros_probe)
-    traj = TRAJECTORY.build(TRAJECTORY.section_of(yaml.safe_load(open(config))))
+    traj = TRAJECTORY.build(load_schema_values(TRAJECTORY, config))
     T = PERIOD_NS
     t0 = 120_000_000      # in the first move (0.1 .. 0.151 s): every point differs
     drv.first_window(t0)

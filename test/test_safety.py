@@ -47,6 +47,7 @@ from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from  # noq
 from piezo_control.core.timebase import seconds  # noqa: E402
 from piezo_control.core.trajectory import Trajectory  # noqa: E402
 from piezo_control.interfaces import messages  # noqa: E402
+from piezo_control.interfaces.params_files import load_schema_values  # noqa: E402
 from piezo_sim.graph.commands import lockstep_setpoints  # noqa: E402
 from piezo_sim.core.loop import Config, run  # noqa: E402
 from piezo_sim.core.plant import StageParams  # noqa: E402
@@ -66,7 +67,7 @@ DAC_LSB = 140.0 / 65535             # 16-bit D/A over [-20, 120] V
 if not os.path.exists(CONFIG):  # pragma: no cover - the lead generates it
     pytest.skip("config/paper.yaml is not there", allow_module_level=True)
 
-CTRL_VALUES = CONTROLLER.load_yaml(CONFIG)
+CTRL_VALUES = load_schema_values(CONTROLLER, CONFIG)
 GAINS = gains_from(CTRL_VALUES)
 
 
@@ -1383,7 +1384,7 @@ def test_fuzzed_run_time_parameters_of_the_plant(node_procs, ros_probe):
     from std_srvs.srv import Trigger
     plant = plant_realtime(node_procs)      # real time at 250 Hz: its timer keeps running
     diag = Diag(ros_probe)
-    start = dict(PLANT_SCHEMA.load_yaml(CONFIG), fs=250.0, diagnostics_period=0.05)
+    start = dict(load_schema_values(PLANT_SCHEMA, CONFIG), fs=250.0, diagnostics_period=0.05)
     state = fuzz_parameters(ros_probe, PLANT, PLANT_SCHEMA, start)
     assert state["accepted"] > 0 and state["refused"] > 0
     _assert_survived(plant, diag, PLANT)
@@ -1404,7 +1405,7 @@ def test_fuzzed_run_time_parameters_of_the_trajectory(node_procs, ros_probe):
     traj = node_procs(TRAJECTORY_MOD, *ros_args("fs:=100.0", "diagnostics_period:=0.05"),
                       name="trajectory")
     diag = Diag(ros_probe)
-    start = dict(TRAJECTORY.load_yaml(CONFIG), fs=100.0, diagnostics_period=0.05)
+    start = dict(load_schema_values(TRAJECTORY, CONFIG), fs=100.0, diagnostics_period=0.05)
     state = fuzz_parameters(ros_probe, TRAJ, TRAJECTORY, start)
     assert state["accepted"] > 0 and state["refused"] > 0
     # the accepted trajectory takes effect at ~/restart; its points are finite

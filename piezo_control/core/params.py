@@ -3,8 +3,8 @@
 A :class:`Schema` lists a node's :class:`Param` entries (name, default, unit, range,
 description, run-time changeable or not) and builds from a full set of values the core object
 the node runs; the ROS node declares and validates its parameters from it, the in-process runner
-reads the same ROS parameter file with :meth:`Schema.load_yaml`, and ``config/paper.yaml`` and
-the README tables are generated from it (``python -m piezo_sim.config``). :meth:`Param.check`
+validates what a ROS parameter file gives it (read by ``piezo_control.interfaces.params_files``,
+the nodes' matcher), and ``config/paper.yaml`` and the README tables are generated from it (``python -m piezo_sim.config``). :meth:`Param.check`
 checks what one value can be checked for alone; :meth:`Schema.validate` then builds the core
 object, whose constructor enforces the rules that tie several values together. Every refusal is
 a ``rules.ParamError`` naming the parameter. No ROS import.
@@ -182,39 +182,7 @@ class Schema:
             rule = getattr(exc, "rule", None) or str(exc)
             raise ParamError(name, value, rule) from exc
 
-    # --- YAML in the ROS parameter-file form -------------------------------------------------
-    def section_of(self, document: Mapping[str, Any]) -> dict:
-        """The ``ros__parameters`` that a ROS node named ``node_name`` would get from a file.
-
-        Mirrors rcl's matching for the forms we write and users commonly write: ``/**`` (every
-        node), ``/**/name``, ``name`` and ``/name``; later, more specific keys win.
-        """
-        out: dict = {}
-        for key in ("/**", f"/**/{self.node_name}", self.node_name, f"/{self.node_name}"):
-            section = document.get(key) if isinstance(document, Mapping) else None
-            if section is None:
-                continue
-            if not isinstance(section, Mapping) or "ros__parameters" not in section:
-                raise ParamError(key, section, "must hold a 'ros__parameters' mapping")
-            params = section["ros__parameters"] or {}
-            if not isinstance(params, Mapping):
-                raise ParamError(key, params, "'ros__parameters' must be a mapping")
-            out.update(params)
-        # rclpy's own parameters are not ours to validate.
-        out.pop("use_sim_time", None)
-        return out
-
-    def load_yaml(self, path: str) -> dict:
-        """Full validated values for this node from a ROS parameter file."""
-        try:
-            with open(path, encoding="utf-8") as fh:
-                document = yaml.safe_load(fh) or {}
-        except OSError as exc:
-            raise ParamError("params_file", path, f"cannot be read ({exc.strerror})") from exc
-        except yaml.YAMLError as exc:
-            raise ParamError("params_file", path, f"is not valid YAML ({exc})") from exc
-        return self.validate(self.section_of(document))
-
+    # --- YAML in the ROS parameter-file form (read by piezo_control.interfaces.params_files)
     def yaml_text(self, values: Mapping[str, Any] | None = None) -> str:
         """This node's section of a ROS parameter file, one commented line per parameter."""
         values = self.defaults() if values is None else values

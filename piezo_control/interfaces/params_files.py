@@ -1,10 +1,12 @@
 """ROS params files read as rcl reads them, in plain Python (no rclpy): the one matcher of a
 file's node keys against a fully qualified node name (``/**`` any number of tokens, ``/*``
 exactly one, a leading ``/`` implied, the nested form too), used by the nodes' start-up checks
-and by the in-process simulator, so both give a node the same values. ``ros_arguments`` finds
-the params files and ``-p`` names of a command line. A section *names* a node when its key ends
-in that node's name; a section that reaches it through a trailing ``*``/``**`` is a wildcard
-section (shared by every node it matches).
+and by the in-process simulator and graph runner, so all give a node the same values
+(:func:`schema_values`: what a node of a schema starts with). ``ros_arguments`` finds the params
+files and ``-p`` names of a command line. A section *names* a node when its key ends in that
+node's name; a section that reaches it through a trailing ``*``/``**`` is a wildcard section
+(shared by every node it matches): a name its schema lacks is refused from the first, ignored
+from the second.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 from typing import Any, Iterator, Mapping, Sequence
 
 import yaml
+
+from piezo_control.core.rules import ParamError
 
 # rclpy's own parameters (and its QoS-override namespace) are no schema's business.
 ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
@@ -147,3 +151,34 @@ def yaml_number(kind: str, value: Any) -> Any:
     if isinstance(value, list) and kind == "float[]":
         return [yaml_number("float", v) for v in value]
     return value
+
+
+def node_fqn(namespace: str, node_name: str) -> str:
+    """The fully qualified name of ``node_name`` in ``namespace`` (``""`` or ``/`` = root)."""
+    return "/" + "/".join(t for t in (*_tokens(namespace), node_name) if t)
+
+
+def node_params(schema, documents: Sequence[Any], fqn: str | None = None) -> dict:
+    """Name -> value the documents give the node of ``schema`` named ``fqn`` (default: its
+    name at the root), not yet validated, as the node takes them: numbers as rcl reads them,
+    and a name the schema lacks kept only from a section that names the node (so that
+    validating refuses it) and dropped from a wildcard section (the node warns about it)."""
+    given = node_values(documents, fqn or node_fqn("", schema.node_name))
+    return {name: yaml_number(schema.by_name[name].kind, value) if name in schema else value
+            for name, (value, named) in given.items() if named or name in schema}
+
+
+def schema_values(schema, documents: Sequence[Any], fqn: str | None = None) -> dict:
+    """The full, validated values the node of ``schema`` named ``fqn`` starts with from the
+    documents (:func:`node_params` over the schema's defaults); ``ParamError`` if refused."""
+    return schema.validate(node_params(schema, documents, fqn))
+
+
+def load_schema_values(schema, path: str, namespace: str = "") -> dict:
+    """:func:`schema_values` of one params file for the schema's node in ``namespace``; a file
+    that cannot be read is a ``ParamError`` on ``params_file``."""
+    try:
+        doc = read(path)
+        return schema_values(schema, [doc], node_fqn(namespace, schema.node_name))
+    except ParamsFileError as exc:
+        raise ParamError("params_file", path, str(exc).removeprefix(f"{path}: ")) from None

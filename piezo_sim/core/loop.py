@@ -27,6 +27,7 @@ from piezo_control.core.metrics import tracking_metrics
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY, gains_from, make_controller
 from piezo_control.core.timebase import period_ns, seconds
 from piezo_control.core.trajectory import Trajectory
+from piezo_control.interfaces.params_files import load_schema_values
 from piezo_sim.core.plant import Stage, StageParams
 from piezo_sim.core.schema import PLANT, stage_from
 
@@ -55,11 +56,10 @@ class Config:
                    pv["command_delay_samples"], pv, cv, tv)
 
     @classmethod
-    def from_yaml(cls, path: str) -> "Config":
-        """The config the three nodes would get from ``--params-file path``."""
-        pv = PLANT.load_yaml(path)
-        cv = CONTROLLER.load_yaml(path)
-        tv = TRAJECTORY.load_yaml(path)
+    def from_yaml(cls, path: str, namespace: str = "") -> "Config":
+        """The config the three nodes in ``namespace`` would get from ``--params-file path``."""
+        pv, cv, tv = (load_schema_values(s, path, namespace)
+                      for s in (PLANT, CONTROLLER, TRAJECTORY))
         return cls(stage_from(pv), gains_from(cv), TRAJECTORY.build(tv),
                    pv["command_delay_samples"], pv, cv, tv)
 

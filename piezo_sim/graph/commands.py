@@ -20,7 +20,8 @@ import yaml
 import piezo_sim
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
 from piezo_control.core.timebase import lead_points_out
-from piezo_control.interfaces import names
+from piezo_control.core.rules import ParamError
+from piezo_control.interfaces import names, params_files
 from piezo_sim.core.loop import Config
 from piezo_sim.core.schema import PLANT
 
@@ -53,11 +54,14 @@ class Axis:
 
 def axis_config(config_path: str, axis: Axis = Axis()) -> Config:
     """The in-process ``Config`` equal to what the axis' nodes run with."""
-    with open(config_path, encoding="utf-8") as fh:
-        doc = yaml.safe_load(fh) or {}
+    try:
+        doc = params_files.read(config_path)
+    except params_files.ParamsFileError as exc:
+        raise ParamError("params_file", config_path,
+                         str(exc).removeprefix(f"{config_path}: ")) from None
     values = {}
     for node, schema in SCHEMAS.items():
-        v = schema.section_of(doc)
+        v = params_files.node_params(schema, [doc], params_files.node_fqn(axis.ns, node))
         v.update(axis.overrides.get(node, {}))
         values[node] = v
     return Config.from_values(values[names.PLANT], values[names.CONTROLLER],
