@@ -2,6 +2,8 @@
 traceback, no hang) over consecutive start/stop cycles, leaves the ROS graph, and prints help
 without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 3."""
 
+import collections
+import math
 import os
 import signal
 import statistics
@@ -54,29 +56,29 @@ def cycle(key, domain, workdir, sig):
         proc.send_signal(sig)
         code = proc.wait(EXIT_TIMEOUT_S)
         took = time.monotonic() - t0
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired:   # a hang: every thread's stack (faulthandler), then kill
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
         proc.kill()
         proc.wait()
-        code, took = "hang", math_inf()
+        code, took = "hang", math.inf
     with open(err_path, encoding="utf-8", errors="replace") as fh:
         return code, took, fh.read()
 
 
-def math_inf():
-    return float("inf")
-
-
 @pytest.mark.parametrize("key", sorted(EXECUTABLES))
 def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
-    times, failures = [], []
+    times, failures, codes = [], [], collections.Counter()
     for i in range(CYCLES):
         sig = signal.SIGINT if i % 2 == 0 else signal.SIGTERM
         code, took, err = cycle(key, ros_domain, str(tmp_path / f"c{i}"), sig)
         times.append(took)
+        codes[code] += 1
         if code != 0 or "Traceback" in err:
-            failures.append((i, sig.name, code, err[-500:]))
-    print(f"{key}: {CYCLES} cycles, exit after the signal: max {max(times):.3f} s, "
-          f"median {statistics.median(times):.3f} s, failures {len(failures)}")
+            failures.append((i, sig.name, code, err[-4000:]))
+    print(f"{key}: {CYCLES} cycles, exit codes {dict(codes)}, exit after the signal: "
+          f"median {statistics.median(times):.3f} s, max {max(times):.3f} s, "
+          f"failures {len(failures)}, load average {os.getloadavg()[0]:.1f}")
     assert failures == []
 
 

@@ -968,7 +968,7 @@ START_CASES = [
      "invalid parameter d=10.0: must be >= delta_v_hd + epsilon_robust = 31.0 (eq. 20)"),
     ("yaml-projection", CONTROLLER_MOD, CTRL,
      lambda t: ["--params-file", _yaml(t, "c4", CTRL, "phi_hat_min: [0.0, 0.0, 0.0, 1.0]")],
-     "invalid parameter phi_hat_0=0.0: must be within [phi_hat_min[3], phi_hat_max[3]] = "
+     "invalid parameter phi_hat_0[3]=0.0: must be within [phi_hat_min[3], phi_hat_max[3]] = "
      "[1.0, 1000.0]"),
     # rcl drops a value of another type than an earlier file's (here paper.yaml's 5000.0) and
     # keeps the earlier one; the node reads the files too and refuses to start
