@@ -19,6 +19,9 @@ LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
 CYCLES = 200 if LONG else 3
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
+# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its native stacks written to
+# slow_exit_gdb.txt beside its stderr (gdb attached in batch mode), to find where it waits
+SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "0") or 0)
 
 EXECUTABLES = {
     "plant": ("piezo_sim.nodes.plant", []),
@@ -54,7 +57,12 @@ def cycle(key, domain, workdir, sig):
             time.sleep(1.0)   # no start line seen: stop it anyway, the exit is what is tested
         t0 = time.monotonic()
         proc.send_signal(sig)
-        code = proc.wait(EXIT_TIMEOUT_S)
+        if SLOW_EXIT_DUMP_S > 0:
+            try:
+                proc.wait(SLOW_EXIT_DUMP_S)
+            except subprocess.TimeoutExpired:
+                _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
+        code = proc.wait(max(0.0, EXIT_TIMEOUT_S - (time.monotonic() - t0)))
         took = time.monotonic() - t0
     except subprocess.TimeoutExpired:   # a hang: every thread's stack (faulthandler), then kill
         proc.send_signal(signal.SIGUSR1)
@@ -64,6 +72,13 @@ def cycle(key, domain, workdir, sig):
         code, took = "hang", math.inf
     with open(err_path, encoding="utf-8", errors="replace") as fh:
         return code, took, fh.read()
+
+
+def _native_stacks(pid: int, path: str) -> None:
+    with open(path, "w") as out:
+        subprocess.run(["gdb", "-p", str(pid), "-batch", "-iex", "set auto-load safe-path /",
+                        "-ex", "thread apply all bt", "-ex", "thread apply all py-bt"],
+                       stdout=out, stderr=subprocess.STDOUT, timeout=60, check=False)
 
 
 @pytest.mark.parametrize("key", sorted(EXECUTABLES))
@@ -78,7 +93,11 @@ def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
             failures.append((i, sig.name, code, err[-4000:]))
     print(f"{key}: {CYCLES} cycles, exit codes {dict(codes)}, exit after the signal: "
           f"median {statistics.median(times):.3f} s, max {max(times):.3f} s, "
-          f"failures {len(failures)}, load average {os.getloadavg()[0]:.1f}")
+          f"over 2 s {sum(t > 2.0 for t in times)}, failures {len(failures)}, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    for i, t in enumerate(times):
+        if t > 2.0:
+            print(f"  cycle {i}: {t:.2f} s")
     assert failures == []
 
 
