@@ -29,8 +29,13 @@ _SCHEMAS = {"plant": PLANT, "controller": CONTROLLER, "trajectory": TRAJECTORY}
 
 def file_values(config_path: str, namespace: str = "") -> dict:
     """Node key -> validated values a parameter file gives each node in ``namespace``."""
-    return {key: params_files.load_schema_values(schema, config_path, namespace)
-            for key, schema in _SCHEMAS.items()}
+    try:
+        return {key: params_files.load_schema_values(schema, config_path, namespace)
+                for key, schema in _SCHEMAS.items()}
+    except ParamError as exc:
+        if exc.name != "params_file":
+            raise
+        raise ParamError("--config", config_path, exc.rule) from None
 
 
 def load(config_path: str | None, overrides: list, namespace: str = "") -> Config:

@@ -19,9 +19,10 @@ LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
 CYCLES = 200 if LONG else 3
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
-# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its native stacks written to
-# slow_exit_gdb.txt beside its stderr (gdb attached in batch mode), to find where it waits
-SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "0") or 0)
+# PIEZO_SLOW_EXIT_DUMP=S (default 3 in the long run, else off): an exit slower than S seconds
+# gets its native and Python stacks written to slow_exit_gdb.txt beside its stderr (gdb
+# attached in batch mode), to find where it waits
+SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "3" if LONG else "0") or 0)
 
 EXECUTABLES = {
     "plant": ("piezo_sim.nodes.plant", []),
