@@ -19,10 +19,10 @@ LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
 CYCLES = 200 if LONG else 3
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
-# PIEZO_SLOW_EXIT_DUMP=S (default 3 in the long run, else off): an exit slower than S seconds
-# gets its native and Python stacks written to slow_exit_gdb.txt beside its stderr (gdb
-# attached in batch mode), to find where it waits
-SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "3" if LONG else "0") or 0)
+# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its native and Python stacks
+# written to slow_exit_gdb.txt beside its stderr (gdb attached in batch mode, which pauses it)
+SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "0") or 0)
+TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 EXECUTABLES = {
     "plant": ("piezo_sim.nodes.plant", []),
@@ -56,23 +56,66 @@ def cycle(key, domain, workdir, sig):
     try:
         if not _wait_for_text(err_path, READY_TEXT[key], proc, READY_TIMEOUT_S):
             time.sleep(1.0)   # no start line seen: stop it anyway, the exit is what is tested
+        cpu0, queued0 = _cpu_s(proc.pid), _queued_s(proc.pid)
         t0 = time.monotonic()
         proc.send_signal(sig)
-        if SLOW_EXIT_DUMP_S > 0:
-            try:
-                proc.wait(SLOW_EXIT_DUMP_S)
-            except subprocess.TimeoutExpired:
-                _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
-        code = proc.wait(max(0.0, EXIT_TIMEOUT_S - (time.monotonic() - t0)))
+        code, cpu, queued = _wait_measured(proc, t0, workdir)
         took = time.monotonic() - t0
+        # what the exit did: CPU it used, and time its threads waited for a CPU (a loaded
+        # machine), as against time it spent blocked
+        use = {"cpu_s": cpu - cpu0, "queued_s": queued - queued0}
     except subprocess.TimeoutExpired:   # a hang: every thread's stack (faulthandler), then kill
         proc.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
         proc.kill()
         proc.wait()
-        code, took = "hang", math.inf
+        code, took, use = "hang", math.inf, {}
     with open(err_path, encoding="utf-8", errors="replace") as fh:
-        return code, took, fh.read()
+        return code, took, fh.read(), use
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of the process so far (all threads)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) * TICK_S
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def _queued_s(pid: int) -> float:
+    """Seconds the process's threads have waited on a run queue so far (schedstat)."""
+    total = 0
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            try:
+                with open(f"/proc/{pid}/task/{task}/schedstat") as fh:
+                    total += int(fh.read().split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    except OSError:
+        pass
+    return total * 1e-9
+
+
+def _wait_measured(proc, t0: float, workdir: str) -> tuple:
+    """Wait for the exit (``TimeoutExpired`` after EXIT_TIMEOUT_S): ``(exit code, CPU seconds
+    of the whole run from its rusage, run-queue seconds last read before the exit)``."""
+    queued, dumped = 0.0, False
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            return proc.returncode, usage.ru_utime + usage.ru_stime, queued
+        queued = max(queued, _queued_s(proc.pid))
+        elapsed = time.monotonic() - t0
+        if elapsed > EXIT_TIMEOUT_S:
+            raise subprocess.TimeoutExpired(proc.args, EXIT_TIMEOUT_S)
+        if SLOW_EXIT_DUMP_S > 0 and elapsed > SLOW_EXIT_DUMP_S and not dumped:
+            _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
+            dumped = True
+        time.sleep(0.02)
 
 
 def _native_stacks(pid: int, path: str) -> None:
@@ -84,11 +127,12 @@ def _native_stacks(pid: int, path: str) -> None:
 
 @pytest.mark.parametrize("key", sorted(EXECUTABLES))
 def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
-    times, failures, codes = [], [], collections.Counter()
+    times, failures, codes, uses = [], [], collections.Counter(), []
     for i in range(CYCLES):
         sig = signal.SIGINT if i % 2 == 0 else signal.SIGTERM
-        code, took, err = cycle(key, ros_domain, str(tmp_path / f"c{i}"), sig)
+        code, took, err, use = cycle(key, ros_domain, str(tmp_path / f"c{i}"), sig)
         times.append(took)
+        uses.append(use)
         codes[code] += 1
         if code != 0 or "Traceback" in err:
             failures.append((i, sig.name, code, err[-4000:]))
@@ -98,7 +142,8 @@ def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
           f"load average {os.getloadavg()[0]:.1f}")
     for i, t in enumerate(times):
         if t > 2.0:
-            print(f"  cycle {i}: {t:.2f} s")
+            print(f"  cycle {i}: {t:.2f} s, of which CPU {uses[i].get('cpu_s', math.nan):.2f} s, "
+                  f"waiting for a CPU {uses[i].get('queued_s', math.nan):.2f} s")
     assert failures == []
 
 
