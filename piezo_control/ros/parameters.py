@@ -20,9 +20,9 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.parameter import Parameter
 
 from piezo_control.core.params import Param, ParamError, Schema
-from piezo_control.ros import compat
 from piezo_control.interfaces.params_files import (file_values, is_ros_own, ros_arguments,
-                                            yaml_number)
+                                                   yaml_number)
+from piezo_control.ros import compat
 
 __all__ = ["StartupError", "SchemaParameters", "descriptor_for", "command_line", "help_text"]
 
