@@ -18,6 +18,7 @@ SIGINT/SIGTERM the backlog is taken, the bag closed and the process exits 0; an 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import rclpy
@@ -131,6 +132,7 @@ class RecorderNode(Node):
         self._clock_topic = self.resolve_topic_name(names.CLOCK)
         # the sim-time clock is followed on its own subscription (unless recorded anyway)
         self._clock_pending = self.use_sim_time and self._clock_topic not in self._pending
+        self._priority = os.getpriority(os.PRIO_PROCESS, 0)
         if self.config.nice:
             lower_priority(self.config.nice, self.get_logger(),
                            every_thread=self.config.nice_middleware)
@@ -308,6 +310,13 @@ class RecorderNode(Node):
 
     def exit_report(self) -> str | None:
         """The process entry calls this after spinning and prints the text."""
+        # the exit (drain, bag close, teardown) runs on this thread: back to the priority the
+        # process started with where the system permits it, so a loaded machine does not
+        # starve it for seconds; recording at a lower priority is over by now
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, self._priority)
+        except (OSError, AttributeError):
+            pass
         return self._finish()
 
     def destroy_node(self):
