@@ -101,14 +101,14 @@ def _recording(ros: dict) -> list:
     rc = ros.get("recording", {})
     out = []
     if rc.get("ok"):
-        out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
+        out.append({"goal": "recording slows the lockstep loop by <= 10 %",
                     "met": bool(rc["cost"] <= 0.10),
                     "detail": f"{pct(rc['cost'])} (median of {rc['pairs']} alternating "
                               f"pair(s), ratios {', '.join(f'{r:.2f}' for r in rc['ratios'])}); "
                               "subscribers that take nothing alone cost "
                               f"{pct(rc['null_cost'])}"})
     elif ros and not ros.get("lockstep", {}).get("skipped"):
-        out.append({"goal": "recording slows the lockstep loop by <= 10 % (issue 4)",
+        out.append({"goal": "recording slows the lockstep loop by <= 10 %",
                     "met": False, "detail": "not measured: " + str(rc.get("reason", "skipped"))})
     return out
 

@@ -198,7 +198,7 @@ def _lockstep(res: dict, ros: dict) -> list:
                 f"({cores * 1e6 / total / 2500:.2f}x real time); 1x real time needs at most "
                 f"{cores * 400:.0f} us per step on this machine. Most of it is rclpy's per-message "
                 "work (conversion of each message to and from Python, the executor's dispatch), "
-                "which the loop's topics of issue 3 (`position`, `voltage`, `~/state`, "
+                "which the loop's topics (`position`, `voltage`, `~/state`, "
                 f"`~/ground_truth` and `/clock` every sample; the setpoints once every "
                 f"{LOCKSTEP_BATCH}) "
                 "multiply"

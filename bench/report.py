@@ -50,7 +50,7 @@ def _header(w, res: dict) -> None:
 
 def _goals_table(w, res: dict) -> None:
     """Every goal with its numbers and verdict."""
-    w("## Goals of issue 6")
+    w("## Goals of the benchmarks")
     w("")
     w("| goal | measured | verdict |")
     w("|---|---|---|")

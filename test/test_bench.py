@@ -88,7 +88,7 @@ def test_simulator_tuning_ros_and_goal_sections_are_present(quick_run):
 def test_markdown_is_written_with_its_sections(quick_run):
     _, md, _ = quick_run
     text = md.read_text(encoding="utf-8")
-    for heading in ("## Goals of issue 6", "## 1. Tracking", "## 2. Robustness",
+    for heading in ("## Goals of the benchmarks", "## 1. Tracking", "## 2. Robustness",
                     "## 3. The ROS loop", "## 4. Lockstep", "## 5. The in-process simulator"):
         assert heading in text
 

@@ -2,7 +2,7 @@
 
 Lockstep graph == in-process loop bit for bit; the paper's figures through the graph; three axes
 side by side; parameters refused at run time and at start; SIGINT/SIGTERM; the services; a few of
-the bad-input and stale-input rules of issue 5 (the exhaustive fault tests live elsewhere).
+the bad-input and stale-input rules (the exhaustive fault tests live elsewhere).
 """
 
 from __future__ import annotations
