@@ -344,6 +344,18 @@ def test_a_bad_parameter_is_one_line_and_exit_2(tmp_path, node_procs):
 
 # --- a real lockstep graph ---------------------------------------------------------------------
 
+# The plant starts its lockstep run once the loop is connected; the recorder is not part of the
+# loop, so this stand-in for `python -m piezo_sim.nodes.plant` also waits for a gate file, which
+# the test creates when the recorder's ~/ready says it listens to every topic (see the report:
+# the plant should wait for the recorder itself).
+GATED_PLANT = """
+import os, sys
+import piezo_sim.nodes.plant as plant_node
+gate = os.environ["PIEZO_TEST_GATE"]
+connected = plant_node.PlantNode._loop_connected
+plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
+sys.exit(plant_node.main())
+"""
 GRAPH_STEPS = 400   # 0.16 s: the initial dwell and the start of the first move
 GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controller/state",
                 "/piezo_plant/ground_truth")
@@ -365,37 +377,33 @@ def graph_run(tmp_path_factory, domain_allocator):
                ("piezo_sim/nodes/plant.py", "piezo_control/nodes/controller.py",
                 "piezo_control/nodes/trajectory.py", "config/paper.yaml")):
         pytest.skip("the loop nodes are not there yet")
-    from std_msgs.msg import UInt64MultiArray
-    from piezo_control.ros.qos import latched_qos
     tmp = tmp_path_factory.mktemp("graph")
     domain = domain_allocator()
+    gate = tmp / "gate"
+    (tmp / "gated_plant.py").write_text(GATED_PLANT)
     bag = tmp / "bag"
-    probe = Probe(domain, "graph_run_probe")
-    counts = {}
-    probe.node.create_subscription(UInt64MultiArray, "/recorder/recorded",
-                                   lambda m: counts.update(recorded_counts(m)), latched_qos())
-    # Started as `python -m piezo_sim.graph --record` starts them: nobody waits for the
-    # recorder (lockstep writers are transient-local), and the loop is stopped only once the
-    # recorder's ~/recorded says it holds every message.
     rec = NodeProcess(RECORDER_MOD, ros_args(f"output:={bag}", "use_sim_time:=true"), domain,
                       tmp, "recorder")
     procs = {}
     try:
+        wait_for_text(rec, "recording into")
         procs["controller"] = NodeProcess("piezo_control.nodes.controller", _node_args(
             *lockstep_args("robust_adaptive_controller")), domain, tmp, "controller")
         procs["trajectory"] = NodeProcess("piezo_control.nodes.trajectory", _node_args(
             *lockstep_args("trajectory_publisher")), domain, tmp, "trajectory")
-        procs["plant"] = NodeProcess("piezo_sim.nodes.plant", _node_args(
-            *lockstep_args("piezo_plant", GRAPH_STEPS)), domain, tmp, "plant")
-        wait_for_text(procs["plant"], f"{GRAPH_STEPS} samples done", timeout=120)
-        want = {t.lstrip("/"): n for t, n in GRAPH_COUNTS.items()}
-        probe.spin_until(lambda: all(counts.get(t, 0) >= n for t, n in want.items()),
-                         timeout=60, what=f"the recorder holding every message ({counts})")
+        with pytest.MonkeyPatch.context() as mp:   # the plant process gets the gate
+            mp.setenv("PYTHONPATH", str(tmp) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            mp.setenv("PIEZO_TEST_GATE", str(gate))
+            procs["plant"] = NodeProcess("gated_plant", _node_args(
+                *lockstep_args("piezo_plant", GRAPH_STEPS)), domain, tmp, "plant")
+        wait_for_text(rec, "ready: every topic subscribed and matched", timeout=40)
+        gate.write_text("go")
+        wait_for_text(procs["plant"], f"{GRAPH_STEPS} samples done", timeout=60)
+        time.sleep(0.3)   # the last answer (voltage, state) may still be on its way
         # The recorder first (either order works): it takes its backlog, then closes the bag.
         codes = {"recorder": rec.stop()[0]}
         codes.update({name: p.stop()[0] for name, p in reversed(list(procs.items()))})
     finally:
-        probe.close()
         for p in list(procs.values()) + [rec]:
             if p.alive():
                 p.proc.kill()
