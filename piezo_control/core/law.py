@@ -19,8 +19,7 @@ from dataclasses import dataclass, fields
 from piezo_control.core.controller import Controller
 from piezo_control.core.rules import (NONNEGATIVE, POSITIVE, ParamError, check_bounds, one_of,
                                       real, sequence)
-from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, check_alpha_beta,
-                                         estimator_settings, make_velocity_estimator)
+from piezo_control.core.velocity import VELOCITY_ESTIMATORS, VelocitySettings, check_alpha_beta
 
 
 # --------------------------------------------------------------------------------------------
@@ -105,7 +104,7 @@ _BOOL_FIELDS = ("anti_windup", "adaptation", "robust")
 
 
 @dataclass(frozen=True)
-class Gains:
+class Gains(VelocitySettings):
     """Control-law settings; the defaults are the paper's Section VI values.
 
     Ints are accepted where floats are expected (converted); the arrays accept tuples or lists
@@ -185,16 +184,6 @@ class Gains:
         one_of("switching", self.switching, SWITCHING)
         one_of("velocity_estimator", self.velocity_estimator, VELOCITY_ESTIMATORS)
 
-    def velocity_settings(self) -> tuple:
-        """The settings that define the velocity estimator (a change means a new estimator)."""
-        return estimator_settings(self.velocity_estimator, self.velocity_cutoff_hz,
-                                  self.alpha_beta)
-
-    def make_velocity_estimator(self):
-        """A fresh velocity estimator as configured."""
-        return make_velocity_estimator(self.velocity_estimator,
-                                       cutoff_hz=self.velocity_cutoff_hz,
-                                       alpha_beta=self.alpha_beta)
 
 
 GAIN_FIELDS = tuple(f.name for f in fields(Gains))

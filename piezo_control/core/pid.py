@@ -18,8 +18,7 @@ from dataclasses import dataclass, fields
 from piezo_control.core.controller import Controller
 from piezo_control.core.rules import (NONNEGATIVE, POSITIVE, ParamError, check_bounds, one_of,
                                       real)
-from piezo_control.core.velocity import (VELOCITY_ESTIMATORS, check_alpha_beta,
-                                         estimator_settings, make_velocity_estimator)
+from piezo_control.core.velocity import VELOCITY_ESTIMATORS, VelocitySettings, check_alpha_beta
 
 ANTI_WINDUP = ("back_calculation", "conditional", "none")
 
@@ -33,7 +32,7 @@ PID_BOUNDS = {"p": NONNEGATIVE, "i": NONNEGATIVE, "d": NONNEGATIVE,
 
 
 @dataclass(frozen=True)
-class PidGains:
+class PidGains(VelocitySettings):
     """PID settings (control_toolbox semantics). Validation raises ``ParamError``:
 
     * every number finite; the bounds of ``PID_BOUNDS`` (``p, i, d, tracking_time_constant
@@ -87,15 +86,6 @@ class PidGains:
             return self.p / self.i
         return math.inf
 
-    def velocity_settings(self) -> tuple:
-        """The settings that define the velocity estimator (a change means a new estimator)."""
-        return estimator_settings(self.velocity_estimator, self.velocity_cutoff_hz,
-                                  self.alpha_beta)
-
-    def make_velocity_estimator(self):
-        return make_velocity_estimator(self.velocity_estimator,
-                                       cutoff_hz=self.velocity_cutoff_hz,
-                                       alpha_beta=self.alpha_beta)
 
 
 PID_GAIN_FIELDS = tuple(f.name for f in fields(PidGains))

@@ -214,3 +214,21 @@ def make_velocity_estimator(name: str, *, cutoff_hz: float = 500.0,
         a, b = alpha_beta
         return AlphaBeta(a, b)
     raise ParamError("velocity_estimator", name, f"must be one of {VELOCITY_ESTIMATORS}")
+
+
+class VelocitySettings:
+    """The velocity-estimator part of a controller's settings (the law's ``Gains`` and the
+    PID's ``PidGains``): fields ``velocity_estimator``, ``velocity_cutoff_hz``, ``alpha_beta``."""
+
+    __slots__ = ()
+
+    def velocity_settings(self) -> tuple:
+        """The settings that define the velocity estimator (a change means a new estimator)."""
+        return estimator_settings(self.velocity_estimator, self.velocity_cutoff_hz,
+                                  self.alpha_beta)
+
+    def make_velocity_estimator(self):
+        """A fresh velocity estimator as configured."""
+        return make_velocity_estimator(self.velocity_estimator,
+                                       cutoff_hz=self.velocity_cutoff_hz,
+                                       alpha_beta=self.alpha_beta)
