@@ -21,6 +21,7 @@ from bisect import bisect_right
 from typing import NamedTuple
 
 from piezo_control.core.timebase import seconds, to_ns
+from piezo_control.core.trajectory import quintic_coefficients
 
 __all__ = ["Refused", "Point", "JointTrajectory", "Reference", "knots_of",
            "NONE", "WAITING", "MOVING", "AT_GOAL"]
@@ -95,12 +96,7 @@ def _coefficients(x0, v0, a0, x1, v1, a1, T):
         c = (x0, v0, (3.0 * h - (2.0 * v0 + v1) * T) / T2, (-2.0 * h + (v0 + v1) * T) / (T2 * T),
              0.0, 0.0)
     else:                                             # quintic: acceleration continuity
-        T2 = T * T
-        c3 = (20.0 * h - (8.0 * v1 + 12.0 * v0) * T - (3.0 * a0 - a1) * T2) / (2.0 * T2 * T)
-        c4 = ((-30.0 * h + (14.0 * v1 + 16.0 * v0) * T + (3.0 * a0 - 2.0 * a1) * T2)
-              / (2.0 * T2 * T2))
-        c5 = (12.0 * h - 6.0 * (v1 + v0) * T + (a1 - a0) * T2) / (2.0 * T2 * T2 * T)
-        c = (x0, v0, 0.5 * a0, c3, c4, c5)
+        c = quintic_coefficients(x0, v0, a0, x1, v1, a1, T)
     c0, c1, c2, c3, c4, c5 = c
     coef = c + (c1, 2.0 * c2, 3.0 * c3, 4.0 * c4, 5.0 * c5, 2.0 * c2, 6.0 * c3, 12.0 * c4,
                 20.0 * c5)

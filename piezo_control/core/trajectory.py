@@ -48,6 +48,18 @@ TrajectoryError = ParamError
 
 # --- one quintic segment -----------------------------------------------------------------------
 
+def quintic_coefficients(x0, v0, a0, x1, v1, a1, T) -> tuple:
+    """``(c0, .., c5)`` of the quintic ``x(tau) = sum c_i tau^i`` on ``[0, T]`` that starts at
+    ``(x0, v0, a0)`` and ends at ``(x1, v1, a1)`` (position, velocity, acceleration)."""
+    h = x1 - x0
+    T2 = T * T
+    c3 = (20.0 * h - (8.0 * v1 + 12.0 * v0) * T - (3.0 * a0 - a1) * T2) / (2.0 * T2 * T)
+    c4 = ((-30.0 * h + (14.0 * v1 + 16.0 * v0) * T + (3.0 * a0 - 2.0 * a1) * T2)
+          / (2.0 * T2 * T2))
+    c5 = (12.0 * h - 6.0 * (v1 + v0) * T + (a1 - a0) * T2) / (2.0 * T2 * T2 * T)
+    return (x0, v0, 0.5 * a0, c3, c4, c5)
+
+
 @dataclass(frozen=True)
 class QuinticSegment:
     """x(τ) = c0 + c1 τ + … + c5 τ⁵, τ = t - t0 ∈ [0, duration], meeting (x0, v0, a0) at τ = 0
@@ -80,15 +92,10 @@ class QuinticSegment:
         if not T > 0.0:
             raise ParamError("duration", T, "must be > 0")
         x0, v0, a0, x1, v1, a1 = self.x0, self.v0, self.a0, self.x1, self.v1, self.a1
-        h = x1 - x0
-        T2 = T * T
         # (a T whose T^5 underflows to 0 raises ZeroDivisionError: an ArithmeticError, which
         # the parameter layer refuses as "cannot be evaluated")
-        c3 = (20.0 * h - (8.0 * v1 + 12.0 * v0) * T - (3.0 * a0 - a1) * T2) / (2.0 * T2 * T)
-        c4 = ((-30.0 * h + (14.0 * v1 + 16.0 * v0) * T + (3.0 * a0 - 2.0 * a1) * T2)
-              / (2.0 * T2 * T2))
-        c5 = (12.0 * h - 6.0 * (v1 + v0) * T + (a1 - a0) * T2) / (2.0 * T2 * T2 * T)
-        c = (x0, v0, 0.5 * a0, c3, c4, c5)
+        c = quintic_coefficients(x0, v0, a0, x1, v1, a1, T)
+        _, _, _, c3, c4, c5 = c
         # Horner coefficients of x, v = x', a = x'' in one flat tuple (unpacked in one go).
         horner = c + (v0, a0, 3.0 * c3, 4.0 * c4, 5.0 * c5, a0, 6.0 * c3, 12.0 * c4, 20.0 * c5)
         # Every Horner partial sum for tau in [0, T] is at most sum |c_i| max(1, T)^i: finite
