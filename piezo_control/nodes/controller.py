@@ -116,7 +116,6 @@ class ControllerNode(SetpointInput, SensorGaps, Node):
         self._state_every = 1 if self.sync else max(1, round(v["fs"] / v["state_publish_rate"]))
         self._v_min, self._v_max = v["v_min"], v["v_max"]
         self._setpoint_stale = False
-        self._waiting_setpoint = True
         # counters
         self.samples = 0
         self.update_errors = 0
@@ -337,7 +336,7 @@ class ControllerNode(SetpointInput, SensorGaps, Node):
             level, message = WARN, "setpoint stale: holding the last position"
         elif self._last_rx_ns is None:
             level, message = OK, "waiting for position samples"
-        elif self._waiting_setpoint:
+        elif self.ref.empty:
             level, message = WARN, "no setpoint received yet"
         elif self._status is AT_GOAL:
             level, message = OK, "at goal"

@@ -52,7 +52,6 @@ class SetpointInput:
         # or across), or a first single point at stamp 0 (a lockstep stream's first tick)
         self._stream = (gap == self.period_ns) if gap is not None else (
             len(pts) == 1 and pts[0].t_ns == 0 and traj.start_ns == 0)
-        self._waiting_setpoint = False
         pend = self._pending
         if self.sync and pend is not None and not self._must_wait(pend[0]):
             self._pending = None
