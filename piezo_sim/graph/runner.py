@@ -138,10 +138,12 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
                            round(min(time.monotonic() - c.restart_wall for c in collectors), 2))
         if bar is not None:
             bar.update(bar.total)
-        if lockstep:   # the plant's final /diagnostics (its timing) may still be on its way
+        if lockstep:   # the plant's final /diagnostics (its timing) may still be on its way,
+            # and a short run can end before a node's first report (one per diagnostics period)
             grace = time.monotonic() + 2.0
             while time.monotonic() < grace and not all(
-                    int(_plant_report(diagnostics, a).get("samples", 0)) >= steps for a in axes):
+                    int(_plant_report(diagnostics, a).get("samples", 0)) >= steps
+                    and _every_node_reported(diagnostics, a) for a in axes):
                 executor.spin_until_future_complete(never, timeout_sec=0.05)
         if lockstep and record:
             # The loop idles now, but a recorder may still be behind or waiting for a reliable
@@ -249,6 +251,12 @@ def _plant_report(diagnostics: Mapping, axis: Axis) -> dict:
     """The values of the axis's plant's last ``/diagnostics`` status (``{}`` before one)."""
     prefix = axis.ns.strip("/") + "/" if axis.ns else ""
     return diagnostics.get(prefix + names.PLANT, (0, "", {}))[2]
+
+
+def _every_node_reported(diagnostics: Mapping, axis: Axis) -> bool:
+    """Whether each loop node of the axis has sent a ``/diagnostics`` status."""
+    prefix = axis.ns.strip("/") + "/" if axis.ns else ""
+    return all(prefix + name in diagnostics for name, _ in NODES)
 
 
 def _restart_when_connected(node, executor, never, collectors, children, deadline) -> None:
