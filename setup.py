@@ -23,7 +23,7 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "record": ["rosbags", "matplotlib"],
         "test": ["pytest", "pytest-xdist", "scipy", "hypothesis", "mcap", "rosbags",
-                 "matplotlib", "colcon-common-extensions", "wheel"],
+                 "matplotlib", "colcon-common-extensions", "wheel", "pytest-rerunfailures"],
     },
     zip_safe=True,
     maintainer="piezo_control developers",
