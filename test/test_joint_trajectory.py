@@ -5,7 +5,8 @@ import math
 import pytest
 
 from piezo_control.core.joint_trajectory import (AT_GOAL, MOVING, NONE, WAITING, JointTrajectory,
-                                                 Point, Reference, Refused, knots_of)
+                                                 KnotBlocks, Point, Reference, Refused,
+                                                 knots_of)
 from piezo_control.core.trajectory import Trajectory
 
 S = 1_000_000_000      # one second in ns
@@ -87,6 +88,44 @@ def test_knots_of_several_cycles_join_without_a_double_point():
     for k in range(0, int(traj.duration * 1e5) + 5):
         t_ns = k * 10_000
         close(r.sample(t_ns)[:3], traj.sample(t_ns * 1e-9), tol=1e-12)
+
+
+def test_knot_blocks_send_whole_cycles_one_block_ahead():
+    # 4 knots a cycle (0, 10, 15, 25 ms), 3 new ones per cycle after the first: at most 7 points
+    # a block is (7 - 1) // 3 = 2 cycles; 5 cycles are blocks starting at 0, 50 and 100 ms
+    traj = Trajectory.from_waypoints([0.0, 1e-6, 0.0], [0.01, 0.01], [0.0, 0.005, 0.0],
+                                     cycles=5)
+    b = KnotBlocks(traj, max_points=7)
+    assert b.per_block == 2
+    ms = 1_000_000
+    start, pts = b.first()
+    assert start == 0 and [p.t_ns for p in pts] == [0, 10 * ms, 15 * ms, 25 * ms, 35 * ms,
+                                                    40 * ms, 50 * ms]
+    nxt = b.due(0)               # block 0 has started: the next one goes out now
+    assert [s_ for s_, _ in nxt] == [50 * ms] and len(nxt[0][1]) == 7
+    assert nxt[0][1][0].t_ns == 0 and nxt[0][1][-1].t_ns == 50 * ms
+    assert b.due(50 * ms - 1) == []
+    last = b.due(50 * ms)
+    assert [s_ for s_, _ in last] == [100 * ms]
+    assert [p.t_ns for p in last[0][1]] == [0, 10 * ms, 15 * ms, 25 * ms]
+    assert b.done and b.due(10 * S) == [] and b.late == 0
+    # the blocks joined are the knots of the run (each block repeats the point it starts at)
+    joined = {start + p.t_ns: p for start_, blk in [(0, pts)] + nxt + last
+              for p in blk for start in [start_]}
+    assert [(t, p.x) for t, p in sorted(joined.items())] == [(p.t_ns, p.x)
+                                                             for p in knots_of(traj)]
+
+
+def test_knot_blocks_of_cycles_shorter_than_a_poll_fall_behind_with_bounded_work():
+    # 2 ns cycles, 10^9 of them: every block is due at once; a call sends at most `limit`
+    traj = Trajectory.from_waypoints([0.0, 1e-6, 0.0], [1e-9, 1e-9], [0.0, 0.0, 0.0],
+                                     cycles=10**9)
+    b = KnotBlocks(traj, max_points=1000, limit=2)
+    assert b.per_block == 499          # 3 knots a cycle, 2 new: (1000 - 1) // 2
+    b.first()
+    assert len(b.due(0)) == 1 and b.late == 0        # the next block starts at 998 ns
+    assert len(b.due(20_000_000)) == 2 and b.late == 2
+    assert not b.done and b.next_cycle == 4 * 499
 
 
 def test_stamp_zero_starts_at_the_first_sample():

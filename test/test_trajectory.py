@@ -628,6 +628,17 @@ def test_points_per_message_is_at_most_lead_samples_plus_one():
         TRAJECTORY.validate({"lead_samples": 2, "points_per_message": 4})
 
 
+def test_a_repeated_cycle_shorter_than_one_sample_is_refused():
+    from piezo_control.core.params import ParamError
+    from piezo_control.core.schemas import TRAJECTORY
+    short = {"fs": 2500.0, "move_durations": [1e-4, 1e-4], "dwells": [0.0, 0.0, 0.0]}
+    assert TRAJECTORY.validate(dict(short, cycles=1))["cycles"] == 1     # once: a fast move
+    with pytest.raises(ParamError, match=r"^cycles=2: must be 1 for a cycle shorter than one "
+                                         r"sample \(it lasts 0.0002 s, 1/fs = 0.0004 s\)"):
+        TRAJECTORY.validate(dict(short, cycles=2))
+    assert TRAJECTORY.validate(dict(short, cycles=2, fs=5000.0))["cycles"] == 2   # one sample
+
+
 @pytest.mark.parametrize("lead, batch", [(0, 1), (4, 1), (16, 8), (3, 4), (5, 3)])
 def test_lead_points_out_counts_what_lead_stamps_sends(lead, batch):
     from piezo_control.core.timebase import lead_points_out, lead_stamps

@@ -23,7 +23,7 @@ from typing import NamedTuple
 from piezo_control.core.timebase import seconds, to_ns
 from piezo_control.core.trajectory import quintic_coefficients
 
-__all__ = ["Refused", "Point", "JointTrajectory", "Reference", "knots_of",
+__all__ = ["Refused", "Point", "JointTrajectory", "Reference", "knots_of", "KnotBlocks",
            "NONE", "WAITING", "MOVING", "AT_GOAL"]
 
 #: status of a sample: no trajectory yet / before the first point of the first trajectory (the
@@ -265,6 +265,54 @@ def knots_of(trajectory, cycles=None) -> list:
                 continue            # the end of one cycle is the start of the next
             out.append(Point(t_ns, wp[i], vel[i], acc[i]))
     return out
+
+
+class KnotBlocks:
+    """The knots of a long run as blocks of whole cycles, each sent once the one before it has
+    started (so the reader holds the next block while it runs the current one).
+
+    A block has at most ``max_points`` knots. ``first()`` is the first block; ``due(elapsed_ns)``
+    (time since the origin) the blocks due then, at most ``limit`` per call so that a caller's
+    callback has bounded work whatever the trajectory: blocks shorter than the caller's poll
+    fall behind, counted in ``late`` (sent after their own start), instead of a busy loop.
+    A block is ``(start_ns, points)``: its start from the origin, and its points with times
+    from that start."""
+
+    def __init__(self, trajectory, max_points: int = 1000, limit: int = 2):
+        self.trajectory = trajectory
+        per_cycle = len(knots_of(trajectory, range(1))) - 1 or 1
+        self.per_block = max(1, min(trajectory.cycles, (max_points - 1) // per_cycle))
+        self.limit = limit
+        self.t0_ns = to_ns(trajectory.start_time)
+        self.next_cycle = 0          # the first cycle not sent yet
+        self.sent_start = 0          # start (from the origin) of the last block sent
+        self.late = 0
+
+    @property
+    def done(self) -> bool:
+        return self.next_cycle >= self.trajectory.cycles
+
+    def _block(self) -> tuple:
+        c0, tr = self.next_cycle, self.trajectory
+        pts = knots_of(tr, range(c0, min(tr.cycles, c0 + self.per_block)))
+        start = pts[0].t_ns
+        self.next_cycle = c0 + self.per_block
+        self.sent_start = start
+        return self.t0_ns + start, [p._replace(t_ns=p.t_ns - start) for p in pts]
+
+    def first(self) -> tuple:
+        self.next_cycle = 0
+        return self._block()
+
+    def due(self, elapsed_ns: int) -> list:
+        out = []
+        while (not self.done and len(out) < self.limit
+               and elapsed_ns >= self.t0_ns + self.sent_start):
+            block = self._block()
+            if elapsed_ns >= block[0]:
+                self.late += 1
+            out.append(block)
+        return out
 
 
 def reference_of_points(points) -> Reference:

@@ -194,10 +194,17 @@ def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
     if batch > lead + 1:   # a tick must still see its own point out (timebase.lead_stamps)
         raise ParamError("points_per_message", batch,
                          f"at most lead_samples + 1 = {lead + 1}")
-    return Trajectory.from_waypoints(
+    tr = Trajectory.from_waypoints(
         values["waypoints"], values["move_durations"], values["dwells"],
         velocities=values["velocities"], accelerations=values["accelerations"],
         cycles=values["cycles"], start_time=values["start_time"])
+    fs = values.get("fs")
+    # a loop sampled at fs cannot see a shorter cycle, and in real time its knots would come
+    # faster than they can be sent
+    if fs and tr.cycles > 1 and tr.period * fs < 1.0:
+        raise ParamError("cycles", tr.cycles, f"must be 1 for a cycle shorter than one sample "
+                         f"(it lasts {tr.period:g} s, 1/fs = {1.0 / fs:g} s)")
+    return tr
 
 
 def _trajectory_params() -> list:
@@ -214,7 +221,8 @@ def _trajectory_params() -> list:
         Param("accelerations", tuple(float(a) for a in TRAJ["accelerations"]),
               "acceleration at each waypoint", "m/s^2", min_length=2),
         Param("cycles", int(TRAJ["cycles"]), "times the pattern is run (one cycle is built; "
-              "10^9 cycles of the paper pattern are 19 years)", low=1, high=1_000_000_000),
+              "10^9 cycles of the paper pattern are 19 years); a cycle repeated lasts at least one "
+              "sample (1/fs)", low=1, high=1_000_000_000),
         Param("start_time", 0.0, "time (clock of the node) the trajectory starts at", "s",
               **NONNEGATIVE),
     ]

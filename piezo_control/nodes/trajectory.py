@@ -21,13 +21,13 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from piezo_control.core.joint_trajectory import knots_of
+from piezo_control.core.joint_trajectory import KnotBlocks
 from piezo_control.core.schemas import TRAJECTORY, TRAJECTORY_NAMES
 from piezo_control.core.timebase import (lead_stamps, period_ns, seconds, set_stamp, stamp_ns,
                                          to_ns)
 from piezo_control.interfaces import names
 from piezo_control.ros.clock import SimClockFeed, steady_clock
-from piezo_control.ros.diagnostics import OK, Diagnostics, RateMeter, guarded
+from piezo_control.ros.diagnostics import OK, WARN, Diagnostics, RateMeter, guarded
 from piezo_control.ros.parameters import SchemaParameters
 from piezo_control.ros.process import main as run_main
 from piezo_control.ros.qos import latched_qos, loop_qos
@@ -35,6 +35,7 @@ from piezo_control.ros.qos import latched_qos, loop_qos
 NODE_NAME = "trajectory_publisher"
 MAX_POINTS = 1000        # real time: points in one message (the whole run, or a block of cycles)
 POLL_S = 0.02            # real time: how often the next block and the first subscriber are seen
+BLOCKS_PER_POLL = 2      # real time: bounded work per poll (cycles shorter than it fall behind)
 
 
 class TrajectoryNode(Node):
@@ -56,9 +57,7 @@ class TrajectoryNode(Node):
         self.lead = v["lead_samples"]
         self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
-        self._next_cycle = 0           # real time: the first cycle not sent yet
-        self._per_block = 1            # ... cycles per message
-        self._sent_start = 0           # ... the start of the last message sent
+        self._blocks = None            # real time: the knots not sent yet (KnotBlocks)
         self._waiting_subscriber = not self.sync
 
         # real time: the knots go out once (or a block ahead), so they are latched: a reader
@@ -113,26 +112,16 @@ class TrajectoryNode(Node):
     def _start_knots(self, now_ns: int) -> None:
         """The run as messages of whole cycles: all in one if it has at most MAX_POINTS knots,
         else blocks, each built when it is sent (a run of a million cycles costs one block)."""
-        tr = self.traj
-        per_cycle = len(knots_of(tr, range(1))) - 1 or 1
-        self._per_block = max(1, min(tr.cycles, (MAX_POINTS - 1) // per_cycle))
-        self._next_cycle = 0
+        self._blocks = KnotBlocks(self.traj, MAX_POINTS, BLOCKS_PER_POLL)
         self.origin_ns = now_ns
         self._publish_origin()
-        self._send_due(now_ns, first=True)
+        start, points = self._blocks.first()
+        self._send_knots(now_ns + start, points)
+        self._send_due(now_ns)
 
-    def _send_due(self, now_ns: int, first: bool = False) -> None:
-        """Send the first block, and each next one once the one before it has started."""
-        tr = self.traj
-        t0 = self.origin_ns + to_ns(tr.start_time)
-        while self._next_cycle < tr.cycles and (first or now_ns >= t0 + self._sent_start):
-            c0 = self._next_cycle
-            pts = knots_of(tr, range(c0, min(tr.cycles, c0 + self._per_block)))
-            start = pts[0].t_ns
-            self._next_cycle = c0 + self._per_block
-            self._sent_start = start
-            self._send_knots(t0 + start, [p._replace(t_ns=p.t_ns - start) for p in pts])
-            first = False
+    def _send_due(self, now_ns: int) -> None:
+        for start, points in self._blocks.due(now_ns - self.origin_ns):
+            self._send_knots(self.origin_ns + start, points)
 
     def _send_knots(self, stamp_ns_: int, points) -> None:
         m = self._batch_msg
@@ -156,7 +145,7 @@ class TrajectoryNode(Node):
             self._waiting_subscriber = False
             self._start_knots(now)
             return
-        if self._next_cycle < self.traj.cycles:
+        if self._blocks is not None and not self._blocks.done:
             self._send_due(now)
 
     # -- lockstep: the dense stamped points -----------------------------------------------------
@@ -226,7 +215,10 @@ class TrajectoryNode(Node):
         if self.published == 0:
             level, message = ((OK, "waiting for /clock") if self.sync
                               else (OK, "waiting for a subscriber"))
-        elif not self.sync and self._next_cycle >= self.traj.cycles:
+        elif self._blocks is not None and self._blocks.late:
+            level, message = WARN, (f"knots sent late ({self._blocks.late} blocks after their "
+                                    "start): cycles too short for the poll")
+        elif self._blocks is not None and self._blocks.done:
             message = "trajectory sent"
         return level, message, [
             ("rate_hz", rate), ("published", self.published),
@@ -234,6 +226,7 @@ class TrajectoryNode(Node):
             ("pending_new_trajectory", self._next_traj is not None),
             ("messages", self.messages), ("lead_samples", self.lead),
             ("points_per_message", self.batch),
+            ("late_blocks", 0 if self._blocks is None else self._blocks.late),
             ("callback_errors", self.callback_errors),
         ]
 
