@@ -69,9 +69,18 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
                "--duration", str(0 if lock else duration),
                "--topics", "diagnostics,done" if lock else "state,diagnostics",
-               "--wait-recorded", str(steps if (lock and record) else 0)]
+               "--wait-recorded", str(steps if (lock and record) else 0),
+               "--ready", os.path.join(tmp, f"monitor_{mode}.ready")]
+    if os.path.exists(mon_cmd[-1]):
+        os.remove(mon_cmd[-1])
     procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                                         stderr=subprocess.DEVNULL)
+    # a loaded machine can take seconds to start the monitor: a short lockstep run would be
+    # over before it listens
+    deadline = time.monotonic() + 60.0
+    while (not os.path.exists(mon_cmd[-1]) and procs["monitor"].poll() is None
+           and time.monotonic() < deadline):
+        time.sleep(0.05)
     if null_subs:
         procs["null_subscribers"] = subprocess.Popen(
             [PY, "-m", "bench.ros_loop", "null-subscribers", "--topics",

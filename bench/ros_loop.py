@@ -37,12 +37,13 @@ PINGPONG_EXECUTORS = ("single", "events")
 
 def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: float = 10.0,
             executor: str = "events", topics: str = "state,diagnostics",
-            wait_recorded: int = 0) -> int:
+            wait_recorded: int = 0, ready: str = "") -> int:
     """Record arrival times of ``position`` and ``robust_adaptive_controller/state``, and the
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
     monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
     the end, wait (at most 30 s) until the recorder reports that many positions, so that the
-    writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits)."""
+    writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits).
+    ``ready``: a file written once the subscriptions exist (the graph starts after it)."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -94,6 +95,9 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
                                  counts.append, latched)
     ex = make_executor(executor)
     ex.add_node(node)
+    if ready:
+        with open(ready, "w", encoding="utf-8") as fh:
+            fh.write("ready\n")
     never = Future()
     t_start = time.monotonic()
     first = None
@@ -370,6 +374,7 @@ def main(argv=None) -> int:
     m.add_argument("--max-samples", type=int, default=0)
     m.add_argument("--topics", default="state,diagnostics")
     m.add_argument("--wait-recorded", type=int, default=0)
+    m.add_argument("--ready", default="")
     z = sub.add_parser("null-subscribers")
     z.add_argument("--topics", required=True)
     q = sub.add_parser("pingpong-inprocess")
@@ -385,7 +390,7 @@ def main(argv=None) -> int:
     if args.cmd == "pingpong-drive":
         return pingpong_drive(args.n, args.out, args.executor)
     return monitor(args.duration, args.out, args.max_samples, topics=args.topics,
-                   wait_recorded=args.wait_recorded)
+                   wait_recorded=args.wait_recorded, ready=args.ready)
 
 
 if __name__ == "__main__":
