@@ -1,0 +1,229 @@
+"""In-process replay of a recorded run: ``python -m bench.replay BAG``.
+
+Reads the controller's own record of what it computed with (``~/state``: per sample its stamp,
+the measured ``x``, the reference ``x_d, x_d_dot, x_d_ddot`` it used, ``enabled`` and its
+output ``v_in``), feeds exactly that sequence into the pure law
+(:class:`piezo_control.core.law.RobustAdaptiveController`, built from the bag's gains or the
+config's), switching it off and on where the node did (a hold), and compares the law's output
+with the node's sample by sample. The reference is checked too: the setpoint knots of the bag
+rebuilt into a :class:`~piezo_control.core.joint_trajectory.Reference` and sampled at the
+state's stamps. It then lists the largest output jumps with the sample intervals (dt) and
+the terms around them, so a jump can be traced to a term. Needs ``~/state`` at every sample
+(``state_publish_rate`` >= fs). No ROS import (rosbags only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import math
+import os
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+CONFIG = os.path.join(ROOT, "config", "paper.yaml")
+
+
+def read(bag: str) -> dict:
+    """The bag's controller state rows (by stamp), position stamps and setpoint knots."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from piezo_control.analysis.bag import find_topics
+    from piezo_control.core.timebase import stamp_ns
+    from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    state, names, positions, knots, arrivals = {}, None, [], {}, []
+    with Reader(bag) as reader:
+        topics = find_topics({c.topic: c.msgtype for c in reader.connections})
+        roles = {topics.state: "state", topics.position: "position",
+                 topics.setpoint: "setpoint"}
+        conns = [c for c in reader.connections if c.topic in roles]
+        for conn, bag_t, raw in reader.messages(connections=conns):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            role = roles[conn.topic]
+            if role == "state":
+                names = tuple(msg.name)
+                state.setdefault(stamp_ns(msg.header.stamp), np.array(msg.position))
+            elif role == "position":
+                try:
+                    t_ns, x = parse_position(msg, None)
+                except BadInput:
+                    continue
+                positions.append((bag_t, t_ns, x))
+            else:
+                try:
+                    pts = parse_setpoints(msg, None)
+                except BadInput:
+                    continue
+                arrivals.append((bag_t, len(pts)))
+                for p in pts:
+                    knots.setdefault(p[0], p[1:])
+    if names is None:
+        raise SystemExit(f"{bag}: no controller ~/state in the bag")
+    stamps = sorted(state)
+    rows = np.array([state[k] for k in stamps])
+    return {"names": names, "t_ns": np.array(stamps, dtype=np.int64), "rows": rows,
+            "positions": positions, "knots": knots, "setpoint_messages": arrivals}
+
+
+def gains_from(config: str):
+    """The law's gains of the controller in ``config`` (a ROS parameter file)."""
+    import yaml
+
+    from piezo_control.core.schemas import CONTROLLER, controller_gains_from
+    with open(config, encoding="utf-8") as fh:
+        doc = yaml.safe_load(fh)
+    values = dict(CONTROLLER.defaults())
+    for key, node in doc.items():
+        if "robust_adaptive_controller" in key or key == "/**":
+            values.update(node.get("ros__parameters", {}))
+    return controller_gains_from(values)
+
+
+def replay(data: dict, gains) -> dict:
+    """Feed the state's inputs into the pure law as the node does; the law's outputs."""
+    from piezo_control.core.law import RobustAdaptiveController
+    from piezo_control.core.timebase import seconds
+
+    col = {n: i for i, n in enumerate(data["names"])}
+    rows = data["rows"]
+    # the bag may begin after the controller's first sample: start from the state of its first
+    # row (phi_hat as phi_hat(0)); that row is a first update (no step), the rest match exactly
+    r0 = rows[0]
+    phi0 = tuple(float(r0[col[n]]) for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k",
+                                              "phi_hat_dc"))
+    ctrl = RobustAdaptiveController(dataclasses.replace(gains, phi_hat_0=phi0))
+    out = np.full(len(rows), math.nan)
+    terms = {}
+    errors = 0
+    # whether the node computed a sample frozen (a hold's first sample back: the law disabled
+    # at the held output, re-enabled bumplessly after it) depends on its wall-clock watchdog,
+    # which the bag does not hold: both are tried at every sample and the hypotheses that
+    # reproduce the node's v_in_unsat, phi_hat_dc and v_in are kept (an anti-windup step can
+    # look frozen, so a tie is resolved by the samples after it)
+    beams = [(0.0, ctrl, [])]          # (worst mismatch so far, controller, frozen rows)
+    for j, (t_ns, r) in enumerate(zip(data["t_ns"], rows)):
+        inputs = (seconds(int(t_ns)), r[col["x"]], r[col["x_d"]], r[col["x_d_dot"]],
+                  r[col["x_d_ddot"]])
+        want = (r[col["v_in_unsat"]], r[col["phi_hat_dc"]], r[col["v_in"]])
+        grown = []
+        for worst, base, frozen_rows in beams:
+            for frozen in (False, True):
+                c = copy.deepcopy(base)
+                if frozen:
+                    c.set_enabled(False, c.last_output)
+                try:
+                    v = c.update(*inputs)
+                except ValueError:
+                    errors += 1
+                    v = c.last_output
+                tm = c.terms()
+                miss = max(abs(tm["v_in_unsat"] - want[0]), abs(tm["phi_hat_dc"] - want[1]),
+                           abs(v - want[2]))
+                if frozen:
+                    c.set_enabled(True)     # the node re-enables after the thawed sample
+                if j == 0:
+                    miss = 0.0              # the first row is a first update (see above)
+                grown.append((max(worst, miss), c, frozen_rows + [j] if frozen else frozen_rows,
+                              v, tm))
+        grown.sort(key=lambda g: (g[0], len(g[2])))
+        exact = [g for g in grown if g[0] == 0.0]
+        keep = exact[:4] if exact else grown[:1]
+        beams = [g[:3] for g in keep]
+        _, _, _, v, tm = keep[0]
+        out[j] = v
+        for name, value in tm.items():
+            terms.setdefault(name, []).append(value)
+    frozen_rows = beams[0][2]
+    return {"v_in": out, "terms": {k: np.array(v) for k, v in terms.items()},
+            "errors": errors, "frozen_rows": frozen_rows}
+
+
+def reference_check(data: dict) -> float:
+    """Max |x_d(state) - x_d(knots rebuilt)| over the samples (m)."""
+    from piezo_control.core.joint_trajectory import reference_of_points
+    knots = data["knots"]
+    if not knots:
+        return math.nan
+    ref = reference_of_points((k, *knots[k]) for k in sorted(knots))
+    col = {n: i for i, n in enumerate(data["names"])}
+    first = min(knots)
+    worst = 0.0
+    for t_ns, r in zip(data["t_ns"], data["rows"]):
+        if t_ns < first:
+            continue
+        worst = max(worst, abs(ref.sample(int(t_ns))[0] - r[col["x_d"]]))
+    return worst
+
+
+def report(data: dict, rep: dict, gains, top: int = 8, around: int = 3) -> str:
+    """The comparison, the sample intervals, and the largest output jumps traced to terms."""
+    col = {n: i for i, n in enumerate(data["names"])}
+    rows, t_ns = data["rows"], data["t_ns"]
+    node_v = rows[:, col["v_in"]]
+    law_v = rep["v_in"]
+    dt = np.diff(t_ns) / 1e3                       # us
+    period = float(np.min(dt))
+    lines = [f"samples the controller took: {len(rows)}, intervals: min {period:.0f} us, median "
+             f"{np.median(dt):.0f} us, p99 {np.percentile(dt, 99):.0f} us, max {dt.max():.0f} us; "
+             f"over 1.5 times the shortest: {100 * np.mean(dt > 1.5 * period):.1f} %",
+             f"pure law vs node (from the second row): max |v_in difference| = "
+             f"{np.nanmax(np.abs(law_v[1:] - node_v[1:])):.3g} V, {len(rep['frozen_rows'])} "
+             f"samples computed frozen (a hold), law errors {rep['errors']}",
+             f"reference: max |x_d(state) - x_d(knots rebuilt)| = {reference_check(data):.3g} m"]
+    # each sample's output change split into the adaptation (v_hat_in) and the rest
+    dv = np.diff(node_v)
+    dhat = np.diff(rows[:, col["v_hat_in"]])
+    ddc = np.diff(rows[:, col["phi_hat_dc"]])
+    K3 = gains.K_inv[3]
+    rect = -K3 * (dt * 1e-6) * rows[1:, col["sigma"]]   # the rectangle rule over the interval
+    big = np.abs(dv) > 10.0
+    lines.append(f"output steps > 10 V: {int(big.sum())}; of their size, the adaptive "
+                 f"feed-forward v_hat_in carries {100 * np.sum(np.abs(dhat[big])) / max(1e-300, np.sum(np.abs(dv[big]))):.0f} %"
+                 if big.any() else "no output step > 10 V")
+    j = int(np.argmax(np.abs(ddc)))
+    lines.append(f"largest phi_hat_dc step: {ddc[j]:+.2f} V at sample {j + 1}, interval "
+                 f"{dt[j]:.0f} us, sigma {rows[j + 1, col['sigma']]:.4g} m/s: -K_inv[3] dt sigma "
+                 f"= {rect[j]:+.2f} V")
+    jumps = np.abs(dv)
+    order = np.argsort(jumps)[::-1][:top]
+    show = ("e_p", "e_p_dot", "sigma", "v_p", "v_v", "v_eq", "v_s", "v_d", "v_hat_in",
+            "phi_hat_dc", "v_in")
+    lines.append("largest output jumps (node), with the interval and terms around them "
+                 "(-K3 dt sigma: the phi_hat_dc step the rectangle rule gives):")
+    for j in sorted(order):
+        lines.append(f"-- {node_v[j]:.2f} -> {node_v[j + 1]:.2f} V at sample {j + 1}")
+        lines.append("    k  dt(us) -K3dtsig " + " ".join(f"{n:>10}" for n in show))
+        for i in range(max(1, j + 1 - around), min(len(rows), j + 2 + around)):
+            vals = " ".join(f"{rows[i, col[n]]:10.4g}" for n in show)
+            lines.append(f"{i:5d} {dt[i - 1]:7.0f} {rect[i - 1]:8.3g} {vals}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.replay", description=__doc__.split(
+        "\n\n")[0])
+    ap.add_argument("bag", help="a recorded bag folder (with the controller's ~/state)")
+    ap.add_argument("--config", default=CONFIG, help="ROS parameter file of the run's gains")
+    ap.add_argument("--max-adaptation-step", type=float, default=None, metavar="S",
+                    help="the law's max_adaptation_step of the run (0: none, as before it "
+                         "existed); default: the config's")
+    ap.add_argument("--top", type=int, default=8, help="how many jumps to list")
+    args = ap.parse_args(argv)
+    data = read(args.bag)
+    gains = gains_from(args.config)
+    if args.max_adaptation_step is not None:
+        gains = dataclasses.replace(gains, max_adaptation_step=args.max_adaptation_step)
+    rep = replay(data, gains)
+    print(report(data, rep, gains, args.top))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
