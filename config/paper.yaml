@@ -91,6 +91,7 @@
     phi_hat_min: [-1000.0, -1000000.0, -1000000000.0, -1000.0]  # lower projection bounds of phi_hat
     phi_hat_max: [1000.0, 1000000.0, 1000000000.0, 1000.0]  # upper projection bounds of phi_hat
     adaptation: true  # ablation switch: false freezes phi_hat (K^-1 = 0)
+    max_adaptation_step: 0.0008  # the longest sample interval the adaptation (eq. 13) integrates over: after missed samples phi_hat moves by this step only, frozen over the rest of the gap (the rectangle rule would extrapolate the last sigma over all of it). At least 1/fs; 0: no limit [s]
     robust: true  # ablation switch: false removes the d term (d = 0)
     velocity_estimator: backward_difference  # velocity estimator feeding e_p_dot
     velocity_cutoff_hz: 500.0  # cut-off of 'filtered_difference' [Hz]

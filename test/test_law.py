@@ -194,9 +194,9 @@ def test_adaptation_sign_and_exact_step():
 
 
 def test_adaptation_integrates_over_actual_dt():
-    # dt = 1e-3 instead of 4e-4: x_dot_hat = 3e-6/1e-3 = 3e-3, sigma = 3e-3 + 6e-3 = 9e-3,
-    # dphi_dc = -1e-3*6.5e5*9e-3 = -5.85
-    c = _one_step(Gains(epsilon=4e-6), 1.3e-5, dt=1e-3)
+    # dt = 1e-3 instead of 4e-4 (no step limit): x_dot_hat = 3e-6/1e-3 = 3e-3,
+    # sigma = 3e-3 + 6e-3 = 9e-3, dphi_dc = -1e-3*6.5e5*9e-3 = -5.85
+    c = _one_step(Gains(epsilon=4e-6, max_adaptation_step=0.0), 1.3e-5, dt=1e-3)
     assert c.phi_hat[3] == pytest.approx(-5.85, rel=1e-9)
 
 

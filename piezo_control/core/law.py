@@ -96,9 +96,11 @@ GAIN_BOUNDS = {name: POSITIVE for name in ("epsilon", "alpha", "m_eq", "boundary
                                            "epsilon_robust", "k_s", "velocity_cutoff_hz",
                                            "K_inv")}   # K_inv > 0: K positive definite, eq. 13
 GAIN_BOUNDS["delta_v_hd"] = NONNEGATIVE   # a bound on |v_hd|, eq. 16
+GAIN_BOUNDS["max_adaptation_step"] = NONNEGATIVE   # 0: no limit
 
 _FLOAT_FIELDS = ("k_p", "k_v", "epsilon", "alpha", "m_eq", "boundary_layer", "delta_v_hd",
-                 "epsilon_robust", "d", "k_s", "f_e", "v_min", "v_max", "velocity_cutoff_hz")
+                 "epsilon_robust", "d", "k_s", "f_e", "v_min", "v_max", "velocity_cutoff_hz",
+                 "max_adaptation_step")
 _VECTOR_FIELDS = {"K_inv": 4, "phi_hat_0": 4, "phi_hat_min": 4, "phi_hat_max": 4}
 _BOOL_FIELDS = ("anti_windup", "adaptation", "robust")
 
@@ -115,6 +117,7 @@ class Gains(VelocitySettings):
     * the bounds of ``GAIN_BOUNDS``: ``alpha, epsilon, boundary_layer, m_eq, k_s,
       epsilon_robust, velocity_cutoff_hz > 0``, every ``K_inv`` entry > 0 (K positive definite,
       eq. 13), ``delta_v_hd >= 0`` (a bound on |v_hd|, eq. 16);
+    * ``max_adaptation_step >= 0`` (0: no limit);
     * ``d >= delta_v_hd + epsilon_robust`` (eq. 20);
     * ``v_min < v_max``; ``phi_hat_min <= phi_hat_max`` element-wise and ``phi_hat_0`` inside;
     * ``switching`` in ``("sat", "sign")``, ``velocity_estimator`` in ``VELOCITY_ESTIMATORS``;
@@ -145,6 +148,8 @@ class Gains(VelocitySettings):
     phi_hat_min: tuple = (-1e3, -1e6, -1e9, -1e3)  # projection bounds (wide: never active in
     phi_hat_max: tuple = (1e3, 1e6, 1e9, 1e3)      # the paper's run)
     adaptation: bool = True       # ablation switch: False == K^-1 = 0
+    max_adaptation_step: float = 8e-4   # s: the longest step (13) integrates (2 samples of
+                                        # 2.5 kHz); 0: any step (see RobustAdaptiveController)
     robust: bool = True           # ablation switch: False == d = 0
     velocity_estimator: str = "backward_difference"
     velocity_cutoff_hz: float = 500.0               # for "filtered_difference"
@@ -232,7 +237,14 @@ class RobustAdaptiveController(Controller):
        ``e_p = x - x_d``, ``e_p_dot = x_dot_hat - x_d_dot``; s, s_dot, sigma, x_eq_ddot (4)-(19);
     2. adaptation (13), rectangle rule with the values at the sample that ends the step:
        ``phi_hat_k = phi_hat_{k-1} - dt_k K^-1 x_d(t_k) sigma_k``, then projected element-wise
-       onto ``[phi_hat_min, phi_hat_max]``. Skipped (anti-windup, ``Gains.anti_windup``) when
+       onto ``[phi_hat_min, phi_hat_max]``. A step longer than ``Gains.max_adaptation_step``
+       (samples missed: their stamps are further apart than the limit) integrates only that
+       long, ``dt_k`` replaced by the limit: the adaptation is frozen over the rest of the gap,
+       as during a hold, since sigma_k says nothing about the error while the output was
+       held. Without the limit the rectangle rule extrapolates sigma_k over the whole gap:
+       with the paper's gains and ``|e_p| >> epsilon`` (so ``|sigma| ~ alpha``) that moves
+       phi_hat_dc by ``K^-1 alpha dt = 6500 V/s * dt``, 65 V after a 10 ms gap, in one
+       sample. ``max_adaptation_step = 0`` removes the limit. Skipped (anti-windup, ``Gains.anti_windup``) when
        the output computed with ``phi_hat_{k-1}`` is beyond a limit and the update's contribution
        ``x_d^T (phi_hat_k - phi_hat_{k-1})`` has the sign of that saturation (it would deepen
        it); applied when it leads back inside. Unsaturated samples are never affected.
@@ -255,7 +267,7 @@ class RobustAdaptiveController(Controller):
         # constants from the gains (_precompute)
         "_kp", "_kv", "_eps", "_alpha", "_meq", "_inv_delta", "_d", "_ks", "_fe",
         "_K0", "_K1", "_K2", "_K3", "_lo0", "_lo1", "_lo2", "_lo3", "_hi0", "_hi1",
-        "_hi2", "_hi3", "_adapt", "_aw", "_sign",
+        "_hi2", "_hi3", "_adapt", "_aw", "_sign", "_max_step",
         # state: phi_hat
         "_p0", "_p1", "_p2", "_p3",
     ) + _TERM_SLOTS
@@ -276,6 +288,7 @@ class RobustAdaptiveController(Controller):
         self._lo0, self._lo1, self._lo2, self._lo3 = g.phi_hat_min
         self._hi0, self._hi1, self._hi2, self._hi3 = g.phi_hat_max
         self._adapt = g.adaptation
+        self._max_step = g.max_adaptation_step or math.inf
         self._aw = g.anti_windup
 
     def _project(self) -> None:
@@ -339,8 +352,9 @@ class RobustAdaptiveController(Controller):
         p0, p1, p2, p3 = self._p0, self._p1, self._p2, self._p3
         vmin, vmax = self._vmin, self._vmax
         if dt > 0.0 and self._adapt and self._enabled:
-            # (13), rectangle rule at the end of the step: dphi = -dt K^-1 x_d(t_k) sigma_k
-            g = dt * sig
+            # (13), rectangle rule at the end of the step: dphi = -dt K^-1 x_d(t_k) sigma_k,
+            # over at most max_adaptation_step (missed samples are not integrated)
+            g = (dt if dt <= self._max_step else self._max_step) * sig
             d0 = -self._K0 * x_d_ddot * g
             d1 = -self._K1 * x_d_dot * g
             d2 = -self._K2 * x_d * g

@@ -85,6 +85,10 @@ def _gain_params() -> list:
         _gain("phi_hat_min", "lower projection bounds of phi_hat", length=4),
         _gain("phi_hat_max", "upper projection bounds of phi_hat", length=4),
         _gain("adaptation", "ablation switch: false freezes phi_hat (K^-1 = 0)"),
+        _gain("max_adaptation_step", "the longest sample interval the adaptation (eq. 13) "
+              "integrates over: after missed samples phi_hat moves by this step only, frozen "
+              "over the rest of the gap (the rectangle rule would extrapolate the last sigma "
+              "over all of it). At least 1/fs; 0: no limit", "s"),
         _gain("robust", "ablation switch: false removes the d term (d = 0)"),
         _gain("velocity_estimator", "velocity estimator feeding e_p_dot",
               choices=VELOCITY_ESTIMATORS),
@@ -119,6 +123,11 @@ STATE_EXTRA_DOCS = (
 def _build_controller(values: Mapping[str, Any]) -> Gains:
     # both parameter sets are validated whichever runs, so a later switch cannot fail
     pid_gains_from(values)
+    step, fs = values.get("max_adaptation_step"), values.get("fs")
+    if step and fs and step * fs < 1.0 - 1e-9:
+        # below one sample period the limit would change the law at every regular sample
+        raise ParamError("max_adaptation_step", step, f"must be 0 (no limit) or >= 1/fs = "
+                         f"{1.0 / fs:g} s")
     return gains_from(values)
 
 
