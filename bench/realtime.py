@@ -171,7 +171,14 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
             hog.wait()
     wall = time.monotonic() - t0
     data = analyze.load_bag(os.path.join(record, "bag"))
-    m = analyze.compute_metrics(data)
+    m_union = analyze.compute_metrics(data)
+    # the error against the reference the controller ran: the setpoint messages applied in
+    # order (the runner restarts the trajectory, so the bag holds two of them with origins
+    # about a second apart; the analysis takes the union of their points, up to 30 um off)
+    from bench.replay import controller_reference
+    ref = controller_reference(os.path.join(record, "bag"), data.t_ns)
+    m = analyze.compute_metrics(dataclasses.replace(data, x_d=ref[:, 0], x_d_dot=ref[:, 1],
+                                                    x_d_ddot=ref[:, 2]))
     fs = 2500.0
     period = round(1e9 / fs)
     stamps = sorted(set(int(t) for t in data.t_ns))
@@ -204,10 +211,23 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
         "rms_error_motion_um": m["rms_error_motion_m"] * 1e6,
         "max_error_rest_um": m["max_abs_error_steady_m"] * 1e6,
         "rms_error_rest_um": m["rms_error_steady_m"] * 1e6,
+        "analysis_union_of_points_um": {
+            "max_motion": m_union["max_abs_error_motion_m"] * 1e6,
+            "rms_motion": m_union["rms_error_motion_m"] * 1e6,
+            "max_rest": m_union["max_abs_error_steady_m"] * 1e6,
+            "rms_rest": m_union["rms_error_steady_m"] * 1e6},
+        "setpoint_messages": _count_setpoints(os.path.join(record, "bag")),
+        "load_average": os.getloadavg(),
         "cpu_us_per_sample": cpu,
         "exit_codes": res.exit_codes,
         "overrides": overrides or {},
     }
+
+
+def _count_setpoints(bag: str) -> int:
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        return sum(c.msgcount for c in reader.connections if c.topic.endswith("setpoint"))
 
 
 # --- error against a fixed command delay (in process) -------------------------------------------

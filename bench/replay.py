@@ -145,6 +145,30 @@ def replay(data: dict, gains) -> dict:
             "errors": errors, "frozen_rows": frozen_rows}
 
 
+def controller_reference(bag: str, t_ns) -> np.ndarray:
+    """``(x_d, x_d_dot, x_d_ddot)`` at each of ``t_ns`` as the controller builds its reference:
+    the bag's setpoint messages accepted in order (a later trajectory replaces an earlier one
+    from its start, joint_trajectory_controller's rule), not the union of all their points."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from piezo_control.analysis.bag import find_topics
+    from piezo_control.core.joint_trajectory import Reference, Refused
+    from piezo_control.interfaces.messages import parse_trajectory
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    ref = Reference()
+    with Reader(bag) as reader:
+        topic = find_topics({c.topic: c.msgtype for c in reader.connections}).setpoint
+        conns = [c for c in reader.connections if c.topic == topic]
+        for conn, _, raw in reader.messages(connections=conns):
+            try:
+                ref.accept(parse_trajectory(store.deserialize_cdr(raw, conn.msgtype), None), 0)
+            except Refused:
+                continue
+    return np.array([ref.sample(int(k))[:3] for k in t_ns], dtype=float)
+
+
 def reference_check(data: dict) -> float:
     """Max |x_d(state) - x_d(knots rebuilt)| over the samples (m)."""
     from piezo_control.core.joint_trajectory import reference_of_points
