@@ -210,3 +210,24 @@ def test_a_lockstep_plant_publishes_ground_truth_every_sample(node_procs, ros_pr
     ros_probe.spin_until(lambda: len(truth) >= 8, timeout=60, what="8 lockstep samples")
     assert truth[:8] == [k * 400_000 for k in range(8)]
     assert_clean_exit(plant)
+
+
+def test_samples_missed_without_a_hold_move_phi_hat_by_the_step_limit_only(node_procs, ros_probe):
+    # the newest sample comes 65 periods (26 ms) after the last, with no wall-clock gap (a
+    # depth-1 queue kept only it, or the plant missed its ticks): no hold, and the law
+    # integrates max_adaptation_step = 0.8 ms of it. At rest 2.75 um below x_d = 5 um
+    # (s = -0.939793, sigma = 0.01 s; e_p_dot = 0 as x does not move): phi_hat_dc moves by
+    # -6.5e5 * 8e-4 * sigma = +4.88693 V, not the +158.825 V of the whole interval
+    ctrl = controller(node_procs, "sensor_timeout:=5.0", "safe_timeout:=60.0",
+                      "setpoint_timeout:=60.0", sim=False)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = loop.start_realtime(0, x=2.25e-6, x_d=5e-6)
+    for _ in range(3):
+        before = loop.sample(k, x=2.25e-6, x_d=5e-6)
+        k += 1
+    after = loop.sample(k + 64, x=2.25e-6, x_d=5e-6)
+    assert after["sigma"] == pytest.approx(-9.39793e-3, rel=1e-5)
+    assert after["phi_hat_dc"] - before["phi_hat_dc"] == pytest.approx(4.88693, rel=1e-5)
+    assert after["v_in"] - before["v_in"] == pytest.approx(4.88693, rel=1e-5)
+    assert_clean_exit(ctrl)
