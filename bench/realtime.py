@@ -179,6 +179,7 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
     ref = controller_reference(os.path.join(record, "bag"), data.t_ns)
     m = analyze.compute_metrics(dataclasses.replace(data, x_d=ref[:, 0], x_d_dot=ref[:, 1],
                                                     x_d_ddot=ref[:, 2]))
+    measured = _measured_metrics(os.path.join(record, "bag"))
     fs = 2500.0
     period = round(1e9 / fs)
     stamps = sorted(set(int(t) for t in data.t_ns))
@@ -216,12 +217,45 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
             "rms_motion": m_union["rms_error_motion_m"] * 1e6,
             "max_rest": m_union["max_abs_error_steady_m"] * 1e6,
             "rms_rest": m_union["rms_error_steady_m"] * 1e6},
+        # of every sample the plant published (the measured position, 2 nm noise): the
+        # figures when ~/ground_truth is thinned (ground_truth_publish_rate < fs)
+        "measured_um": {k: measured[v] * 1e6 for k, v in (
+            ("max_motion", "max_abs_error_motion_m"), ("rms_motion", "rms_error_motion_m"),
+            ("max_rest", "max_abs_error_steady_m"), ("rms_rest", "rms_error_steady_m"))},
         "setpoint_messages": _count_setpoints(os.path.join(record, "bag")),
         "load_average": os.getloadavg(),
         "cpu_us_per_sample": cpu,
         "exit_codes": res.exit_codes,
         "overrides": overrides or {},
     }
+
+
+def _measured_metrics(bag: str) -> dict:
+    """Tracking metrics of the measured positions (every published sample) against the
+    reference the controller ran."""
+    import numpy as np
+
+    from bench.replay import controller_reference
+    from piezo_control.core.metrics import tracking_metrics
+    from piezo_control.core.timebase import seconds
+    from piezo_control.interfaces.messages import BadInput, parse_position
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    pos = {}
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic.rsplit("/", 1)[-1] == "position"]
+        for conn, _, raw in reader.messages(connections=conns):
+            try:
+                k, x = parse_position(store.deserialize_cdr(raw, conn.msgtype), None)
+            except BadInput:
+                continue
+            pos.setdefault(k, x)
+    stamps = sorted(pos)
+    ref = controller_reference(bag, stamps)
+    t = np.array([seconds(k - stamps[0]) for k in stamps])
+    return tracking_metrics(t, np.array([pos[k] for k in stamps]), ref[:, 0], ref[:, 1],
+                            ref[:, 2])
 
 
 def _count_setpoints(bag: str) -> int:
