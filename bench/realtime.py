@@ -19,6 +19,7 @@ section).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -175,10 +176,15 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
     # the error against the reference the controller ran: the setpoint messages applied in
     # order (the runner restarts the trajectory, so the bag holds two of them with origins
     # about a second apart; the analysis takes the union of their points, up to 30 um off)
+    # from the start of that trajectory on (before it the controller may not run yet)
     from bench.replay import controller_reference
-    ref = controller_reference(os.path.join(record, "bag"), data.t_ns)
-    m = analyze.compute_metrics(dataclasses.replace(data, x_d=ref[:, 0], x_d_dot=ref[:, 1],
-                                                    x_d_ddot=ref[:, 2]))
+    ref, start = controller_reference(os.path.join(record, "bag"), data.t_ns)
+    keep = data.t_ns >= (start or 0)
+    m = analyze.compute_metrics(dataclasses.replace(
+        data, t_ns=data.t_ns[keep], t=data.t[keep], x=data.x[keep], x_d=ref[keep, 0],
+        x_d_dot=ref[keep, 1], x_d_ddot=ref[keep, 2],
+        voltage=None if data.voltage is None else data.voltage[keep],
+        terms={k: v[keep] for k, v in data.terms.items()}))
     measured = _measured_metrics(os.path.join(record, "bag"))
     fs = 2500.0
     period = round(1e9 / fs)
@@ -232,7 +238,7 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
 
 def _measured_metrics(bag: str) -> dict:
     """Tracking metrics of the measured positions (every published sample) against the
-    reference the controller ran."""
+    reference the controller ran, from that trajectory's start on."""
     import numpy as np
 
     from bench.replay import controller_reference
@@ -252,7 +258,9 @@ def _measured_metrics(bag: str) -> dict:
                 continue
             pos.setdefault(k, x)
     stamps = sorted(pos)
-    ref = controller_reference(bag, stamps)
+    ref, start = controller_reference(bag, stamps)
+    stamps = [k for k in stamps if k >= (start or 0)]
+    ref = ref[len(ref) - len(stamps):]
     t = np.array([seconds(k - stamps[0]) for k in stamps])
     return tracking_metrics(t, np.array([pos[k] for k in stamps]), ref[:, 0], ref[:, 1],
                             ref[:, 2])
@@ -339,6 +347,8 @@ def main(argv=None) -> int:
                     help="override a parameter for the runs (YAML value), e.g. "
                          "robust_adaptive_controller.state_publish_rate=100")
     ap.add_argument("--out", default=RESULTS, help="folder for realtime.json/.md/_delay.png")
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the runs' bags and logs in OUT/runs (for bench.replay)")
     args = ap.parse_args(argv)
     overrides = {}
     for item in args.set:
@@ -348,7 +358,11 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     runs = []
-    with tempfile.TemporaryDirectory(prefix="piezo_rt_") as tmp:
+    keep = os.path.join(args.out, "runs") if args.keep else None
+    if keep:
+        os.makedirs(keep, exist_ok=True)
+    with (contextlib.nullcontext(keep) if keep else
+          tempfile.TemporaryDirectory(prefix="piezo_rt_")) as tmp:
         for mode in [m for m in args.modes.split(",") if m]:
             if mode not in MODES:
                 ap.error(f"--modes: {mode!r} is not one of {MODES}")

@@ -145,10 +145,12 @@ def replay(data: dict, gains) -> dict:
             "errors": errors, "frozen_rows": frozen_rows}
 
 
-def controller_reference(bag: str, t_ns) -> np.ndarray:
-    """``(x_d, x_d_dot, x_d_ddot)`` at each of ``t_ns`` as the controller builds its reference:
-    the bag's setpoint messages accepted in order (a later trajectory replaces an earlier one
-    from its start, joint_trajectory_controller's rule), not the union of all their points."""
+def controller_reference(bag: str, t_ns) -> tuple:
+    """``(ref, start_ns)``: ``ref[i] = (x_d, x_d_dot, x_d_ddot)`` at ``t_ns[i]`` as the
+    controller builds its reference -- the bag's setpoint messages accepted in order (a later
+    trajectory replaces an earlier one from its start, joint_trajectory_controller's rule),
+    not the union of all their points -- and the start of the last trajectory (the one the run
+    followed; before it the controller may not have run yet)."""
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
@@ -158,15 +160,18 @@ def controller_reference(bag: str, t_ns) -> np.ndarray:
 
     store = get_typestore(Stores.ROS2_JAZZY)
     ref = Reference()
+    start = None
     with Reader(bag) as reader:
         topic = find_topics({c.topic: c.msgtype for c in reader.connections}).setpoint
         conns = [c for c in reader.connections if c.topic == topic]
         for conn, _, raw in reader.messages(connections=conns):
             try:
-                ref.accept(parse_trajectory(store.deserialize_cdr(raw, conn.msgtype), None), 0)
+                traj = parse_trajectory(store.deserialize_cdr(raw, conn.msgtype), None)
+                ref.accept(traj, 0)
             except Refused:
                 continue
-    return np.array([ref.sample(int(k))[:3] for k in t_ns], dtype=float)
+            start = traj.start_ns
+    return np.array([ref.sample(int(k))[:3] for k in t_ns], dtype=float), start
 
 
 def reference_check(data: dict) -> float:
