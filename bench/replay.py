@@ -9,7 +9,9 @@ with the node's sample by sample. The reference is checked too: the setpoint kno
 rebuilt into a :class:`~piezo_control.core.joint_trajectory.Reference` and sampled at the
 state's stamps. It then lists the largest output jumps with the sample intervals (dt) and
 the terms around them, so a jump can be traced to a term. Needs ``~/state`` at every sample
-(``state_publish_rate`` >= fs). No ROS import (rosbags only).
+(``state_publish_rate`` >= fs). ``--closed-loop`` also runs the in-process loop sampled
+at the run's intervals, with and without the law's adaptation step limit, which separates
+what irregular sampling costs from the machine's load. No ROS import (rosbags only).
 """
 
 from __future__ import annotations
@@ -235,6 +237,38 @@ def report(data: dict, rep: dict, gains, top: int = 8, around: int = 3) -> str:
     return "\n".join(lines)
 
 
+def closed_loop(intervals, gains, config: str = CONFIG) -> dict:
+    """The in-process loop (the paper's stage and trajectory) sampled as a recorded run was:
+    the controller takes a sample, then the stage runs ``intervals[i]`` periods with that
+    command held (ZOH), repeating the sequence. No latency beyond the hold: what the irregular
+    sampling alone costs. Returns the tracking metrics."""
+    from piezo_control.core.law import RobustAdaptiveController
+    from piezo_control.core.metrics import tracking_metrics
+    from piezo_control.core.timebase import seconds
+    from piezo_sim.core.loop import Config
+    from piezo_sim.core.plant import Stage
+
+    cfg = Config.from_yaml(config)
+    stage = Stage(cfg.stage)
+    ctrl = RobustAdaptiveController(gains)
+    sample = cfg.trajectory.sample
+    t, x, ref = [], [], []
+    k = i = 0
+    steps = cfg.default_steps()
+    while k < steps:
+        v = ctrl.update(seconds(stage.t_ns), stage.measure(), *sample(seconds(stage.t_ns)))
+        for _ in range(int(intervals[i % len(intervals)])):
+            tk = seconds(stage.t_ns)
+            t.append(tk)
+            x.append(stage.x)
+            ref.append(sample(tk))
+            stage.step(v)
+        k += int(intervals[i % len(intervals)])
+        i += 1
+    ref = np.array(ref)
+    return tracking_metrics(np.array(t), np.array(x), ref[:, 0], ref[:, 1], ref[:, 2])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.replay", description=__doc__.split(
         "\n\n")[0])
@@ -244,6 +278,9 @@ def main(argv=None) -> int:
                     help="the law's max_adaptation_step of the run (0: none, as before it "
                          "existed); default: the config's")
     ap.add_argument("--top", type=int, default=8, help="how many jumps to list")
+    ap.add_argument("--closed-loop", action="store_true",
+                    help="also run the in-process loop sampled at the run's intervals, with "
+                         "and without the adaptation step limit")
     args = ap.parse_args(argv)
     data = read(args.bag)
     gains = gains_from(args.config)
@@ -251,6 +288,16 @@ def main(argv=None) -> int:
         gains = dataclasses.replace(gains, max_adaptation_step=args.max_adaptation_step)
     rep = replay(data, gains)
     print(report(data, rep, gains, args.top))
+    if args.closed_loop:
+        period = int(np.min(np.diff(data["t_ns"])))
+        intervals = [max(1, round(int(d) / period)) for d in np.diff(data["t_ns"])]
+        print(f"in process, sampled at this run's intervals (mean {np.mean(intervals):.2f} "
+              "periods), the paper pattern, max / RMS error in motion, max / RMS at rest (um):")
+        for limit in (0.0, gains.max_adaptation_step or 0.0):
+            m = closed_loop(intervals, dataclasses.replace(gains, max_adaptation_step=limit))
+            print(f"  max_adaptation_step = {limit:g} s: "
+                  f"{m['max_abs_error_motion_m'] * 1e6:.3f} / {m['rms_error_motion_m'] * 1e6:.3f}, "
+                  f"{m['max_abs_error_steady_m'] * 1e6:.3f} / {m['rms_error_steady_m'] * 1e6:.3f}")
     return 0
 
 
