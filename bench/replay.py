@@ -95,27 +95,32 @@ def replay(data: dict, gains) -> dict:
 
     col = {n: i for i, n in enumerate(data["names"])}
     rows = data["rows"]
-    # the bag may begin after the controller's first sample: start from the state of its first
-    # row (phi_hat as phi_hat(0)); that row is a first update (no step), the rest match exactly
-    r0 = rows[0]
-    phi0 = tuple(float(r0[col[n]]) for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k",
-                                              "phi_hat_dc"))
-    ctrl = RobustAdaptiveController(dataclasses.replace(gains, phi_hat_0=phi0))
+
+    def fresh(r):
+        # the state of a row as phi_hat(0): that row is then a first update (no step)
+        phi = tuple(float(r[col[n]]) for n in ("phi_hat_m", "phi_hat_b", "phi_hat_k",
+                                                "phi_hat_dc"))
+        return RobustAdaptiveController(dataclasses.replace(gains, phi_hat_0=phi))
+
     out = np.full(len(rows), math.nan)
     terms = {}
     errors = 0
+    frozen_rows, resyncs = [], []
     # whether the node computed a sample frozen (a hold's first sample back: the law disabled
     # at the held output, re-enabled bumplessly after it) depends on its wall-clock watchdog,
     # which the bag does not hold: both are tried at every sample and the hypotheses that
-    # reproduce the node's v_in_unsat, phi_hat_dc and v_in are kept (an anti-windup step can
-    # look frozen, so a tie is resolved by the samples after it)
-    beams = [(0.0, ctrl, [])]          # (worst mismatch so far, controller, frozen rows)
+    # reproduce the node's v_in_unsat, phi_hat_dc and v_in exactly are kept (an anti-windup
+    # step can look frozen, so a tie is resolved by the samples after it). Where none does,
+    # the bag lacks some of the node's samples (its ~/state lost while the recorder lagged,
+    # or the bag begins after the node's first sample): the replay starts again from that
+    # row's state (a resync, counted).
+    beams = []                          # (controller, frozen rows)
     for j, (t_ns, r) in enumerate(zip(data["t_ns"], rows)):
         inputs = (seconds(int(t_ns)), r[col["x"]], r[col["x_d"]], r[col["x_d_dot"]],
                   r[col["x_d_ddot"]])
         want = (r[col["v_in_unsat"]], r[col["phi_hat_dc"]], r[col["v_in"]])
-        grown = []
-        for worst, base, frozen_rows in beams:
+        exact = []
+        for base, fz in beams:
             for frozen in (False, True):
                 c = copy.deepcopy(base)
                 if frozen:
@@ -126,25 +131,27 @@ def replay(data: dict, gains) -> dict:
                     errors += 1
                     v = c.last_output
                 tm = c.terms()
-                miss = max(abs(tm["v_in_unsat"] - want[0]), abs(tm["phi_hat_dc"] - want[1]),
-                           abs(v - want[2]))
                 if frozen:
                     c.set_enabled(True)     # the node re-enables after the thawed sample
-                if j == 0:
-                    miss = 0.0              # the first row is a first update (see above)
-                grown.append((max(worst, miss), c, frozen_rows + [j] if frozen else frozen_rows,
-                              v, tm))
-        grown.sort(key=lambda g: (g[0], len(g[2])))
-        exact = [g for g in grown if g[0] == 0.0]
-        keep = exact[:4] if exact else grown[:1]
-        beams = [g[:3] for g in keep]
-        _, _, _, v, tm = keep[0]
+                if (tm["v_in_unsat"], tm["phi_hat_dc"], v) == want:
+                    exact.append((c, fz + [j] if frozen else fz, v, tm))
+        if not exact:
+            resyncs.append(j)
+            c = fresh(r)
+            try:
+                c.update(*inputs)
+            except ValueError:
+                errors += 1
+            exact = [(c, beams[0][1] if beams else [], float(r[col["v_in"]]), c.terms())]
+        exact.sort(key=lambda g: len(g[1]))
+        beams = [(g[0], g[1]) for g in exact[:4]]
+        _, _, v, tm = exact[0]
         out[j] = v
         for name, value in tm.items():
             terms.setdefault(name, []).append(value)
-    frozen_rows = beams[0][2]
+    frozen_rows = beams[0][1]
     return {"v_in": out, "terms": {k: np.array(v) for k, v in terms.items()},
-            "errors": errors, "frozen_rows": frozen_rows}
+            "errors": errors, "frozen_rows": frozen_rows, "resyncs": resyncs}
 
 
 def controller_reference(bag: str, t_ns) -> tuple:
@@ -204,9 +211,10 @@ def report(data: dict, rep: dict, gains, top: int = 8, around: int = 3) -> str:
     lines = [f"samples the controller took: {len(rows)}, intervals: min {period:.0f} us, median "
              f"{np.median(dt):.0f} us, p99 {np.percentile(dt, 99):.0f} us, max {dt.max():.0f} us; "
              f"over 1.5 times the shortest: {100 * np.mean(dt > 1.5 * period):.1f} %",
-             f"pure law vs node (from the second row): max |v_in difference| = "
-             f"{np.nanmax(np.abs(law_v[1:] - node_v[1:])):.3g} V, {len(rep['frozen_rows'])} "
-             f"samples computed frozen (a hold), law errors {rep['errors']}",
+             f"pure law vs node: {len(rows) - len(rep['resyncs'])} of {len(rows)} samples "
+             f"reproduced exactly (v_in_unsat, phi_hat_dc, v_in), {len(rep['frozen_rows'])} of "
+             f"them computed frozen (a hold); {len(rep['resyncs'])} resyncs where the bag lacks "
+             f"the node's samples (the first row, lost ~/state); law errors {rep['errors']}",
              f"reference: max |x_d(state) - x_d(knots rebuilt)| = {reference_check(data):.3g} m"]
     # each sample's output change split into the adaptation (v_hat_in) and the rest
     dv = np.diff(node_v)
