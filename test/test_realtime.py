@@ -231,3 +231,30 @@ def test_samples_missed_without_a_hold_move_phi_hat_by_the_step_limit_only(node_
     assert after["phi_hat_dc"] - before["phi_hat_dc"] == pytest.approx(4.88693, rel=1e-5)
     assert after["v_in"] - before["v_in"] == pytest.approx(4.88693, rel=1e-5)
     assert_clean_exit(ctrl)
+
+
+def test_a_trajectory_latched_before_the_controller_started_is_followed(node_procs, ros_probe):
+    # real time sends a trajectory once, latched: a controller whose reader matched after it
+    # (slow discovery on a loaded machine) must still get it, not publish the safe voltage
+    # for the whole run
+    from piezo_control.core.timebase import set_stamp
+    from piezo_control.ros.qos import latched_qos
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    pub = ros_probe.node.create_publisher(JointTrajectory, "/setpoint", latched_qos(2))
+    msg = JointTrajectory(joint_names=["piezo"], points=[JointTrajectoryPoint(
+        positions=[6e-6], velocities=[0.0], accelerations=[0.0])])
+    set_stamp(msg.header.stamp, 400_000)
+    pub.publish(msg)
+    ros_probe.spin_for(0.3)
+    ctrl = controller(node_procs, "sensor_timeout:=5.0", "setpoint_timeout:=60.0", sim=False)
+    loop = FakeLoop(ros_probe, sim=False)
+    loop.connect()
+    k = 10
+    while not loop.states:
+        n = len(loop.voltages)
+        loop.position(k, (5e-6,))
+        ros_probe.spin_until(lambda: len(loop.voltages) > n, what=f"an answer to {k}")
+        k += 1
+        assert k < 2000, "no ~/state: the controller never had the latched trajectory"
+    assert loop.states[-1]["x_d"] == 6e-6
+    assert_clean_exit(ctrl)

@@ -3,19 +3,29 @@ and applied to its :class:`~piezo_control.core.joint_trajectory.Reference` (join
 controller's rules), and the reference each position sample is computed with. In lockstep a
 sample waits until its reference can no longer change (no trajectory yet, or a per-sample
 stream whose next point has not come), so the arrival order of the two topics never changes
-the result. A mixin of :class:`piezo_control.nodes.controller.ControllerNode`, which holds the
-state it uses.
+the result. In real time a second, transient-local reader also takes a latched trajectory
+sent before the controller's readers matched; a message that comes on both is taken once. A
+mixin of :class:`piezo_control.nodes.controller.ControllerNode`, which holds the state it uses.
 """
 
 from __future__ import annotations
 
+from collections import deque
+
+from rclpy.event_handler import SubscriptionEventCallbacks
+from trajectory_msgs.msg import JointTrajectory
+
 from piezo_control.core.joint_trajectory import AT_GOAL, MOVING, NONE, Refused
+from piezo_control.core.timebase import stamp_ns
 from piezo_control.core.schemas import TRAJECTORY
 from piezo_control.interfaces.messages import parse_trajectory
+from piezo_control.ros.diagnostics import guarded
+from piezo_control.ros.qos import latched_qos
 
 # room for two of the largest bursts of a publisher that sends each point of its window
 # (lead_samples + 1, and the same again on a repeated tick) as a message of its own
 SETPOINT_READER_DEPTH = 2 * (int(TRAJECTORY.by_name["lead_samples"].high) + 1)
+SAME_MESSAGE_NS = 1_000_000_000   # real time: one message on both setpoint readers, at most
 
 
 class SetpointInput:
@@ -38,7 +48,38 @@ class SetpointInput:
         evaluated in (simulated time in lockstep, the stage's clock in real time)."""
         return 0 if self._last_t_ns is None else self._last_t_ns
 
+    def _listen_latched_setpoints(self) -> None:
+        """Real time: a second, transient-local reader of ``setpoint``. A trajectory is sent
+        once and latched; the volatile reader (which any writer matches) gets nothing that was
+        published before it matched, and on a loaded machine discovery can finish after the
+        trajectory went out: the controller then published the safe voltage for the whole
+        run. This reader matches only latched writers and gets their last messages; a message
+        that comes on both readers is taken once. Its incompatible-QoS events (volatile
+        writers) are not logged: the other reader serves those."""
+        self._setpoints_seen = deque(maxlen=8)
+        self.create_subscription(
+            JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
+            latched_qos(SETPOINT_READER_DEPTH),
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _e: None))
+
+    def _seen_before(self, msg) -> bool:
+        """Real time: the same message came on the other setpoint reader within
+        ``SAME_MESSAGE_S`` (a writer that sends it again later means it again)."""
+        pts = msg.points
+        last = pts[-1] if pts else None
+        key = (stamp_ns(msg.header.stamp), len(pts), tuple(msg.joint_names),
+               None if last is None else (stamp_ns(last.time_from_start), tuple(last.positions),
+                                          tuple(last.velocities), tuple(last.accelerations)))
+        now = self.get_clock().now().nanoseconds
+        seen = self._setpoints_seen
+        if any(k == key and now - t < SAME_MESSAGE_NS for k, t in seen):
+            return True
+        seen.append((key, now))
+        return False
+
     def _on_setpoint(self, msg) -> None:
+        if not self.sync and self._seen_before(msg):
+            return
         try:
             traj = parse_trajectory(msg, self.joint)
             current = None if self._last_x is None else (self._last_x, 0.0, 0.0)
