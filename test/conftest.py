@@ -72,6 +72,38 @@ def allocate_domains(n: int) -> int:
     return first + k
 
 
+# The longest tests first (measured: CPU and wall of each test of the suite at -n 2), the
+# rest in file order. pytest-xdist's worksteal scheduler (pyproject addopts) hands each worker
+# half of this order and lets an idle one take the tail of the other's queue: the workers then
+# end together among short tests, instead of one of them starting a long test last. A module
+# whose module-scoped fixture is expensive is listed whole, so its tests stay together (and the
+# fixture runs once) at the head of a queue, where no steal splits it.
+RUN_FIRST = (
+    "test_bench.py",            # the bench smoke run (module fixture)
+    "test_safety.py::test_three_axes_and_recorders_in_lockstep_lose_nothing_and_stay_flat",
+    "test_safety.py::test_every_invalid_start_parameter_ends_the_node_with_one_line",
+    "test_identify_node.py::test_identify_node_lockstep_writes_bag_and_yaml",
+    "test_safety.py::test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one",
+    "test_colcon.py",           # colcon build (module fixture), pip install into a venv
+    "test_graph.py",            # the paper run through the graph (module fixture)
+    "test_recorder.py",         # graph runs (module fixtures)
+    "test_runtime.py::test_start_stop_cycles_end_cleanly",
+    "test_plant.py::test_matches_solve_ivp",
+    "test_plant.py::test_a_command_switching_inside_the_interval_matches_solve_ivp",
+    "test_loop.py",             # module fixtures
+    "test_identification.py",   # module fixture
+    "test_planner.py",
+    "test_analyze.py",          # module fixtures
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        nodeid = item.nodeid.split("/")[-1]
+        return next((i for i, p in enumerate(RUN_FIRST) if nodeid.startswith(p)), len(RUN_FIRST))
+    items.sort(key=rank)        # stable: file order within a rank
+
+
 @pytest.fixture(scope="session")
 def domain_allocator():
     """``allocate_domain`` for module-scoped fixtures."""
