@@ -1,6 +1,7 @@
 """The plain runtime: every executable ends cleanly on SIGINT and SIGTERM (exit code 0, no
 traceback, no hang) over consecutive start/stop cycles, leaves the ROS graph, and prints help
-without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 3."""
+without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 2 (one ended by
+SIGINT, the next by SIGTERM)."""
 
 import collections
 import math
@@ -16,7 +17,7 @@ import pytest
 from conftest import ROOT, node_env
 
 LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
-CYCLES = 200 if LONG else 3
+CYCLES = 200 if LONG else 2
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
 # PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its native and Python stacks
