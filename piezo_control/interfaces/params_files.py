@@ -100,11 +100,24 @@ def flatten(params: Mapping, prefix: str = "") -> Iterator[tuple]:
             yield name, v
 
 
+# libyaml's parser where PyYAML has it (the same YAML 1.1 types: the resolver is PyYAML's own,
+# and a broken file is parsed again by the Python parser, for its message); every node start
+# reads its params files, and the Python parser takes ~30 ms of CPU for config/paper.yaml
+_FAST_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def _load(text: str) -> Any:
+    try:
+        return yaml.load(text, Loader=_FAST_LOADER)
+    except yaml.YAMLError:
+        return yaml.safe_load(text)
+
+
 def read(path: str) -> Any:
     """A params file's YAML document; :class:`ParamsFileError` if it cannot be read."""
     try:
         with open(path, encoding="utf-8") as fh:
-            return yaml.safe_load(fh) or {}
+            return _load(fh.read()) or {}
     except OSError as exc:
         raise ParamsFileError(f"{path}: cannot be read ({exc.strerror})") from exc
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
