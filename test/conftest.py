@@ -14,6 +14,7 @@ import ast
 import itertools
 import os
 import sys
+import tempfile
 import time
 
 import pytest
@@ -27,6 +28,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":  # never reach beyond this host
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+# The suite starts a few hundred Python processes (nodes, graphs, the bench). Where the
+# environment forbids writing bytecode (PYTHONDONTWRITEBYTECODE), each of them compiled every
+# module it imports from source again (~0.1 s of CPU per node start); they keep their bytecode
+# in a cache outside the work tree instead (PYTHONPYCACHEPREFIX), so the tree stays as clean.
+if os.environ.get("PYTHONDONTWRITEBYTECODE") and not os.environ.get("PYTHONPYCACHEPREFIX"):
+    del os.environ["PYTHONDONTWRITEBYTECODE"]
+    os.environ["PYTHONPYCACHEPREFIX"] = os.path.join(tempfile.gettempdir(),
+                                                     f"piezo_control_pycache_{os.getuid()}")
 
 _counter = itertools.count()
 # away from the low domains other ROS work on a machine tends to use; Fast DDS allows 0..232
