@@ -14,6 +14,7 @@ import ast
 import itertools
 import os
 import sys
+import tempfile
 import time
 
 import pytest
@@ -27,6 +28,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":  # never reach beyond this host
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+# The suite starts a few hundred Python processes (nodes, graphs, the bench). Where the
+# environment forbids writing bytecode (PYTHONDONTWRITEBYTECODE), each of them compiled every
+# module it imports from source again (~0.1 s of CPU per node start); they keep their bytecode
+# in a cache outside the work tree instead (PYTHONPYCACHEPREFIX), so the tree stays as clean.
+if os.environ.get("PYTHONDONTWRITEBYTECODE") and not os.environ.get("PYTHONPYCACHEPREFIX"):
+    del os.environ["PYTHONDONTWRITEBYTECODE"]
+    os.environ["PYTHONPYCACHEPREFIX"] = os.path.join(tempfile.gettempdir(),
+                                                     f"piezo_control_pycache_{os.getuid()}")
 
 _counter = itertools.count()
 # away from the low domains other ROS work on a machine tends to use; Fast DDS allows 0..232
@@ -70,6 +80,38 @@ def allocate_domains(n: int) -> int:
     for _ in range(n - 1):
         next(_counter)
     return first + k
+
+
+# The longest tests first (measured: CPU and wall of each test of the suite at -n 2), the
+# rest in file order. pytest-xdist's worksteal scheduler (pyproject addopts) hands each worker
+# half of this order and lets an idle one take the tail of the other's queue: the workers then
+# end together among short tests, instead of one of them starting a long test last. A module
+# whose module-scoped fixture is expensive is listed whole, so its tests stay together (and the
+# fixture runs once) at the head of a queue, where no steal splits it.
+RUN_FIRST = (
+    "test_bench.py",            # the bench smoke run (module fixture)
+    "test_safety.py::test_three_axes_and_recorders_in_lockstep_lose_nothing_and_stay_flat",
+    "test_safety.py::test_every_invalid_start_parameter_ends_the_node_with_one_line",
+    "test_identify_node.py::test_identify_node_lockstep_writes_bag_and_yaml",
+    "test_safety.py::test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one",
+    "test_colcon.py",           # colcon build (module fixture), pip install into a venv
+    "test_graph.py",            # the paper run through the graph (module fixture)
+    "test_recorder.py",         # graph runs (module fixtures)
+    "test_runtime.py::test_start_stop_cycles_end_cleanly",
+    "test_plant.py::test_matches_solve_ivp",
+    "test_plant.py::test_a_command_switching_inside_the_interval_matches_solve_ivp",
+    "test_loop.py",             # module fixtures
+    "test_identification.py",   # module fixture
+    "test_planner.py",
+    "test_analyze.py",          # module fixtures
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        nodeid = item.nodeid.split("/")[-1]
+        return next((i for i, p in enumerate(RUN_FIRST) if nodeid.startswith(p)), len(RUN_FIRST))
+    items.sort(key=rank)        # stable: file order within a rank
 
 
 @pytest.fixture(scope="session")
