@@ -164,22 +164,21 @@ def controller_reference(bag: str, t_ns) -> tuple:
     from rosbags.typesys import Stores, get_typestore
 
     from piezo_control.analysis.bag import find_topics
-    from piezo_control.core.joint_trajectory import Reference, Refused
+    from piezo_control.core.joint_trajectory import Refused, reference_of_trajectories
     from piezo_control.interfaces.messages import parse_trajectory
 
     store = get_typestore(Stores.ROS2_JAZZY)
-    ref = Reference()
-    start = None
+    trajs = []
     with Reader(bag) as reader:
         topic = find_topics({c.topic: c.msgtype for c in reader.connections}).setpoint
         conns = [c for c in reader.connections if c.topic == topic]
         for conn, _, raw in reader.messages(connections=conns):
             try:
-                traj = parse_trajectory(store.deserialize_cdr(raw, conn.msgtype), None)
-                ref.accept(traj, 0)
+                trajs.append(parse_trajectory(store.deserialize_cdr(raw, conn.msgtype), None))
             except Refused:
                 continue
-            start = traj.start_ns
+    ref = reference_of_trajectories(trajs)
+    start = trajs[-1].start_ns if trajs else None
     return np.array([ref.sample(int(k))[:3] for k in t_ns], dtype=float), start
 
 

@@ -51,6 +51,20 @@ def _setpoint(t_ns, x, v, a, from_start_ns=0):
                                                      joint_names=["x"], points=[point])
 
 
+def _trajectory(t_ns, points):
+    """A one-joint JointTrajectory stamped ``t_ns``: ``points`` of (time from start, x[, v, a])."""
+    d = T["builtin_interfaces/msg/Duration"]
+    pts = []
+    for p in points:
+        sec, nsec = ns_to_stamp(p[0])
+        pts.append(T["trajectory_msgs/msg/JointTrajectoryPoint"](
+            positions=np.array([p[1]]), velocities=np.array(p[2:3], dtype=float),
+            accelerations=np.array(p[3:4], dtype=float), effort=np.array([], dtype=float),
+            time_from_start=d(sec=sec, nanosec=nsec)))
+    return T["trajectory_msgs/msg/JointTrajectory"](header=_header(t_ns), joint_names=["x"],
+                                                     points=pts)
+
+
 def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=True, state=True,
               ground_truth=True, state_names=RobustAdaptiveController.TERM_NAMES):
     """A bag with the graph's topics. ``samples``: dicts with t_ns, x_m, x, x_dot, x_d, v_d, a_d,
@@ -225,8 +239,8 @@ def test_real_time_stamps_take_the_setpoints_interpolated_as_the_controller_does
     with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
         cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
         cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
-        for t, x, v, a in ((0, 1e-6, 1e-3, 0.0), (400_000, 2e-6, 0.0, 10.0)):
-            w.write(cs, t, TS.serialize_cdr(_setpoint(t, x, v, a), cs.msgtype))
+        w.write(cs, 0, TS.serialize_cdr(_trajectory(0, [(0, 1e-6, 1e-3, 0.0),
+                                                        (400_000, 2e-6, 0.0, 10.0)]), cs.msgtype))
         for t in (100_000, 500_000, 900_000):
             w.write(cp, t, TS.serialize_cdr(_joint_state(t, ["x"], [3e-6]), cp.msgtype))
     data = analyze.load_bag(str(tmp_path / "b"))
@@ -234,6 +248,25 @@ def test_real_time_stamps_take_the_setpoints_interpolated_as_the_controller_does
     assert data.t.tolist() == pytest.approx([0.0, 4e-4, 8e-4], abs=1e-15)  # from the 1st sample
     assert data.x_d.tolist() == pytest.approx([1.184375e-6, 2e-6, 2e-6], abs=1e-15)
     assert any("real time" in n for n in data.notes)
+
+
+def test_a_later_trajectory_replaces_the_one_in_force_from_its_start(tmp_path):
+    # The first message: 0 -> 2 um, linear over 2 ms from t = 1 ms (positions only); the second,
+    # received later: 5 um from t = 2 ms, held. As the controller builds it: 0.5 um at 1.5 ms,
+    # then 5 um from 2 ms on. The union of their points would interpolate 5 um (2 ms) -> 2 um
+    # (3 ms): 3.5 um at 2.5 ms.
+    ms = 1_000_000
+    with Writer(tmp_path / "b", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cp = w.add_connection("/position", "sensor_msgs/msg/JointState", typestore=TS)
+        cs = w.add_connection("/setpoint", "trajectory_msgs/msg/JointTrajectory", typestore=TS)
+        w.write(cs, 0, TS.serialize_cdr(_trajectory(ms, [(0, 0.0), (2 * ms, 2e-6)]),
+                                        cs.msgtype))
+        w.write(cs, 1, TS.serialize_cdr(_trajectory(2 * ms, [(0, 5e-6), (ms, 5e-6)]),
+                                        cs.msgtype))
+        for t in (ms + ms // 2, 2 * ms + ms // 2, 4 * ms):
+            w.write(cp, t, TS.serialize_cdr(_joint_state(t, ["x"], [3e-6]), cp.msgtype))
+    data = analyze.load_bag(str(tmp_path / "b"))
+    assert data.x_d.tolist() == pytest.approx([0.5e-6, 5e-6, 5e-6], abs=1e-15)
 
 
 def test_several_axes_need_a_namespace(tmp_path):

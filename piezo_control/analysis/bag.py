@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from piezo_control.core.timebase import seconds, stamp_ns
-from piezo_control.core.joint_trajectory import reference_of_points
+from piezo_control.core.joint_trajectory import reference_of_trajectories
 from piezo_control.interfaces import names
-from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.interfaces.messages import (BadInput, parse_position, parse_setpoints,
+                                               parse_trajectory)
 
 _TYPES = dict(names.RECORDED)
 JOINT_STATE = _TYPES[names.POSITION]
@@ -178,13 +179,14 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
         position_order: list = []  # (bag time, stamp) in reception order
         truth_order: list = []     # the same for the ground truth (when there is no position)
         setpoint: dict = {}     # stamp -> (x_d, v, a)
+        trajectories: list = []  # the setpoint messages in reception order
         state: dict = {}        # stamp -> values
         state_names: tuple = ()
         truth: dict = {}        # stamp -> (x, x_dot)
         voltage: list = []      # (bag time, volts)
         duplicates = 0
         ignored = 0             # position/setpoint messages the controller would ignore
-        parsers = {"position": parse_position, "setpoint": parse_setpoints}
+        parsers = {"position": parse_position, "setpoint": parse_trajectory}
         for conn, bag_t, raw in reader.messages(connections=conns):
             role = roles[conn.topic]
             msg = deser(raw, conn.msgtype)
@@ -200,7 +202,8 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
                     position.setdefault(k, got[1])
                     position_order.append((bag_t, k))
                 else:    # every point of the message (several when sent ahead)
-                    for sp in got:
+                    trajectories.append(got)
+                    for sp in parse_setpoints(msg, joint):
                         setpoint.setdefault(sp[0], sp[1:])
             elif role == "state":
                 names = tuple(msg.name)
@@ -222,18 +225,18 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
                 voltage.append((bag_t, float(msg.data)))
     finally:
         reader.close()
-    return _assemble(path, topics, position, position_order or truth_order, setpoint, state,
-                     state_names, truth, voltage, duplicates, ignored)
+    return _assemble(path, topics, position, position_order or truth_order, setpoint,
+                     trajectories, state, state_names, truth, voltage, duplicates, ignored)
 
 
-def _assemble(path, topics, position, position_order, setpoint, state, state_names, truth,
-              voltage, duplicates, ignored) -> BagData:
+def _assemble(path, topics, position, position_order, setpoint, trajectories, state,
+              state_names, truth, voltage, duplicates, ignored) -> BagData:
     notes = []
     source = truth if truth else position
     x_source = "ground_truth" if truth else "measured"
     if not truth:
         notes.append("no ground truth in the bag: the error is taken of the measured position")
-    stamps, sp = _references(source, setpoint, notes)
+    stamps, sp = _references(source, setpoint, trajectories, notes)
     if not stamps:
         raise AnalysisError(
             f"{path}: no sample to analyse: no {('ground_truth' if truth else 'position')} "
@@ -285,7 +288,7 @@ def _assemble(path, topics, position, position_order, setpoint, state, state_nam
                    voltage=v, voltage_source=v_source, terms=terms, notes=notes)
 
 
-def _references(source: dict, setpoint: dict, notes: list) -> tuple:
+def _references(source: dict, setpoint: dict, trajectories: list, notes: list) -> tuple:
     """Sample stamps and the reference ``(x_d, dx_d, ddx_d)`` at each.
 
     Lockstep: every sample stamp has a setpoint of the same stamp (the graph evaluates the
@@ -305,7 +308,7 @@ def _references(source: dict, setpoint: dict, notes: list) -> tuple:
     stamps = sorted(k for k in source if k >= sp_stamps[0])
     if len(stamps) < 2:
         return [], np.empty((0, 3))
-    ref = reference_of_points((k, *setpoint[k]) for k in sp_stamps)
+    ref = reference_of_trajectories(trajectories)
     refs = [ref.sample(k)[:3] for k in stamps]
     notes.append("setpoint stamps differ from the sample stamps (real time, or a planner's "
                  "knots): the reference at each sample interpolates the points with "

@@ -24,6 +24,7 @@ from piezo_control.core.timebase import seconds, to_ns
 from piezo_control.core.trajectory import quintic_coefficients
 
 __all__ = ["Refused", "Point", "JointTrajectory", "Reference", "knots_of", "KnotBlocks",
+           "reference_of_trajectories",
            "NONE", "WAITING", "MOVING", "AT_GOAL"]
 
 #: status of a sample: no trajectory yet / before the first point of the first trajectory (the
@@ -31,6 +32,7 @@ __all__ = ["Refused", "Point", "JointTrajectory", "Reference", "knots_of", "Knot
 NONE, WAITING, MOVING, AT_GOAL = "no trajectory", "waiting for start", "in motion", "at goal"
 
 _INF = float("inf")
+_LONG_AGO = -(2 ** 62)        # ns: a "now" before any stamp
 _NO_SAMPLE = (0.0, 0.0, 0.0, NONE)
 
 
@@ -313,6 +315,18 @@ class KnotBlocks:
                 self.late += 1
             out.append(block)
         return out
+
+
+def reference_of_trajectories(trajectories) -> Reference:
+    """The :class:`Reference` a controller builds from ``trajectories`` received in this order,
+    for an observer that has them in order (a bag, the graph runner): each accepted before its
+    start, so a later one replaces the one in force from its own start (not a union of their
+    points)."""
+    r = Reference()
+    for traj in trajectories:       # (a stamp 0 here is the time 0, not "now"; an observer
+        r._splice(traj, traj.start_ns, _LONG_AGO)   # samples the past too, so none is dropped)
+        r.accepted += 1
+    return r
 
 
 def reference_of_points(points) -> Reference:

@@ -17,7 +17,8 @@ import time
 
 from piezo_control.core.timebase import seconds, stamp_ns
 from piezo_control.interfaces import messages, names
-from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+from piezo_control.interfaces.messages import (BadInput, parse_position, parse_setpoints,
+                                               parse_trajectory)
 from piezo_sim.graph.commands import lockstep_setpoints
 
 
@@ -42,6 +43,7 @@ class Collector:
         self.truth: list = []      # (t_ns, [x, x_dot, ...])
         self.position: dict = {}   # t_ns -> y
         self.setpoint: dict = {}   # t_ns -> (x, v, a)
+        self.trajectories: list = []   # the setpoint messages in arrival order
         self.state: dict = {}      # t_ns -> v_in of the controller's ~/state
         self.voltage: list = []    # in order of arrival (no stamp)
         self._v_in_index = None
@@ -99,6 +101,7 @@ class Collector:
             points = parse_setpoints(msg, None)
         except BadInput:
             return
+        self.trajectories.append(parse_trajectory(msg, None))
         for t_ns, x, v, a in points:
             self.setpoint.setdefault(t_ns, (x, v, a))
 

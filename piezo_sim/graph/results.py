@@ -85,11 +85,13 @@ def lockstep_result(c: Collector, axis: Axis, cfg: Config, steps: int) -> AxisRe
 
 
 def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
-    from piezo_control.core.joint_trajectory import reference_of_points
+    from piezo_control.core.joint_trajectory import reference_of_trajectories
     if not c.truth or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
     sps = sorted((k,) + v for k, v in c.setpoint.items() if k >= c.restart_ns)
-    ref = reference_of_points(sps)     # the knots (or points) as the controller follows them
+    # the messages in order, as the controller follows them: the restarted trajectory replaces
+    # the first from its start (a union of their points is neither)
+    ref = reference_of_trajectories(c.trajectories)
     pos = c.position
     rows = []
     for k, row in c.truth:
