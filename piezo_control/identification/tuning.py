@@ -33,6 +33,7 @@ MARGIN_CAP = 0.9
 SAT_SHARE_MAX = 0.01
 FINAL_WINDOW_S = 0.05
 FINAL_ERROR_MAX_M = 1e-6
+RESERVE = 0.95    # share of v_max a margin plant may need to hold the trajectory's top
 ESTIMATORS = ("backward_difference", "filtered_difference")
 SPACE = {"k_p": (1e3, 1e7), "k_v": (1.0, 1e4), "k_s": (1.0, 1e4),
          "K_inv0": (1e2, 1e10), "K_inv1": (1e2, 1e12), "K_inv2": (1e2, 1e15),
@@ -53,6 +54,37 @@ START_PROOF = {"k_p": 6.6e6, "k_v": 156.0, "k_s": 96.9, "K_inv0": 3.61e6, "K_inv
 
 def round_sig(v: float, sig: int = 3) -> float:
     return v if v == 0.0 or not math.isfinite(v) else float(f"{v:.{sig - 1}e}")
+
+
+def round_down(v: float, sig: int = 3) -> float:
+    """``v > 0`` rounded *down* to ``sig`` significant digits (a rounded bound stays a bound)."""
+    r = round_sig(v, sig)
+    if r > v:
+        e = math.floor(math.log10(v)) - (sig - 1)
+        r = round_sig(r - 10.0 ** e, sig)
+    return r
+
+
+def alpha_bound(k_p: float, k_v: float, m_eq: float, box: dict,
+                epsilon: float = _G.epsilon) -> float:
+    """The supremum of ``alpha`` for which (32a) and (34b) hold over the whole box of (m, b, k).
+
+    (32a) ``k_p > 2 alpha^2 m*/epsilon^2 - k`` and (34b) ``k_v > alpha m*/|epsilon| - b``, with
+    ``m* = m - m_eq``, are tightest at the box's heaviest, least damped, softest corner
+    (``m_high``, ``b_low``, ``k_low``): ``alpha < |epsilon| sqrt((k_p + k_low) / (2 m*))`` and
+    ``alpha < |epsilon| (k_v + b_low) / m*``. ``inf`` when ``m* <= 0`` there (no bound from
+    them: m* > 0 is a separate condition), 0 when no ``alpha > 0`` meets them (an unbounded
+    ``m_high`` included).
+    """
+    m_star = box["m"][1] - m_eq
+    if not m_star > 0.0:
+        return math.inf
+    if not math.isfinite(m_star):
+        return 0.0
+    kk, bb = k_p + box["k"][0], k_v + box["b"][0]
+    if kk <= 0.0 or bb <= 0.0:
+        return 0.0
+    return abs(epsilon) * min(math.sqrt(kk / (2.0 * m_star)), bb / m_star)
 
 
 def to_gains(x: dict) -> Gains:
@@ -93,13 +125,29 @@ def closed_loop(model: Model, gains: Gains, fs: float = 2500.0, tau: float = 0.0
     return m
 
 
-def margin_models(model: Model, rel: dict) -> list:
-    """The 8 (m, b, k) corners, each at ``1 -+ min(0.3 + rel[n], 0.9)``."""
-    s = {n: min(MARGIN_SCALE + rel.get(n, 0.0), MARGIN_CAP) for n in ("m", "b", "k")}
-    return [replace(model, m=model.m * fm, b=model.b * fb, k=model.k * fk)
-            for fm in (1 - s["m"], 1 + s["m"]) for fb in (1 - s["b"], 1 + s["b"])
-            for fk in (1 - s["k"], 1 + s["k"])]
+def drivable_k(model: Model, x_top: float, v_max: float, reserve: float = RESERVE) -> float:
+    """The stiffest ``k`` at which ``model`` holds ``x_top`` at rest on the rising branch with
+    ``reserve * v_max`` of stack voltage: ``u = k x_top + h(u) + v_dc``, with the Bouc-Wen rise
+    from rest ``h(u) = a/c (1 - exp(-c u))``, ``c = beta + gamma`` (``a u`` when ``c = 0``)."""
+    u = reserve * v_max
+    c = model.beta + model.gamma
+    h = model.a * u if c == 0.0 else model.a / c * (1.0 - math.exp(-c * u))
+    return (u - h - model.v_dc) / x_top
 
+
+def margin_models(model: Model, rel: dict, k_drivable: float = math.inf) -> list:
+    """The 8 (m, b, k) corners, each at ``1 -+ min(0.3 + rel[n], 0.9)``; the stiff corners at
+    most ``k_drivable`` (never below the model's own ``k``): a stiffer plant cannot reach the
+    trajectory's top within the amplifier's range, so it saturates under any gains."""
+    s = {n: min(MARGIN_SCALE + rel.get(n, 0.0), MARGIN_CAP) for n in ("m", "b", "k")}
+    k_hi = max(model.k, min(model.k * (1 + s["k"]), k_drivable))
+    return [replace(model, m=model.m * fm, b=model.b * fb, k=kk)
+            for fm in (1 - s["m"], 1 + s["m"]) for fb in (1 - s["b"], 1 + s["b"])
+            for kk in (model.k * (1 - s["k"]), k_hi)]
+
+
+SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound)
+SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 
 # the budget of ``identify`` and ``bench.identify`` (both tunings of the comparison use it)
 BUDGET = {"n_random": 30, "n_starts": 1, "factors": (2.0, 1.41), "max_sweeps": 1}
@@ -118,23 +166,34 @@ class Tuner:
 
     def __init__(self, model: Model, box: dict, rel: dict, fs: float = 2500.0, tau: float = 0.0,
                  seed: int = 1, n_random: int = 1500, n_starts: int = 3,
-                 factors=(4.0, 2.0, 1.41, 1.19, 1.09), max_sweeps: int = 3):
+                 factors=(4.0, 2.0, 1.41, 1.19, 1.09), max_sweeps: int = 3,
+                 repair: bool = True, spread: float | None = SPREAD):
         self.model, self.fs, self.tau = model, fs, tau
+        self.repair, self.spread = repair, spread
         self.box = box
         self.space = dict(SPACE)
+        for n in ("m", "b", "k"):
+            if not all(math.isfinite(v) and v > 0.0 for v in box[n]):
+                raise ValueError(f"the interval of {n} {box[n][0]:.3g} .. {box[n][1]:.3g} is not "
+                                 "bounded: (32)/(34) cannot be guaranteed over it")
         m_eq_hi = 0.99 * box["m"][0]
         if not m_eq_hi > SPACE["m_eq"][0]:
             raise ValueError(f"the mass's lower bound {box['m'][0]:.3g} leaves no m_eq in "
                              f"[{SPACE['m_eq'][0]}, m_low): m* > 0 cannot be guaranteed")
         self.space["m_eq"] = (SPACE["m_eq"][0], m_eq_hi)
         self.names = list(self.space)
-        self.margin = margin_models(model, rel)
+        traj = Trajectory.paper()
+        x_top = max(traj.sample(i / fs)[0] for i in range(int(traj.duration * fs) + 1))
+        self.k_drivable = drivable_k(model, x_top, _G.v_max)
+        self.margin = margin_models(model, rel, self.k_drivable)
         self.seed, self.n_random, self.n_starts = seed, n_random, n_starts
         self.factors, self.max_sweeps = tuple(factors), max_sweeps
         self.runs = 0
         self._nom, self._feas = {}, {}
 
     def clip_round(self, x):
+        """``x`` clipped to the box, rounded to 3 significant digits, then repaired: ``alpha``
+        lowered (rounded down) below :func:`alpha_bound`, so (32)/(34) hold by construction."""
         out = {}
         for n in self.names:
             if isinstance(self.space[n][0], str):
@@ -142,6 +201,10 @@ class Tuner:
             else:
                 lo, hi = self.space[n]
                 out[n] = min(max(round_sig(min(max(x[n], lo), hi)), lo), hi)
+        if self.repair:
+            cap = SAFETY * alpha_bound(out["k_p"], out["k_v"], out["m_eq"], self.box)
+            if out["alpha"] >= cap:
+                out["alpha"] = round_down(cap) if cap > 0.0 else 0.0
         return out
 
     def proof_holds(self, g: Gains) -> bool:
@@ -195,8 +258,12 @@ class Tuner:
             x = {}
             for n in self.names:
                 sp = self.space[n]
-                x[n] = (sp[int(rng.integers(len(sp)))] if isinstance(sp[0], str)
-                        else math.exp(rng.uniform(math.log(sp[0]), math.log(sp[1]))))
+                if isinstance(sp[0], str):
+                    x[n] = sp[int(rng.integers(len(sp)))]
+                elif self.spread is None:
+                    x[n] = math.exp(rng.uniform(math.log(sp[0]), math.log(sp[1])))
+                else:
+                    x[n] = START_PROOF[n] * math.exp(rng.normal(0.0, math.log(self.spread)))
             pool.append(self.clip_round(x))
         scored = sorted(((self.nominal(x)[0], i, x) for i, x in enumerate(pool)),
                         key=lambda s: (s[0], s[1]))
