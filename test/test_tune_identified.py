@@ -1,0 +1,105 @@
+"""The gain search on a model (identification.tuning): the (32)/(34) bound and repair with
+hand-checked numbers, the margin corners, and a feasible set found on fixed stages."""
+
+import math
+
+import pytest
+
+from piezo_control.core.stability import check_stability
+from piezo_control.identification.model import Model
+from piezo_control.identification.tuning import (START, START_PROOF, Tuner, alpha_bound,
+                                                 drivable_k, margin_models, round_down,
+                                                 to_gains)
+
+FS = 2500.0
+TAU = 1.0 / (2.0 * math.pi * 5000.0)
+BOX = {"m": (0.05, 0.2), "b": (1000.0, 2000.0), "k": (1e6, 2e6)}
+NOMINAL = Model(m=0.105, b=3000.0, k=2e6, a=0.3, beta=0.03, v_dc=2.0)
+TINY = {"n_random": 2, "n_starts": 1, "factors": (), "max_sweeps": 1}
+
+
+def point(model):
+    return {n: (getattr(model, n),) * 2 for n in ("m", "b", "k")}
+
+
+def test_alpha_bound_is_the_tighter_of_32a_and_34b_at_the_heavy_soft_corner():
+    # m* = 0.2 - 0.02 = 0.18: (32a) 1e-6 sqrt((1e6 + 1e6) / 0.36) = 2.357e-3,
+    # (34b) 1e-6 (100 + 1000) / 0.18 = 6.11e-3
+    a = alpha_bound(1e6, 100.0, 0.02, BOX)
+    assert a == pytest.approx(1e-6 * math.sqrt(2e6 / 0.36), rel=1e-12)
+    assert a == pytest.approx(2.357e-3, rel=1e-3)
+    # k_v small: (34b) binds, 1e-6 (1 + 1000) / 0.18 = 5.56e-3 < (32a) 1.67e-2 at k_p = 1e8
+    assert alpha_bound(1e8, 1.0, 0.02, BOX) == pytest.approx(1e-6 * 1001.0 / 0.18, rel=1e-12)
+    # no bound when m* <= 0 at the heavy corner; none at all for an unbounded mass
+    assert alpha_bound(1e6, 100.0, 0.3, BOX) == math.inf
+    assert alpha_bound(1e6, 100.0, 0.02, {**BOX, "m": (0.05, math.inf)}) == 0.0
+
+
+@pytest.mark.parametrize("factor, holds", [(0.999, True), (1.001, False)])
+def test_the_bound_separates_gains_that_meet_32_34_at_every_corner(factor, holds):
+    a = alpha_bound(1e6, 100.0, 0.02, BOX)
+    x = {**START_PROOF, "k_p": 1e6, "k_v": 100.0, "m_eq": 0.02, "alpha": a * factor}
+    reports = [check_stability(to_gains(x), m, b, k) for m in BOX["m"] for b in BOX["b"]
+               for k in BOX["k"]]
+    assert all(r.ok for r in reports) is holds
+    if not holds:   # only (32a), and only at the heavy, soft corner
+        bad = [(r, c.label) for r in reports for c in r.failures()]
+        assert [label[:5] for _, label in bad] == ["(32a)"] * 2   # b_low and b_high
+
+
+def test_round_down_stays_below():
+    assert round_down(2.3575e-3) == 2.35e-3
+    assert round_down(2.3549e-3) == 2.35e-3
+    assert round_down(9.9961e-3) == 9.99e-3
+    assert round_down(1.0e-3) == 1.0e-3
+
+
+def test_a_candidate_that_violates_32_is_refused_without_a_run():
+    t = Tuner(NOMINAL, BOX, {}, fs=FS, tau=TAU, **TINY)
+    x = t.clip_round(START_PROOF)
+    bad = {**x, "alpha": 1.1 * alpha_bound(x["k_p"], x["k_v"], x["m_eq"], BOX)}
+    assert not t.proof_holds(to_gains(bad))
+    J, metrics = t.nominal(bad)
+    assert J == math.inf and metrics is None and t.runs == 0
+
+
+@pytest.mark.parametrize("start", [START, START_PROOF], ids=["paper", "proof"])
+def test_a_start_point_satisfies_32_34_and_m_star_by_construction(start):
+    heavy = {**BOX, "m": (0.025, 0.87)}       # a mass the data barely bound
+    t = Tuner(NOMINAL, heavy, {"m": 4.9}, fs=FS, tau=TAU, **TINY)
+    x = t.clip_round(start)
+    assert x["alpha"] < alpha_bound(x["k_p"], x["k_v"], x["m_eq"], heavy)
+    assert x["m_eq"] < heavy["m"][0]
+    assert t.proof_holds(to_gains(x))
+
+
+def test_the_stiff_margin_corner_is_held_to_what_the_amplifier_can_drive():
+    # a = beta = 0: k = (0.95 * 120 - v_dc) / x_top = 112 V / 35 um
+    assert drivable_k(Model(0.1, 3000.0, 2e6, v_dc=2.0), 35e-6, 120.0) == pytest.approx(3.2e6)
+    # Bouc-Wen rise from rest: h(114 V) = 0.3 / 0.03 (1 - exp(-3.42)) = 9.673 V
+    h = 10.0 * (1.0 - math.exp(-3.42))
+    assert drivable_k(NOMINAL, 35e-6, 120.0) == pytest.approx((114.0 - h - 2.0) / 35e-6)
+    corners = margin_models(NOMINAL, {}, k_drivable=2.2e6)
+    assert sorted({c.k for c in corners}) == pytest.approx([1.4e6, 2.2e6])
+    assert sorted({c.m for c in corners}) == pytest.approx([0.0735, 0.1365])
+    # never below the model's own k; unclipped without a limit
+    assert max(c.k for c in margin_models(NOMINAL, {}, k_drivable=1e6)) == 2e6
+    assert max(c.k for c in margin_models(NOMINAL, {"k": 0.1})) == pytest.approx(2.8e6)
+
+
+@pytest.mark.parametrize("model, box, rel", [
+    (NOMINAL, point(NOMINAL), {}),
+    # stiff: needs about 114 V at the top, so its +30 % k corner is beyond 120 V
+    (Model(0.0594, 4100.0, 2.656e6, 0.418, 0.0168, 0.0, 0.14), None, {}),
+    # identified with a mass the data barely bound (95 % interval 0.025 .. 0.87)
+    (Model(0.147, 4180.0, 1.40e6, 0.3, 0.03, 0.0, 1.0),
+     {"m": (0.0249, 0.874), "b": (3913.0, 4469.0), "k": (1.396e6, 1.41e6)},
+     {"m": 4.93, "b": 0.069, "k": 0.005}),
+], ids=["nominal", "stiff", "mass-undetermined"])
+def test_the_search_finds_a_feasible_set(model, box, rel):
+    box = box or point(model)
+    t = Tuner(model, box, rel, fs=FS, tau=TAU, **TINY)
+    res = t.search()
+    assert res["ok"], res
+    assert t.proof_holds(res["gains"]) and t.feasible(res["x"])
+    assert 0.0 < res["objective_m"] < 1e-6
