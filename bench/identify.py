@@ -22,7 +22,7 @@ from dataclasses import replace
 import numpy as np
 
 from bench.common import Candidate, evaluate, machine
-from bench.robustness import random_plants
+from bench.robustness import random_plants, required_voltage
 from piezo_control.identification.excitation import Design, Limits, design
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.model import Model, loop_area
@@ -45,7 +45,8 @@ def one(i, p, args, v):
     tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
     t, vq, y = excite(replace(p, f_e_step=0.0), v)
     t0 = time.perf_counter()
-    row = {"plant": i, "m": p.m, "b": p.b, "k": p.k, "bw_a": p.bw_a, "bw_beta": p.bw_beta}
+    row = {"plant": i, "m": p.m, "b": p.b, "k": p.k, "bw_a": p.bw_a, "bw_beta": p.bw_beta,
+           "required_v": required_voltage(p), "beyond_amplifier": required_voltage(p) > p.amp_v_max}
     try:
         r = fit(t, vq, y, tau=tau, valid=(y > p.sensor_min) & (y < p.sensor_max))
     except IdentificationError as exc:
@@ -68,15 +69,18 @@ def one(i, p, args, v):
     for name, model, bx, rl in (("identified", mdl, box, rel),
                                 ("true", true, {n: (getattr(true, n),) * 2 for n in box},
                                  {n: 0.0 for n in box})):
+        c0 = time.process_time()
         try:
             res = Tuner(model, bx, rl, fs=p.fs, tau=tau, **budget).search()
         except ValueError as exc:
             res = {"ok": False, "reason": str(exc)}
+        cpu = time.process_time() - c0
         if not res.get("ok"):
-            out[name] = {"ok": False, "reason": res.get("reason")}
+            out[name] = {"ok": False, "reason": res.get("reason"), "cpu_s": cpu}
             continue
         m = evaluate(p, Candidate(name, "law", res["gains"]))
-        out[name] = {"ok": True, "stable": m["stable"], "runs": res["runs"],
+        out[name] = {"ok": True, "stable": m["stable"], "runs": res["runs"], "cpu_s": cpu,
+                     "objective_m": res["objective_m"],
                      "error_motion_m": m["max_abs_error_motion_m"],
                      "error_steady_m": m["max_abs_error_steady_m"], "x": res["x"]}
     row["tuned"] = out
@@ -108,14 +112,36 @@ def markdown(res) -> str:
         lines.append(f"| error ratio, gains tuned on identified / on true model | "
                      f"{np.median(ratios):.3f} | {max(ratios):.3f} | 1.2 |")
     nd = sum(1 for r in rows if not r["m_determined"])
+
+    def failed(kind):
+        return [r for r in rows if not r.get("tuned", {}).get(kind, {}).get("ok")]
+    beyond = [r["plant"] for r in rows if r.get("beyond_amplifier")]
+    tuned = [t for r in rows for t in r.get("tuned", {}).values() if t.get("ok")]
+    cpu = [t["cpu_s"] for r in rows for t in r.get("tuned", {}).values() if "cpu_s" in t]
     lines += ["", f"Fits that failed: {res['n'] - len(rows)}. m judged not determined "
-              f"(95 % interval wider than +-50 %) on {nd} of {len(rows)} stages. Tunings with "
-              f"no feasible set: identified {sum(1 for r in rows if not r.get('tuned', {}).get('identified', {}).get('ok'))}, "
-              f"true {sum(1 for r in rows if not r.get('tuned', {}).get('true', {}).get('ok'))}; "
-              f"unstable on the true stage with gains from the identified model: {unstable}. "
-              f"Tuning budget, the same for both: {res['n_random']} random candidates, "
-              f"{BUDGET['n_starts']} start, factors {BUDGET['factors']}, {BUDGET['max_sweeps']} "
-              "sweep (the bench's tune uses 1500, 3 starts, 4 .. 1.09, 3 sweeps)."]
+              f"(95 % interval wider than +-50 %) on {nd} of {len(rows)} stages. Tunings that "
+              f"found a feasible set: identified {len(rows) - len(failed('identified'))} of "
+              f"{len(rows)}, true {len(rows) - len(failed('true'))} of {len(rows)}"
+              + (f" (stages {beyond} need more than the amplifier's 120 V to hold the top of "
+                 "the trajectory: no gains can track them)" if beyond else "")
+              + "; unstable on the true stage with gains from the identified model: "
+              f"{sum(1 for r in rows if r.get('tuned', {}).get('identified', {}).get('ok') and not r['tuned']['identified']['stable'])}"
+              f", from the true model: "
+              f"{sum(1 for r in rows if r.get('tuned', {}).get('true', {}).get('ok') and not r['tuned']['true']['stable'])}."]
+    if ratios:
+        srt = sorted(ratios)
+        lines += ["", f"Error ratio on the true stage, per stage (sorted): "
+                  + ", ".join(f"{q:.2f}" for q in srt) + f"; {sum(q <= 1.2 for q in srt)} of "
+                  f"{len(srt)} within 1.2; on stages where m is determined: "
+                  + ", ".join(f"{r['ratio']:.2f}" for r in rows if "ratio" in r
+                              and r["m_determined"]) + "."]
+    lines += ["", f"Tuning budget, the same for both: {res['n_random']} random candidates "
+              f"around the bench's (32)/(34) set, {BUDGET['n_starts']} start, factors "
+              f"{BUDGET['factors']}, {BUDGET['max_sweeps']} sweeps (the bench's tune: 1500 "
+              "over the whole box, 3 starts, 4 .. 1.09, 3 sweeps); "
+              f"{np.mean([t['runs'] for t in tuned]):.0f} closed-loop runs and "
+              f"{np.mean(cpu):.1f} s CPU per tuning on average; the whole run "
+              f"{res['seconds'] / 60:.1f} min."]
     return "\n".join(lines) + "\n"
 
 

@@ -1,15 +1,22 @@
 """Gain tuning of the law (eq. 46) on an identified model: the bench's procedure, on the model.
 
-The same search as ``bench/tune.py`` (log-uniform random candidates rounded to 3 significant
-digits, then a coordinate search with shrinking factors; objective: the max |x - x_d| during
-motion of the paper's Fig. 3 trajectory), the same constraints (stable by the bench's rule, no
-saturated sample, steady error <= 0.1 um, and every corner plant of the margin box stable,
-unsaturated and within 2x of the nominal error) and the proof's conditions (32), (34) and
-m* > 0 (``law.check_stability``) required at every corner of the identified intervals, so
-``m_eq`` stays below the mass's lower bound. The margin box is the bench's +-30 % widened by the
-identification's uncertainty: per parameter ``0.3 + the 95 % half-width (relative)``, at most
-0.9. Closed-loop runs use :class:`~piezo_control.identification.model.ModelStage`; the budget
-is a parameter (the bench's is 1500 random candidates and factors 4 .. 1.09).
+The objective and constraints of ``bench/tune.py`` (the max |x - x_d| during motion of the
+paper's Fig. 3 trajectory; stable by the bench's rule, no saturated sample, steady error <=
+0.1 um, and every corner plant of the margin box stable, unsaturated and within 2x of the
+nominal error) plus the proof's conditions (32), (34) and m* > 0 (``law.check_stability``) at
+every corner of the identified intervals. Every candidate meets them by construction
+(:meth:`Tuner.clip_round`): ``m_eq`` is searched below the mass's lower bound and ``alpha`` is
+lowered under :func:`alpha_bound`, the bound (32a)/(34b) put on it at the interval's heaviest,
+least damped, softest corner; an interval that is not finite is refused, not capped. The
+search: the paper's gains and the bench's set tuned within (32)/(34) (:data:`START_PROOF`),
+``n_random`` candidates drawn log-normally around the latter (geometric spread
+:data:`SPREAD`), all rounded to 3 significant digits, then a coordinate search with shrinking
+factors from the ``n_starts`` best feasible. The margin box is the bench's +-30 % widened by
+the identification's uncertainty (per parameter ``0.3 + the 95 % half-width (relative)``, at
+most 0.9); its stiff corners are held to the stiffest plant the amplifier can drive to the
+trajectory's top (:func:`drivable_k`), as a stiffer one saturates under any gains.
+Closed-loop runs use :class:`~piezo_control.identification.model.ModelStage`; the budget of
+``identify`` is :data:`BUDGET`.
 """
 
 from __future__ import annotations
@@ -150,7 +157,7 @@ SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound
 SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 
 # the budget of ``identify`` and ``bench.identify`` (both tunings of the comparison use it)
-BUDGET = {"n_random": 30, "n_starts": 1, "factors": (2.0, 1.41), "max_sweeps": 1}
+BUDGET = {"n_random": 30, "n_starts": 1, "factors": (4.0, 2.0, 1.41, 1.19), "max_sweeps": 2}
 
 
 def uncertainty(fit) -> tuple:
@@ -240,12 +247,13 @@ class Tuner:
         ok = math.isfinite(J)
         if ok:
             g = to_gains(x)
-            for mdl in self.margin:
+            for i, mdl in enumerate(self.margin):
                 m = closed_loop(mdl, g, self.fs, self.tau)
                 self.runs += 1
                 if (not m["stable"] or m["saturated_samples"] != 0
                         or m["max_abs_error_motion_m"] > MARGIN_RATIO * J):
                     ok = False
+                    self.margin.insert(0, self.margin.pop(i))   # the next check starts here
                     break
         self._feas[key] = ok
         return ok
@@ -275,7 +283,7 @@ class Tuner:
                 starts.append((x, J))
         if not starts:
             return {"ok": False, "runs": self.runs,
-                    "reason": "no candidate met the constraints on the identified model"}
+                    "reason": "no candidate met the constraints on the model"}
         best, best_J = None, math.inf
         for x0, J0 in starts:
             x, J = self._coordinate(x0, J0)
