@@ -22,7 +22,7 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
     bag, params, fig = tmp_path / "bag", tmp_path / "id.yaml", tmp_path / "id"
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "-p", "use_sim_time:=true",
                        "-p", f"output:={bag}", "-p", f"params_file:={params}",
-                       "-p", f"figures:={fig}", "-p", "n_random:=300")
+                       "-p", f"figures:={fig}")   # the default tuning budget
     code = ident.wait_exit(540)
     plant.proc.kill()
     assert code == 0, open(ident.err_path).read()[-2000:]
