@@ -103,3 +103,8 @@ def test_the_search_finds_a_feasible_set(model, box, rel):
     assert res["ok"], res
     assert t.proof_holds(res["gains"]) and t.feasible(res["x"])
     assert 0.0 < res["objective_m"] < 1e-6
+
+
+def test_an_unbounded_mass_interval_is_refused_not_capped():
+    with pytest.raises(ValueError, match="m .* not bounded"):
+        Tuner(NOMINAL, {**BOX, "m": (0.05, math.inf)}, {}, fs=FS, tau=TAU, **TINY)
