@@ -45,8 +45,9 @@ def one(i, p, args, v):
     tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
     t, vq, y = excite(replace(p, f_e_step=0.0), v)
     t0 = time.perf_counter()
+    need = required_voltage(p)
     row = {"plant": i, "m": p.m, "b": p.b, "k": p.k, "bw_a": p.bw_a, "bw_beta": p.bw_beta,
-           "required_v": required_voltage(p), "beyond_amplifier": required_voltage(p) > p.amp_v_max}
+           "required_v": need, "beyond_amplifier": need > p.amp_v_max}
     try:
         r = fit(t, vq, y, tau=tau, valid=(y > p.sensor_min) & (y < p.sensor_max))
     except IdentificationError as exc:
@@ -95,8 +96,6 @@ def markdown(res) -> str:
     be = [abs(r["b_err"]) for r in rows]
     ae = [abs(r["area_err_0_100"]) for r in rows]
     ratios = [r["ratio"] for r in rows if "ratio" in r]
-    unstable = sum(1 for r in rows for k in ("identified",)
-                   if r.get("tuned", {}).get(k, {}).get("ok") and not r["tuned"][k]["stable"])
     lines = ["## Identification (`python -m bench.identify`)", "",
              f"{res['n']} random stages of the robustness sweep's distribution (seed "
              f"{res['seed']}), each identified in process from its own {res['samples']}-sample "
@@ -115,6 +114,10 @@ def markdown(res) -> str:
 
     def failed(kind):
         return [r for r in rows if not r.get("tuned", {}).get(kind, {}).get("ok")]
+
+    def unstable(kind):
+        return sum(1 for r in rows if r.get("tuned", {}).get(kind, {}).get("ok")
+                   and not r["tuned"][kind]["stable"])
     beyond = [r["plant"] for r in rows if r.get("beyond_amplifier")]
     tuned = [t for r in rows for t in r.get("tuned", {}).values() if t.get("ok")]
     cpu = [t["cpu_s"] for r in rows for t in r.get("tuned", {}).values() if "cpu_s" in t]
@@ -125,9 +128,7 @@ def markdown(res) -> str:
               + (f" (stages {beyond} need more than the amplifier's 120 V to hold the top of "
                  "the trajectory: no gains can track them)" if beyond else "")
               + "; unstable on the true stage with gains from the identified model: "
-              f"{sum(1 for r in rows if r.get('tuned', {}).get('identified', {}).get('ok') and not r['tuned']['identified']['stable'])}"
-              f", from the true model: "
-              f"{sum(1 for r in rows if r.get('tuned', {}).get('true', {}).get('ok') and not r['tuned']['true']['stable'])}."]
+              f"{unstable('identified')}, from the true model: {unstable('true')}."]
     if ratios:
         srt = sorted(ratios)
         lines += ["", f"Error ratio on the true stage, per stage (sorted): "
