@@ -101,7 +101,8 @@ IDENTIFY = Schema(NODE_NAME, [
     Param("figures", "identified", "prefix of the two PNGs (<prefix>_response.png, "
           "<prefix>_loop.png); empty: none", read_only=True),
     Param("source", "the stage", "the stage's name, for the YAML's header", read_only=True),
-    Param("n_random", 30, "random candidates of the gain search (the bench's tune: 1500)",
+    Param("n_random", 30, "random candidates of the gain search, drawn around the bench's "
+          "(32)/(34) set (the bench's tune: 1500 over its whole box)",
           low=0, high=100000, read_only=True),
     Param("start_timeout", 30.0, "the longest wait for the stage's first position sample",
           unit="s", low=0.1, high=3600.0, read_only=True),
