@@ -35,6 +35,7 @@
     seed: 1  # seed of the disturbance and sensor noise
     x0: 0.0  # initial position, at rest [m]
     lockstep: false  # advance one sample only when the command answering the previous one has arrived, and publish /clock (use with use_sim_time)
+    lockstep_wait_for: ''  # lockstep: before sample 0, also wait until this latched std_msgs/Bool topic reads true (a relative name resolves in the plant's namespace: recorder/ready is the ~/ready of a recorder beside it), so that an observer started with the loop has every sample from the first; empty: wait for the loop only
     lockstep_timeout: 2.0  # lockstep: report an ERROR on /diagnostics when no command arrived for this long (wall time), and keep waiting [s]
     command_delay_samples: 0.0  # lockstep and in process: the command computed from sample k takes effect this many sample periods after t_k (0: from t_k on; 1: from t_(k+1) on; fractions switch inside the interval, as a real-time command does when it arrives), to predict real-time accuracy; real time applies each command at its arrival instead [samples]
     steps: 0  # stop after this many samples (0 = run forever)

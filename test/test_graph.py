@@ -507,6 +507,61 @@ def test_trajectory_points_per_message_sends_the_lead_in_batches(config, node_pr
     assert drv.after(t0 + 3 * T, 3)[0] == [t0 + 5 * T, t0 + 6 * T, t0 + 7 * T]
 
 
+def test_a_lockstep_plant_waits_for_its_lockstep_wait_for_topic(config, node_procs, ros_probe):
+    """The probe plays controller and trajectory for a lockstep plant told to wait for
+    /observer/ready: with the loop connected and the flag false, no sample goes out; once the
+    flag is true the run goes from sample 0."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Bool, Float64
+    from trajectory_msgs.msg import JointTrajectory
+    from piezo_control.ros.qos import latched_qos
+    steps = 5
+    node = ros_probe.node
+    ready = node.create_publisher(Bool, "/observer/ready", latched_qos())
+    ready.publish(Bool(data=False))
+    plant = node_procs(PLANT_MOD, *ros_args(config, "lockstep:=true", f"steps:={steps}",
+                                            "lockstep_wait_for:=observer/ready", sim=True),
+                       name="plant")
+    durable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    seen, done = [], []
+    pub_v = node.create_publisher(Float64, names.topic("", names.VOLTAGE), 10)
+
+    def on_position(m):     # the controller: one answer per sample
+        seen.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) // PERIOD_NS)
+        pub_v.publish(Float64(data=10.0))
+    sub = node.create_subscription(JointState, names.topic("", names.POSITION), on_position,
+                                   durable)
+    node.create_subscription(Bool, names.node_topic("", names.PLANT, names.DONE),
+                             lambda m: done.append(m.data), latched_qos())
+    node.create_subscription(Clock, names.CLOCK, lambda m: None, 10)
+    node.create_subscription(JointTrajectory, SETPOINT, lambda m: None, 10)
+    node.create_publisher(JointTrajectory, SETPOINT, 10)   # the loop must look complete
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
+                         and pub_v.get_subscription_count() >= 1
+                         and ready.get_subscription_count() >= 1, what="the plant", timeout=30)
+    ros_probe.spin_for(3.0)   # the plant's own settle time is 0.5 s once the loop is connected
+    assert seen == [] and done == [False], (seen, done)
+    ready.publish(Bool(data=True))
+    ros_probe.spin_until(lambda: True in done, timeout=60, what="the plant's run to finish")
+    assert sorted(set(seen)) == list(range(steps))
+    assert plant.alive()
+    code, _ = plant.stop()
+    assert code == 0 and "Traceback" not in plant.stderr(), plant.stderr()
+
+
+def test_a_bad_lockstep_wait_for_is_one_line_and_exit_2(config, node_procs):
+    plant = node_procs(PLANT_MOD, *ros_args(config, "lockstep:=true",
+                                            "lockstep_wait_for:=9 not a topic", sim=True),
+                       name="plant")
+    assert plant.wait_exit(30) == 2
+    lines = plant.stderr().strip().splitlines()
+    assert "Traceback" not in plant.stderr()
+    assert len(lines) == 1 and "invalid parameter lockstep_wait_for='9 not a topic'" in lines[0]
+
+
 def test_plant_reset_goes_back_to_rest(config, node_procs, ros_probe):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64

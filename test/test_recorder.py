@@ -26,6 +26,7 @@ TS = get_typestore(Stores.ROS2_JAZZY)
 
 
 RECORDER_MOD = "piezo_control.nodes.recorder"
+PLANT_MOD = "piezo_sim.nodes.plant"
 
 
 def ros_args(*params):
@@ -344,18 +345,9 @@ def test_a_bad_parameter_is_one_line_and_exit_2(tmp_path, node_procs):
 
 # --- a real lockstep graph ---------------------------------------------------------------------
 
-# The plant starts its lockstep run once the loop is connected; the recorder is not part of the
-# loop, so this stand-in for `python -m piezo_sim.nodes.plant` also waits for a gate file, which
-# the test creates when the recorder's ~/ready says it listens to every topic (see the report:
-# the plant should wait for the recorder itself).
-GATED_PLANT = """
-import os, sys
-import piezo_sim.nodes.plant as plant_node
-gate = os.environ["PIEZO_TEST_GATE"]
-connected = plant_node.PlantNode._loop_connected
-plant_node.PlantNode._loop_connected = lambda self: os.path.exists(gate) and connected(self)
-sys.exit(plant_node.main())
-"""
+# The plant starts its lockstep run once the loop is connected and, with lockstep_wait_for, once
+# the recorder's latched ~/ready says it has subscribed to and matched every topic and /clock:
+# the recorder then has every sample, and its sim-time clock runs from the first.
 GRAPH_STEPS = 400   # 0.16 s: the initial dwell and the start of the first move
 GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controller/state",
                 "/piezo_plant/ground_truth")
@@ -379,8 +371,6 @@ def graph_run(tmp_path_factory, domain_allocator):
         pytest.skip("the loop nodes are not there yet")
     tmp = tmp_path_factory.mktemp("graph")
     domain = domain_allocator()
-    gate = tmp / "gate"
-    (tmp / "gated_plant.py").write_text(GATED_PLANT)
     bag = tmp / "bag"
     rec = NodeProcess(RECORDER_MOD, ros_args(f"output:={bag}", "use_sim_time:=true"), domain,
                       tmp, "recorder")
@@ -391,14 +381,10 @@ def graph_run(tmp_path_factory, domain_allocator):
             *lockstep_args("robust_adaptive_controller")), domain, tmp, "controller")
         procs["trajectory"] = NodeProcess("piezo_control.nodes.trajectory", _node_args(
             *lockstep_args("trajectory_publisher")), domain, tmp, "trajectory")
-        with pytest.MonkeyPatch.context() as mp:   # the plant process gets the gate
-            mp.setenv("PYTHONPATH", str(tmp) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            mp.setenv("PIEZO_TEST_GATE", str(gate))
-            procs["plant"] = NodeProcess("gated_plant", _node_args(
-                *lockstep_args("piezo_plant", GRAPH_STEPS)), domain, tmp, "plant")
-        wait_for_text(rec, "ready: every topic subscribed and matched", timeout=40)
-        gate.write_text("go")
-        wait_for_text(procs["plant"], f"{GRAPH_STEPS} samples done", timeout=60)
+        procs["plant"] = NodeProcess(PLANT_MOD, _node_args(
+            *lockstep_args("piezo_plant", GRAPH_STEPS), "lockstep_wait_for:=recorder/ready"),
+            domain, tmp, "plant")
+        wait_for_text(procs["plant"], f"{GRAPH_STEPS} samples done", timeout=100)
         time.sleep(0.3)   # the last answer (voltage, state) may still be on its way
         # The recorder first (either order works): it takes its backlog, then closes the bag.
         codes = {"recorder": rec.stop()[0]}

@@ -151,6 +151,7 @@ class RecorderNode(Node):
                            on_time=(lambda ns: clock.set_ros_time_override(
                                Time(nanoseconds=ns))) if self.use_sim_time else None)
         self.subs: dict = {}     # topic -> (subscription, reliable?)
+        self._clock_sub = None   # the /clock follower (sim time, /clock not recorded)
         self._warned: set = set()
         self.ready = False
         self._polls = 0
@@ -194,6 +195,9 @@ class RecorderNode(Node):
             self.get_logger().info("ready: every topic subscribed and matched")
 
     def _all_matched(self) -> bool:
+        if self._clock_sub is not None and self._clock_sub.get_publisher_count() < max(
+                1, self.count_publishers(self._clock_topic)):
+            return False   # the stamps follow /clock: it must be matched as well
         for topic, (sub, _) in self.subs.items():
             on_graph = self.count_publishers(topic)
             if on_graph < 1 or sub.get_publisher_count() < on_graph:
@@ -237,6 +241,7 @@ class RecorderNode(Node):
         sub = self.inbox_node.create_subscription(Clock, self._clock_topic, _never_called,
                                                   qos, raw=True)
         self.inbox.add(Entry(_taker(sub), None, self._clock_topic, is_clock=True, track=False))
+        self._clock_sub = sub
         self._clock_pending = False
         self.get_logger().info(f"following {self._clock_topic} for the stamps "
                                f"({_describe(qos)})")

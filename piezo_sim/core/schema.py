@@ -86,6 +86,11 @@ PLANT = Schema(
         Param("lockstep", False, "advance one sample only when the command answering the "
               "previous one has arrived, and publish /clock (use with use_sim_time)",
               read_only=True),
+        Param("lockstep_wait_for", "", "lockstep: before sample 0, also wait until this "
+              "latched std_msgs/Bool topic reads true (a relative name resolves in the plant's "
+              "namespace: recorder/ready is the ~/ready of a recorder beside it), so that an "
+              "observer started with the loop has every sample from the first; empty: wait "
+              "for the loop only", read_only=True),
         Param("lockstep_timeout", 2.0, "lockstep: report an ERROR on /diagnostics when no "
               "command arrived for this long (wall time), and keep waiting", "s", **_POS,
               high=3600.0),

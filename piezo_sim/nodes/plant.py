@@ -29,7 +29,7 @@ from std_srvs.srv import Trigger
 from piezo_control.ros.clock import SimClockFeed, steady_clock
 from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
                                            RateMeter, Rejects, guarded)
-from piezo_control.ros.parameters import SchemaParameters
+from piezo_control.ros.parameters import SchemaParameters, StartupError
 from piezo_control.ros.process import main as run_main
 from piezo_control.ros.qos import OBSERVE_DEPTH, latched_qos, loop_qos, observe_qos
 from piezo_control.core.timebase import seconds, set_stamp
@@ -118,6 +118,15 @@ class PlantNode(Node):
         self.sub_voltage = self.create_subscription(Float64, "voltage",
                                                     guarded(self, self._on_voltage), qos)
         self.create_service(Trigger, "~/reset", guarded(self, self._srv_reset))
+        self._observer_ready = not (self.lockstep and v["lockstep_wait_for"])
+        if not self._observer_ready:   # lockstep_wait_for: its latched Bool opens the gate
+            try:
+                self.create_subscription(Bool, v["lockstep_wait_for"], self._on_observer,
+                                         latched_qos())
+            except Exception as exc:  # rclpy raises several types for an invalid name
+                raise StartupError(f"invalid parameter lockstep_wait_for="
+                                   f"{v['lockstep_wait_for']!r}: "
+                                   f"{str(exc).splitlines()[0].rstrip(':')}") from None
         self.pub_done.publish(Bool(data=False))
         if self.lockstep:
             self._timer = self.create_timer(GATE_PERIOD_S, guarded(self, self._on_gate),
@@ -257,7 +266,12 @@ class PlantNode(Node):
         self._publish_sample(self._offset_ns + self.stage.t_ns)
 
     # -- lockstep start and watch -------------------------------------------------------------
+    def _on_observer(self, msg) -> None:
+        self._observer_ready = self._observer_ready or bool(msg.data)
+
     def _loop_connected(self) -> bool:
+        if not self._observer_ready:
+            return False
         if self.pub_position.get_subscription_count() < 1:
             return False
         if self.sub_voltage.get_publisher_count() < 1:
