@@ -11,6 +11,7 @@ the EventsExecutor's ``spin()`` never returns on them.
 from __future__ import annotations
 
 import faulthandler
+import gc
 import os
 import re
 import select
@@ -55,13 +56,17 @@ def make_executor(context=None):
     return SingleThreadedExecutor(context=context)
 
 
-def spin(executor, context=None, until: Callable[[], bool] | None = None, node=None) -> None:
+def spin(executor, context=None, until: Callable[[], bool] | None = None, node=None,
+         wake_hook: Callable | None = None) -> None:
     """Spin until the context shuts down or ``until()`` becomes true.
 
     With ``node``, the executor stays in its own loop (``spin_until_future_complete``: no
     return to Python between callbacks, which ``spin_once`` costs at every event) and a timer of
     ``node`` every :data:`SPIN_SLICE_S` completes the future from the executor's thread once
     ``until()`` holds; the slices' timeout still bounds the wait should the timer not run.
+    ``wake_hook(check)`` (with ``node``) is given a callable another thread may call to end the
+    spin at once once ``until()`` holds (it completes the future the executor waits on; the
+    EventsExecutor takes no guard condition), and ``None`` when spinning ends.
     Without ``node``: ``spin_once`` slices."""
     ok = (context.ok if context is not None else rclpy.ok)
     if node is None:
@@ -69,16 +74,22 @@ def spin(executor, context=None, until: Callable[[], bool] | None = None, node=N
             executor.spin_once(timeout_sec=SPIN_SLICE_S)
         return
     done = Future()
+    lock = threading.Lock()   # check() runs on the executor's thread and on the watcher's
 
     def check() -> None:
-        if until is not None and until() and not done.done():
-            done.set_result(True)
+        with lock:
+            if until is not None and until() and not done.done():
+                done.set_result(True)
 
     timer = node.create_timer(SPIN_SLICE_S, check)
+    if wake_hook is not None:
+        wake_hook(check)
     try:
         while ok() and not done.done() and not (until is not None and until()):
             executor.spin_until_future_complete(done, timeout_sec=10 * SPIN_SLICE_S)
     finally:
+        if wake_hook is not None:
+            wake_hook(None)
         node.destroy_timer(timer)
 
 
@@ -121,6 +132,9 @@ def main(node_factory: Callable[..., Any], node_name: str, args=None,
             signal.signal(s, handler)
         sys.stdout.flush()
         sys.stderr.flush()
+        # everything is shut down and flushed: the interpreter's final collections need not
+        # walk the heap of every imported module again (most of an exit's CPU otherwise)
+        gc.freeze()
 
 
 def _ignore(signum, frame) -> None:
@@ -129,11 +143,12 @@ def _ignore(signum, frame) -> None:
 
 class _SignalWatcher:
     """Reads the stop signals from Python's wakeup fd in a thread of its own: ``stop`` lists
-    those received; ``executor`` (once set) is woken up by one."""
+    those received; ``wake`` (once set, see :func:`spin`) is called on one."""
 
     def __init__(self):
         self.stop: list = []
-        self.executor = None
+        self._wake = None
+        self._lock = threading.Lock()   # wake() is never called once spin() has taken it back
         self._read, self._write = os.pipe()
         os.set_blocking(self._write, False)
         self._previous_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
@@ -148,12 +163,20 @@ class _SignalWatcher:
                 continue
             data = os.read(self._read, 64)
             self.stop.extend(b for b in data if b in STOP_SIGNALS)
-            wake = getattr(self.executor, "wake", None)
-            if self.stop and wake is not None:
-                wake()
+            with self._lock:
+                if self.stop and self._wake is not None:
+                    self._wake()
+
+    def set_wake(self, wake: Callable | None) -> None:
+        with self._lock:
+            self._wake = wake
 
     def close(self) -> None:
         self._closed.set()
+        try:
+            os.write(self._write, b"\0")   # out of select() now, not after SPIN_SLICE_S
+        except OSError:
+            pass
         self._thread.join()
         signal.set_wakeup_fd(self._previous_fd)
         os.close(self._read)
@@ -169,10 +192,11 @@ def _run(node_factory, node_name: str, context, watcher) -> int:
         built = node_factory(context=context)
         nodes = list(built) if isinstance(built, (list, tuple)) else [built]
         if not stop:
-            executor = watcher.executor = make_executor(context)
+            executor = make_executor(context)
             for node in nodes:
                 executor.add_node(node)
-            spin(executor, context, until=lambda: bool(stop), node=nodes[0])
+            spin(executor, context, until=lambda: bool(stop), node=nodes[0],
+                 wake_hook=watcher.set_wake)
     except StartupError as exc:
         print(f"{node_name}: {exc}", file=sys.stderr, flush=True)
         code = 2
@@ -183,7 +207,6 @@ def _run(node_factory, node_name: str, context, watcher) -> int:
         code = 1
     finally:
         _exit_reports(nodes)
-        watcher.executor = None
         if executor is not None:
             for node in nodes:
                 executor.remove_node(node)
