@@ -13,6 +13,7 @@ attribute.
 from __future__ import annotations
 
 import os
+import re
 import sys
 import threading
 from io import BytesIO
@@ -56,9 +57,17 @@ def to_bag_qos(profile) -> Qos:
 
 # --- rosbags, with the metadata of rosbag2 on Jazzy ----------------------------------------------
 
+_DISTRO_LINE = re.compile(r"^(\s*)ros_distro: rosbags$", re.MULTILINE)
+
+
 def _with_distro(serialized: str) -> str:
     """The bag information YAML (``rosbag2_bagfile_information`` or its content) with
-    ``ros_distro`` set to :data:`ROS_DISTRO`."""
+    ``ros_distro`` set to :data:`ROS_DISTRO`: rosbags' one ``ros_distro: rosbags`` line
+    rewritten in place (parsing and dumping the YAML again cost most of a bag's close), else
+    through the YAML."""
+    new, n = _DISTRO_LINE.subn(rf"\1ros_distro: {ROS_DISTRO}", serialized)
+    if n == 1:
+        return new
     from ruamel.yaml import YAML
 
     yaml = YAML(typ="safe")
