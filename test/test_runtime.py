@@ -1,10 +1,14 @@
 """The plain runtime: every executable ends cleanly on SIGINT and SIGTERM (exit code 0, no
 traceback, no hang) over consecutive start/stop cycles, leaves the ROS graph, and prints help
-without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 3."""
+without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 3
+(``PIEZO_CYCLES=N``: N); ``PIEZO_CYCLE_LOG=FILE`` appends each executable's exit times to FILE
+as one JSON line."""
 
 import collections
+import json
 import math
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -16,11 +20,13 @@ import pytest
 from conftest import ROOT, node_env
 
 LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
-CYCLES = 200 if LONG else 3
+CYCLES = int(os.environ.get("PIEZO_CYCLES", "0") or 0) or (200 if LONG else 3)
+CYCLE_LOG = os.environ.get("PIEZO_CYCLE_LOG", "")
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
-# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its native and Python stacks
-# written to slow_exit_gdb.txt beside its stderr (gdb attached in batch mode, which pauses it)
+# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its Python stacks written beside its
+# stderr: slow_exit_pyspy.txt (py-spy dump, if on PATH; it does not pause the process), else
+# slow_exit_gdb.txt (native and Python stacks; gdb attached in batch mode, which pauses it)
 SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "0") or 0)
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
@@ -119,6 +125,12 @@ def _wait_measured(proc, t0: float, workdir: str) -> tuple:
 
 
 def _native_stacks(pid: int, path: str) -> None:
+    pyspy = shutil.which("py-spy") or shutil.which("py-spy", path=os.path.dirname(sys.executable))
+    if pyspy:
+        with open(path.replace("_gdb", "_pyspy"), "w") as out:
+            subprocess.run([pyspy, "dump", "--nonblocking", "--pid", str(pid)], stdout=out,
+                           stderr=subprocess.STDOUT, timeout=60, check=False)
+        return
     with open(path, "w") as out:
         subprocess.run(["gdb", "-p", str(pid), "-batch", "-iex", "set auto-load safe-path /",
                         "-ex", "thread apply all bt", "-ex", "thread apply all py-bt"],
@@ -136,10 +148,17 @@ def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
         codes[code] += 1
         if code != 0 or "Traceback" in err:
             failures.append((i, sig.name, code, err[-4000:]))
+    ordered = sorted(times)
+    p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)]
+    load = os.getloadavg()
+    if CYCLE_LOG:
+        with open(CYCLE_LOG, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps({"key": key, "times": times, "codes": dict(codes),
+                                 "load": load, "uses": uses}) + "\n")
     print(f"{key}: {CYCLES} cycles, exit codes {dict(codes)}, exit after the signal: "
-          f"median {statistics.median(times):.3f} s, max {max(times):.3f} s, "
+          f"median {statistics.median(times):.3f} s, p99 {p99:.3f} s, max {max(times):.3f} s, "
           f"over 2 s {sum(t > 2.0 for t in times)}, failures {len(failures)}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+          f"load average {load[0]:.1f}")
     for i, t in enumerate(times):
         if t > 2.0:
             print(f"  cycle {i}: {t:.2f} s, of which CPU {uses[i].get('cpu_s', math.nan):.2f} s, "
