@@ -159,6 +159,20 @@ def _recorded_msg(counts: dict):
                             data=list(counts.values()))
 
 
+def test_the_runners_progress_in_a_log_prints_the_final_line_once(config, ros_domain, tmp_path,
+                                                                  monkeypatch, capfd):
+    from piezo_sim.graph import progress
+    monkeypatch.setattr(progress, "LOG_INTERVAL_S", 0.0)   # a line at every update
+    steps = 200
+    run_graph(config, [Axis()], lockstep=True, steps=steps, progress=True,
+              env=node_env(ros_domain), log_dir=str(tmp_path))
+    lines = [line for line in capfd.readouterr().err.splitlines()
+             if line.startswith("lockstep:")]
+    assert len(lines) >= 2, lines
+    final = [line for line in lines if f" {steps}/{steps} " in line]
+    assert final == [lines[-1]] and final[0].endswith(", done]"), lines[-5:]
+
+
 def test_the_runner_waits_for_a_recorder_that_does_not_hold_every_message_yet():
     # python -m piezo_sim.graph --record stops the writers only once unrecorded(...) is empty
     from types import SimpleNamespace

@@ -2,7 +2,8 @@
 state (``done``, ``failed``, ``interrupted``).
 
 On a terminal the bar is redrawn in place; into a file or a pipe (a log) the same line is
-written as a plain line every :data:`LOG_INTERVAL_S`, and once more at the end.
+written as a plain line every :data:`LOG_INTERVAL_S` while the work is not complete, and the
+final line, with the state, once by ``close()``.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ class Progress:
         n = min(n, self.total)
         if self.bar is not None:
             self.bar.update(n - self.bar.n)
-        elif time.monotonic() - self._last_line >= LOG_INTERVAL_S:
-            self._line(n, "")
+        elif n < self.total and time.monotonic() - self._last_line >= LOG_INTERVAL_S:
+            self._line(n, "")   # the complete count is close()'s line, with its state
         self.n = n
 
     def _line(self, n: float, state: str) -> None:
