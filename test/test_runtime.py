@@ -25,7 +25,7 @@ CYCLE_LOG = os.environ.get("PIEZO_CYCLE_LOG", "")
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
 # PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its Python stacks written beside its
-# stderr: slow_exit_pyspy.txt (py-spy dump, if on PATH; it does not pause the process), else
+# stderr: slow_exit_pyspy.txt (py-spy dump, if on PATH: a pause of milliseconds), else
 # slow_exit_gdb.txt (native and Python stacks; gdb attached in batch mode, which pauses it)
 SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "0") or 0)
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
@@ -128,7 +128,7 @@ def _native_stacks(pid: int, path: str) -> None:
     pyspy = shutil.which("py-spy") or shutil.which("py-spy", path=os.path.dirname(sys.executable))
     if pyspy:
         with open(path.replace("_gdb", "_pyspy"), "w") as out:
-            subprocess.run([pyspy, "dump", "--nonblocking", "--pid", str(pid)], stdout=out,
+            subprocess.run([pyspy, "dump", "--pid", str(pid)], stdout=out,
                            stderr=subprocess.STDOUT, timeout=60, check=False)
         return
     with open(path, "w") as out:

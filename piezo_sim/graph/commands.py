@@ -97,7 +97,7 @@ def lockstep_setpoints(steps: int) -> tuple:
     return lead_points_out(steps, LOCKSTEP_LEAD, LOCKSTEP_BATCH)
 
 
-def lockstep_params(steps: int = 0, sent_ahead: bool = True) -> dict:
+def lockstep_params(steps: int = 0, sent_ahead: bool = True, wait_for: str = "") -> dict:
     """Node name -> the parameters, besides ``use_sim_time: true``, of a lockstep loop: the plant
     steps on each answer (``steps`` samples, 0 = forever) and is the clock; the trajectory sends
     its points :data:`LOCKSTEP_LEAD` samples ahead, :data:`LOCKSTEP_BATCH` to a message, and the
@@ -105,8 +105,12 @@ def lockstep_params(steps: int = 0, sent_ahead: bool = True) -> dict:
     round trip and the controller takes a setpoint message every LOCKSTEP_BATCH steps
     (BENCHMARKS.md).
     ``sent_ahead=False``: the plain design the bench compares with (a setpoint published on
-    each ``/clock``, the controller reading ``/clock``; the nodes' defaults)."""
-    return {names.PLANT: {"lockstep": True, "steps": int(steps)},
+    each ``/clock``, the controller reading ``/clock``; the nodes' defaults).
+    ``wait_for``: the plant's ``lockstep_wait_for`` (a latched Bool that opens its gate)."""
+    plant = {"lockstep": True, "steps": int(steps)}
+    if wait_for:
+        plant["lockstep_wait_for"] = wait_for
+    return {names.PLANT: plant,
             names.TRAJECTORY: ({"lead_samples": LOCKSTEP_LEAD,
                                 "points_per_message": LOCKSTEP_BATCH} if sent_ahead else {}),
             names.CONTROLLER: ({"clock_from_position": True} if sent_ahead else {})}

@@ -19,8 +19,8 @@ publishes), shows a progress bar on stderr (:mod:`piezo_sim.graph.progress`), co
 metrics (:mod:`piezo_sim.graph.results`) and stops the nodes with SIGINT, checking that each
 exits 0. The lockstep speed is the plant's own count (its final ``/diagnostics``). ``--record
 DIR`` also starts ``python -m piezo_control.nodes.recorder`` per axis (``DIR`` for one axis,
-``DIR/NS`` for several) and stops the writers only once its ``~/recorded`` counts hold every
-message.
+``DIR/NS`` for several), whose ``~/ready`` each lockstep plant waits for (``lockstep_wait_for``),
+and stops the writers only once its ``~/recorded`` counts hold every message.
 
 Exit code: 0 when the run completed and every node exited 0, 1 otherwise, 2 for a bad config.
 """
@@ -213,15 +213,18 @@ def _start_axis(a: Axis, config: str, log_dir: str, env: dict, lockstep: bool, s
         rec = {"output": bag_dir(record, a.ns, n_axes), "nice_middleware": bool(lockstep)}
         started.append(Child(f"{a.ns}/{names.RECORDER}", node_command(
             RECORDER_MODULE, [], a.ns, lockstep, rec, remaps), env, log_dir))
+    # lockstep --record: the plant waits for its recorder's ~/ready, so the bag (and the
+    # recorder's sim-time clock, which follows /clock) starts at sample 0
+    wait_for = f"{names.RECORDER}/{names.READY}" if record else ""
     if composed:   # one process: each node's own parameters in a file section
         # (rcl matches a -p node:name:=value rule only in the root namespace)
-        own = files + ([params_file(lockstep_params(steps), axis_file(a, log_dir, "lockstep"))]
-                       if lockstep else [])
+        own = files + ([params_file(lockstep_params(steps, wait_for=wait_for),
+                                    axis_file(a, log_dir, "lockstep"))] if lockstep else [])
         started.append(Child(f"{a.ns}/{names.COMPOSED}", node_command(
             COMPOSED_MODULE, own, a.ns, lockstep, {}, remaps), env, log_dir))
     else:
         for name, module in NODES:
-            params = lockstep_params(steps)[name] if lockstep else {}
+            params = lockstep_params(steps, wait_for=wait_for)[name] if lockstep else {}
             started.append(Child(f"{a.ns}/{name}", node_command(
                 module, files, a.ns, lockstep, params, remaps), env, log_dir))
     return started
