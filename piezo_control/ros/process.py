@@ -106,7 +106,8 @@ def wants_help(argv: Sequence[str]) -> bool:
 def main(node_factory: Callable[..., Any], node_name: str, args=None,
          schemas: Sequence[Schema] = ()) -> int:
     """Run the node (or the sequence of nodes) ``node_factory(context=...)`` builds, on one
-    executor, and return the exit code (see the module docstring)."""
+    executor, and return the exit code (see the module docstring). The process is meant to end
+    then: the garbage collector is frozen (``gc.freeze()``) on the way out."""
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
         print(help_text(node_name, schemas))
