@@ -107,34 +107,41 @@ def _queued_s(pid: int) -> float:
 
 def _wait_measured(proc, t0: float, workdir: str) -> tuple:
     """Wait for the exit (``TimeoutExpired`` after EXIT_TIMEOUT_S): ``(exit code, CPU seconds
-    of the whole run from its rusage, run-queue seconds last read before the exit)``."""
-    queued, dumped = 0.0, False
-    while True:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            return proc.returncode, usage.ru_utime + usage.ru_stime, queued
-        queued = max(queued, _queued_s(proc.pid))
-        elapsed = time.monotonic() - t0
-        if elapsed > EXIT_TIMEOUT_S:
-            raise subprocess.TimeoutExpired(proc.args, EXIT_TIMEOUT_S)
-        if SLOW_EXIT_DUMP_S > 0 and elapsed > SLOW_EXIT_DUMP_S and not dumped:
-            _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
-            dumped = True
-        time.sleep(0.02)
+    of the whole run from its rusage, run-queue seconds last read before the exit)``. A stack
+    dump of a slow exit runs beside this loop, so that the exit is still timed when it ends."""
+    queued, dump = 0.0, None
+    try:
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                proc.returncode = os.waitstatus_to_exitcode(status)
+                return proc.returncode, usage.ru_utime + usage.ru_stime, queued
+            queued = max(queued, _queued_s(proc.pid))
+            elapsed = time.monotonic() - t0
+            if elapsed > EXIT_TIMEOUT_S:
+                raise subprocess.TimeoutExpired(proc.args, EXIT_TIMEOUT_S)
+            if SLOW_EXIT_DUMP_S > 0 and elapsed > SLOW_EXIT_DUMP_S and dump is None:
+                dump = _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
+            time.sleep(0.02)
+    finally:
+        if dump is not None:
+            try:
+                dump.wait(60)
+            except subprocess.TimeoutExpired:
+                dump.kill()
+                dump.wait()
 
 
-def _native_stacks(pid: int, path: str) -> None:
+def _native_stacks(pid: int, path: str) -> subprocess.Popen:
+    """Start a dump of the stacks of ``pid`` into ``path`` (or ``..._pyspy.txt``)."""
     pyspy = shutil.which("py-spy") or shutil.which("py-spy", path=os.path.dirname(sys.executable))
     if pyspy:
-        with open(path.replace("_gdb", "_pyspy"), "w") as out:
-            subprocess.run([pyspy, "dump", "--pid", str(pid)], stdout=out,
-                           stderr=subprocess.STDOUT, timeout=60, check=False)
-        return
+        cmd, path = [pyspy, "dump", "--pid", str(pid)], path.replace("_gdb", "_pyspy")
+    else:
+        cmd = ["gdb", "-p", str(pid), "-batch", "-iex", "set auto-load safe-path /",
+               "-ex", "thread apply all bt", "-ex", "thread apply all py-bt"]
     with open(path, "w") as out:
-        subprocess.run(["gdb", "-p", str(pid), "-batch", "-iex", "set auto-load safe-path /",
-                        "-ex", "thread apply all bt", "-ex", "thread apply all py-bt"],
-                       stdout=out, stderr=subprocess.STDOUT, timeout=60, check=False)
+        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
 
 
 @pytest.mark.parametrize("key", sorted(EXECUTABLES))
