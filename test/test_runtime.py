@@ -1,11 +1,14 @@
 """The plain runtime: every executable ends cleanly on SIGINT and SIGTERM (exit code 0, no
 traceback, no hang) over consecutive start/stop cycles, leaves the ROS graph, and prints help
 without ROS. ``PIEZO_LONG_TESTS=1`` runs 200 cycles per executable instead of 2 (one ended by
-SIGINT, the next by SIGTERM)."""
+SIGINT, the next by SIGTERM; ``PIEZO_CYCLES=N``: N); ``PIEZO_CYCLE_LOG=FILE`` appends each
+executable's exit times to FILE as one JSON line."""
 
 import collections
+import json
 import math
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -17,11 +20,13 @@ import pytest
 from conftest import ROOT, node_env
 
 LONG = os.environ.get("PIEZO_LONG_TESTS") == "1"
-CYCLES = 200 if LONG else 2
+CYCLES = int(os.environ.get("PIEZO_CYCLES", "0") or 0) or (200 if LONG else 2)
+CYCLE_LOG = os.environ.get("PIEZO_CYCLE_LOG", "")
 READY_TIMEOUT_S = 30.0   # generous: a loaded machine; not a speed assertion
 EXIT_TIMEOUT_S = 20.0
-# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its native and Python stacks
-# written to slow_exit_gdb.txt beside its stderr (gdb attached in batch mode, which pauses it)
+# PIEZO_SLOW_EXIT_DUMP=S: an exit slower than S seconds gets its Python stacks written beside its
+# stderr: slow_exit_pyspy.txt (py-spy dump, if on PATH: a pause of milliseconds), else
+# slow_exit_gdb.txt (native and Python stacks; gdb attached in batch mode, which pauses it)
 SLOW_EXIT_DUMP_S = float(os.environ.get("PIEZO_SLOW_EXIT_DUMP", "0") or 0)
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
@@ -102,28 +107,41 @@ def _queued_s(pid: int) -> float:
 
 def _wait_measured(proc, t0: float, workdir: str) -> tuple:
     """Wait for the exit (``TimeoutExpired`` after EXIT_TIMEOUT_S): ``(exit code, CPU seconds
-    of the whole run from its rusage, run-queue seconds last read before the exit)``."""
-    queued, dumped = 0.0, False
-    while True:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            return proc.returncode, usage.ru_utime + usage.ru_stime, queued
-        queued = max(queued, _queued_s(proc.pid))
-        elapsed = time.monotonic() - t0
-        if elapsed > EXIT_TIMEOUT_S:
-            raise subprocess.TimeoutExpired(proc.args, EXIT_TIMEOUT_S)
-        if SLOW_EXIT_DUMP_S > 0 and elapsed > SLOW_EXIT_DUMP_S and not dumped:
-            _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
-            dumped = True
-        time.sleep(0.02)
+    of the whole run from its rusage, run-queue seconds last read before the exit)``. A stack
+    dump of a slow exit runs beside this loop, so that the exit is still timed when it ends."""
+    queued, dump = 0.0, None
+    try:
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                proc.returncode = os.waitstatus_to_exitcode(status)
+                return proc.returncode, usage.ru_utime + usage.ru_stime, queued
+            queued = max(queued, _queued_s(proc.pid))
+            elapsed = time.monotonic() - t0
+            if elapsed > EXIT_TIMEOUT_S:
+                raise subprocess.TimeoutExpired(proc.args, EXIT_TIMEOUT_S)
+            if SLOW_EXIT_DUMP_S > 0 and elapsed > SLOW_EXIT_DUMP_S and dump is None:
+                dump = _native_stacks(proc.pid, os.path.join(workdir, "slow_exit_gdb.txt"))
+            time.sleep(0.02)
+    finally:
+        if dump is not None:
+            try:
+                dump.wait(60)
+            except subprocess.TimeoutExpired:
+                dump.kill()
+                dump.wait()
 
 
-def _native_stacks(pid: int, path: str) -> None:
+def _native_stacks(pid: int, path: str) -> subprocess.Popen:
+    """Start a dump of the stacks of ``pid`` into ``path`` (or ``..._pyspy.txt``)."""
+    pyspy = shutil.which("py-spy") or shutil.which("py-spy", path=os.path.dirname(sys.executable))
+    if pyspy:
+        cmd, path = [pyspy, "dump", "--pid", str(pid)], path.replace("_gdb", "_pyspy")
+    else:
+        cmd = ["gdb", "-p", str(pid), "-batch", "-iex", "set auto-load safe-path /",
+               "-ex", "thread apply all bt", "-ex", "thread apply all py-bt"]
     with open(path, "w") as out:
-        subprocess.run(["gdb", "-p", str(pid), "-batch", "-iex", "set auto-load safe-path /",
-                        "-ex", "thread apply all bt", "-ex", "thread apply all py-bt"],
-                       stdout=out, stderr=subprocess.STDOUT, timeout=60, check=False)
+        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
 
 
 @pytest.mark.parametrize("key", sorted(EXECUTABLES))
@@ -137,10 +155,17 @@ def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
         codes[code] += 1
         if code != 0 or "Traceback" in err:
             failures.append((i, sig.name, code, err[-4000:]))
+    ordered = sorted(times)
+    p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)]
+    load = os.getloadavg()
+    if CYCLE_LOG:
+        with open(CYCLE_LOG, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps({"key": key, "times": times, "codes": dict(codes),
+                                 "load": load, "uses": uses}) + "\n")
     print(f"{key}: {CYCLES} cycles, exit codes {dict(codes)}, exit after the signal: "
-          f"median {statistics.median(times):.3f} s, max {max(times):.3f} s, "
+          f"median {statistics.median(times):.3f} s, p99 {p99:.3f} s, max {max(times):.3f} s, "
           f"over 2 s {sum(t > 2.0 for t in times)}, failures {len(failures)}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+          f"load average {load[0]:.1f}")
     for i, t in enumerate(times):
         if t > 2.0:
             print(f"  cycle {i}: {t:.2f} s, of which CPU {uses[i].get('cpu_s', math.nan):.2f} s, "
