@@ -1260,6 +1260,23 @@ def test_fuzzed_run_time_parameters_of_the_plant(node_procs, ros_probe):
     print(f"plant fuzz: {state['accepted']} accepted, {state['refused']} refused")
 
 
+def test_a_service_whose_callback_fails_still_answers(ros_probe):
+    # found by the trajectory fuzz: a restart whose stamp did not fit builtin_interfaces/Time
+    # raised, and the caller waited for an answer that never came
+    from std_srvs.srv import Trigger
+
+    from piezo_control.ros.diagnostics import guarded_service
+    node = ros_probe.node
+
+    def restart(request, response):
+        raise SystemError("stamp out of range")
+    node.create_service(Trigger, "/probe_restart", guarded_service(node, restart))
+    res = ros_probe.call(Trigger, "/probe_restart", Trigger.Request())
+    assert (res.success, res.message) == (False, "restart failed (1 so far): SystemError: "
+                                                 "stamp out of range")
+    assert node.callback_errors == 1
+
+
 def test_fuzzed_run_time_parameters_of_the_trajectory(node_procs, ros_probe):
     from std_srvs.srv import Trigger
     from trajectory_msgs.msg import JointTrajectory

@@ -639,6 +639,14 @@ def test_a_repeated_cycle_shorter_than_one_sample_is_refused():
     assert TRAJECTORY.validate(dict(short, cycles=2, fs=5000.0))["cycles"] == 2   # one sample
 
 
+def test_a_start_time_whose_stamps_do_not_fit_builtin_time_is_refused():
+    from piezo_control.core.params import ParamError
+    from piezo_control.core.schemas import TRAJECTORY
+    assert TRAJECTORY.validate({"start_time": 1e8})["start_time"] == 1e8
+    with pytest.raises(ParamError, match=r"^start_time=2\.87e\+66: must be in \[0, 1e\+08\]$"):
+        TRAJECTORY.validate({"start_time": 2.87e66})
+
+
 @pytest.mark.parametrize("lead, batch", [(0, 1), (4, 1), (16, 8), (3, 4), (5, 3)])
 def test_lead_points_out_counts_what_lead_stamps_sends(lead, batch):
     from piezo_control.core.timebase import lead_points_out, lead_stamps

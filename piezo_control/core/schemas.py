@@ -232,8 +232,9 @@ def _trajectory_params() -> list:
         Param("cycles", int(TRAJ["cycles"]), "times the pattern is run (one cycle is built; "
               "10^9 cycles of the paper pattern are 19 years); a cycle repeated lasts at least one "
               "sample (1/fs)", low=1, high=1_000_000_000),
-        Param("start_time", 0.0, "time (clock of the node) the trajectory starts at", "s",
-              **NONNEGATIVE),
+        Param("start_time", 0.0, "time (clock of the node) the trajectory starts at; at most "
+              "1e8 s (3 years), so that its stamps fit builtin_interfaces/Time", "s",
+              **NONNEGATIVE, high=1e8),
     ]
 
 

@@ -33,7 +33,7 @@ from piezo_control.nodes.gaps import SensorGaps
 from piezo_control.nodes.setpoints import SETPOINT_READER_DEPTH, SetpointInput
 from piezo_control.ros.clock import SimClockFeed
 from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
-                                           RateMeter, Rejects, guarded)
+                                           RateMeter, Rejects, guarded, guarded_service)
 from piezo_control.ros.parameters import SchemaParameters
 from piezo_control.ros.process import main as run_main
 from piezo_control.ros.qos import OBSERVE_DEPTH, loop_qos, observe_qos
@@ -148,8 +148,8 @@ class ControllerNode(SetpointInput, SensorGaps, Node):
             self._listen_latched_setpoints()
         # clock_from_position: the samples' stamps are the time; rclpy's /clock reader goes
         self._sim_clock = SimClockFeed(self, active=self.sync and v["clock_from_position"])
-        self.create_service(Trigger, "~/reset", guarded(self, self._srv_reset))
-        self.create_service(SetBool, "~/enable", guarded(self, self._srv_enable))
+        self.create_service(Trigger, "~/reset", guarded_service(self, self._srv_reset))
+        self.create_service(SetBool, "~/enable", guarded_service(self, self._srv_enable))
         self._watchdog = None
         self._make_watchdog(v["sensor_timeout"])
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)

@@ -27,7 +27,8 @@ from piezo_control.core.timebase import (lead_stamps, period_ns, seconds, set_st
                                          to_ns)
 from piezo_control.interfaces import names
 from piezo_control.ros.clock import SimClockFeed, steady_clock
-from piezo_control.ros.diagnostics import OK, WARN, Diagnostics, RateMeter, guarded
+from piezo_control.ros.diagnostics import (OK, WARN, Diagnostics, RateMeter, guarded,
+                                           guarded_service)
 from piezo_control.ros.parameters import SchemaParameters
 from piezo_control.ros.process import main as run_main
 from piezo_control.ros.qos import latched_qos, loop_qos
@@ -92,7 +93,7 @@ class TrajectoryNode(Node):
             self._timer = self.create_timer(POLL_S, guarded(self, self._on_poll),
                                             clock=steady_clock())
         self.create_service(Trigger, names.private(names.RESTART),
-                            guarded(self, self._srv_restart))
+                            guarded_service(self, self._srv_restart))
         self.diagnostics = Diagnostics(self, v["diagnostics_period"], self.joint, self._report)
         mode = "on /clock" if self.sync else "knots"
         self.get_logger().info(

@@ -44,6 +44,14 @@ class Rejects:
                     f"({n} so far)", throttle_duration_sec=self.period)
 
 
+def _failed(node, log, fn, exc) -> str:
+    node.callback_errors += 1
+    text = (f"{getattr(fn, '__name__', 'callback')} failed ({node.callback_errors} so far): "
+            f"{type(exc).__name__}: {exc}")
+    log.error(text, throttle_duration_sec=1.0)
+    return text
+
+
 def guarded(node, fn: Callable) -> Callable:
     """Wrap a callback so an unexpected exception is logged (throttled) and counted, never
     raised into the executor. ``node.callback_errors`` counts them."""
@@ -58,11 +66,29 @@ def guarded(node, fn: Callable) -> Callable:
         except (KeyboardInterrupt, ExternalShutdownException):
             raise
         except Exception as exc:
-            node.callback_errors += 1
-            log.error(f"{getattr(fn, '__name__', 'callback')} failed "
-                      f"({node.callback_errors} so far): {type(exc).__name__}: {exc}",
-                      throttle_duration_sec=1.0)
+            _failed(node, log, fn, exc)
             return None
+    return wrapper
+
+
+def guarded_service(node, fn: Callable) -> Callable:
+    """:func:`guarded` for a service whose response has ``success`` and ``message`` (Trigger,
+    SetBool): the caller of a callback that failed still gets an answer, ``success = False``
+    with the error, instead of waiting for one that never comes."""
+    if not hasattr(node, "callback_errors"):
+        node.callback_errors = 0
+    log = rclpy.logging.get_logger(node.get_logger().name)
+
+    @functools.wraps(fn)
+    def wrapper(request, response):
+        try:
+            return fn(request, response)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            raise
+        except Exception as exc:
+            response.success = False
+            response.message = _failed(node, log, fn, exc)
+            return response
     return wrapper
 
 

@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 
 from piezo_control.ros.clock import SimClockFeed, steady_clock
 from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
-                                           RateMeter, Rejects, guarded)
+                                           RateMeter, Rejects, guarded, guarded_service)
 from piezo_control.ros.parameters import SchemaParameters, StartupError
 from piezo_control.ros.process import main as run_main
 from piezo_control.ros.qos import OBSERVE_DEPTH, latched_qos, loop_qos, observe_qos
@@ -117,7 +117,7 @@ class PlantNode(Node):
         self._cmsg = Clock()
         self.sub_voltage = self.create_subscription(Float64, "voltage",
                                                     guarded(self, self._on_voltage), qos)
-        self.create_service(Trigger, "~/reset", guarded(self, self._srv_reset))
+        self.create_service(Trigger, "~/reset", guarded_service(self, self._srv_reset))
         self._observer_ready = not (self.lockstep and v["lockstep_wait_for"])
         if not self._observer_ready:   # lockstep_wait_for: its latched Bool opens the gate
             try:
