@@ -692,8 +692,10 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
 
     def publish_setpoint():
         if holding[0]:
+            # stamp 0, "start now": a stamp from this clock can be later than the plant's
+            # sample the controller answers next, which would then hold the measured position
+            # (waiting for the start) instead of taking 30 um
             m = JointTrajectory(joint_names=["piezo"])
-            m.header.stamp = node.get_clock().now().to_msg()
             m.points = [JointTrajectoryPoint(positions=[x_d], velocities=[0.0],
                                              accelerations=[0.0])]
             pub_sp.publish(m)
