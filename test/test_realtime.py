@@ -258,3 +258,29 @@ def test_a_trajectory_latched_before_the_controller_started_is_followed(node_pro
         assert k < 2000, "no ~/state: the controller never had the latched trajectory"
     assert loop.states[-1]["x_d"] == 6e-6
     assert_clean_exit(ctrl)
+
+
+def test_a_message_on_both_setpoint_readers_is_taken_once_and_a_repeated_one_twice():
+    # the volatile reader is 0, the latched one 1; a teleop node that repeats a "start now"
+    # goal on the volatile reader means it each time (JTC restarts it from each receipt)
+    from piezo_control.core.timebase import set_stamp
+    from piezo_control.nodes.setpoints import SAME_MESSAGE_NS, BothReaders
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    def message(stamp_ns, x):
+        m = JointTrajectory(joint_names=["piezo"], points=[JointTrajectoryPoint(
+            positions=[x], velocities=[0.0], accelerations=[0.0])])
+        set_stamp(m.header.stamp, stamp_ns)
+        return m
+    both = BothReaders()
+    knots = message(400_000, 6e-6)
+    assert both.second(knots, 0, 0) is False             # first copy: taken
+    assert both.second(knots, 1, 1_000) is True           # the other reader's copy: not
+    assert both.second(knots, 1, 2_000) is False          # sent again: taken again
+    goal = message(0, 7e-6)
+    assert [both.second(goal, 0, t) for t in (10_000, 20_000)] == [False, False]
+    assert both.second(goal, 1, 30_000) is True           # one copy of the last one
+    assert both.second(message(0, 8e-6), 1, 40_000) is False     # another message
+    late = message(900_000, 6e-6)
+    both.second(late, 0, 0)
+    assert both.second(late, 1, SAME_MESSAGE_NS) is False  # past the window: a new one

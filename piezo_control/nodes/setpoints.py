@@ -28,8 +28,39 @@ SETPOINT_READER_DEPTH = 2 * (int(TRAJECTORY.by_name["lead_samples"].high) + 1)
 SAME_MESSAGE_NS = 1_000_000_000   # real time: one message on both setpoint readers, at most
 
 
+class BothReaders:
+    """Which messages of two readers of one topic are the second copy of one message: a
+    message that came on reader ``r`` is one the other reader already had, with the same
+    stamp, joints and last point, within ``SAME_MESSAGE_NS``. Only the other reader's copy
+    counts, and once: a writer that sends the same message twice (a teleop node repeating a
+    "start now" goal) means it twice."""
+
+    def __init__(self, size: int = 8):
+        self._seen = deque(maxlen=size)        # (key, reader, receive time ns)
+
+    @staticmethod
+    def _key(msg) -> tuple:
+        pts = msg.points
+        last = pts[-1] if pts else None
+        return (stamp_ns(msg.header.stamp), len(pts), tuple(msg.joint_names),
+                None if last is None else (stamp_ns(last.time_from_start), tuple(last.positions),
+                                           tuple(last.velocities), tuple(last.accelerations)))
+
+    def second(self, msg, reader: int, now_ns: int) -> bool:
+        key = self._key(msg)
+        for entry in self._seen:
+            k, r, t = entry
+            if k == key and r != reader and now_ns - t < SAME_MESSAGE_NS:
+                self._seen.remove(entry)
+                return True
+        self._seen.append((key, reader, now_ns))
+        return False
+
+
 class SetpointInput:
     """Setpoint handling of the controller node (see the module docstring)."""
+
+    _both = None        # real time: BothReaders of the two setpoint readers
 
     def _refuse_position(self, reason: str, detail: str) -> None:
         self._period_bad += 1
@@ -54,32 +85,24 @@ class SetpointInput:
         published before it matched, and on a loaded machine discovery can finish after the
         trajectory went out: the controller then published the safe voltage for the whole
         run. This reader matches only latched writers and gets their last messages; a message
-        that comes on both readers is taken once. Its incompatible-QoS events (volatile
-        writers) are not logged: the other reader serves those."""
-        self._setpoints_seen = deque(maxlen=8)
+        that comes on both readers is taken once (:class:`BothReaders`). Its incompatible-QoS
+        events (volatile writers) are not logged: the other reader serves those."""
+        self._both = BothReaders()
         self.create_subscription(
-            JointTrajectory, "setpoint", guarded(self, self._on_setpoint),
+            JointTrajectory, "setpoint", guarded(self, self._on_latched_setpoint),
             latched_qos(SETPOINT_READER_DEPTH),
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _e: None))
 
-    def _seen_before(self, msg) -> bool:
-        """Real time: the same message came on the other setpoint reader within
-        ``SAME_MESSAGE_S`` (a writer that sends it again later means it again)."""
-        pts = msg.points
-        last = pts[-1] if pts else None
-        key = (stamp_ns(msg.header.stamp), len(pts), tuple(msg.joint_names),
-               None if last is None else (stamp_ns(last.time_from_start), tuple(last.positions),
-                                          tuple(last.velocities), tuple(last.accelerations)))
-        now = self.get_clock().now().nanoseconds
-        seen = self._setpoints_seen
-        if any(k == key and now - t < SAME_MESSAGE_NS for k, t in seen):
-            return True
-        seen.append((key, now))
-        return False
+    def _on_latched_setpoint(self, msg) -> None:
+        if not self._both.second(msg, 1, self.get_clock().now().nanoseconds):
+            self._take_setpoint(msg)
 
     def _on_setpoint(self, msg) -> None:
-        if not self.sync and self._seen_before(msg):
-            return
+        if self._both is None or not self._both.second(msg, 0,
+                                                       self.get_clock().now().nanoseconds):
+            self._take_setpoint(msg)
+
+    def _take_setpoint(self, msg) -> None:
         try:
             traj = parse_trajectory(msg, self.joint)
             current = None if self._last_x is None else (self._last_x, 0.0, 0.0)
