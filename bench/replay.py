@@ -5,8 +5,8 @@ the measured ``x``, the reference ``x_d, x_d_dot, x_d_ddot`` it used, ``enabled`
 output ``v_in``), feeds exactly that sequence into the pure law
 (:class:`piezo_control.core.law.RobustAdaptiveController`, built from the bag's gains or the
 config's), switching it off and on where the node did (a hold), and compares the law's output
-with the node's sample by sample. The reference is checked too: the setpoint knots of the bag
-rebuilt into a :class:`~piezo_control.core.joint_trajectory.Reference` and sampled at the
+with the node's sample by sample. The reference is checked too: the setpoint messages of the bag
+rebuilt in order into a :class:`~piezo_control.core.joint_trajectory.Reference`, sampled at the
 state's stamps. It then lists the largest output jumps with the sample intervals (dt) and
 the terms around them, so a jump can be traced to a term. Needs ``~/state`` at every sample
 (``state_publish_rate`` >= fs). ``--closed-loop`` also runs the in-process loop sampled
@@ -31,16 +31,17 @@ CONFIG = os.path.join(ROOT, "config", "paper.yaml")
 
 
 def read(bag: str) -> dict:
-    """The bag's controller state rows (by stamp), position stamps and setpoint knots."""
+    """The bag's controller state rows (by stamp), position stamps and setpoint messages (in
+    the order received)."""
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
     from piezo_control.analysis.bag import find_topics
     from piezo_control.core.timebase import stamp_ns
-    from piezo_control.interfaces.messages import BadInput, parse_position, parse_setpoints
+    from piezo_control.interfaces.messages import BadInput, parse_position, parse_trajectory
 
     store = get_typestore(Stores.ROS2_JAZZY)
-    state, names, positions, knots, arrivals = {}, None, [], {}, []
+    state, names, positions, trajectories, arrivals = {}, None, [], [], []
     with Reader(bag) as reader:
         topics = find_topics({c.topic: c.msgtype for c in reader.connections})
         roles = {topics.state: "state", topics.position: "position",
@@ -60,18 +61,17 @@ def read(bag: str) -> dict:
                 positions.append((bag_t, t_ns, x))
             else:
                 try:
-                    pts = parse_setpoints(msg, None)
+                    traj = parse_trajectory(msg, None)
                 except BadInput:
                     continue
-                arrivals.append((bag_t, len(pts)))
-                for p in pts:
-                    knots.setdefault(p[0], p[1:])
+                arrivals.append((bag_t, len(traj.points)))
+                trajectories.append(traj)
     if names is None:
         raise SystemExit(f"{bag}: no controller ~/state in the bag")
     stamps = sorted(state)
     rows = np.array([state[k] for k in stamps])
     return {"names": names, "t_ns": np.array(stamps, dtype=np.int64), "rows": rows,
-            "positions": positions, "knots": knots, "setpoint_messages": arrivals}
+            "positions": positions, "trajectories": trajectories, "setpoint_messages": arrivals}
 
 
 def gains_from(config: str):
@@ -183,14 +183,14 @@ def controller_reference(bag: str, t_ns) -> tuple:
 
 
 def reference_check(data: dict) -> float:
-    """Max |x_d(state) - x_d(knots rebuilt)| over the samples (m)."""
-    from piezo_control.core.joint_trajectory import reference_of_points
-    knots = data["knots"]
-    if not knots:
+    """Max |x_d(state) - x_d(the setpoint messages rebuilt, in order)| over the samples (m)."""
+    from piezo_control.core.joint_trajectory import reference_of_trajectories
+    trajs = data["trajectories"]
+    if not trajs:
         return math.nan
-    ref = reference_of_points((k, *knots[k]) for k in sorted(knots))
+    ref = reference_of_trajectories(trajs)
     col = {n: i for i, n in enumerate(data["names"])}
-    first = min(knots)
+    first = min(t.start_ns + t.points[0].t_ns for t in trajs)
     worst = 0.0
     for t_ns, r in zip(data["t_ns"], data["rows"]):
         if t_ns < first:
@@ -214,7 +214,7 @@ def report(data: dict, rep: dict, gains, top: int = 8, around: int = 3) -> str:
              f"reproduced exactly (v_in_unsat, phi_hat_dc, v_in), {len(rep['frozen_rows'])} of "
              f"them computed frozen (a hold); {len(rep['resyncs'])} resyncs where the bag lacks "
              f"the node's samples (the first row, lost ~/state); law errors {rep['errors']}",
-             f"reference: max |x_d(state) - x_d(knots rebuilt)| = {reference_check(data):.3g} m"]
+             f"reference: max |x_d(state) - x_d(setpoints rebuilt)| = {reference_check(data):.3g} m"]
     # each sample's output change split into the adaptation (v_hat_in) and the rest
     dv = np.diff(node_v)
     dhat = np.diff(rows[:, col["v_hat_in"]])
