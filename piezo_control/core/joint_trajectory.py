@@ -327,16 +327,3 @@ def reference_of_trajectories(trajectories) -> Reference:
         r._splice(traj, traj.start_ns, _LONG_AGO)   # samples the past too, so none is dropped)
         r.accepted += 1
     return r
-
-
-def reference_of_points(points) -> Reference:
-    """A :class:`Reference` of stamped points ``(t_ns, x, v, a)`` as one trajectory from the
-    first (sorted, distinct stamps): what a controller that took them in order follows, for
-    an observer that has only the points (the graph runner, a bag)."""
-    pts = sorted({p[0]: p for p in points}.values())
-    r = Reference()
-    if pts:
-        t0 = pts[0][0]       # (a start at 0 here is the time 0, not "now")
-        r._splice(JointTrajectory(max(t0, 0), [(t - t0, x, v, a) for t, x, v, a in pts]), t0, t0)
-        r.accepted += 1
-    return r
