@@ -23,8 +23,8 @@ import numpy as np
 from piezo_control.core.timebase import seconds, stamp_ns
 from piezo_control.core.joint_trajectory import reference_of_trajectories
 from piezo_control.interfaces import names
-from piezo_control.interfaces.messages import (BadInput, parse_position, parse_setpoints,
-                                               parse_trajectory)
+from piezo_control.interfaces.messages import (BadInput, parse_position, parse_trajectory,
+                                               setpoints_of)
 
 _TYPES = dict(names.RECORDED)
 JOINT_STATE = _TYPES[names.POSITION]
@@ -203,7 +203,7 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
                     position_order.append((bag_t, k))
                 else:    # every point of the message (several when sent ahead)
                     trajectories.append(got)
-                    for sp in parse_setpoints(msg, joint):
+                    for sp in setpoints_of(got):
                         setpoint.setdefault(sp[0], sp[1:])
             elif role == "state":
                 names = tuple(msg.name)

@@ -104,7 +104,11 @@ def parse_setpoints(msg, joint: str | None) -> list:
     :func:`parse_trajectory`'s rules, point ``i`` at ``header.stamp +
     points[i].time_from_start`` (the stamp as it is: 0 is not resolved to a time here),
     velocities and accelerations not given as 0."""
-    traj = parse_trajectory(msg, joint)
+    return setpoints_of(parse_trajectory(msg, joint))
+
+
+def setpoints_of(traj) -> list:
+    """:func:`parse_setpoints` of an already parsed trajectory."""
     t0 = traj.start_ns
     return [(t0 + p.t_ns, p.x, 0.0 if p.v is None else p.v, 0.0 if p.a is None else p.a)
             for p in traj.points]

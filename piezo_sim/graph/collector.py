@@ -17,8 +17,8 @@ import time
 
 from piezo_control.core.timebase import seconds, stamp_ns
 from piezo_control.interfaces import messages, names
-from piezo_control.interfaces.messages import (BadInput, parse_position, parse_setpoints,
-                                               parse_trajectory)
+from piezo_control.interfaces.messages import (BadInput, parse_position, parse_trajectory,
+                                               setpoints_of)
 from piezo_sim.graph.commands import lockstep_setpoints
 
 
@@ -98,11 +98,11 @@ class Collector:
 
     def _on_setpoint(self, msg):
         try:
-            points = parse_setpoints(msg, None)
+            traj = parse_trajectory(msg, None)
         except BadInput:
             return
-        self.trajectories.append(parse_trajectory(msg, None))
-        for t_ns, x, v, a in points:
+        self.trajectories.append(traj)
+        for t_ns, x, v, a in setpoints_of(traj):
             self.setpoint.setdefault(t_ns, (x, v, a))
 
     def _on_state(self, msg):
