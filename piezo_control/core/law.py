@@ -244,10 +244,11 @@ class RobustAdaptiveController(Controller):
        held. Without the limit the rectangle rule extrapolates sigma_k over the whole gap:
        with the paper's gains and ``|e_p| >> epsilon`` (so ``|sigma| ~ alpha``) that moves
        phi_hat_dc by ``K^-1 alpha dt = 6500 V/s * dt``, 65 V after a 10 ms gap, in one
-       sample. ``max_adaptation_step = 0`` removes the limit. Skipped (anti-windup, ``Gains.anti_windup``) when
-       the output computed with ``phi_hat_{k-1}`` is beyond a limit and the update's contribution
-       ``x_d^T (phi_hat_k - phi_hat_{k-1})`` has the sign of that saturation (it would deepen
-       it); applied when it leads back inside. Unsaturated samples are never affected.
+       sample. ``max_adaptation_step = 0`` removes the limit. Skipped (anti-windup,
+       ``Gains.anti_windup``) when the output computed with ``phi_hat_{k-1}`` is beyond a limit
+       and the update's contribution ``x_d^T (phi_hat_k - phi_hat_{k-1})`` has the sign of
+       that saturation (it would deepen it); applied when it leads back inside. Unsaturated
+       samples are never affected.
     3. ``v_hat_in = x_d^T phi_hat_k`` (15) and the output (46), clamped to ``[v_min, v_max]``.
 
     First call: no previous sample, so the velocity estimate is 0 and there is no adaptation.
