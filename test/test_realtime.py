@@ -241,8 +241,12 @@ def test_a_trajectory_latched_before_the_controller_started_is_followed(node_pro
     from piezo_control.ros.qos import latched_qos
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     pub = ros_probe.node.create_publisher(JointTrajectory, "/setpoint", latched_qos(2))
+    # 6 um from 0.4 ms, held to 10 s: whenever the latched copy reaches the controller (before
+    # the first sample, or after some, when the points already past are dropped, JTC's rule)
+    # part of it is still ahead, so it is never refused as a trajectory in the past
     msg = JointTrajectory(joint_names=["piezo"], points=[JointTrajectoryPoint(
-        positions=[6e-6], velocities=[0.0], accelerations=[0.0])])
+        positions=[6e-6], velocities=[0.0], accelerations=[0.0]) for _ in range(2)])
+    set_stamp(msg.points[1].time_from_start, 10_000_000_000)
     set_stamp(msg.header.stamp, 400_000)
     pub.publish(msg)
     ros_probe.spin_for(0.3)
@@ -256,7 +260,8 @@ def test_a_trajectory_latched_before_the_controller_started_is_followed(node_pro
         ros_probe.spin_until(lambda: len(loop.voltages) > n, what=f"an answer to {k}")
         k += 1
         assert k < 2000, "no ~/state: the controller never had the latched trajectory"
-    assert loop.states[-1]["x_d"] == 6e-6
+    # 6 um, or on the way there from the measured 5 um if it came after the first samples
+    assert 5e-6 <= loop.states[-1]["x_d"] <= 6e-6
     assert_clean_exit(ctrl)
 
 
