@@ -288,16 +288,18 @@ def test_parse_position_refuses_with_the_reason(names, position, joint, reason):
 
 
 def test_one_set_of_decoding_rules_for_controller_graph_and_analysis():
-    from piezo_control.analysis import analyze
+    from piezo_control.analysis import analyze, bag
     from piezo_control.interfaces import messages
     from piezo_control.nodes import controller as controller_node
     from piezo_control.nodes import setpoints
     from piezo_sim.graph import collector as graph
     assert setpoints.parse_trajectory is messages.parse_trajectory
     assert controller_node.parse_position is messages.parse_position
-    for mod in (analyze, graph):
-        assert mod.parse_setpoints is messages.parse_setpoints, mod.__name__
-    for mod in (analyze, graph):
+    assert analyze.parse_setpoints is messages.parse_setpoints     # its public API
+    for mod in (bag, graph):     # the bag's and the runner's decoding: the controller's rules
+        assert mod.parse_trajectory is messages.parse_trajectory, mod.__name__
+        assert mod.setpoints_of is messages.setpoints_of, mod.__name__
+    for mod in (analyze, bag, graph):
         assert mod.parse_position is messages.parse_position, mod.__name__
 
 
