@@ -61,8 +61,14 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     extra = {short: (dict(lockstep_params(steps, sent_ahead=sent_ahead)[name]) if lock else {})
              for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph.runner runs it
     extra["trajectory"]["cycles"] = 1000
+    gate = "/bench_monitor/go"
     if lock:   # reports often: a short run that goes fast still spans several to time
         extra["plant"]["diagnostics_period"] = 0.25 if steps >= 20000 else 0.05
+        extra["plant"]["lockstep_wait_for"] = gate   # the monitor hears every report
+    else:      # the latency of every output is measured from ~/state: publish each one; a
+        # short run must still span several plant reports
+        extra["controller"]["state_publish_rate"] = 2500.0
+        extra["plant"]["diagnostics_period"] = 1.0 if duration >= 10.0 else 0.2
     extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph.runner
     logs = {}
     procs = {}
@@ -70,6 +76,8 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
                "--duration", str(0 if lock else duration),
                "--topics", "diagnostics,done" if lock else "state,diagnostics",
                "--wait-recorded", str(steps if (lock and record) else 0),
+               *(("--gate", gate, "--gate-nodes", "3") if lock else ()),
+               *(("--gate-recorder",) if lock and record else ()),
                "--ready", os.path.join(tmp, f"monitor_{mode}.ready")]
     if os.path.exists(mon_cmd[-1]):
         os.remove(mon_cmd[-1])

@@ -37,13 +37,18 @@ PINGPONG_EXECUTORS = ("single", "events")
 
 def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: float = 10.0,
             executor: str = "events", topics: str = "state,diagnostics",
-            wait_recorded: int = 0, ready: str = "") -> int:
+            wait_recorded: int = 0, ready: str = "", gate: str = "", gate_nodes: int = 0,
+            gate_recorder: bool = False) -> int:
     """Record arrival times of ``position`` and ``robust_adaptive_controller/state``, and the
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
     monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
     the end, wait (at most 30 s) until the recorder reports that many positions, so that the
     writers are not stopped before it holds them (as ``piezo_sim.graph --record`` waits).
-    ``ready``: a file written once the subscriptions exist (the graph starts after it)."""
+    ``ready``: a file written once the subscriptions exist (the graph starts after it).
+    ``gate``: a latched Bool the monitor publishes once ``gate_nodes`` writers of
+    ``/diagnostics`` have matched its reader (and, with ``gate_recorder``, the recorder's
+    ``~/ready`` came): a lockstep plant waiting for it (``lockstep_wait_for``) steps only when
+    every report it makes will be heard, however slowly discovery goes."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -78,13 +83,18 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         node.create_subscription(JointState, names.POSITION, on_pos, deep)
     if "state" in wanted:
         node.create_subscription(JointState, f"{names.CONTROLLER}/{names.STATE}", on_state, deep)
-    node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on_diag, 100)
+    diag_sub = node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on_diag, 100)
     from rclpy.qos import DurabilityPolicy
+    from std_msgs.msg import Bool
     latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    recorder_ready = []
+    if gate_recorder:
+        node.create_subscription(Bool, f"{names.RECORDER}/{names.READY}",
+                                 lambda m: recorder_ready.append(m.data), latched)
+    gate_pub = node.create_publisher(Bool, gate, latched) if gate else None
     if "done" in wanted:
-        from std_msgs.msg import Bool
         node.create_subscription(Bool, f"{names.PLANT}/{names.DONE}",
                                  lambda m: done.append(time.time_ns()) if m.data else None,
                                  latched)
@@ -99,6 +109,13 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         with open(ready, "w", encoding="utf-8") as fh:
             fh.write("ready\n")
     never = Future()
+    if gate_pub is not None:
+        t_end = time.monotonic() + 120.0
+        while time.monotonic() < t_end and not (
+                diag_sub.get_publisher_count() >= gate_nodes
+                and (recorder_ready or not gate_recorder)):
+            ex.spin_until_future_complete(never, timeout_sec=0.05)
+        gate_pub.publish(Bool(data=True))    # after 120 s anyway: the run then reports it
     t_start = time.monotonic()
     first = None
     last_n, last_change = 0, time.monotonic()
@@ -269,8 +286,8 @@ SIZES = {
              "composed_steps": 30000, "beside": 5000, "composed_beside": 5000},
     "quick": {"pingpong": 2000, "realtime_s": 4.0, "steps": 5000, "pairs": 1,
               "composed_steps": 20000, "beside": 2000, "composed_beside": 5000},
-    "smoke": {"pingpong": 300, "realtime_s": 2.5, "steps": 1500, "pairs": 1,
-              "composed_steps": 5000, "beside": 300, "composed_beside": 300},
+    "smoke": {"pingpong": 100, "realtime_s": 1.0, "steps": 400, "pairs": 1,
+              "composed_steps": 1000, "beside": 100, "composed_beside": 100},
 }
 
 
@@ -375,6 +392,9 @@ def main(argv=None) -> int:
     m.add_argument("--topics", default="state,diagnostics")
     m.add_argument("--wait-recorded", type=int, default=0)
     m.add_argument("--ready", default="")
+    m.add_argument("--gate", default="")
+    m.add_argument("--gate-nodes", type=int, default=0)
+    m.add_argument("--gate-recorder", action="store_true")
     z = sub.add_parser("null-subscribers")
     z.add_argument("--topics", required=True)
     q = sub.add_parser("pingpong-inprocess")
@@ -390,7 +410,8 @@ def main(argv=None) -> int:
     if args.cmd == "pingpong-drive":
         return pingpong_drive(args.n, args.out, args.executor)
     return monitor(args.duration, args.out, args.max_samples, topics=args.topics,
-                   wait_recorded=args.wait_recorded, ready=args.ready)
+                   wait_recorded=args.wait_recorded, ready=args.ready, gate=args.gate,
+                   gate_nodes=args.gate_nodes, gate_recorder=args.gate_recorder)
 
 
 if __name__ == "__main__":
