@@ -139,7 +139,9 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
             break
         if done:
             break
-        if now - last_change > idle_timeout:
+        # idle: nothing new for idle_timeout once the loop ran (a loaded machine can take
+        # tens of seconds to start the nodes: before the first message, a minute)
+        if now - last_change > (idle_timeout if last_n else max(idle_timeout, 60.0)):
             break
         if now - t_start > 600.0:
             break

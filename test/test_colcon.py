@@ -10,7 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
+import threading
 
 import pytest
 
@@ -104,10 +104,19 @@ def test_installed_executable_starts_after_sourcing_setup(workspace, ros_env):
               f"paper.yaml")
     proc = subprocess.Popen(["bash", "-c", script], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    time.sleep(3.0)
-    assert proc.poll() is None, proc.communicate()[0]
+    # up when it says so (a fixed wait interrupted a start still importing on a loaded machine)
+    head = []
+    guard = threading.Timer(120.0, proc.kill)   # a start that hangs silently fails, not hangs
+    guard.start()
+    for line in proc.stdout:
+        head.append(line)
+        if "]: ready:" in line:
+            break
+    guard.cancel()
+    assert proc.poll() is None, "".join(head) + proc.communicate()[0]
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=10)
+    out = "".join(head) + out
     assert proc.returncode == 0, out
     assert "Traceback" not in out
 
