@@ -9,7 +9,9 @@ share of samples answered before the next one (the plant's ``commands_before_nex
 safe-state entries and hold episodes (the controller's ``/diagnostics``), max and RMS error
 during motion and at rest, and the CPU per sample of every node process (utime + stime of
 all its threads from ``/proc/<pid>/stat`` over the run after start-up, divided by the samples
-the plant published in that time). Three ways: as is, beside one busy process
+the plant published in that time). The error is the analysis's: of the measured position at
+every sample when ``~/ground_truth`` is thinned (``ground_truth_publish_rate`` < fs, the
+default), the true position's at the samples that have it beside (``true_um``). Three ways: as is, beside one busy process
 (``python -c 'while True: pass'``, bounded by the run), and composed. Also the error against
 a fixed command delay of 0..2 samples, in process (``command_delay_samples``), as a PNG.
 Writes ``bench/results/realtime.json`` and ``bench/results/realtime.md`` (a BENCHMARKS.md
@@ -180,10 +182,13 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
     from bench.replay import controller_reference
     ref, start = controller_reference(os.path.join(record, "bag"), data.t_ns)
     keep = data.t_ns >= (start or 0)
+
+    def kept(a):
+        return None if a is None else a[keep]
     m = analyze.compute_metrics(dataclasses.replace(
         data, t_ns=data.t_ns[keep], t=data.t[keep], x=data.x[keep], x_d=ref[keep, 0],
-        x_d_dot=ref[keep, 1], x_d_ddot=ref[keep, 2],
-        voltage=None if data.voltage is None else data.voltage[keep],
+        x_d_dot=ref[keep, 1], x_d_ddot=ref[keep, 2], x_measured=kept(data.x_measured),
+        x_true=kept(data.x_true), x_dot_true=kept(data.x_dot_true), voltage=kept(data.voltage),
         terms={k: v[keep] for k, v in data.terms.items()}))
     measured = _measured_metrics(os.path.join(record, "bag"))
     fs = 2500.0
@@ -214,6 +219,9 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
         "missed_ticks": _num(plant, "missed_ticks"),
         "command_latency_p50_us": _num(plant, "command_latency_p50_us"),
         "command_latency_p99_us": _num(plant, "command_latency_p99_us"),
+        # the error of x_source: the true position when ~/ground_truth is at every sample, else
+        # (ground_truth_publish_rate < fs, the default) the measured one at every sample
+        "x_source": m["x_source"],
         "max_error_motion_um": m["max_abs_error_motion_m"] * 1e6,
         "rms_error_motion_um": m["rms_error_motion_m"] * 1e6,
         "max_error_rest_um": m["max_abs_error_steady_m"] * 1e6,
@@ -223,8 +231,13 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
             "rms_motion": m_union["rms_error_motion_m"] * 1e6,
             "max_rest": m_union["max_abs_error_steady_m"] * 1e6,
             "rms_rest": m_union["rms_error_steady_m"] * 1e6},
-        # of every sample the plant published (the measured position, 2 nm noise): the
-        # figures when ~/ground_truth is thinned (ground_truth_publish_rate < fs)
+        # the true position's error at the samples that have it (thinned ~/ground_truth)
+        "true_um": {k: m.get(f"{v}_true_m", math.nan) * 1e6 for k, v in (
+            ("max_motion", "max_abs_error_motion"), ("rms_motion", "rms_error_motion"),
+            ("max_rest", "max_abs_error_steady"), ("rms_rest", "rms_error_steady"))},
+        "true_samples": m.get("true_samples", m["samples"]),
+        # of every sample the plant published (the measured position, 2 nm noise), from the
+        # position messages alone
         "measured_um": {k: measured[v] * 1e6 for k, v in (
             ("max_motion", "max_abs_error_motion_m"), ("rms_motion", "rms_error_motion_m"),
             ("max_rest", "max_abs_error_steady_m"), ("rms_rest", "rms_error_steady_m"))},
@@ -324,7 +337,12 @@ def markdown(runs: list, sweep: list) -> str:
                    f"{r['safe_state_entries']:.0f} | {r['hold_episodes']:.0f} | "
                    f"{r['max_error_motion_um']:.3f} / {r['rms_error_motion_um']:.3f} | "
                    f"{r['max_error_rest_um']:.3f} / {r['rms_error_rest_um']:.3f} | {cpu} |")
-    out += ["", "Controller position gaps (p99 / max, us): " + "; ".join(
+    out += ["", "Error of: " + "; ".join(
+        f"{r['mode']} the {'true' if r['x_source'] == 'ground_truth' else 'measured'} position"
+        + ("" if r["x_source"] == "ground_truth" else
+           f" (true position at {r['true_samples']} samples: max {r['true_um']['max_motion']:.3f}"
+           f" um in motion, {r['true_um']['max_rest']:.3f} um at rest)") for r in runs),
+        "", "Controller position gaps (p99 / max, us): " + "; ".join(
         f"{r['mode']} {r['position_gap_p99_us']:.0f} / {r['position_gap_max_us']:.0f}"
         for r in runs), "",
         "Error against a fixed command delay, in process (`command_delay_samples`; "
@@ -348,7 +366,9 @@ def main(argv=None) -> int:
                          "robust_adaptive_controller.state_publish_rate=100")
     ap.add_argument("--out", default=RESULTS, help="folder for realtime.json/.md/_delay.png")
     ap.add_argument("--keep", action="store_true",
-                    help="keep the runs' bags and logs in OUT/runs (for bench.replay)")
+                    help="keep the runs' bags and logs in OUT/runs (for bench.replay, which "
+                         "needs ~/state at every sample: add --set "
+                         "robust_adaptive_controller.state_publish_rate=2500)")
     args = ap.parse_args(argv)
     overrides = {}
     for item in args.set:

@@ -9,7 +9,9 @@ with the node's sample by sample. The reference is checked too: the setpoint mes
 rebuilt in order into a :class:`~piezo_control.core.joint_trajectory.Reference`, sampled at the
 state's stamps. It then lists the largest output jumps with the sample intervals (dt) and
 the terms around them, so a jump can be traced to a term. Needs ``~/state`` at every sample
-(``state_publish_rate`` >= fs). ``--closed-loop`` also runs the in-process loop sampled
+the controller computed (``state_publish_rate`` >= fs; real time thins it by default): a bag
+whose state is thinned (fewer state rows than voltage commands) is refused with how to record
+one. ``--closed-loop`` also runs the in-process loop sampled
 at the run's intervals, with and without the law's adaptation step limit, which separates
 what irregular sampling costs from the machine's load. No ROS import (rosbags only).
 """
@@ -46,6 +48,8 @@ def read(bag: str) -> dict:
         topics = find_topics({c.topic: c.msgtype for c in reader.connections})
         roles = {topics.state: "state", topics.position: "position",
                  topics.setpoint: "setpoint"}
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        thinned(counts.get(topics.state, 0), counts.get(topics.voltage, 0), bag)
         conns = [c for c in reader.connections if c.topic in roles]
         for conn, bag_t, raw in reader.messages(connections=conns):
             msg = store.deserialize_cdr(raw, conn.msgtype)
@@ -72,6 +76,24 @@ def read(bag: str) -> dict:
     rows = np.array([state[k] for k in stamps])
     return {"names": names, "t_ns": np.array(stamps, dtype=np.int64), "rows": rows,
             "positions": positions, "trajectories": trajectories, "setpoint_messages": arrivals}
+
+
+THINNED_SHARE = 0.9   # fewer state rows than this share of the voltage commands: thinned
+
+
+def thinned(states: int, commands: int, bag: str) -> None:
+    """Refuse (SystemExit, one line) a bag whose ``~/state`` is thinned: the controller publishes
+    one ``voltage`` per sample it computes, and at ``state_publish_rate`` >= fs one state row
+    with it (a few may be lost), so far fewer rows than commands mean a thinned state, on which
+    the replay would resync at every row and compare nothing."""
+    if commands and states < THINNED_SHARE * commands:
+        every = commands / max(1, states)
+        raise SystemExit(
+            f"{bag}: ~/state holds {states} rows for {commands} voltage commands (about every "
+            f"{every:.0f}th sample: state_publish_rate < fs, real time's default); the replay "
+            "needs the controller's state at every sample: record the run with "
+            "robust_adaptive_controller state_publish_rate >= fs (e.g. python -m "
+            "bench.realtime --keep --set robust_adaptive_controller.state_publish_rate=2500)")
 
 
 def gains_from(config: str):

@@ -66,9 +66,11 @@ def _trajectory(t_ns, points):
 
 
 def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=True, state=True,
-              ground_truth=True, state_names=RobustAdaptiveController.TERM_NAMES):
+              ground_truth=True, state_names=RobustAdaptiveController.TERM_NAMES,
+              truth_every=1, state_every=1):
     """A bag with the graph's topics. ``samples``: dicts with t_ns, x_m, x, x_dot, x_d, v_d, a_d,
-    v_in and (for state) terms (a sequence in ``state_names`` order)."""
+    v_in and (for state) terms (a sequence in ``state_names`` order). ``truth_every`` /
+    ``state_every``: ground truth / state only at every n-th sample (real time's thinning)."""
     topics = {}
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         def conn(name, msgtype):
@@ -88,13 +90,16 @@ def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=Tru
             if name in topics:
                 w.write(topics[name], t, TS.serialize_cdr(msg, topics[name].msgtype))
 
-        for s in samples:
+        for n, s in enumerate(samples):
             t = s["t_ns"]
             put("setpoint", t, _setpoint(t, s["x_d"], s["v_d"], s["a_d"]))
-            put("piezo_plant/ground_truth", t,
-                _joint_state(t, ["x", "x_dot", "v_h"], [s["x"], s["x_dot"], 0.0]))
+            if n % truth_every == 0:
+                put("piezo_plant/ground_truth", t,
+                    _joint_state(t, ["x", "x_dot", "v_h"], [s["x"], s["x_dot"], 0.0]))
             put("position", t, _joint_state(t, ["x"], [s["x_m"]]))
-            put("robust_adaptive_controller/state", t + 1, _joint_state(t, state_names, s["terms"]))
+            if n % state_every == 0:
+                put("robust_adaptive_controller/state", t + 1,
+                    _joint_state(t, state_names, s["terms"]))
             put("voltage", t + 1, T["std_msgs/msg/Float64"](data=s["v_in"]))
 
 
@@ -175,6 +180,58 @@ def test_without_ground_truth_the_measured_position_is_used(tmp_path):
     assert data.x_source == "measured"
     assert m["max_abs_error_motion_m"] == 0.0 and m["max_abs_error_steady_m"] == 0.0
     assert any("ground truth" in n for n in data.notes)
+
+
+def _thinned_samples():
+    # Ten samples 0.4 ms apart: at rest (0-3), moving (4-6), at rest (7-9). Measured x = x_d +
+    # m, true x = x_d + q: errors of the measured position 0, 0.1, ..., 0.9 um (sample n: 0.1 n
+    # um), of the true position -0.05 n um.
+    out = []
+    for n in range(10):
+        moving = 4 <= n <= 6
+        x_d = 1e-6 * (1 + n)
+        out.append(dict(t_ns=n * PERIOD_NS, x_m=x_d + 0.1e-6 * n, x=x_d - 0.05e-6 * n,
+                        x_dot=0.0, x_d=x_d, v_d=1e-3 if moving else 0.0, a_d=0.0,
+                        v_in=float(n), terms=_terms(float(n))))
+    return out
+
+
+def test_a_thinned_ground_truth_analyses_the_position_samples(tmp_path):
+    # real time's default: ~/ground_truth and ~/state every 5th sample, position at every one
+    write_bag(tmp_path / "b", _thinned_samples(), truth_every=5, state_every=5)
+    data = analyze.load_bag(str(tmp_path / "b"))
+    m = analyze.compute_metrics(data)
+    assert data.t_ns.tolist() == [n * PERIOD_NS for n in range(10)]   # not the 2 truth stamps
+    assert data.x_source == m["x_source"] == "measured"
+    np.testing.assert_allclose(data.error, [0.1e-6 * n for n in range(10)], rtol=0, atol=1e-18)
+    # motion = samples 4-6: max 0.6 um; steady = second halves of [0-3] and [7-9]: 2, 3, 8, 9
+    assert m["max_abs_error_motion_m"] == pytest.approx(0.6e-6, abs=1e-18)
+    assert m["max_abs_error_steady_m"] == pytest.approx(0.9e-6, abs=1e-18)
+    assert m["samples"] == 10
+    # the true position where it exists (samples 0 and 5), NaN elsewhere
+    assert np.isfinite(data.x_true).tolist() == [n % 5 == 0 for n in range(10)]
+    assert m["true_samples"] == 2
+    assert m["max_abs_error_motion_true_m"] == pytest.approx(0.25e-6, abs=1e-18)   # sample 5
+    assert math.isnan(m["max_abs_error_steady_true_m"])     # sample 0 is in the first half
+    # controller terms NaN where ~/state was thinned; the control input from the voltage topic
+    assert np.isfinite(data.terms["sigma"]).tolist() == [n % 5 == 0 for n in range(10)]
+    assert data.voltage.tolist() == [float(n) for n in range(10)]
+    assert data.voltage_source.startswith("voltage topic")
+    assert any("ground truth at 2 of 10 samples" in n and "measured" in n for n in data.notes)
+    assert sum("controller state missing for 8 of 10" in n for n in data.notes) == 1
+    paths = analyze.write_outputs(data, m, str(tmp_path / "out"))   # figures: no crash
+    doc = json.loads(open(paths["metrics"], encoding="utf-8").read())
+    assert doc["max_abs_error_steady_true_m"] is None and doc["x_source"] == "measured"
+
+
+def test_a_ground_truth_at_every_sample_is_analysed_as_in_lockstep(tmp_path):
+    # only the state thinned: the samples and the error stay the true position's
+    write_bag(tmp_path / "b", _thinned_samples(), state_every=5)
+    data = analyze.load_bag(str(tmp_path / "b"))
+    m = analyze.compute_metrics(data)
+    assert data.x_source == "ground_truth" and "true_samples" not in m
+    np.testing.assert_allclose(data.error, [-0.05e-6 * n for n in range(10)], rtol=0,
+                               atol=1e-18)
 
 
 def test_without_state_the_voltage_topic_gives_the_control_input(tmp_path):

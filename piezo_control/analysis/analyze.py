@@ -7,7 +7,9 @@
 ``ros2 bag record``; :mod:`piezo_control.analysis.bag` rebuilds the samples from it. The metrics
 are ``piezo_control.core.metrics.tracking_metrics`` of those samples, the function the in-process
 runner uses, so a lockstep bag and ``piezo_sim.core.loop.run`` of the same config give the same
-numbers: printed as a table and written to ``DIR/metrics.json``, with the figures
+numbers (of the true position in lockstep; of the measured one when the bag's ground truth is
+thinned, as real time's is by default, with the true position's error at the samples that have
+it beside, ``*_true_m``): printed as a table and written to ``DIR/metrics.json``, with the figures
 (:mod:`piezo_control.analysis.figures`) in ``DIR/fig3_desired_trajectory.png`` ... ``fig6_*.png``.
 Delta of Fig. 5 is not in the bag (``--boundary-layer``, default the paper's 0.16 m/s). Exit
 codes: 0 success, 2 (one line on stderr) for a path that is no bag, a bag without the needed
@@ -26,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_control.analysis.bag import (AnalysisError, BagData, Topics, find_topics,
-                                        load_bag)
+                                        load_bag, true_error_metrics)
 from piezo_control.analysis.figures import (FIGURE_AXES, FIGURE_FILES,
                                             PAPER_BOUNDARY_LAYER, make_figures)
 from piezo_control.core.metrics import format_table, tracking_metrics
@@ -34,8 +36,8 @@ from piezo_control.core.metrics import format_table, tracking_metrics
 from piezo_control.interfaces.messages import parse_position, parse_setpoints
 
 __all__ = ["AnalysisError", "BagData", "Topics", "find_topics", "load_bag", "compute_metrics",
-           "make_figures", "write_outputs", "default_out_dir", "main", "FIGURE_FILES",
-           "FIGURE_AXES", "parse_position", "parse_setpoints"]
+           "true_error_metrics", "make_figures", "write_outputs", "default_out_dir", "main",
+           "FIGURE_FILES", "FIGURE_AXES", "parse_position", "parse_setpoints"]
 
 DEFAULT_V_MIN = -20.0        # amplifier output range (V), Section VI
 DEFAULT_V_MAX = 120.0
@@ -58,6 +60,9 @@ def compute_metrics(data: BagData, *, boundary_layer: float = PAPER_BOUNDARY_LAY
     m = tracking_metrics(data.t, data.x, data.x_d, data.x_d_dot, data.x_d_ddot,
                          voltage=v, saturated=sat)
     m["x_source"] = data.x_source
+    if data.x_source != "ground_truth" and data.x_true is not None:
+        m.update(true_error_metrics(data.t, data.x_true, data.x_d, data.x_d_dot,
+                                    data.x_d_ddot))
     m["voltage_source"] = data.voltage_source
     m["namespace"] = data.topics.namespace
     m["boundary_layer_m_s"] = boundary_layer
@@ -149,6 +154,12 @@ def main(argv=None) -> int:
     print(format_table(metrics))
     print(f"position from {data.x_source}, control input from {data.voltage_source or 'nothing'}"
           f", {len(data.t)} samples, namespace {data.topics.namespace}")
+    if "true_samples" in metrics:
+        um = {k: metrics[k] * 1e6 for k in ("max_abs_error_motion_true_m",
+                                            "max_abs_error_steady_true_m")}
+        print(f"true position at {metrics['true_samples']} of them: max |error| "
+              f"{um['max_abs_error_motion_true_m']:.4f} um during motion, "
+              f"{um['max_abs_error_steady_true_m']:.4f} um at steady state")
     for note in data.notes:
         print(f"note: {note}")
     print(f"output: {os.path.abspath(out)}")

@@ -7,9 +7,14 @@ several axes: one namespace). Position and setpoint messages are decoded with th
 own rules (:mod:`piezo_control.interfaces.messages`): every setpoint point at
 ``header.stamp + time_from_start``, what the controller ignores is no sample here either. In
 lockstep a sample is a stamp with both a position and a setpoint; in real time each sample takes
-the latest setpoint extrapolated as the controller does. The control input is the state's
-``v_in``, else the ``voltage`` topic (in order, or by reception time). A bag that cannot be
-analysed raises :class:`AnalysisError` with the one line to print.
+the latest setpoint extrapolated as the controller does. The samples are the ground truth's
+when it is at every position sample (lockstep; real time with ``ground_truth_publish_rate`` >=
+fs), and the error is then of the true position; when it is thinned (real time's default) the
+samples are the positions' and the error is of the measured position (``x_source``
+"measured"), ``x_true`` NaN where the truth is missing. Controller state terms are NaN at the
+samples without a ``~/state``. The control input is the state's ``v_in`` at every sample, else
+the ``voltage`` topic (in order, or by reception time). A bag that cannot be analysed raises
+:class:`AnalysisError` with the one line to print.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from piezo_control.core.metrics import windows_from_setpoints
 from piezo_control.core.timebase import seconds, stamp_ns
 from piezo_control.core.joint_trajectory import reference_of_trajectories
 from piezo_control.interfaces import names
@@ -66,10 +72,10 @@ class BagData:
     x_d: np.ndarray            # m
     x_d_dot: np.ndarray        # m/s
     x_d_ddot: np.ndarray       # m/s^2
-    x: np.ndarray              # m, the position the error is taken of (true when available)
-    x_source: str              # "ground_truth" or "measured"
+    x: np.ndarray              # m, the position the error is taken of (true at every sample
+    x_source: str              # when the bag has it): "ground_truth" or "measured"
     x_measured: np.ndarray | None = None
-    x_true: np.ndarray | None = None
+    x_true: np.ndarray | None = None       # NaN at the samples without a ground truth
     x_dot_true: np.ndarray | None = None
     voltage: np.ndarray | None = None
     voltage_source: str | None = None
@@ -232,14 +238,18 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
 def _assemble(path, topics, position, position_order, setpoint, trajectories, state,
               state_names, truth, voltage, duplicates, ignored) -> BagData:
     notes = []
-    source = truth if truth else position
-    x_source = "ground_truth" if truth else "measured"
+    # the ground truth is the sample source only when it is at every position sample: a
+    # thinned truth (ground_truth_publish_rate < fs) would analyse a subsample of the run
+    thinned = bool(truth) and bool(position) and not set(position) <= set(truth)
+    use_truth = bool(truth) and not thinned
+    source = truth if use_truth else position
+    x_source = "ground_truth" if use_truth else "measured"
     if not truth:
         notes.append("no ground truth in the bag: the error is taken of the measured position")
     stamps, sp = _references(source, setpoint, trajectories, notes)
     if not stamps:
         raise AnalysisError(
-            f"{path}: no sample to analyse: no {('ground_truth' if truth else 'position')} "
+            f"{path}: no sample to analyse: no {('ground_truth' if use_truth else 'position')} "
             f"stamp at or after the first setpoint ({len(source)} positions, "
             f"{len(setpoint)} setpoints)")
     if duplicates:
@@ -251,14 +261,22 @@ def _assemble(path, topics, position, position_order, setpoint, trajectories, st
     # Time from the first sample (lockstep starts at 0, so this is the runner's own time base;
     # a real-time bag's stamps are epoch times, which make unreadable axes).
     t = np.array([seconds(k - stamps[0]) for k in stamps])
-    if truth:
+    x_measured = (np.array([position.get(k, math.nan) for k in stamps]) if position else None)
+    if use_truth:
         tr = np.array([truth[k] for k in stamps])
         x_true, x_dot_true = tr[:, 0], tr[:, 1]
         x = x_true
+    elif truth:
+        tr = np.array([truth.get(k, (math.nan, math.nan)) for k in stamps])
+        x_true, x_dot_true = tr[:, 0], tr[:, 1]
+        x = x_measured
+        notes.append(f"ground truth at {int(np.isfinite(x_true).sum())} of {len(stamps)} samples "
+                     "(thinned: ground_truth_publish_rate < fs, or messages lost): the samples "
+                     "are the position samples, the error is of the measured position; the "
+                     "true position's error at the samples that have it is *_true_m")
     else:
         x_true = x_dot_true = None
-        x = np.array([position[k] for k in stamps])
-    x_measured = (np.array([position.get(k, math.nan) for k in stamps]) if position else None)
+        x = x_measured
 
     terms: dict = {}
     if state:
@@ -270,7 +288,9 @@ def _assemble(path, topics, position, position_order, setpoint, trajectories, st
             terms = {name: mat[:, i] for i, name in enumerate(state_names)}
         if have < len(stamps):
             notes.append(f"controller state missing for {len(stamps) - have} of "
-                         f"{len(stamps)} samples")
+                         f"{len(stamps)} samples (thinned: state_publish_rate < fs, or samples "
+                         "the controller did not take): its terms are NaN there, sigma's "
+                         "figures are of the samples that have it")
     else:
         notes.append("no controller state in the bag: sigma and the estimated velocity are not "
                      "shown, the control input comes from the voltage topic")
@@ -286,6 +306,24 @@ def _assemble(path, topics, position, position_order, setpoint, trajectories, st
     return BagData(path, topics, t_ns, t, sp[:, 0], sp[:, 1], sp[:, 2], x, x_source,
                    x_measured=x_measured, x_true=x_true, x_dot_true=x_dot_true,
                    voltage=v, voltage_source=v_source, terms=terms, notes=notes)
+
+
+def true_error_metrics(t, x_true, x_d, x_d_dot, x_d_ddot) -> dict:
+    """The true position's error at the samples that have one (``x_true`` finite: a thinned
+    ``~/ground_truth``), in the motion/steady windows of all the samples: keys
+    ``max_abs_error_motion_true_m``, ``rms_error_motion_true_m``, ``max_abs_error_steady_true_m``,
+    ``rms_error_steady_true_m`` (NaN for an empty window) and ``true_samples``."""
+    x_true = np.asarray(x_true, dtype=float)
+    have = np.isfinite(x_true)
+    motion, steady = windows_from_setpoints(t, x_d_dot, x_d_ddot)
+    e = x_true - np.asarray(x_d, dtype=float)
+    out = {"true_samples": int(have.sum())}
+    for name, mask in (("motion", motion & have), ("steady", steady & have)):
+        out[f"max_abs_error_{name}_true_m"] = (float(np.max(np.abs(e[mask]))) if mask.any()
+                                               else math.nan)
+        out[f"rms_error_{name}_true_m"] = (float(np.sqrt(np.mean(e[mask] ** 2))) if mask.any()
+                                           else math.nan)
+    return out
 
 
 def _references(source: dict, setpoint: dict, trajectories: list, notes: list) -> tuple:

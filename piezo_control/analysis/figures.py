@@ -30,6 +30,13 @@ def _note(ax, text):
             color="0.35", wrap=True)
 
 
+def _finite(t, y):
+    """``(t, y)`` at the samples where ``y`` is finite: a thinned signal (NaN between its
+    samples) is drawn through the samples it has, not as isolated dots."""
+    keep = np.isfinite(y)
+    return t[keep], y[keep]
+
+
 def make_figures(data: BagData, *, boundary_layer: float = PAPER_BOUNDARY_LAYER) -> dict:
     """The paper's Figs. 3-6 as matplotlib figures ``{"fig3": Figure, ...}`` (Agg backend).
 
@@ -66,9 +73,9 @@ def make_figures(data: BagData, *, boundary_layer: float = PAPER_BOUNDARY_LAYER)
     ax[0].legend(loc="best")
     ax[1].plot(t, data.x_d_dot * MM_S, "--", label="desired")
     if "x_dot_hat" in data.terms:
-        ax[1].plot(t, data.terms["x_dot_hat"] * MM_S, label="estimated")
+        ax[1].plot(*_finite(t, data.terms["x_dot_hat"] * MM_S), label="estimated")
     if data.x_dot_true is not None:
-        ax[1].plot(t, data.x_dot_true * MM_S, ":", label="true")
+        ax[1].plot(*_finite(t, data.x_dot_true * MM_S), ":", label="true")
     if "x_dot_hat" not in data.terms:
         ax[1].set_title("no controller state in the bag: estimated velocity not available",
                         fontsize=9)
@@ -82,7 +89,7 @@ def make_figures(data: BagData, *, boundary_layer: float = PAPER_BOUNDARY_LAYER)
     f = Figure(figsize=(7, 6), layout="constrained")
     ax = f.subplots(2, 1, sharex=True)
     if "sigma" in data.terms:
-        ax[0].plot(t, data.terms["sigma"] * MM_S, label="σ")
+        ax[0].plot(*_finite(t, data.terms["sigma"] * MM_S), label="σ")
         ax[0].axhline(boundary_layer * MM_S, color="r", ls="--", lw=1, label="±Δ")
         ax[0].axhline(-boundary_layer * MM_S, color="r", ls="--", lw=1)
         ax[0].legend(loc="best")

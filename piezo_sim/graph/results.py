@@ -6,7 +6,10 @@ trajectory's last points aside, which are for samples that never come), ``v_in``
 controller's stamped ``~/state`` and the ``voltage`` topic must say the same, the repeated
 answers to a resent sample 0 aside; else :class:`GraphError`. Real time
 (:func:`realtime_result`): the samples from the trajectory's origin on, each with the reference
-in force at its stamp.
+in force at its stamp; they are the ground truth's when it is at every position sample, else
+(``~/ground_truth`` thinned, real time's default) the positions': ``metrics`` is then of the
+measured position (``x_source``), with the true position's error at the samples that have it
+(``*_true_m``) and ``x_true`` NaN elsewhere.
 """
 
 from __future__ import annotations
@@ -85,29 +88,43 @@ def lockstep_result(c: Collector, axis: Axis, cfg: Config, steps: int) -> AxisRe
 
 
 def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
+    from piezo_control.analysis.bag import true_error_metrics
     from piezo_control.core.joint_trajectory import reference_of_trajectories
-    if not c.truth or not c.setpoint:
+    if not (c.truth or c.position) or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
     sps = sorted((k,) + v for k, v in c.setpoint.items() if k >= c.restart_ns)
     # the messages in order, as the controller follows them: the restarted trajectory replaces
     # the first from its start (a union of their points is neither)
     ref = reference_of_trajectories(c.trajectories)
     pos = c.position
+    truth = dict(c.truth)
+    # the samples are the ground truth's when it is at every position sample, else (a thinned
+    # ~/ground_truth, ground_truth_publish_rate < fs) the positions': the error is then of the
+    # measured position, the true one's beside it at the samples that have it
+    use_truth = bool(truth) and set(pos) <= set(truth)
+    names = c.truth_names
+    ix, ixd = (names.index("x"), names.index("x_dot")) if names else (0, 0)
+    nan_row = [math.nan] * (max(ix, ixd) + 1)
     rows = []
-    for k, row in c.truth:
+    samples = c.truth if use_truth else [(k, truth.get(k, nan_row)) for k in sorted(pos)]
+    for k, row in samples:
         if not sps or k < sps[0][0]:
             continue            # before the (re)start of the trajectory
         rows.append((k, row, ref.sample(k)[:3], pos.get(k, math.nan)))
-    names = c.truth_names
-    ix, ixd = names.index("x"), names.index("x_dot")
+    if not rows:
+        raise GraphError(f"axis '{axis.ns or '/'}': no sample after the trajectory's start "
+                         f"({c.counts()})")
     t_ns = np.array([r[0] for r in rows], dtype=np.int64)
     t = (t_ns - t_ns[0]) * 1e-9
-    x = np.array([r[1][ix] for r in rows])
+    x_true = np.array([r[1][ix] for r in rows])
+    x_measured = np.array([r[3] for r in rows])
     ref = np.array([r[2] for r in rows])
     v = np.array(c.voltage)
     g = cfg.gains
-    m = tracking_metrics(t, x, ref[:, 0], ref[:, 1], ref[:, 2], voltage=v,
-                         saturated=(v >= g.v_max) | (v <= g.v_min))
-    return AxisResult(axis.ns or "/", t_ns, t, x, np.array([r[1][ixd] for r in rows]),
-                      np.array([r[3] for r in rows]), ref[:, 0], ref[:, 1], ref[:, 2], v, m,
-                      c.counts())
+    m = tracking_metrics(t, x_true if use_truth else x_measured, ref[:, 0], ref[:, 1],
+                         ref[:, 2], voltage=v, saturated=(v >= g.v_max) | (v <= g.v_min))
+    m["x_source"] = "ground_truth" if use_truth else "measured"
+    if not use_truth and truth:
+        m.update(true_error_metrics(t, x_true, ref[:, 0], ref[:, 1], ref[:, 2]))
+    return AxisResult(axis.ns or "/", t_ns, t, x_true, np.array([r[1][ixd] for r in rows]),
+                      x_measured, ref[:, 0], ref[:, 1], ref[:, 2], v, m, c.counts())

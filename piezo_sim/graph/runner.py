@@ -362,7 +362,8 @@ def main(argv=None) -> int:
             mode_s = "lockstep" if args.lockstep else "real time"
             print(f"axis {r.namespace} ({mode_s}, {r.metrics['samples']} samples"
                   + (f", {r.metrics['steps_per_second']:.0f} steps/s" if args.lockstep else "")
-                  + ")")
+                  + (", ~/ground_truth thinned: error of the measured position"
+                     if r.metrics.get("x_source") == "measured" else "") + ")")
             print(format_table(r.metrics))
             print(f"node exit codes: {r.exit_codes}")
     if args.record and not args.json:
