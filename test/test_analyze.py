@@ -234,6 +234,31 @@ def test_a_ground_truth_at_every_sample_is_analysed_as_in_lockstep(tmp_path):
                                atol=1e-18)
 
 
+def test_the_replay_refuses_a_thinned_state_and_says_how_to_record_one(tmp_path, paper_run):
+    from piezo_control.core.schemas import STATE_EXTRA_DOCS
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def replay(bag):
+        return subprocess.run([sys.executable, "-m", "bench.replay", str(bag)], cwd=root,
+                              capture_output=True, text=True, timeout=120)
+    write_bag(tmp_path / "thin", _thinned_samples(), state_every=5)
+    r = replay(tmp_path / "thin")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert "~/state holds 2 rows for 10 voltage commands" in r.stderr
+    assert "state_publish_rate >= fs" in r.stderr
+    # the state at every sample, as the node publishes it (terms, then x, x_d, ..., safe_state)
+    # of 40 samples of the in-process loop: it replays, exactly (the first row starts it)
+    full = samples_of(paper_run)[:40]
+    for d in full:
+        d["terms"] = list(d["terms"]) + [d["x_m"], d["x_d"], d["v_d"], d["a_d"], 1.0, 0.0]
+    write_bag(tmp_path / "full", full, state_names=RobustAdaptiveController.TERM_NAMES
+              + tuple(n for n, _, _ in STATE_EXTRA_DOCS))
+    r = replay(tmp_path / "full")
+    assert r.returncode == 0, r.stderr
+    assert "pure law vs node: 39 of 40 samples reproduced exactly" in r.stdout, r.stdout
+    assert "1 resyncs" in r.stdout
+
+
 def test_without_state_the_voltage_topic_gives_the_control_input(tmp_path):
     write_bag(tmp_path / "b", _tiny_samples(), state=False)
     data = analyze.load_bag(str(tmp_path / "b"))
