@@ -43,7 +43,7 @@
     command_timeout: 0.5  # real time: after command_timeout * fs samples published with no command since, the plant ramps its voltage to safe_voltage (a dead controller must not hold the stage at a stale voltage); counted in samples the plant published, so a stall of the plant itself does not count [s]
     safe_voltage: 0.0  # voltage the plant ramps to on a command timeout [V]
     safe_ramp_rate: 1000.0  # slew rate of that ramp [V/s]
-    ground_truth_publish_rate: 2500.0  # real time: rate of ~/ground_truth, every round(fs/rate)-th sample; >= fs: every sample. Lockstep always publishes every sample [Hz]
+    ground_truth_publish_rate: 50.0  # real time: rate of ~/ground_truth, every round(fs/rate)-th sample (the analysis then takes the error of the measured position, published at every sample); >= fs: every sample. Lockstep always publishes every sample [Hz]
     thread_priority: 0  # real time: SCHED_FIFO priority of the process (1..99); 0 leaves the scheduler alone. Refused with one log line where the system does not permit it
     cpu_affinity: ''  # real time: CPUs to pin the process to, comma-separated (e.g. '1'); empty: all. Refused with one log line where not permitted
 
@@ -116,7 +116,7 @@
     sensor_timeout: 0.004  # no position for this long: hold -- the last output stays, adaptation and integration are frozen, no jump; the first sample back is computed frozen, then the law continues bumplessly [s]
     safe_timeout: 0.5  # no position for this long (longer than sensor_timeout): safe state -- the output ramps from the held voltage to safe_voltage at safe_ramp_rate, ERROR on /diagnostics [s]
     safe_ramp_rate: 1000.0  # slew limit of the ramp to safe_voltage in the safe state [V/s]
-    state_publish_rate: 2500.0  # real time: rate of ~/state (as joint_trajectory_controller's), every round(fs/rate)-th computed sample; >= fs: every sample. Lockstep always publishes every sample [Hz]
+    state_publish_rate: 50.0  # real time: rate of ~/state (as joint_trajectory_controller's, whose default is 50 Hz), every round(fs/rate)-th computed sample; >= fs: every sample (what bench.replay needs). Lockstep always publishes every sample [Hz]
     setpoint_timeout: 0.1  # no setpoint for this long holds the last position with zero velocity and acceleration [s]
     bumpless_start: true  # real time: the first output is safe_voltage (what a plant whose commands stopped ramps to) and the controller continues from it bumplessly, so a restarted controller takes over without a jump; false: the first output is the fresh controller's. Lockstep always starts fresh (it reproduces the in-process loop)
     clock_from_position: false  # use_sim_time only: the node clock follows the stamp of each accepted position sample instead of /clock. A lockstep plant publishes /clock = the stamp of the sample it sends, so the time is the same and the step has one message fewer; the sensor_timeout watchdog then sees time pass only while samples come (in lockstep the plant's lockstep_timeout reports a stalled loop). Off: rclpy's /clock time source

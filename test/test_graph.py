@@ -655,7 +655,8 @@ def test_a_command_timeout_ramps_the_plant_to_the_safe_voltage(config, node_proc
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
     # command_timeout 20 ms, 1000 V/s; 250 Hz so that the probe sees every sample
-    node_procs(PLANT_MOD, *ros_args(config, "fs:=250.0"), name="plant")
+    node_procs(PLANT_MOD, *ros_args(config, "fs:=250.0", "ground_truth_publish_rate:=250.0"),
+               name="plant")
     truth = []
     sub = ros_probe.node.create_subscription(
         JointState, names.node_topic("", names.PLANT, names.GROUND_TRUTH),

@@ -43,7 +43,8 @@ class Rig:
         args = ["-p", f"use_sim_time:={'true' if sim else 'false'}",
                 "-p", f"joint_name:='{joint}'",          # quoted: YAML reads y as true
                 "-p", "sensor_timeout:=10.0", "-p", "setpoint_timeout:=10.0",
-                "-p", "diagnostics_period:=0.1", "-p", "bumpless_start:=false"]
+                "-p", "diagnostics_period:=0.1", "-p", "bumpless_start:=false",
+                "-p", "state_publish_rate:=2500.0"]     # real time: ~/state at every sample
         for e in extra:
             args += ["-p", e]
         self.log = open(tmp_path / "controller.log", "w")

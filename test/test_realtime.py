@@ -144,7 +144,8 @@ def test_the_plant_times_out_in_samples_it_published_not_in_its_own_stall(node_p
     # 250 Hz, command_timeout 1 s = 250 samples (a probe slowed by a loaded machine must not
     # trip it); an answering "controller": each sample -> 60 V
     plant = node_procs(PLANT_MOD, *ros_args("fs:=250.0", "command_timeout:=1.0",
-                                            "diagnostics_period:=0.1"), name="plant")
+                                            "diagnostics_period:=0.1",
+                                            "ground_truth_publish_rate:=250.0"), name="plant")
     probe = PlantProbe(ros_probe)
     answering = [True]
     ros_probe.node.create_subscription(

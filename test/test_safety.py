@@ -137,8 +137,11 @@ def replay_with_safe_states(states, safe, gains=GAINS) -> list:
 
 
 def controller(node_procs, *params, sim=True, diag_period="0.05"):
-    return node_procs(CONTROLLER_MOD, *ros_args(f"diagnostics_period:={diag_period}", *params,
-                                                sim=sim), name="controller")
+    # real time: ~/state at every sample (its default is 50 Hz), as FakeLoop reads it; a test's
+    # own state_publish_rate comes later and wins
+    every = () if sim else ("state_publish_rate:=2500.0",)
+    return node_procs(CONTROLLER_MOD, *ros_args(f"diagnostics_period:={diag_period}", *every,
+                                                *params, sim=sim), name="controller")
 
 
 # --- bad position messages --------------------------------------------------------------------
@@ -454,7 +457,8 @@ class PlantProbe:
 
 def plant_realtime(node_procs, *params):
     # 250 Hz: a probe in Python sees every sample even on a busy machine
-    return node_procs(PLANT_MOD, *ros_args("fs:=250.0", "diagnostics_period:=0.05", *params),
+    return node_procs(PLANT_MOD, *ros_args("fs:=250.0", "diagnostics_period:=0.05",
+                                           "ground_truth_publish_rate:=250.0", *params),
                       name="plant")
 
 
@@ -674,8 +678,8 @@ def test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one_ta
     from std_msgs.msg import Float64
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     ctrl_args = ("sensor_timeout:=1.0", "setpoint_timeout:=60.0")
-    plant = node_procs(PLANT_MOD, *ros_args("command_timeout:=0.25", "diagnostics_period:=0.1"),
-                       name="plant")
+    plant = node_procs(PLANT_MOD, *ros_args("command_timeout:=0.25", "diagnostics_period:=0.1",
+                                            "ground_truth_publish_rate:=2500.0"), name="plant")
     ctrl = controller(node_procs, *ctrl_args, sim=False)
     diag = Diagnostics(ros_probe)
     node = ros_probe.node

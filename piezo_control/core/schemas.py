@@ -175,10 +175,10 @@ CONTROLLER = Schema(
               "safe_ramp_rate, ERROR on /diagnostics", "s", low=0.0, low_open=True, high=60.0),
         Param("safe_ramp_rate", 1000.0, "slew limit of the ramp to safe_voltage in the safe "
               "state", "V/s", low=0.0, low_open=True),
-        Param("state_publish_rate", 2500.0, "real time: rate of ~/state (as "
-              "joint_trajectory_controller's), every round(fs/rate)-th computed sample; "
-              ">= fs: every sample. Lockstep always publishes every sample", "Hz", low=0.0,
-              low_open=True, read_only=True),
+        Param("state_publish_rate", 50.0, "real time: rate of ~/state (as "
+              "joint_trajectory_controller's, whose default is 50 Hz), every round(fs/rate)-th "
+              "computed sample; >= fs: every sample (what bench.replay needs). Lockstep always "
+              "publishes every sample", "Hz", low=0.0, low_open=True, read_only=True),
         Param("setpoint_timeout", 0.1, "no setpoint for this long holds the last position with "
               "zero velocity and acceleration", "s", **POSITIVE, high=60.0),
         Param("bumpless_start", True, "real time: the first output is safe_voltage (what a "

@@ -113,9 +113,10 @@ PLANT = Schema(
         Param("safe_voltage", 0.0, "voltage the plant ramps to on a command timeout", "V",
               low=-20.0, high=120.0),
         Param("safe_ramp_rate", 1000.0, "slew rate of that ramp", "V/s", **_POS),
-        Param("ground_truth_publish_rate", 2500.0, "real time: rate of ~/ground_truth, every "
-              "round(fs/rate)-th sample; >= fs: every sample. Lockstep always publishes every "
-              "sample", "Hz", **_POS, read_only=True),
+        Param("ground_truth_publish_rate", 50.0, "real time: rate of ~/ground_truth, every "
+              "round(fs/rate)-th sample (the analysis then takes the error of the measured "
+              "position, published at every sample); >= fs: every sample. Lockstep always "
+              "publishes every sample", "Hz", **_POS, read_only=True),
     ] + realtime_params(),
     stage_from,
     "The simulated piezo stage of eq. 2 with amplifier, hysteresis and strain-gauge sensor.",
