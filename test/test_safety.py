@@ -1253,7 +1253,8 @@ def test_fuzzed_run_time_parameters_of_the_plant(node_procs, ros_probe):
     from std_srvs.srv import Trigger
     plant = plant_realtime(node_procs)      # real time at 250 Hz: its timer keeps running
     diag = Diagnostics(ros_probe)
-    start = dict(load_schema_values(PLANT_SCHEMA, CONFIG), fs=250.0, diagnostics_period=0.05)
+    start = dict(load_schema_values(PLANT_SCHEMA, CONFIG), fs=250.0, diagnostics_period=0.05,
+                 ground_truth_publish_rate=250.0)
     state = fuzz_parameters(ros_probe, PLANT, PLANT_SCHEMA, start)
     assert state["accepted"] > 0 and state["refused"] > 0
     _assert_survived(plant, diag, PLANT)
