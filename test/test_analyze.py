@@ -67,10 +67,11 @@ def _trajectory(t_ns, points):
 
 def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=True, state=True,
               ground_truth=True, state_names=RobustAdaptiveController.TERM_NAMES,
-              truth_every=1, state_every=1):
+              truth_every=1, state_every=1, truth_lost=()):
     """A bag with the graph's topics. ``samples``: dicts with t_ns, x_m, x, x_dot, x_d, v_d, a_d,
     v_in and (for state) terms (a sequence in ``state_names`` order). ``truth_every`` /
-    ``state_every``: ground truth / state only at every n-th sample (real time's thinning)."""
+    ``state_every``: ground truth / state only at every n-th sample (real time's thinning);
+    ``truth_lost``: indices of samples whose ground truth is lost (a recorder behind)."""
     topics = {}
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         def conn(name, msgtype):
@@ -93,7 +94,7 @@ def write_bag(path, samples, *, ns="", position=True, setpoint=True, voltage=Tru
         for n, s in enumerate(samples):
             t = s["t_ns"]
             put("setpoint", t, _setpoint(t, s["x_d"], s["v_d"], s["a_d"]))
-            if n % truth_every == 0:
+            if n % truth_every == 0 and n not in truth_lost:
                 put("piezo_plant/ground_truth", t,
                     _joint_state(t, ["x", "x_dot", "v_h"], [s["x"], s["x_dot"], 0.0]))
             put("position", t, _joint_state(t, ["x"], [s["x_m"]]))
@@ -224,14 +225,17 @@ def test_a_thinned_ground_truth_analyses_the_position_samples(tmp_path):
     assert doc["max_abs_error_steady_true_m"] is None and doc["x_source"] == "measured"
 
 
-def test_a_ground_truth_at_every_sample_is_analysed_as_in_lockstep(tmp_path):
-    # only the state thinned: the samples and the error stay the true position's
-    write_bag(tmp_path / "b", _thinned_samples(), state_every=5)
+@pytest.mark.parametrize("lost", [(), (3, 7)])
+def test_a_ground_truth_at_every_sample_is_analysed_as_in_lockstep(tmp_path, lost):
+    # only the state thinned, or a few truth messages lost (a real-time recorder behind): the
+    # samples and the error stay the true position's
+    write_bag(tmp_path / "b", _thinned_samples(), state_every=5, truth_lost=lost)
     data = analyze.load_bag(str(tmp_path / "b"))
     m = analyze.compute_metrics(data)
     assert data.x_source == "ground_truth" and "true_samples" not in m
-    np.testing.assert_allclose(data.error, [-0.05e-6 * n for n in range(10)], rtol=0,
-                               atol=1e-18)
+    kept = [n for n in range(10) if n not in lost]
+    assert data.t_ns.tolist() == [n * PERIOD_NS for n in kept]
+    np.testing.assert_allclose(data.error, [-0.05e-6 * n for n in kept], rtol=0, atol=1e-18)
 
 
 def test_the_replay_refuses_a_thinned_state_and_says_how_to_record_one(tmp_path, paper_run):

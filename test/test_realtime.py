@@ -290,3 +290,47 @@ def test_a_message_on_both_setpoint_readers_is_taken_once_and_a_repeated_one_twi
     late = message(900_000, 6e-6)
     both.second(late, 0, 0)
     assert both.second(late, 1, SAME_MESSAGE_NS) is False  # past the window: a new one
+
+
+# --- the runner's real-time result with a thinned ground truth ---------------------------------
+
+def _collector(truth_every):
+    """A runner's collector (its subscriptions aside) of 20 samples at rest at 1 um: measured
+    x = x_d + 0.1 n um, true x = x_d - 0.05 n um, ~/ground_truth at every ``truth_every``-th."""
+    from piezo_control.core.joint_trajectory import JointTrajectory, Point
+    from piezo_control.interfaces.messages import setpoints_of
+    from piezo_sim.graph.collector import Collector
+    period = 400_000
+    traj = JointTrajectory(0, [Point(0, 1e-6, 0.0, 0.0), Point(20 * period, 1e-6, 0.0, 0.0)])
+    c = Collector.__new__(Collector)
+    c.trajectories, c.restart_ns, c.state = [traj], 0, {}
+    c.setpoint = {k: (x, v, a) for k, x, v, a in setpoints_of(traj)}
+    c.position = {n * period: 1e-6 + 0.1e-6 * n for n in range(20)}
+    c.truth_names = ("x", "x_dot")
+    c.truth = [(n * period, [1e-6 - 0.05e-6 * n, 0.0]) for n in range(0, 20, truth_every)]
+    c.voltage = [10.0] * 20
+    return c
+
+
+def test_the_runners_real_time_result_takes_the_position_samples_of_a_thinned_truth():
+    import math
+
+    import numpy as np
+    from piezo_sim.core.loop import Config
+    from piezo_sim.graph.commands import Axis
+    from piezo_sim.graph.results import realtime_result
+    # the truth every 5th sample: 20 samples, the measured position's error; the true one's
+    # at samples 0, 5, 10, 15. Steady: the dwell's second half, samples 10-19.
+    r = realtime_result(_collector(5), Axis(), Config.from_values())
+    m = r.metrics
+    assert r.t_ns.tolist() == [n * 400_000 for n in range(20)]
+    assert m["x_source"] == "measured" and m["samples"] == 20
+    assert m["max_abs_error_steady_m"] == pytest.approx(1.9e-6, abs=1e-15)
+    assert m["true_samples"] == 4
+    assert m["max_abs_error_steady_true_m"] == pytest.approx(0.75e-6, abs=1e-15)
+    assert math.isnan(m["max_abs_error_motion_true_m"])    # no motion in this run
+    assert np.isfinite(r.x_true).tolist() == [n % 5 == 0 for n in range(20)]
+    # the truth at every sample: its samples and its error, as before
+    r = realtime_result(_collector(1), Axis(), Config.from_values())
+    assert r.metrics["x_source"] == "ground_truth" and "true_samples" not in r.metrics
+    assert r.metrics["max_abs_error_steady_m"] == pytest.approx(0.95e-6, abs=1e-15)

@@ -8,10 +8,10 @@ own rules (:mod:`piezo_control.interfaces.messages`): every setpoint point at
 ``header.stamp + time_from_start``, what the controller ignores is no sample here either. In
 lockstep a sample is a stamp with both a position and a setpoint; in real time each sample takes
 the latest setpoint extrapolated as the controller does. The samples are the ground truth's
-when it is at every position sample (lockstep; real time with ``ground_truth_publish_rate`` >=
-fs), and the error is then of the true position; when it is thinned (real time's default) the
-samples are the positions' and the error is of the measured position (``x_source``
-"measured"), ``x_true`` NaN where the truth is missing. Controller state terms are NaN at the
+unless it is thinned against the positions (:func:`truth_is_thinned`), and the error is then of
+the true position (lockstep; real time with ``ground_truth_publish_rate`` >= fs); when it is
+thinned (real time's default) the samples are the positions' and the error is of the measured
+position (``x_source`` "measured"), ``x_true`` NaN where the truth is missing. Controller state terms are NaN at the
 samples without a ``~/state``. The control input is the state's ``v_in`` at every sample, else
 the ``voltage`` topic (in order, or by reception time). A bag that cannot be analysed raises
 :class:`AnalysisError` with the one line to print.
@@ -238,10 +238,9 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
 def _assemble(path, topics, position, position_order, setpoint, trajectories, state,
               state_names, truth, voltage, duplicates, ignored) -> BagData:
     notes = []
-    # the ground truth is the sample source only when it is at every position sample: a
-    # thinned truth (ground_truth_publish_rate < fs) would analyse a subsample of the run
-    thinned = bool(truth) and bool(position) and not set(position) <= set(truth)
-    use_truth = bool(truth) and not thinned
+    # the ground truth is the sample source unless it is thinned (ground_truth_publish_rate <
+    # fs): then it would analyse a subsample of the run
+    use_truth = bool(truth) and not truth_is_thinned(truth, position)
     source = truth if use_truth else position
     x_source = "ground_truth" if use_truth else "measured"
     if not truth:
@@ -271,9 +270,9 @@ def _assemble(path, topics, position, position_order, setpoint, trajectories, st
         x_true, x_dot_true = tr[:, 0], tr[:, 1]
         x = x_measured
         notes.append(f"ground truth at {int(np.isfinite(x_true).sum())} of {len(stamps)} samples "
-                     "(thinned: ground_truth_publish_rate < fs, or messages lost): the samples "
-                     "are the position samples, the error is of the measured position; the "
-                     "true position's error at the samples that have it is *_true_m")
+                     "(thinned: ground_truth_publish_rate < fs): the samples are the position "
+                     "samples, the error is of the measured position; the true position's "
+                     "error at the samples that have it is *_true_m")
     else:
         x_true = x_dot_true = None
         x = x_measured
@@ -306,6 +305,20 @@ def _assemble(path, topics, position, position_order, setpoint, trajectories, st
     return BagData(path, topics, t_ns, t, sp[:, 0], sp[:, 1], sp[:, 2], x, x_source,
                    x_measured=x_measured, x_true=x_true, x_dot_true=x_dot_true,
                    voltage=v, voltage_source=v_source, terms=terms, notes=notes)
+
+
+def truth_is_thinned(truth_ns, position_ns) -> bool:
+    """Whether the ground truth's stamps are thinned against the positions': its median stamp
+    interval over 1.5 times theirs (every round(fs/rate)-th sample), not a few messages lost
+    (a real-time recorder behind drops some of each topic: that stays the truth's samples)."""
+    if len(position_ns) < 2:
+        return False
+    if len(truth_ns) < 2:
+        return True
+
+    def median_dt(stamps):
+        return float(np.median(np.diff(np.sort(np.fromiter(stamps, dtype=np.int64)))))
+    return median_dt(truth_ns) > 1.5 * median_dt(position_ns)
 
 
 def true_error_metrics(t, x_true, x_d, x_d_dot, x_d_ddot) -> dict:

@@ -6,10 +6,10 @@ trajectory's last points aside, which are for samples that never come), ``v_in``
 controller's stamped ``~/state`` and the ``voltage`` topic must say the same, the repeated
 answers to a resent sample 0 aside; else :class:`GraphError`. Real time
 (:func:`realtime_result`): the samples from the trajectory's origin on, each with the reference
-in force at its stamp; they are the ground truth's when it is at every position sample, else
-(``~/ground_truth`` thinned, real time's default) the positions': ``metrics`` is then of the
-measured position (``x_source``), with the true position's error at the samples that have it
-(``*_true_m``) and ``x_true`` NaN elsewhere.
+in force at its stamp; they are the ground truth's unless it is thinned against the positions
+(``ground_truth_publish_rate`` < fs, real time's default), else the positions': ``metrics`` is
+then of the measured position (``x_source``), with the true position's error at the samples
+that have it (``*_true_m``) and ``x_true`` NaN elsewhere.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def lockstep_result(c: Collector, axis: Axis, cfg: Config, steps: int) -> AxisRe
 
 
 def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
-    from piezo_control.analysis.bag import true_error_metrics
+    from piezo_control.analysis.bag import true_error_metrics, truth_is_thinned
     from piezo_control.core.joint_trajectory import reference_of_trajectories
     if not (c.truth or c.position) or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
@@ -98,10 +98,10 @@ def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
     ref = reference_of_trajectories(c.trajectories)
     pos = c.position
     truth = dict(c.truth)
-    # the samples are the ground truth's when it is at every position sample, else (a thinned
-    # ~/ground_truth, ground_truth_publish_rate < fs) the positions': the error is then of the
-    # measured position, the true one's beside it at the samples that have it
-    use_truth = bool(truth) and set(pos) <= set(truth)
+    # the samples are the ground truth's unless it is thinned (ground_truth_publish_rate < fs),
+    # else the positions': the error is then of the measured position, the true one's beside
+    # it at the samples that have it
+    use_truth = bool(truth) and not truth_is_thinned(truth, pos)
     names = c.truth_names
     ix, ixd = (names.index("x"), names.index("x_dot")) if names else (0, 0)
     nan_row = [math.nan] * (max(ix, ixd) + 1)
