@@ -36,7 +36,8 @@ def test_the_controller_takes_every_point_of_a_setpoint_message(node_procs, ros_
     """One message with the points of samples 2500..2599 (1, 2, 3, ... um at rest): each
     sample's ~/state shows its own point's x_d (real time: the newest point at or before the
     sample, here the one at its stamp)."""
-    controller(node_procs, sim=sim)
+    # real time: ~/state at every sample (its default is 50 Hz)
+    controller(node_procs, *(() if sim else ("state_publish_rate:=2500.0",)), sim=sim)
     loop = FakeLoop(ros_probe, sim=sim)
     loop.connect()
     xs = [(i + 1) * 1e-6 for i in range(100)]
