@@ -155,11 +155,11 @@ def main(argv=None) -> int:
     print(f"position from {data.x_source}, control input from {data.voltage_source or 'nothing'}"
           f", {len(data.t)} samples, namespace {data.topics.namespace}")
     if "true_samples" in metrics:
-        um = {k: metrics[k] * 1e6 for k in ("max_abs_error_motion_true_m",
-                                            "max_abs_error_steady_true_m")}
+        um = {k: "n/a" if math.isnan(metrics[k]) else f"{metrics[k] * 1e6:.4f} um"
+              for k in ("max_abs_error_motion_true_m", "max_abs_error_steady_true_m")}
         print(f"true position at {metrics['true_samples']} of them: max |error| "
-              f"{um['max_abs_error_motion_true_m']:.4f} um during motion, "
-              f"{um['max_abs_error_steady_true_m']:.4f} um at steady state")
+              f"{um['max_abs_error_motion_true_m']} during motion, "
+              f"{um['max_abs_error_steady_true_m']} at steady state")
     for note in data.notes:
         print(f"note: {note}")
     print(f"output: {os.path.abspath(out)}")
