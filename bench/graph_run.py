@@ -61,8 +61,6 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     extra = {short: (dict(lockstep_params(steps, sent_ahead=sent_ahead)[name]) if lock else {})
              for short, name in NODE_NAMES.items()}   # exactly as piezo_sim.graph.runner runs it
     extra["trajectory"]["cycles"] = 1000
-    if not lock:   # the latency below is ~/state's: at every sample (real time thins it)
-        extra["controller"]["state_publish_rate"] = 2500.0
     if lock:   # reports often: a short run that goes fast still spans several to time
         extra["plant"]["diagnostics_period"] = 0.25 if steps >= 20000 else 0.05
     extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph.runner
