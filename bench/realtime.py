@@ -11,8 +11,9 @@ during motion and at rest, and the CPU per sample of every node process (utime +
 all its threads from ``/proc/<pid>/stat`` over the run after start-up, divided by the samples
 the plant published in that time). The error is the analysis's: of the measured position at
 every sample when ``~/ground_truth`` is thinned (``ground_truth_publish_rate`` < fs, the
-default), the true position's at the samples that have it beside (``true_um``). Three ways: as is, beside one busy process
-(``python -c 'while True: pass'``, bounded by the run), and composed. Also the error against
+default), the true position's at the samples that have it beside (``true_um``). Three ways:
+as is, beside one busy process (``python -c 'while True: pass'``, bounded by the run), and
+composed. Also the error against
 a fixed command delay of 0..2 samples, in process (``command_delay_samples``), as a PNG.
 Writes ``bench/results/realtime.json`` and ``bench/results/realtime.md`` (a BENCHMARKS.md
 section).

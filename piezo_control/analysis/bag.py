@@ -11,10 +11,10 @@ the latest setpoint extrapolated as the controller does. The samples are the gro
 unless it is thinned against the positions (:func:`truth_is_thinned`), and the error is then of
 the true position (lockstep; real time with ``ground_truth_publish_rate`` >= fs); when it is
 thinned (real time's default) the samples are the positions' and the error is of the measured
-position (``x_source`` "measured"), ``x_true`` NaN where the truth is missing. Controller state terms are NaN at the
-samples without a ``~/state``. The control input is the state's ``v_in`` at every sample, else
-the ``voltage`` topic (in order, or by reception time). A bag that cannot be analysed raises
-:class:`AnalysisError` with the one line to print.
+position (``x_source`` "measured"), ``x_true`` NaN where the truth is missing. Controller
+state terms are NaN at the samples without a ``~/state``. The control input is the state's
+``v_in`` at every sample, else the ``voltage`` topic (in order, or by reception time). A bag
+that cannot be analysed raises :class:`AnalysisError` with the one line to print.
 """
 
 from __future__ import annotations
