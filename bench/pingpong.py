@@ -87,10 +87,10 @@ class _PingDriver:
     def on_pong(self, _msg):
         self.k += 1
         if self.k == self.warmup:
-            self.t0 = time.perf_counter()
+            self.t0, self.cpu0 = time.perf_counter(), time.process_time()
         if self.k >= self.n + self.warmup:
             if self.t_end is None:
-                self.t_end = time.perf_counter()
+                self.t_end, self.cpu1 = time.perf_counter(), time.process_time()
                 self.done.set_result(True)
             return
         self.send()
@@ -99,8 +99,10 @@ class _PingDriver:
         res = dict({"round_trips": self.n, "ok": self.t_end is not None}, **extra)
         if res["ok"]:
             dt = self.t_end - self.t0
+            # CPU of the whole process (every thread, the middleware's too) per round trip
             res.update({"seconds": dt, "round_trips_per_s": self.n / dt,
-                        "us_per_round_trip": 1e6 * dt / self.n})
+                        "us_per_round_trip": 1e6 * dt / self.n,
+                        "drive_cpu_us_per_round_trip": 1e6 * (self.cpu1 - self.cpu0) / self.n})
         return res
 
 
@@ -180,6 +182,18 @@ def pingpong_one_process(n: int, tmp: str, domain: int) -> dict:
         return dict(json.load(fh), domain=domain)
 
 
+def _settled_cpu(pid: int, timeout: float = 60.0) -> float | None:
+    """The CPU seconds of process ``pid`` once it idles (less than 5 ms in 0.2 s)."""
+    last, end = cpu_seconds(pid), time.monotonic() + timeout
+    while last is not None and time.monotonic() < end:
+        time.sleep(0.2)
+        now = cpu_seconds(pid)
+        if now is None or now - last < 0.005:
+            return now
+        last = now
+    return last
+
+
 def pingpong(n: int, tmp: str, domain: int, executor: str = "single") -> dict:
     """Round trips per second between two processes (see the module docstring)."""
     env = ros_env(domain)
@@ -188,7 +202,7 @@ def pingpong(n: int, tmp: str, domain: int, executor: str = "single") -> dict:
                              executor], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.perf_counter()
-    c0 = cpu_seconds(echo.pid)
+    c0 = _settled_cpu(echo.pid)    # after its start-up: from here it only answers pings
     try:
         drive = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-drive", "--n", str(n),
                                 "--out", out, "--executor", executor], cwd=REPO, env=env,
@@ -206,6 +220,9 @@ def pingpong(n: int, tmp: str, domain: int, executor: str = "single") -> dict:
     res["domain"] = domain
     if c0 is not None and c1 is not None:
         res["echo_cpu_share"] = (c1 - c0) / wall
+        # the echo idles before and after (its threads wake rarely): its CPU is that of the
+        # warm-up and the timed round trips, one take and one publish each
+        res["echo_cpu_us_per_round_trip"] = 1e6 * (c1 - c0) / (n + 200)
     return res
 
 

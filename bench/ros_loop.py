@@ -402,7 +402,22 @@ def main(argv=None) -> int:
     q = sub.add_parser("pingpong-inprocess")
     q.add_argument("--n", type=int, default=10000)
     q.add_argument("--out", required=True)
+    c = sub.add_parser("pingpong", help="a ping-pong between two processes: round trips/s and "
+                       "the CPU of each side per round trip (the floor of a loop node's budget)")
+    c.add_argument("--n", type=int, default=5000)
+    c.add_argument("--executor", default="events", choices=("single", "events"))
+    c.add_argument("--domain", type=int, default=DOMAIN_BASE)
+    c.add_argument("--runs", type=int, default=3)
     args = ap.parse_args(argv)
+    if args.cmd == "pingpong":
+        import tempfile
+        keys = ("round_trips_per_s", "drive_cpu_us_per_round_trip", "echo_cpu_us_per_round_trip")
+        with tempfile.TemporaryDirectory(prefix="bench_pp_") as tmp:
+            for i in range(args.runs):
+                r = pingpong(args.n, tmp, args.domain, executor=args.executor)
+                print(json.dumps({k: round(r[k], 1) for k in keys if k in r} if r.get("ok")
+                                 else r) + f"  load {os.getloadavg()[0]:.1f}", flush=True)
+        return 0
     if args.cmd == "pingpong-inprocess":
         return pingpong_inprocess(args.n, args.out)
     if args.cmd == "null-subscribers":
