@@ -95,9 +95,11 @@ def test_the_simulated_stage_is_identified(simulated):
     assert abs(loop_area(r.model, 0, 100) / loop_area(true, 0, 100) - 1) < 0.10
     assert r.low["k"] < p.k < r.high["k"]
     assert r.low["m"] < p.m < r.high["m"]
-    # the mass is reported as not determined exactly when its interval is too wide; the chirp
-    # up to fs/2 for 1.5 s bounds it within about -25 % .. +40 % on this stage
-    assert r.determined["m"] == (not any(n.startswith("m is not determined") for n in r.notes))
+    assert r.method["m"] == r.method["b"] == r.method["k"] == "profile"
+    assert r.method["a"] == "jacobian"
+    # the mass is reported as not determined exactly when its interval is too wide or open
+    assert r.determined["m"] == (not any(n.startswith("m is not") for n in r.notes))
+    assert r.open_low["m"] == any(n.startswith("m is not bounded below") for n in r.notes)
     assert r.high["m"] / r.low["m"] < 2.5
 
 
@@ -109,3 +111,39 @@ def test_no_parameters_from_gains_that_break_the_proof(simulated):
     ok = replace(Gains(), m_eq=0.5 * r.low["m"], k_p=6.6e6, k_v=156.0, alpha=0.001)
     text = yaml_text(r, ok, "sim")
     assert "k_hat:" in text and ("NOT DETERMINED" in text) == (not r.determined["m"])
+
+
+def test_the_profile_interval_of_a_linear_fit_is_the_closed_form_one():
+    # y = A theta + noise: the profile of theta_1 crosses chi2_1(95 %) = 3.8415 noise variances
+    # exactly at theta_hat_1 +- 1.96 sqrt(s2 [(A^T A)^-1]_11)
+    from piezo_control.identification.profile import Q95, profile_bound
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(200, 3))
+    y = A @ np.array([1.0, -2.0, 0.5]) + rng.normal(0.0, 0.1, 200)
+    p_hat, *_ = np.linalg.lstsq(A, y, rcond=None)
+    s2 = float(np.sum((A @ p_hat - y) ** 2)) / 197
+    half = 1.959964 * math.sqrt(s2 * np.linalg.inv(A.T @ A)[1, 1])
+    assert Q95 == pytest.approx(1.959964, abs=1e-6)
+    for d in (1, -1):
+        b = profile_bound(lambda p: A @ p - y, p_hat, 1, s2, d, p_hat[1] + 10.0 * d,
+                          step0=0.3 * half, tol=1e-9)
+        assert not b.open and b.value == pytest.approx(p_hat[1] + d * half, rel=1e-6)
+
+
+def test_a_parameter_the_data_cannot_bound_is_reported_open_on_that_side():
+    # n samples of p0 and n of p0 (1 - exp(-p1)), noiseless at p0 = 1, p1 = 20: above 20 the
+    # second group cannot change, so p1 is open above; below, with p0 refitted, the cost is
+    # n (1 - g)^2 / (1 + g^2), g = 1 - exp(-p1), which reaches 3.8415 s2 at
+    # g = (1 - sqrt(1 - (1 - c)^2)) / (1 - c), c = 3.8415 s2 / n
+    from piezo_control.identification.profile import CHI2_95_1DOF, profile_bound
+    n, s2, g_true = 50, 1e-4, 1.0 - math.exp(-20.0)
+
+    def resid(p):
+        return np.concatenate([np.full(n, p[0] - 1.0),
+                               np.full(n, p[0] * (1.0 - math.exp(-p[1])) - g_true)])
+    up = profile_bound(resid, [1.0, 20.0], 1, s2, 1, 39.5, step0=1.0)
+    assert up.open and up.value == 39.5 and up.q_last < 1e-3
+    c = CHI2_95_1DOF * s2 / n
+    g = (1.0 - math.sqrt(1.0 - (1.0 - c) ** 2)) / (1.0 - c)
+    down = profile_bound(resid, [1.0, 20.0], 1, s2, -1, 0.5, step0=1.0, tol=1e-6)
+    assert not down.open and down.value == pytest.approx(-math.log(1.0 - g), rel=1e-4)

@@ -6,12 +6,21 @@ a known state ``H(u; beta)``, so a discrete-time linear prediction model
 and the best ``beta`` gives a start for ``k, a, v_dc`` and the slow pole (hence ``b``); (2)
 ``scipy.optimize.least_squares`` refines ``m, b, k, a, beta, gamma, v_dc`` on the simulated
 output (:func:`piezo_control.identification.model.simulate`) in the coordinates ``log m,
-log b, log k, a, log beta, gamma/beta, v_dc``. Confidence intervals (95 %) come from the
-Jacobian, with the residual variance inflated by the residuals' correlation (coloured
-disturbances make ``N`` samples worth fewer). A parameter is *not determined* when its interval
-is wider than +-50 % (``a``, ``gamma``: wider than 0.5 in absolute value) or it ends at a bound;
-the mass is the usual case, since at 2.5 kHz the fast pole of a stiff, well-damped stage lies
-far beyond the sampling. Bad data raise :class:`IdentificationError` naming what is missing.
+log b, log k, a, log beta, gamma/beta, v_dc``. Confidence intervals (95 %): for ``m``, ``b`` and
+``k`` the profile likelihood (:func:`piezo_control.identification.profile.profile_bound`: the
+parameter fixed, the others refitted, to ``chi2_1 = 3.84`` noise variances above the minimum),
+for the others the Jacobian's; the noise variance is the residuals' inflated by their
+correlation (coloured disturbances make ``N`` samples worth fewer). Each profile runs within a
+physical range (b, k: a factor 10 either way; m: up to 30 times the fit's value, and down to
+the *mass floor* :func:`mass_floor`, the mass whose fast pole ``b/m`` is 10 times the sampling
+rate, ``2 pi 10 fs``: a lighter stage's fast pole would lag the response by less than 1/60 of a
+sample, which the sampled response does not show). A side where the profile stays under the
+threshold is *open*: the data do not bound the parameter there, the interval ends at the range's
+limit and the notes say so (for m below: the floor is then a stated assumption, not a
+measurement). A parameter is *not determined* when its interval is open, or wider than +-50 %
+(``a``, ``gamma``: wider than 0.5 in absolute value), or it ends at a bound; the mass is the
+usual case, since at 2.5 kHz the fast pole of a stiff, well-damped stage lies far beyond the
+sampling. Bad data raise :class:`IdentificationError` naming what is missing.
 """
 
 from __future__ import annotations
@@ -23,10 +32,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from piezo_control.identification.model import NAMES, Model, simulate
+from piezo_control.identification.profile import profile_bound
 
 MIN_SAMPLES = 500
 MAX_NOISE_SHARE = 0.05      # residual RMS over the response's range, at most
 REL_UNDETERMINED = 0.5
+FLOOR_POLE_FS = 10.0        # the mass floor's fast pole, in sampling rates (times 2 pi)
+PROFILED = {0: ("m", 30.0), 1: ("b", 10.0), 2: ("k", 10.0)}   # index: name, range factor
 
 
 class IdentificationError(ValueError):
@@ -49,6 +61,9 @@ class FitResult:
     tau: float
     x_fit: np.ndarray
     notes: list = field(default_factory=list)
+    open_low: dict = field(default_factory=dict)
+    open_high: dict = field(default_factory=dict)
+    method: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         out = {"samples": self.samples, "fs": self.fs, "amplifier_tau_s": self.tau,
@@ -57,7 +72,10 @@ class FitResult:
                "parameters": {}}
         for n in NAMES:
             out["parameters"][n] = {"value": getattr(self.model, n), "low": self.low[n],
-                                    "high": self.high[n], "determined": self.determined[n]}
+                                    "high": self.high[n], "determined": self.determined[n],
+                                    "open_low": self.open_low.get(n, False),
+                                    "open_high": self.open_high.get(n, False),
+                                    "interval": self.method.get(n, "jacobian")}
         return out
 
 
@@ -135,6 +153,11 @@ def _from_p(p) -> Model:
                  float(p[5]) * beta, float(p[6]))
 
 
+def mass_floor(b: float, fs: float) -> float:
+    """The lightest mass the profile of m explores: fast pole ``b/m = 2 pi FLOOR_POLE_FS fs``."""
+    return b / (2.0 * math.pi * FLOOR_POLE_FS * fs)
+
+
 def _inflation(r: np.ndarray) -> float:
     """``1 + 2 sum rho_j`` over the lags before the autocorrelation first falls below 0.05."""
     r = r - r.mean()
@@ -153,11 +176,13 @@ def _inflation(r: np.ndarray) -> float:
 
 
 def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
-        max_nfev: int = 200) -> FitResult:
+        max_nfev: int = 200, profile: bool = True) -> FitResult:
     """Identify eq. (2) + Bouc-Wen from commands ``v`` (held per sample) and positions ``x``.
 
     ``tau``: the amplifier's known time constant (0 = ideal). ``valid``: optional boolean mask of
     samples to fit (e.g. readings not clipped by the sensor). The stage must start at rest.
+    ``profile=False``: Jacobian intervals for every parameter (quicker; for checks of the
+    estimate only).
     """
     t, v, x, T = _check_data(t, v, x)
     mask = np.ones(len(t), bool) if valid is None else np.asarray(valid, bool)
@@ -202,12 +227,29 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     half = 1.96 * sd
     p = res.x
-    low, high, det = {}, {}, {}
+    ssr = float(np.sum(res.fun ** 2))
+    floor = mass_floor(mdl.b, 1.0 / T)
+    low, high, det, open_lo, open_hi, method = {}, {}, {}, {}, {}, {}
     at_bound = (np.abs(p - lo) < 1e-6) | (np.abs(p - hi) < 1e-6)
     logs = {0: "m", 1: "b", 2: "k", 4: "beta"}
+    better = []
     for i, n in enumerate(NAMES):
         val = getattr(mdl, n)
-        if i in logs:
+        if profile and i in PROFILED:
+            factor = PROFILED[i][1]
+            lim_lo = min(math.log(floor) if n == "m" else p[i] - math.log(factor), p[i])
+            sides = [profile_bound(resid, p, i, s2, d, lim, step0=max(half[i], 0.01), lo=lo,
+                                   hi=hi, ssr_hat=ssr, tol=max(0.02 * half[i], 1e-4))
+                     for d, lim in ((-1, lim_lo), (1, p[i] + math.log(factor)))]
+            low[n], high[n] = math.exp(sides[0].value), math.exp(sides[1].value)
+            open_lo[n], open_hi[n] = sides[0].open, sides[1].open
+            method[n] = "profile"
+            if any(side.better for side in sides):
+                better.append(n)
+            w = max(sides[1].value - p[i], p[i] - sides[0].value)
+            det[n] = bool(not (open_lo[n] or open_hi[n] or at_bound[i])
+                          and w < math.log1p(REL_UNDETERMINED))
+        elif i in logs:
             low[n], high[n] = val * math.exp(-half[i]), val * math.exp(half[i])
             det[n] = bool(half[i] < math.log1p(REL_UNDETERMINED) and not at_bound[i])
         elif n == "gamma":
@@ -217,17 +259,35 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
             low[n], high[n] = val - half[i], val + half[i]
             det[n] = bool(half[i] < (REL_UNDETERMINED if n == "a" else
                                      REL_UNDETERMINED * max(abs(val), 1.0)) and not at_bound[i])
+        method.setdefault(n, "jacobian")
+    notes = _notes(low, high, det, open_lo, open_hi, floor)
+    if better:
+        notes.append(f"the profile of {', '.join(better)} found a lower cost than the fit: the "
+                     "fit stopped short of its minimum, the intervals are approximate")
+    return FitResult(mdl, low, high, det, rms, share, infl, len(t), 1.0 / T, tau,
+                     simulate(mdl, v, T, x0, tau), notes, open_lo, open_hi, method)
+
+
+def _notes(low, high, det, open_lo, open_hi, floor) -> list:
+    """What the data did not determine, in words (the fit's ``notes``)."""
     notes = []
     for n in NAMES:
-        if not det[n]:
+        if open_lo.get(n):
+            notes.append(f"{n} is not bounded below by this data: the profile stays inside the "
+                         f"95 % threshold down to {low[n]:.4g}" + (
+                             " (the mass floor: fast pole at 10 x 2 pi fs); the tuning takes "
+                             f"m >= {low[n]:.4g} as a stated assumption, not a measurement"
+                             if n == "m" else ""))
+        if open_hi.get(n):
+            notes.append(f"{n} is not bounded above by this data: the profile stays inside the "
+                         f"95 % threshold up to {high[n]:.4g}, the end of its range")
+        if not det[n] and not (open_lo.get(n) or open_hi.get(n)):
             notes.append(f"{n} is not determined by this data: 95 % interval "
                          f"{low[n]:.4g} .. {high[n]:.4g}")
     if not det["m"]:
         notes.append("the mass only sets the fast pole, which at this sample rate barely shows "
                      "in the response: use the interval, not the value")
-    return FitResult(mdl, low, high, det, rms, share, infl, len(t), 1.0 / T, tau,
-                     simulate(mdl, v, T, x0, tau), notes)
-
+    return notes
 
 __all__ = ["FitResult", "IdentificationError", "MAX_NOISE_SHARE", "MIN_SAMPLES", "fit",
-           "hysteresis_state", "initial"]
+           "hysteresis_state", "initial", "mass_floor"]

@@ -162,8 +162,12 @@ BUDGET = {"n_random": 30, "n_starts": 1, "factors": (4.0, 2.0, 1.41, 1.19), "max
 
 def uncertainty(fit) -> tuple:
     """``(box, rel)`` of an identification: the 95 % intervals of m, b, k (where the proof's
-    conditions must hold) and their relative half-widths (which widen the margin box)."""
-    box = {n: (fit.low[n], fit.high[n]) for n in ("m", "b", "k")}
+    conditions must hold) and their relative upper half-widths (which widen the margin box).
+    A side the data leave open (``fit.open_low``/``open_high``): below, the interval's end is
+    the fit's stated floor and is used as such; above, the box is unbounded (``inf``), which
+    :class:`Tuner` refuses."""
+    box = {n: (fit.low[n], math.inf if fit.open_high.get(n) else fit.high[n])
+           for n in ("m", "b", "k")}
     rel = {n: fit.high[n] / getattr(fit.model, n) - 1 for n in ("m", "b", "k")}
     return box, rel
 
