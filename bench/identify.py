@@ -2,7 +2,8 @@
 distribution, each identified from its own excitation (in process), then gains tuned on the
 identified model against gains tuned on the true model, both run on the true stage.
 
-    python -m bench.identify [--n 20] [--seed 6] [--n-random 30] [--json PATH] [--md PATH]
+    python -m bench.identify [--n 20] [--seed 6] [--n-random 30] [--n-starts N] [--jobs 2] [--only 4,18]
+                             [--json PATH] [--md PATH]
 
 The load step of the sweep's stages is held off during the identification (a load that changes
 mid-run is not part of eq. (2)) and applied in the closed-loop runs. Both tunings use the same
@@ -17,6 +18,8 @@ import json
 import math
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import replace
 
 import numpy as np
@@ -58,6 +61,8 @@ def one(i, p, args, v):
     true = Model(p.m, p.b, p.k, p.bw_a, p.bw_beta, p.bw_gamma, p.v_dc + p.f_e)
     row.update({"k_err": mdl.k / p.k - 1, "b_err": mdl.b / p.b - 1, "m_err": mdl.m / p.m - 1,
                 "m_low": r.low["m"], "m_high": r.high["m"], "m_determined": r.determined["m"],
+                "m_open_low": r.open_low.get("m", False),
+                "m_open_high": r.open_high.get("m", False),
                 "k_ci_rel": r.high["k"] / mdl.k - 1, "b_ci_rel": r.high["b"] / mdl.b - 1,
                 "area_err_0_100": loop_area(mdl, 0, 100) / loop_area(true, 0, 100) - 1,
                 "area_err_excitation": (loop_area(mdl, args.v_lo, args.v_hi)
@@ -65,7 +70,7 @@ def one(i, p, args, v):
                 "rms_residual_m": r.rms_residual_m,
                 "undetermined": [n for n, d in r.determined.items() if not d]})
     box, rel = uncertainty(r)
-    budget = {**BUDGET, "n_random": args.n_random}
+    budget = {**BUDGET, "n_random": args.n_random, "n_starts": args.n_starts}
     out = {}
     for name, model, bx, rl in (("identified", mdl, box, rel),
                                 ("true", true, {n: (getattr(true, n),) * 2 for n in box},
@@ -88,6 +93,10 @@ def one(i, p, args, v):
     if out["identified"].get("ok") and out["true"].get("ok"):
         row["ratio"] = out["identified"]["error_motion_m"] / out["true"]["error_motion_m"]
     return row
+
+
+def _one(job):
+    return one(*job)
 
 
 def markdown(res) -> str:
@@ -137,7 +146,7 @@ def markdown(res) -> str:
                   + ", ".join(f"{r['ratio']:.2f}" for r in rows if "ratio" in r
                               and r["m_determined"]) + "."]
     lines += ["", f"Tuning budget, the same for both: {res['n_random']} random candidates "
-              f"around the bench's (32)/(34) set, {BUDGET['n_starts']} start, factors "
+              f"around the bench's (32)/(34) set, {res['n_starts']} start(s), factors "
               f"{BUDGET['factors']}, {BUDGET['max_sweeps']} sweeps (the bench's tune: 1500 "
               "over the whole box, 3 starts, 4 .. 1.09, 3 sweeps); "
               f"{np.mean([t['runs'] for t in tuned]):.0f} closed-loop runs and "
@@ -151,6 +160,9 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--seed", type=int, default=6)
     ap.add_argument("--n-random", type=int, default=30)
+    ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
+    ap.add_argument("--jobs", type=int, default=1, help="stages run in parallel processes")
+    ap.add_argument("--only", default="", help="comma-separated stage indices (a subset)")
     ap.add_argument("--v-lo", type=float, default=20.0)
     ap.add_argument("--v-hi", type=float, default=34.0)
     ap.add_argument("--json", default="bench/results/identify.json")
@@ -158,14 +170,19 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     v = design(Design(v_lo=args.v_lo, v_hi=args.v_hi), 2500.0, Limits())
     t0 = time.perf_counter()
+    only = {int(i) for i in args.only.split(",") if i.strip()}
+    todo = [(i, p) for i, p in enumerate(random_plants(args.n, args.seed))
+            if not only or i in only]
     rows = []
-    for i, p in enumerate(random_plants(args.n, args.seed)):
-        row = one(i, p, args, v)
-        rows.append(row)
-        print(json.dumps({k: row.get(k) for k in ("plant", "k_err", "b_err", "m_err",
-                                                   "area_err_0_100", "ratio", "error")}),
-              flush=True)
-        _save(args, v, rows, t0)
+    with ProcessPoolExecutor(args.jobs) if args.jobs > 1 else nullcontext() as pool:
+        done = (pool.map(_one, [(i, p, args, v) for i, p in todo]) if pool
+                else (one(i, p, args, v) for i, p in todo))
+        for row in done:     # in stage order; every stage is seeded, so jobs change nothing
+            rows.append(row)
+            print(json.dumps({k: row.get(k) for k in ("plant", "k_err", "b_err", "m_err",
+                                                       "area_err_0_100", "ratio", "error")}),
+                  flush=True)
+            _save(args, v, rows, t0)
     md = _save(args, v, rows, t0)
     print(md)
     return 0
@@ -174,6 +191,7 @@ def main(argv=None) -> int:
 def _save(args, v, rows, t0) -> str:
     """Write the JSON and the table of the stages done so far (a cut run keeps its results)."""
     res = {"machine": machine(), "n": len(rows), "seed": args.seed, "n_random": args.n_random,
+           "n_starts": args.n_starts, "only": args.only,
            "v_lo": args.v_lo, "v_hi": args.v_hi, "samples": len(v),
            "seconds": time.perf_counter() - t0, "rows": rows}
     with open(args.json, "w", encoding="utf-8") as fh:

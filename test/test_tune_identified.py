@@ -108,3 +108,20 @@ def test_the_search_finds_a_feasible_set(model, box, rel):
 def test_an_unbounded_mass_interval_is_refused_not_capped():
     with pytest.raises(ValueError, match="m .* not bounded"):
         Tuner(NOMINAL, {**BOX, "m": (0.05, math.inf)}, {}, fs=FS, tau=TAU, **TINY)
+
+
+def test_the_profile_interval_feeds_the_box_and_an_open_upper_end_is_refused():
+    from types import SimpleNamespace
+    from piezo_control.identification.tuning import uncertainty
+    low = {"m": 0.027, "b": 2900.0, "k": 1.99e6}     # m open below: the stated floor
+    high = {"m": 0.4, "b": 3100.0, "k": 2.01e6}
+    fit = SimpleNamespace(model=NOMINAL, low=low, high=high, open_low={"m": True},
+                          open_high={})
+    box, rel = uncertainty(fit)
+    assert box == {n: (low[n], high[n]) for n in ("m", "b", "k")}
+    assert rel["m"] == pytest.approx(0.4 / 0.105 - 1)
+    fit.open_high = {"m": True}
+    box, _ = uncertainty(fit)
+    assert box["m"] == (0.027, math.inf)
+    with pytest.raises(ValueError, match="m .* not bounded"):
+        Tuner(NOMINAL, box, rel, fs=FS, tau=TAU, **TINY)

@@ -3,7 +3,9 @@ a chirp, all inside ``[v_lo, v_hi]``, checked against the stage's safe range bef
 
 The loops of two amplitudes determine the Bouc-Wen ``a``, ``beta`` (and ``gamma``) and ``k``; the
 steps (each held long against the slow pole) give ``k``, ``b`` and ``v_dc``; the chirp (up to
-``chirp_f1_hz``) gives the dynamics. :func:`check` refuses a command sequence whose voltage leaves
+``chirp_f1_hz``) gives the dynamics: it sweeps the whole ``[v_lo, v_hi]`` by default, since the
+mass shows only at its top frequencies, where the displacement is small, and the intervals of m
+and b narrow in proportion to its amplitude. :func:`check` refuses a command sequence whose voltage leaves
 ``[v_min, v_max]`` or whose displacement, predicted from the conservative static gain bound
 ``x in [gain_min v - offset_max, gain_max v + offset_max]``, leaves ``[x_min, x_max]``: the
 prediction is the only knowledge of the stage there is before it has been identified.
@@ -59,6 +61,7 @@ class Design:
     chirp_f0_hz: float = 2.0
     chirp_f1_hz: float = 1250.0
     chirp_s: float = 1.5
+    chirp_share: float = 0.5      # the chirp's amplitude, as a share of v_hi - v_lo (<= 0.5)
 
 
 def predicted_range(v, limits: Limits) -> tuple:
@@ -114,7 +117,9 @@ def design(d: Design, fs: float, limits: Limits) -> np.ndarray:
     tc = np.arange(n(d.chirp_s)) / fs
     rate = (d.chirp_f1_hz - d.chirp_f0_hz) / d.chirp_s
     phase = 2 * math.pi * (d.chirp_f0_hz * tc + 0.5 * rate * tc ** 2)
-    parts.append(mid + 0.25 * span * np.sin(phase))
+    if not 0.0 < d.chirp_share <= 0.5:
+        raise ExcitationError(f"chirp_share={d.chirp_share!r}: must be in (0, 0.5]")
+    parts.append(mid + d.chirp_share * span * np.sin(phase))
     parts += [np.full(n(0.02), mid), _ramp(mid, d.v_rest, n(0.1)), np.full(n(0.02), d.v_rest)]
     v = np.concatenate(parts)
     check(v, limits)

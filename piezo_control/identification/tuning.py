@@ -157,7 +157,7 @@ SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound
 SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 
 # the budget of ``identify`` and ``bench.identify`` (both tunings of the comparison use it)
-BUDGET = {"n_random": 30, "n_starts": 1, "factors": (4.0, 2.0, 1.41, 1.19), "max_sweeps": 2}
+BUDGET = {"n_random": 30, "n_starts": 2, "factors": (4.0, 2.0, 1.41, 1.19), "max_sweeps": 2}
 
 
 def uncertainty(fit) -> tuple:
