@@ -3,7 +3,7 @@ distribution, each identified from its own excitation (in process), then gains t
 identified model against gains tuned on the true model, both run on the true stage.
 
     python -m bench.identify [--n 20] [--seed 6] [--n-random 30] [--n-starts N] [--jobs 2] [--only 4,18]
-                             [--json PATH] [--md PATH]
+                             [--json PATH] [--md PATH] [--render JSON]
 
 The load step of the sweep's stages is held off during the identification (a load that changes
 mid-run is not part of eq. (2)) and applied in the closed-loop runs. Both tunings use the same
@@ -130,8 +130,12 @@ def markdown(res) -> str:
     beyond = [r["plant"] for r in rows if r.get("beyond_amplifier")]
     tuned = [t for r in rows for t in r.get("tuned", {}).values() if t.get("ok")]
     cpu = [t["cpu_s"] for r in rows for t in r.get("tuned", {}).values() if "cpu_s" in t]
+    ol = [r["plant"] for r in rows if r.get("m_open_low")]
+    oh = [r["plant"] for r in rows if r.get("m_open_high")]
     lines += ["", f"Fits that failed: {res['n'] - len(rows)}. m judged not determined "
-              f"(95 % interval wider than +-50 %) on {nd} of {len(rows)} stages. Tunings that "
+              f"(95 % profile interval open, or wider than +-50 %) on {nd} of {len(rows)} "
+              f"stages; open below (the data do not exclude the mass floor) on {len(ol)} "
+              f"{ol}, open above on {len(oh)}. Tunings that "
               f"found a feasible set: identified {len(rows) - len(failed('identified'))} of "
               f"{len(rows)}, true {len(rows) - len(failed('true'))} of {len(rows)}"
               + (f" (stages {beyond} need more than the amplifier's 120 V to hold the top of "
@@ -145,6 +149,15 @@ def markdown(res) -> str:
                   f"{len(srt)} within 1.2; on stages where m is determined: "
                   + ", ".join(f"{r['ratio']:.2f}" for r in rows if "ratio" in r
                               and r["m_determined"]) + "."]
+        worst = max((r for r in rows if "ratio" in r), key=lambda r: r["ratio"])
+        ti, tt = worst["tuned"]["identified"], worst["tuned"]["true"]
+        lines += ["", f"Worst: stage {worst['plant']}, {worst['ratio']:.2f}x (true m {worst['m']:.4g}"
+                  f", identified {worst['m'] * (1 + worst['m_err']):.4g}, 95 % interval "
+                  f"{worst['m_low']:.4g} .. {worst['m_high']:.4g}"
+                  + (" open below" if worst.get("m_open_low") else "") + "; objective on its "
+                  f"own model {ti['objective_m'] * 1e9:.0f} nm identified, "
+                  f"{tt['objective_m'] * 1e9:.0f} nm true; alpha {ti['x']['alpha']:.3g} "
+                  f"against {tt['x']['alpha']:.3g})."]
     lines += ["", f"Tuning budget, the same for both: {res['n_random']} random candidates "
               f"around the bench's (32)/(34) set, {res['n_starts']} start(s), factors "
               f"{BUDGET['factors']}, {BUDGET['max_sweeps']} sweeps (the bench's tune: 1500 "
@@ -167,7 +180,15 @@ def main(argv=None) -> int:
     ap.add_argument("--v-hi", type=float, default=34.0)
     ap.add_argument("--json", default="bench/results/identify.json")
     ap.add_argument("--md", default="bench/results/identify.md")
+    ap.add_argument("--render", default="", help="only re-write --md from this JSON")
     args = ap.parse_args(argv)
+    if args.render:
+        with open(args.render, encoding="utf-8") as fh:
+            md = markdown(json.load(fh))
+        with open(args.md, "w", encoding="utf-8") as fh:
+            fh.write(md)
+        print(md)
+        return 0
     v = design(Design(v_lo=args.v_lo, v_hi=args.v_hi), 2500.0, Limits())
     t0 = time.perf_counter()
     only = {int(i) for i in args.only.split(",") if i.strip()}
