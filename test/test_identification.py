@@ -111,6 +111,10 @@ def test_no_parameters_from_gains_that_break_the_proof(simulated):
     ok = replace(Gains(), m_eq=0.5 * r.low["m"], k_p=6.6e6, k_v=156.0, alpha=0.001)
     text = yaml_text(r, ok, "sim")
     assert "k_hat:" in text and ("NOT DETERMINED" in text) == (not r.determined["m"])
+    # an end the data leave open is marked as such in the file, not passed off as measured
+    opened = replace(r, determined={**r.determined, "m": False}, open_low={"m": True})
+    line = [ln for ln in yaml_text(opened, ok, "sim").splitlines() if ln.startswith("#   m ")]
+    assert len(line) == 1 and "NOT DETERMINED" in line[0] and "a stated floor" in line[0]
 
 
 def test_the_profile_interval_of_a_linear_fit_is_the_closed_form_one():
