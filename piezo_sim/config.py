@@ -17,10 +17,13 @@ import sys
 from piezo_control.core import law, pid
 from piezo_control.recording.schema import RECORDER
 from piezo_control.core.schemas import CONTROLLER, STATE_EXTRA_DOCS, TRAJECTORY
+from piezo_control.identification.schema import IDENTIFY
 from piezo_sim.core.schema import GROUND_TRUTH_DOCS, PLANT
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCHEMAS = (PLANT, TRAJECTORY, CONTROLLER, RECORDER)
+# nodes outside the closed loop: a README table, no section in the loop's paper.yaml
+OTHER_SCHEMAS = (IDENTIFY,)
 
 HEADER = """\
 # The paper's experiment (Section VI gains, Fig. 3 trajectory) on the default simulated stage.
@@ -50,7 +53,7 @@ def names_table(rows) -> str:
 def readme_tables(text: str) -> str:
     """README text with every ``<!-- params:NODE -->...<!-- /params -->`` and
     ``<!-- names:VECTOR -->...<!-- /names -->`` block regenerated."""
-    for s in SCHEMAS:
+    for s in SCHEMAS + OTHER_SCHEMAS:
         pattern = re.compile(rf"(<!-- params:{s.node_name} -->\n).*?(<!-- /params -->)", re.S)
         text = pattern.sub(lambda m: m.group(1) + s.markdown_table() + m.group(2), text)
     for key, rows in NAMED_VECTORS.items():

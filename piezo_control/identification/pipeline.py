@@ -24,7 +24,8 @@ PROG = "identify"
 
 
 def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
-             source: str = "the stage", n_random: int = 30, log=None) -> dict:
+             source: str = "the stage", n_random: int = BUDGET["n_random"],
+             n_starts: int = BUDGET["n_starts"], log=None) -> dict:
     """Fit, tune and write; returns ``{"fit", "tuning", "params_file", "figures"}``."""
     say = log or (lambda s: None)
     r = fit(t, v, x, tau=tau)
@@ -33,7 +34,7 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
     box, rel = uncertainty(r)
     try:
         res = Tuner(r.model, box, rel, fs=r.fs, tau=tau,
-                    **{**BUDGET, "n_random": n_random}).search()
+                    **{**BUDGET, "n_random": n_random, "n_starts": n_starts}).search()
     except ValueError as exc:
         raise IdentificationError(f"no gains: {exc}") from None
     if not res.get("ok"):
@@ -60,14 +61,15 @@ def cli(argv=None) -> int:
                     help="the amplifier's bandwidth (0: ideal)")
     ap.add_argument("--joint", default=None)
     ap.add_argument("--source", default=None)
-    ap.add_argument("--n-random", type=int, default=30)
+    ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
+    ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
     a = ap.parse_args(argv)
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
     try:
         t, v, x = load_response(a.bag, a.joint)
         out = identify(t, v, x, tau=tau, params_file=a.params_file, figures=a.figures,
-                       source=a.source or a.bag, n_random=a.n_random,
+                       source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
                        log=lambda s: print(f"{PROG}: {s}", file=sys.stderr))
     except IdentificationError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)

@@ -33,6 +33,7 @@ class IdentifyConfig:
     figures: str
     source: str
     n_random: int
+    n_starts: int
     start_timeout: float
     sample_timeout: float
 
@@ -53,7 +54,8 @@ def _build(values: Mapping[str, Any]) -> IdentifyConfig:
     tau = 0.0 if bw == 0.0 else 1.0 / (2.0 * math.pi * bw)
     return IdentifyConfig(values["joint_name"], values["fs"], limits, d, v, tau,
                           values["output"], values["params_file"], values["figures"],
-                          values["source"], values["n_random"], values["start_timeout"],
+                          values["source"], values["n_random"], values["n_starts"],
+                          values["start_timeout"],
                           values["sample_timeout"])
 
 
@@ -104,6 +106,8 @@ IDENTIFY = Schema(NODE_NAME, [
     Param("n_random", 30, "random candidates of the gain search, drawn around the bench's "
           "(32)/(34) set (the bench's tune: 1500 over its whole box)",
           low=0, high=100000, read_only=True),
+    Param("n_starts", 2, "best candidates the coordinate search of the gains starts from (more: "
+          "a better optimum, at the CPU of a search each)", low=1, high=100, read_only=True),
     Param("start_timeout", 30.0, "the longest wait for the stage's first position sample",
           unit="s", low=0.1, high=3600.0, read_only=True),
     Param("sample_timeout", 5.0, "the longest gap between position samples during the run",

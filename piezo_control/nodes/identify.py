@@ -173,7 +173,8 @@ def run(args=None) -> int:
     t = [(k - node.t[0]) * 1e-9 for k in node.t]
     try:
         identify(t, node.sent, node.x, tau=c.tau, params_file=c.params_file,
-                 figures=c.figures, source=c.source, n_random=c.n_random, log=_say)
+                 figures=c.figures, source=c.source, n_random=c.n_random,
+                 n_starts=c.n_starts, log=_say)
     except IdentificationError as exc:
         _say(str(exc))
         return 2
