@@ -195,15 +195,18 @@ class Probe:
     def __init__(self, domain: int, name: str = "test_probe"):
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
+
+        from piezo_control.ros.process import make_executor
 
         self.rclpy = rclpy
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain,
                    signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        # the nodes' executor (EventsExecutor): a message taken costs a fifth of what the
+        # SingleThreadedExecutor's does, so a probe keeps up with a 2.5 kHz topic
+        self.executor = make_executor(context=self.context)
         self.executor.add_node(self.node)
 
     def spin_for(self, seconds: float) -> None:
