@@ -174,24 +174,27 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
             hog.kill()
             hog.wait()
     wall = time.monotonic() - t0
-    data = analyze.load_bag(os.path.join(record, "bag"))
-    m_union = analyze.compute_metrics(data)
-    # the error against the reference the controller ran: the setpoint messages applied in
-    # order (the runner restarts the trajectory, so the bag holds two of them with origins
-    # about a second apart; the analysis takes the union of their points, up to 30 um off)
-    # from the start of that trajectory on (before it the controller may not run yet)
-    from bench.replay import controller_reference
-    ref, start = controller_reference(os.path.join(record, "bag"), data.t_ns)
-    keep = data.t_ns >= (start or 0)
+    bag = os.path.join(record, "bag")
+    data = analyze.load_bag(bag)
+    m_all = analyze.compute_metrics(data)
+    # the analysis's error (its reference is the controller's: the setpoint messages applied
+    # in order) from the start of the trajectory the run followed: the runner restarts it, so
+    # the bag holds two with origins about a second apart, and before the last one's start
+    # the controller may not run yet
+    from bench.replay import setpoint_trajectories
+    trajs = setpoint_trajectories(bag)
+    keep = data.t_ns >= (trajs[-1].start_ns if trajs else 0)
 
     def kept(a):
         return None if a is None else a[keep]
-    m = analyze.compute_metrics(dataclasses.replace(
-        data, t_ns=data.t_ns[keep], t=data.t[keep], x=data.x[keep], x_d=ref[keep, 0],
-        x_d_dot=ref[keep, 1], x_d_ddot=ref[keep, 2], x_measured=kept(data.x_measured),
-        x_true=kept(data.x_true), x_dot_true=kept(data.x_dot_true), voltage=kept(data.voltage),
-        terms={k: v[keep] for k, v in data.terms.items()}))
-    measured = _measured_metrics(os.path.join(record, "bag"))
+    window = dataclasses.replace(
+        data, t_ns=data.t_ns[keep], t=data.t[keep], x=data.x[keep], x_d=data.x_d[keep],
+        x_d_dot=data.x_d_dot[keep], x_d_ddot=data.x_d_ddot[keep],
+        x_measured=kept(data.x_measured), x_true=kept(data.x_true),
+        x_dot_true=kept(data.x_dot_true), voltage=kept(data.voltage),
+        terms={k: v[keep] for k, v in data.terms.items()})
+    m = analyze.compute_metrics(window)
+    measured = m if m["x_source"] == "measured" else _measured_metrics(window)
     fs = 2500.0
     period = round(1e9 / fs)
     stamps = sorted(set(int(t) for t in data.t_ns))
@@ -227,22 +230,22 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
         "rms_error_motion_um": m["rms_error_motion_m"] * 1e6,
         "max_error_rest_um": m["max_abs_error_steady_m"] * 1e6,
         "rms_error_rest_um": m["rms_error_steady_m"] * 1e6,
-        "analysis_union_of_points_um": {
-            "max_motion": m_union["max_abs_error_motion_m"] * 1e6,
-            "rms_motion": m_union["rms_error_motion_m"] * 1e6,
-            "max_rest": m_union["max_abs_error_steady_m"] * 1e6,
-            "rms_rest": m_union["rms_error_steady_m"] * 1e6},
+        # the analysis over the whole bag, the first trajectory's samples too
+        "analysis_whole_bag_um": {
+            "max_motion": m_all["max_abs_error_motion_m"] * 1e6,
+            "rms_motion": m_all["rms_error_motion_m"] * 1e6,
+            "max_rest": m_all["max_abs_error_steady_m"] * 1e6,
+            "rms_rest": m_all["rms_error_steady_m"] * 1e6},
         # the true position's error at the samples that have it (thinned ~/ground_truth)
         "true_um": {k: m.get(f"{v}_true_m", math.nan) * 1e6 for k, v in (
             ("max_motion", "max_abs_error_motion"), ("rms_motion", "rms_error_motion"),
             ("max_rest", "max_abs_error_steady"), ("rms_rest", "rms_error_steady"))},
         "true_samples": m.get("true_samples", m["samples"]),
-        # of every sample the plant published (the measured position, 2 nm noise), from the
-        # position messages alone
+        # of the measured position (2 nm noise) at every sample that has one
         "measured_um": {k: measured[v] * 1e6 for k, v in (
             ("max_motion", "max_abs_error_motion_m"), ("rms_motion", "rms_error_motion_m"),
             ("max_rest", "max_abs_error_steady_m"), ("rms_rest", "rms_error_steady_m"))},
-        "setpoint_messages": _count_setpoints(os.path.join(record, "bag")),
+        "setpoint_messages": _count_setpoints(bag),
         "load_average": os.getloadavg(),
         "cpu_us_per_sample": cpu,
         "exit_codes": res.exit_codes,
@@ -250,34 +253,18 @@ def run_once(mode: str, duration: float, tmp: str, overrides: dict | None = None
     }
 
 
-def _measured_metrics(bag: str) -> dict:
-    """Tracking metrics of the measured positions (every published sample) against the
-    reference the controller ran, from that trajectory's start on."""
+def _measured_metrics(data) -> dict:
+    """Tracking metrics of the measured position of ``data`` (a ``BagData`` whose samples are
+    the ground truth's) at the samples that have one."""
     import numpy as np
 
-    from bench.replay import controller_reference
     from piezo_control.core.metrics import tracking_metrics
-    from piezo_control.core.timebase import seconds
-    from piezo_control.interfaces.messages import BadInput, parse_position
-    from rosbags.rosbag2 import Reader
-    from rosbags.typesys import Stores, get_typestore
-    store = get_typestore(Stores.ROS2_JAZZY)
-    pos = {}
-    with Reader(bag) as reader:
-        conns = [c for c in reader.connections if c.topic.rsplit("/", 1)[-1] == "position"]
-        for conn, _, raw in reader.messages(connections=conns):
-            try:
-                k, x = parse_position(store.deserialize_cdr(raw, conn.msgtype), None)
-            except BadInput:
-                continue
-            pos.setdefault(k, x)
-    stamps = sorted(pos)
-    ref, start = controller_reference(bag, stamps)
-    stamps = [k for k in stamps if k >= (start or 0)]
-    ref = ref[len(ref) - len(stamps):]
-    t = np.array([seconds(k - stamps[0]) for k in stamps])
-    return tracking_metrics(t, np.array([pos[k] for k in stamps]), ref[:, 0], ref[:, 1],
-                            ref[:, 2])
+    if data.x_measured is None:
+        return {k: math.nan for k in ("max_abs_error_motion_m", "rms_error_motion_m",
+                                      "max_abs_error_steady_m", "rms_error_steady_m")}
+    have = np.isfinite(data.x_measured)
+    return tracking_metrics(data.t[have], data.x_measured[have], data.x_d[have],
+                            data.x_d_dot[have], data.x_d_ddot[have])
 
 
 def _count_setpoints(bag: str) -> int:

@@ -176,17 +176,14 @@ def replay(data: dict, gains) -> dict:
             "errors": errors, "frozen_rows": frozen_rows, "resyncs": resyncs}
 
 
-def controller_reference(bag: str, t_ns) -> tuple:
-    """``(ref, start_ns)``: ``ref[i] = (x_d, x_d_dot, x_d_ddot)`` at ``t_ns[i]`` as the
-    controller builds its reference -- the bag's setpoint messages accepted in order (a later
-    trajectory replaces an earlier one from its start, joint_trajectory_controller's rule),
-    not the union of all their points -- and the start of the last trajectory (the one the run
-    followed; before it the controller may not have run yet)."""
+def setpoint_trajectories(bag: str) -> list:
+    """The bag's setpoint messages parsed as the controller parses them, in order (those it
+    refuses left out)."""
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
     from piezo_control.analysis.bag import find_topics
-    from piezo_control.core.joint_trajectory import Refused, reference_of_trajectories
+    from piezo_control.core.joint_trajectory import Refused
     from piezo_control.interfaces.messages import parse_trajectory
 
     store = get_typestore(Stores.ROS2_JAZZY)
@@ -199,6 +196,18 @@ def controller_reference(bag: str, t_ns) -> tuple:
                 trajs.append(parse_trajectory(store.deserialize_cdr(raw, conn.msgtype), None))
             except Refused:
                 continue
+    return trajs
+
+
+def controller_reference(bag: str, t_ns) -> tuple:
+    """``(ref, start_ns)``: ``ref[i] = (x_d, x_d_dot, x_d_ddot)`` at ``t_ns[i]`` as the
+    controller builds its reference -- the bag's setpoint messages accepted in order (a later
+    trajectory replaces an earlier one from its start, joint_trajectory_controller's rule),
+    not the union of all their points -- and the start of the last trajectory (the one the run
+    followed; before it the controller may not have run yet)."""
+    from piezo_control.core.joint_trajectory import reference_of_trajectories
+
+    trajs = setpoint_trajectories(bag)
     ref = reference_of_trajectories(trajs)
     start = trajs[-1].start_ns if trajs else None
     return np.array([ref.sample(int(k))[:3] for k in t_ns], dtype=float), start
