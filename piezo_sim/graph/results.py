@@ -92,7 +92,8 @@ def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
     from piezo_control.core.joint_trajectory import reference_of_trajectories
     if not (c.truth or c.position) or not c.setpoint:
         raise GraphError(f"axis '{axis.ns or '/'}': no samples collected ({c.counts()})")
-    sps = sorted((k,) + v for k, v in c.setpoint.items() if k >= c.restart_ns)
+    # the first setpoint stamp of the (re)started trajectory
+    start = min((k for k in c.setpoint if k >= c.restart_ns), default=None)
     # the messages in order, as the controller follows them: the restarted trajectory replaces
     # the first from its start (a union of their points is neither)
     ref = reference_of_trajectories(c.trajectories)
@@ -108,7 +109,7 @@ def realtime_result(c: Collector, axis: Axis, cfg: Config) -> AxisResult:
     rows = []
     samples = c.truth if use_truth else [(k, truth.get(k, nan_row)) for k in sorted(pos)]
     for k, row in samples:
-        if not sps or k < sps[0][0]:
+        if start is None or k < start:
             continue            # before the (re)start of the trajectory
         rows.append((k, row, ref.sample(k)[:3], pos.get(k, math.nan)))
     if not rows:
