@@ -44,17 +44,10 @@ class Rejects:
                     f"({n} so far)", throttle_duration_sec=self.period)
 
 
-def _failed(node, log, fn, exc) -> str:
-    node.callback_errors += 1
-    text = (f"{getattr(fn, '__name__', 'callback')} failed ({node.callback_errors} so far): "
-            f"{type(exc).__name__}: {exc}")
-    log.error(text, throttle_duration_sec=1.0)
-    return text
-
-
-def guarded(node, fn: Callable) -> Callable:
+def guarded(node, fn: Callable, on_error: Callable | None = None) -> Callable:
     """Wrap a callback so an unexpected exception is logged (throttled) and counted, never
-    raised into the executor. ``node.callback_errors`` counts them."""
+    raised into the executor. ``node.callback_errors`` counts them. The wrapper then returns
+    ``on_error(text, *args)`` (``text``: the logged line), or None."""
     if not hasattr(node, "callback_errors"):
         node.callback_errors = 0
     log = rclpy.logging.get_logger(node.get_logger().name)   # this callback's throttle state
@@ -66,8 +59,11 @@ def guarded(node, fn: Callable) -> Callable:
         except (KeyboardInterrupt, ExternalShutdownException):
             raise
         except Exception as exc:
-            _failed(node, log, fn, exc)
-            return None
+            node.callback_errors += 1
+            text = (f"{getattr(fn, '__name__', 'callback')} failed ({node.callback_errors} so "
+                    f"far): {type(exc).__name__}: {exc}")
+            log.error(text, throttle_duration_sec=1.0)
+            return None if on_error is None else on_error(text, *args)
     return wrapper
 
 
@@ -75,21 +71,11 @@ def guarded_service(node, fn: Callable) -> Callable:
     """:func:`guarded` for a service whose response has ``success`` and ``message`` (Trigger,
     SetBool): the caller of a callback that failed still gets an answer, ``success = False``
     with the error, instead of waiting for one that never comes."""
-    if not hasattr(node, "callback_errors"):
-        node.callback_errors = 0
-    log = rclpy.logging.get_logger(node.get_logger().name)
-
-    @functools.wraps(fn)
-    def wrapper(request, response):
-        try:
-            return fn(request, response)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            raise
-        except Exception as exc:
-            response.success = False
-            response.message = _failed(node, log, fn, exc)
-            return response
-    return wrapper
+    def answer(text, _request, response):
+        response.success = False
+        response.message = text
+        return response
+    return guarded(node, fn, answer)
 
 
 class Diagnostics:
