@@ -104,9 +104,15 @@ def test_clock_from_position_the_controller_takes_its_time_from_the_samples(node
     ros_probe.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, on, 10)
     loop = FakeLoop(ros_probe)
     loop.connect()
-    # the controller is the only node here and its other endpoints are matched: a /clock
-    # reader would be its time source's (node names may not be discovered yet: count them)
-    assert ros_probe.node.count_subscribers(names.CLOCK) == 0
+    # rclpy's time source creates its /clock reader with the node (use_sim_time) and the
+    # controller detaches it at start: the graph may show it for a moment, then never again
+    ros_probe.wait_for_node(names.CONTROLLER)
+
+    def readers():
+        return [t for t, _ in ros_probe.node.get_subscriber_names_and_types_by_node(
+            names.CONTROLLER, "/")]
+    ros_probe.spin_until(lambda: "/" + names.POSITION in readers()
+                         and names.CLOCK not in readers(), what="its readers without /clock")
     for k in (2500, 2501):                   # 1.0 s and 1.0004 s of simulated time
         loop.sample(k, 5e-6, 6e-6)
     # a report sent before sample 2501 may still arrive after its answer (another topic):
