@@ -5,7 +5,9 @@ work tends to use; Fast DDS allows up to 232), always with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``. ``node_procs`` starts node executables in it and
 stops them (exit code, output, time to exit; leftovers of ours are killed), ``ros_probe`` is an
 rclpy node of the test on that domain, ``FakeLoop`` stands in for the plant and the trajectory
-of a controller under test, and ``Diagnostics`` follows every node's ``/diagnostics``.
+of a controller under test, and ``Diagnostics`` follows every node's ``/diagnostics``. Node
+processes are forked from a preloaded interpreter (``PIEZO_FORK_NODES``, default 1), except in
+tests marked ``real_processes``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,12 @@ if os.environ.get("PYTHONDONTWRITEBYTECODE") and not os.environ.get("PYTHONPYCAC
     del os.environ["PYTHONDONTWRITEBYTECODE"]
     os.environ["PYTHONPYCACHEPREFIX"] = os.path.join(tempfile.gettempdir(),
                                                      f"piezo_control_pycache_{os.getuid()}")
+
+# The nodes of the tests are forked from a preloaded interpreter (piezo_sim.graph.forked): a
+# start costs ~0.17 s of CPU instead of ~0.55 s, and the suite starts a few hundred. Tests of
+# how a real executable starts and exits are marked ``real_processes``; PIEZO_FORK_NODES=0
+# runs every test on real processes.
+os.environ.setdefault("PIEZO_FORK_NODES", "1")
 
 _counter = itertools.count()
 # away from the low domains other ROS work on a machine tends to use; Fast DDS allows 0..232
@@ -121,10 +129,12 @@ def domain_allocator():
 
 
 @pytest.fixture
-def ros_domain(monkeypatch) -> int:
+def ros_domain(monkeypatch, request) -> int:
     domain = allocate_domain()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if request.node.get_closest_marker("real_processes"):
+        monkeypatch.setenv("PIEZO_FORK_NODES", "0")
     return domain
 
 

@@ -246,6 +246,7 @@ def test_an_integer_for_a_float_parameter_is_taken_at_start(config, node_procs, 
 
 # --- signals -----------------------------------------------------------------------------------
 
+@pytest.mark.real_processes
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_every_executable_exits_0_within_2_s_of_the_signal(config, node_procs, ros_probe, sig):
     procs = [node_procs(CONTROLLER_MOD, *ros_args(config), name="controller"),
@@ -264,6 +265,7 @@ def test_every_executable_exits_0_within_2_s_of_the_signal(config, node_procs, r
         assert "Traceback" not in p.stderr(), p.name
 
 
+@pytest.mark.real_processes
 def test_the_composed_process_exits_0_within_2_s_of_the_signal(config, node_procs, ros_probe):
     p = node_procs(COMPOSED_MOD, *ros_args(config), name="piezo_loop")   # real time: timers run
     for name in ("robust_adaptive_controller", "trajectory_publisher", "piezo_plant"):

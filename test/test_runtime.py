@@ -173,6 +173,7 @@ def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
     assert failures == []
 
 
+@pytest.mark.real_processes
 def test_a_stopped_node_leaves_the_graph(node_procs, ros_probe):
     p = node_procs("piezo_sim.nodes.plant", "--ros-args", name="plant")
     ros_probe.wait_for_node("piezo_plant")

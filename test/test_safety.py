@@ -889,6 +889,7 @@ START_CASES = [
 ]
 
 
+@pytest.mark.real_processes   # a real interpreter's exit after a start error
 def test_every_invalid_start_parameter_ends_the_node_with_one_line(node_procs, tmp_path):
     """Every START_CASES process at once (each ends by itself within a second or two): exit
     code 2, nothing on stdout, and on stderr the one line naming the node, the parameter, the

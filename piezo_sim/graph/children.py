@@ -14,6 +14,8 @@ import subprocess
 import threading
 import time
 
+from piezo_sim.graph import forked
+
 STOP_TIMEOUT_S = 10.0   # generous: a node exits in ~0.2 s, but a loaded machine can starve it
 
 
@@ -28,8 +30,11 @@ class Child:
         self.err_path = os.path.join(log_dir, f"{safe}.err")
         self._out = open(self.out_path, "wb")
         self._err = open(self.err_path, "wb")
-        self.proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=self._out, stderr=self._err,
-                                     stdin=subprocess.DEVNULL)
+        if forked.wanted(cmd, env):     # PIEZO_FORK_NODES=1: from a preloaded interpreter
+            self.proc = forked.ForkedProcess(cmd, env, cwd, self.out_path, self.err_path)
+        else:
+            self.proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=self._out,
+                                         stderr=self._err, stdin=subprocess.DEVNULL)
         self.returncode = None
         self.stop_seconds = math.nan
         self._waiter = None
