@@ -1452,9 +1452,12 @@ def lockstep_load(node_procs, ros_probe, tmp_path, steps, warm):
         want = {"position": steps + int(pub["plant"]["sample0_resends"]),
                 f"{PLANT}/ground_truth": steps, f"{CTRL}/state": steps, "voltage": steps,
                 "setpoint": int(pub["trajectory"]["messages"])}
-        ros_probe.spin_until(lambda ns=ns, want=want: all(
-            recorded.get(ns, {}).get(t, 0) >= n for t, n in want.items()),
-            60.0, f"{ns} recorder holding every message {want}")
+        try:
+            ros_probe.spin_until(lambda ns=ns, want=want: all(
+                recorded.get(ns, {}).get(t, 0) >= n for t, n in want.items()),
+                60.0, f"{ns} recorder holding every message {want}")
+        except AssertionError as exc:   # what it held: behind (load) or lost for good
+            raise AssertionError(f"{exc}; it holds {recorded.get(ns)}") from None
     codes = {}
     for group in ([n for n in procs if not n.endswith("recorder")],
                   [n for n in procs if n.endswith("recorder")]):
