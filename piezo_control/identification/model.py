@@ -6,9 +6,13 @@ each sample (zero-order hold). ``u`` either equals the held command (ideal ampli
 it with a known first-order lag ``tau`` (the amplifier's bandwidth is a datasheet figure, not
 identified). Along the monotone path of ``u`` in one sample, ``dh/du = a - c h`` with
 ``c = beta sgn(du) + gamma sgn(h)``, solved exactly (a sign change of ``h`` splits the branch);
-the mechanics are integrated exactly for the drive ``g(s) = u(s) - h(s) - v_dc``, with ``h(s)``
-taken as moving with the amplifier's exponential (exact for an ideal amplifier, first order in
-``beta |du|`` otherwise). ``v_dc`` stands for every constant voltage (``v_dc + f_e``): the two
+the mechanics are integrated exactly for the drive ``g(s) = u(s) - h(s) - v_dc``. With the
+amplifier's lag, ``u(s) = v - d E(s)``, ``E(s) = exp(-s/tau)``, so ``h(s) = a/c + K exp(-q)
+exp(q E(s))`` (``K = h_0 - a/c``, ``q = c d``) is the power series ``sum_n K exp(-q) q^n/n!
+E(s)^n`` of the exponentials ``exp(-n s/tau)``; :func:`simulate` keeps its first
+:data:`SERIES_TERMS` powers and folds the rest into the last (exact at the sample's start); a
+sample in which ``h`` changes sign, and :class:`ModelStage`, take ``h(s)`` as moving with
+``E(s)`` alone (first order in ``beta |d|``). ``v_dc`` stands for every constant voltage (``v_dc + f_e``): the two
 cannot be told apart from the response. Pure numpy/scipy, no simulator and no rclpy.
 """
 
@@ -22,6 +26,7 @@ from scipy.linalg import expm
 from scipy.signal import lfilter
 
 NAMES = ("m", "b", "k", "a", "beta", "gamma", "v_dc")
+SERIES_TERMS = 6    # powers E^1 .. E^6 of the amplifier's exponential in h(s)
 
 
 @dataclass(frozen=True)
@@ -52,20 +57,21 @@ class Model:
         return tuple(sorted(r, key=lambda z: -z.real))
 
 
-def discretise(model: Model, T: float, tau: float = 0.0) -> tuple:
-    """``(Phi, G0, G1)``: ``[x, x_dot]_{k+1} = Phi s_k + G0 c0 + G1 c1`` for the drive
-    ``g(s) = c0 + c1 exp(-s/tau)`` over one sample (``G1 = 0`` when ``tau = 0``)."""
+def discretise(model: Model, T: float, tau: float = 0.0, terms: int = 1) -> tuple:
+    """``(Phi, G0, G1, .., G_terms)``: ``[x, x_dot]_{k+1} = Phi s_k + sum_n G_n c_n`` for the
+    drive ``g(s) = sum_n c_n exp(-n s/tau)`` over one sample (``G_n = 0``, n >= 1, when
+    ``tau = 0``)."""
     m, b, k = model.m, model.b, model.k
-    A = np.array([[0.0, 1.0], [-k / m, -b / m]])
-    big = np.zeros((4, 4))
-    big[:2, :2] = A
-    big[1, 2] = 1.0 / m      # constant input
-    big[1, 3] = 1.0 / m      # exp(-s/tau) input
+    size = 2 + terms + 1
+    big = np.zeros((size, size))
+    big[:2, :2] = [[0.0, 1.0], [-k / m, -b / m]]
+    big[1, 2:] = 1.0 / m      # input n: exp(-n s/tau)
     if tau > 0.0:
-        big[3, 3] = -1.0 / tau
+        for j in range(1, terms + 1):
+            big[2 + j, 2 + j] = -j / tau
     e = expm(big * T)
-    G1 = e[:2, 3] if tau > 0.0 else np.zeros(2)
-    return e[:2, :2], e[:2, 2], G1
+    Gs = [e[:2, 2 + j] if (tau > 0.0 or j == 0) else np.zeros(2) for j in range(terms + 1)]
+    return (e[:2, :2], *Gs)
 
 
 def _h_branch(h0: float, du: float, a: float, beta: float, gamma: float) -> float:
@@ -87,31 +93,47 @@ def _h_branch(h0: float, du: float, a: float, beta: float, gamma: float) -> floa
     return h1
 
 
-def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: float = 0.0):
-    """Per-sample drive coefficients ``(c0, c1)`` and the stack voltage and ``h`` at each sample
-    start, for held commands ``v`` (arrays of ``len(v)``)."""
+def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: float = 0.0,
+          terms: int = 1):
+    """Per-sample drive coefficients ``(C, u, h)``: ``C[:, n]`` the coefficient of
+    ``exp(-n s/tau)``, ``n = 0..terms`` (module docstring), and the stack voltage and ``h`` at
+    each sample start, for held commands ``v``."""
     vl = np.asarray(v, dtype=float).tolist()
     ET = math.exp(-T / tau) if tau > 0.0 else 0.0
     a, beta, gamma = model.a, model.beta, model.gamma
-    c0, c1, us, hs = [], [], [], []
+    rows, us, hs = [], [], []
     u, h = u0, h0
     hyst = a != 0.0 or beta != 0.0
     branch = _h_branch
+    pad = [0.0] * (terms - 1)
     for vq in vl:
         us.append(u)
         hs.append(h)
         d = vq - u
         h_inf = branch(h, d, a, beta, gamma) if hyst else 0.0
-        c0.append(vq - h_inf)
-        c1.append(h_inf - h - d)
+        row = [vq - h_inf, h_inf - h - d] + pad
+        if tau > 0.0 and terms > 1 and hyst and d != 0.0:
+            sigma = 1.0 if d > 0.0 else -1.0
+            c = beta * sigma + gamma * (sigma if h == 0.0 else (1.0 if h > 0.0 else -1.0))
+            if c != 0.0:    # (a sign change of h with gamma != 0: c of the start, approximate)
+                q = c * d
+                coef = (h - a / c) * math.exp(-q)
+                rest = row[1] + d                  # sum of the E^n coefficients of -h
+                for j in range(1, terms):
+                    coef *= q / j
+                    row[j] = -coef - (d if j == 1 else 0.0)
+                    rest += coef
+                row[terms] = rest
+        rows.append(row)
         if tau > 0.0:
             u_next = vq - d * ET
             h = branch(h, u_next - u, a, beta, gamma) if hyst else 0.0
             u = u_next
         else:
             u, h = vq, h_inf
-    c0, c1, us, hs = np.array(c0), np.array(c1), np.array(us), np.array(hs)
-    return c0 - model.v_dc, c1, us, hs
+    C = np.array(rows)
+    C[:, 0] -= model.v_dc
+    return C, np.array(us), np.array(hs)
 
 
 def simulate(model: Model, v, T: float, x0: float = 0.0, tau: float = 0.0,
@@ -119,8 +141,9 @@ def simulate(model: Model, v, T: float, x0: float = 0.0, tau: float = 0.0,
     """Positions ``x(t_k)``, ``k = 0..len(v)-1``, from rest at ``x0`` (``x_dot = 0``), for the
     command ``v[k]`` held over ``[t_k, t_k + T)``."""
     v = np.asarray(v, dtype=float)
-    Phi, G0, G1 = discretise(model, T, tau)
-    c0, c1, _, _ = drive(model, v, T, tau, u0, h0)
+    terms = SERIES_TERMS if tau > 0.0 else 1
+    Phi, *Gs = discretise(model, T, tau, terms)
+    C, _, _ = drive(model, v, T, tau, u0, h0, terms)
     # state-space -> two SISO filters on x (input delayed by one sample: x_{k+1} depends on c_k)
     out = np.empty(len(v))
     out[0] = x0
@@ -132,7 +155,7 @@ def simulate(model: Model, v, T: float, x0: float = 0.0, tau: float = 0.0,
     def num(G):   # C (zI - Phi)^-1 G with C = [1, 0], times z^-1 already in the filter form
         return np.array([0.0, G[0], G[1] * Phi[0, 1] - G[0] * Phi[1, 1]])
 
-    y = lfilter(num(G0), den, c0) + lfilter(num(G1), den, c1)
+    y = sum(lfilter(num(G), den, C[:, j]) for j, G in enumerate(Gs))
     # free response from x0 at rest: x_0 = x0, x_1 = Phi00 x0, then the recursion of den
     delta = np.zeros(len(v))
     delta[0] = 1.0
