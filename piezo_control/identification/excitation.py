@@ -1,11 +1,16 @@
-"""Excitation for identification: a ramp from rest, quasi-static loops, a staircase of steps and
-a chirp, all inside ``[v_lo, v_hi]``, checked against the stage's safe range before it starts.
+"""Excitation for identification: a ramp from rest, quasi-static loops, a staircase of steps, a
+chirp and a random binary sequence, all inside ``[v_lo, v_hi]``, checked against the stage's
+safe range before it starts.
 
 The loops of two amplitudes determine the Bouc-Wen ``a``, ``beta`` (and ``gamma``) and ``k``; the
 steps (each held long against the slow pole) give ``k``, ``b`` and ``v_dc``; the chirp (up to
 ``chirp_f1_hz``) gives the dynamics: it sweeps the whole ``[v_lo, v_hi]`` by default, since the
 mass shows only at its top frequencies, where the displacement is small, and the intervals of m
-and b narrow in proportion to its amplitude. :func:`check` refuses a command sequence whose voltage leaves
+and b narrow in proportion to its amplitude. The random binary sequence (``binary_s`` long,
+switching between ``v_lo`` and ``v_hi`` with probability one half every ``binary_hold``
+samples, from a fixed seed) puts the whole range's power up to the Nyquist frequency, where the
+mass shows: per second it carries twice the chirp's power (a square of the full range against a
+sine of half of it), spread evenly over every frequency. :func:`check` refuses a command sequence whose voltage leaves
 ``[v_min, v_max]`` or whose displacement, predicted from the conservative static gain bound
 ``x in [gain_min v - offset_max, gain_max v + offset_max]``, leaves ``[x_min, x_max]``: the
 prediction is the only knowledge of the stage there is before it has been identified.
@@ -62,6 +67,9 @@ class Design:
     chirp_f1_hz: float = 1250.0
     chirp_s: float = 1.5
     chirp_share: float = 0.5      # the chirp's amplitude, as a share of v_hi - v_lo (<= 0.5)
+    binary_s: float = 4.0         # the random binary sequence's duration (0: none)
+    binary_hold: int = 1          # samples per random binary value
+    binary_seed: int = 1
 
 
 def predicted_range(v, limits: Limits) -> tuple:
@@ -120,6 +128,13 @@ def design(d: Design, fs: float, limits: Limits) -> np.ndarray:
     if not 0.0 < d.chirp_share <= 0.5:
         raise ExcitationError(f"chirp_share={d.chirp_share!r}: must be in (0, 0.5]")
     parts.append(mid + d.chirp_share * span * np.sin(phase))
+    if not (d.binary_s >= 0.0 and math.isfinite(d.binary_s)) or int(d.binary_hold) < 1:
+        raise ExcitationError("random binary: need binary_s >= 0 and binary_hold >= 1")
+    nb = n(d.binary_s)
+    if nb > 0:
+        hold = int(d.binary_hold)
+        bits = np.random.default_rng(d.binary_seed).integers(0, 2, -(-nb // hold))
+        parts += [np.full(n(0.01), mid), np.where(np.repeat(bits, hold)[:nb] > 0, hi, lo)]
     parts += [np.full(n(0.02), mid), _ramp(mid, d.v_rest, n(0.1)), np.full(n(0.02), d.v_rest)]
     v = np.concatenate(parts)
     check(v, limits)

@@ -46,7 +46,8 @@ def _build(values: Mapping[str, Any]) -> IdentifyConfig:
         d = Design(v_lo=values["v_lo"], v_hi=values["v_hi"], v_rest=values["v_rest"],
                    loop_hz=values["loop_hz"], loops=values["loops"],
                    step_hold_s=values["step_hold_s"], chirp_f1_hz=values["chirp_f1_hz"],
-                   chirp_s=values["chirp_s"])
+                   chirp_s=values["chirp_s"], binary_s=values["binary_s"],
+                   binary_hold=values["binary_hold"])
         v = design(d, values["fs"], limits)
     except ExcitationError as exc:
         raise ParamError("v_lo/v_hi", (values["v_lo"], values["v_hi"]), str(exc)) from None
@@ -93,6 +94,10 @@ IDENTIFY = Schema(NODE_NAME, [
           high=1e5, read_only=True),
     Param("chirp_s", 1.5, "duration of the chirp", unit="s", low=0.01, high=100.0,
           read_only=True),
+    Param("binary_s", 4.0, "duration of the random binary sequence between v_lo and v_hi after "
+          "the chirp (0: none)", unit="s", low=0.0, high=100.0, read_only=True),
+    Param("binary_hold", 1, "samples each value of the random binary sequence is held",
+          low=1, high=1000, read_only=True),
     Param("amplifier_bandwidth_hz", 5000.0, "the amplifier's -3 dB bandwidth (datasheet; a "
           "known first-order lag, not identified; 0: ideal)", unit="Hz", low=0.0, high=1e7,
           read_only=True),
