@@ -64,6 +64,9 @@ def one(i, p, args, v):
                 "m_open_low": r.open_low.get("m", False),
                 "m_open_high": r.open_high.get("m", False),
                 "k_ci_rel": r.high["k"] / mdl.k - 1, "b_ci_rel": r.high["b"] / mdl.b - 1,
+                "m_ci_rel": r.high["m"] / mdl.m - 1,
+                "covered": {n: bool(r.low[n] <= getattr(true, n) <= r.high[n])
+                            for n in ("m", "b", "k")},
                 "area_err_0_100": loop_area(mdl, 0, 100) / loop_area(true, 0, 100) - 1,
                 "area_err_excitation": (loop_area(mdl, args.v_lo, args.v_hi)
                                         / loop_area(true, args.v_lo, args.v_hi) - 1),
@@ -132,6 +135,14 @@ def markdown(res) -> str:
     cpu = [t["cpu_s"] for r in rows for t in r.get("tuned", {}).values() if "cpu_s" in t]
     ol = [r["plant"] for r in rows if r.get("m_open_low")]
     oh = [r["plant"] for r in rows if r.get("m_open_high")]
+    cov = {n: [r["plant"] for r in rows if not r.get("covered", {}).get(n, True)]
+           for n in ("m", "b", "k")}
+    rel = {n: [r[f"{n}_ci_rel"] for r in rows if f"{n}_ci_rel" in r] for n in ("m", "b", "k")}
+    if all(rel.values()):
+        lines += ["", "95 % intervals: upper half-width (relative) median / max: "
+                  + ", ".join(f"{n} {np.median(rel[n]):.2%} / {max(rel[n]):.2%}" for n in rel)
+                  + "; the true value outside its interval: "
+                  + ", ".join(f"{n} on {len(cov[n])} {cov[n]}" for n in cov) + "."]
     lines += ["", f"Fits that failed: {res['n'] - len(rows)}. m judged not determined "
               f"(95 % profile interval open, or wider than +-50 %) on {nd} of {len(rows)} "
               f"stages; open below (the data do not exclude the mass floor) on {len(ol)} "

@@ -100,14 +100,17 @@ def test_the_simulated_stage_is_identified(simulated):
     # the mass is reported as not determined exactly when its interval is too wide or open
     assert r.determined["m"] == (not any(n.startswith("m is not") for n in r.notes))
     assert r.open_low["m"] == any(n.startswith("m is not bounded below") for n in r.notes)
-    assert r.high["m"] / r.low["m"] < 2.5
+    # with the noise model the high frequencies' sensor noise, not the disturbances, sets the
+    # mass's interval
+    assert len(r.noise_filter) == 9 and r.high["m"] / r.low["m"] < 1.05
 
 
 def test_no_parameters_from_gains_that_break_the_proof(simulated):
     from piezo_control.core.law import Gains
     _, r = simulated
     with pytest.raises(IdentificationError, match="no parameters written"):
-        yaml_text(r, Gains(), "sim")   # the paper's m_eq = 0.1 is above the mass's lower bound
+        # m_eq above the mass's lower bound: m* < 0 at the light corners
+        yaml_text(r, replace(Gains(), m_eq=1.01 * r.low["m"]), "sim")
     ok = replace(Gains(), m_eq=0.5 * r.low["m"], k_p=6.6e6, k_v=156.0, alpha=0.001)
     text = yaml_text(r, ok, "sim")
     assert "k_hat:" in text and ("NOT DETERMINED" in text) == (not r.determined["m"])
@@ -151,3 +154,56 @@ def test_a_parameter_the_data_cannot_bound_is_reported_open_on_that_side():
     g = (1.0 - math.sqrt(1.0 - (1.0 - c) ** 2)) / (1.0 - c)
     down = profile_bound(resid, [1.0, 20.0], 1, s2, -1, 0.5, step0=1.0, tol=1e-6)
     assert not down.open and down.value == pytest.approx(-math.log(1.0 - g), rel=1e-4)
+
+
+def test_the_excitation_ends_with_a_full_range_random_binary_sequence():
+    # ramp 50 + 250 + 125, four loops 4 * 500, ten steps of round(62.5) = 62, chirp 3750, the
+    # return 50 + 250 + 50: 7145 samples; the binary sequence adds 0.01 s at mid (25) and 4 s
+    # (10000) just before the return
+    plain = design(Design(binary_s=0.0), FS, Limits())
+    v = design(Design(), FS, Limits())
+    assert len(plain) == 7145 and len(v) == 7145 + 25 + 10000
+    seg = v[7145 - 350 + 25:7145 - 350 + 25 + 10000]
+    assert set(np.unique(seg)) == {20.0, 34.0} and 0.45 < np.mean(seg == 34.0) < 0.55
+    assert np.array_equal(v[:7145 - 350], plain[:-350]) and np.array_equal(v[-350:], plain[-350:])
+    held = design(Design(binary_hold=3), FS, Limits())[7145 - 350 + 25:][:9999]
+    assert np.all(held.reshape(-1, 3) == held.reshape(-1, 3)[:, :1])   # 3 samples per value
+    with pytest.raises(ExcitationError, match="binary"):
+        design(Design(binary_hold=0), FS, Limits())
+
+
+def test_the_model_follows_the_stage_through_hysteresis_and_the_amplifier_lag(monkeypatch):
+    # noise, disturbances and converters off, the stage and the model are the same equations:
+    # steps of 14 V through the 5 kHz amplifier move h along the exact series of exp(-n s/tau)
+    import piezo_control.identification.model as model_mod
+    from piezo_sim.core.plant import Stage, StageParams
+    p = replace(StageParams(), v_dn_amplitudes=(0.0, 0.0), v_dn_noise_std=0.0,
+                sensor_noise_std=0.0, adc_bits=32, dac_bits=32, v_dc=0.0, f_e=0.0)
+    v = np.repeat([20.0, 34.0, 20.0, 27.0, 34.0, 20.0], 6)
+    st = Stage(p)
+    y = np.empty(len(v))
+    for i, vi in enumerate(v):
+        y[i] = st.measure()
+        st.step(float(vi))
+    tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
+    mdl = Model(p.m, p.b, p.k, p.bw_a, p.bw_beta, p.bw_gamma, 0.0)
+    assert np.max(np.abs(simulate(mdl, v, T, 0.0, tau) - y)) < 1e-12     # 0.001 nm
+    # h taken as moving with exp(-s/tau) alone misses the stage by nanometres
+    monkeypatch.setattr(model_mod, "SERIES_TERMS", 1)
+    assert np.max(np.abs(simulate(mdl, v, T, 0.0, tau) - y)) > 1e-9
+
+
+def test_the_noise_model_filter_of_an_alternating_and_a_sinusoidal_sequence():
+    from piezo_control.identification.fit import whitening
+    # r_k = -r_{k-1} exactly: AR(1) coefficient -1, filter [1, 1]
+    alt = np.tile([1.0, -1.0], 50)
+    assert np.allclose(whitening(alt, 1), [1.0, 1.0], atol=1e-12)
+    # cos(w k) over 20 whole periods: r_k = 2 cos(w) r_{k-1} - r_{k-2}, filter [1, -2 cos w, 1]
+    w = 2.0 * math.pi / 25.0
+    r = np.cos(w * np.arange(500))
+    assert np.allclose(whitening(r, 2), [1.0, -2.0 * math.cos(w), 1.0], atol=1e-9)
+    # samples marked invalid (and the 2 after them) do not enter, whatever they hold
+    valid = np.ones(500, bool)
+    valid[200:225] = False         # one whole period out: the mean stays 0
+    assert np.allclose(whitening(np.where(valid, r, 1e3), 2, valid),
+                       [1.0, -2.0 * math.cos(w), 1.0], atol=1e-9)

@@ -6,11 +6,17 @@ a known state ``H(u; beta)``, so a discrete-time linear prediction model
 and the best ``beta`` gives a start for ``k, a, v_dc`` and the slow pole (hence ``b``); (2)
 ``scipy.optimize.least_squares`` refines ``m, b, k, a, beta, gamma, v_dc`` on the simulated
 output (:func:`piezo_control.identification.model.simulate`) in the coordinates ``log m,
-log b, log k, a, log beta, gamma/beta, v_dc``. Confidence intervals (95 %): for ``m``, ``b`` and
-``k`` the profile likelihood (:func:`piezo_control.identification.profile.profile_bound`: the
-parameter fixed, the others refitted, to ``chi2_1 = 3.84`` noise variances above the minimum),
-for the others the Jacobian's; the noise variance is the residuals' inflated by their
-correlation (coloured disturbances make ``N`` samples worth fewer). Each profile runs within a
+log b, log k, a, log beta, gamma/beta, v_dc``; (3) a noise model: the residuals of (2) give
+the least-squares AR(``noise_order``) prediction-error filter :func:`whitening`, and (2) is
+repeated on the residuals filtered by it (generalised least squares; a sample enters only when
+the ``noise_order`` before it are valid too, so a gap restarts the filter). The disturbances
+are coloured, large at low frequencies; filtered, they no longer set the noise level of the
+high frequencies, where the mass and the damping show. Confidence intervals (95 %): for ``m``,
+``b`` and ``k`` the profile likelihood (:func:`piezo_control.identification.profile.
+profile_bound`: the parameter fixed, the others refitted, to ``chi2_1 = 3.84`` noise variances
+above the minimum), for the others the Jacobian's; the noise variance is the filtered
+residuals' inflated by their remaining correlation (``noise_order=0``: the raw residuals'
+inflated by theirs, since coloured disturbances make ``N`` samples worth fewer). Each profile runs within a
 physical range (b, k: a factor 10 either way; m: up to 30 times the fit's value, and down to
 the *mass floor* :func:`mass_floor`, the mass whose fast pole ``b/m`` is 10 times the sampling
 rate, ``2 pi 10 fs``: a lighter stage's fast pole would lag the response by less than 1/60 of a
@@ -30,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import lfilter
 
 from piezo_control.identification.model import NAMES, Model, simulate
 from piezo_control.identification.profile import profile_bound
@@ -38,6 +45,7 @@ MIN_SAMPLES = 500
 MAX_NOISE_SHARE = 0.05      # residual RMS over the response's range, at most
 REL_UNDETERMINED = 0.5
 FLOOR_POLE_FS = 10.0        # the mass floor's fast pole, in sampling rates (times 2 pi)
+NOISE_ORDER = 8             # order of the AR noise model the residuals are whitened with
 PROFILED = {0: ("m", 30.0), 1: ("b", 10.0), 2: ("k", 10.0)}   # index: name, range factor
 
 
@@ -64,11 +72,13 @@ class FitResult:
     open_low: dict = field(default_factory=dict)
     open_high: dict = field(default_factory=dict)
     method: dict = field(default_factory=dict)
+    noise_filter: tuple = (1.0,)
 
     def summary(self) -> dict:
         out = {"samples": self.samples, "fs": self.fs, "amplifier_tau_s": self.tau,
                "rms_residual_m": self.rms_residual_m, "noise_share": self.noise_share,
                "correlation_inflation": self.correlation_inflation, "notes": list(self.notes),
+               "noise_filter": list(self.noise_filter),
                "parameters": {}}
         for n in NAMES:
             out["parameters"][n] = {"value": getattr(self.model, n), "low": self.low[n],
@@ -175,14 +185,37 @@ def _inflation(r: np.ndarray) -> float:
     return max(1.0, 1.0 + 2.0 * s)
 
 
+def _runs(valid: np.ndarray, order: int) -> np.ndarray:
+    """Samples that are valid together with the ``order`` samples before them."""
+    keep = np.asarray(valid, bool).copy()
+    for j in range(1, order + 1):
+        keep[j:] &= valid[:-j]
+    keep[:order] = False
+    return keep
+
+
+def whitening(r, order: int, valid=None) -> np.ndarray:
+    """``[1, -a_1 .. -a_order]``: the least-squares AR(order) prediction-error filter of the
+    residuals ``r`` (mean removed), fitted on the samples whose ``order`` predecessors are
+    ``valid`` too (all, by default)."""
+    r = np.asarray(r, dtype=float)
+    valid = np.ones(len(r), bool) if valid is None else np.asarray(valid, bool)
+    r = np.where(valid, r - float(np.mean(r[valid])), 0.0)
+    rows = np.flatnonzero(_runs(valid, order))
+    A = np.column_stack([r[rows - j] for j in range(1, order + 1)])
+    a, *_ = np.linalg.lstsq(A, r[rows], rcond=None)
+    return np.concatenate([[1.0], -a])
+
+
 def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
-        max_nfev: int = 200, profile: bool = True) -> FitResult:
+        max_nfev: int = 200, profile: bool = True,
+        noise_order: int = NOISE_ORDER) -> FitResult:
     """Identify eq. (2) + Bouc-Wen from commands ``v`` (held per sample) and positions ``x``.
 
     ``tau``: the amplifier's known time constant (0 = ideal). ``valid``: optional boolean mask of
     samples to fit (e.g. readings not clipped by the sensor). The stage must start at rest.
     ``profile=False``: Jacobian intervals for every parameter (quicker; for checks of the
-    estimate only).
+    estimate only). ``noise_order``: the AR noise model's order (0: none, white noise).
     """
     t, v, x, T = _check_data(t, v, x)
     mask = np.ones(len(t), bool) if valid is None else np.asarray(valid, bool)
@@ -210,6 +243,30 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
     mdl = _from_p(res.x)
     r = res.fun * scale
     rms = float(np.sqrt(np.mean(r ** 2)))
+    wf = np.array([1.0])
+    if noise_order > 0:
+        idx = np.flatnonzero(mask)
+        e0 = np.zeros(len(t))
+        e0[idx] = res.fun
+        wf = whitening(e0, noise_order, mask)
+        keep = _runs(mask, noise_order)
+
+        def resid(p, _raw=resid):      # noqa: F811 - the prewhitened residuals
+            e = np.zeros(len(t))
+            e[idx] = _raw(p)
+            return lfilter(wf, [1.0], e)[keep]
+        try:
+            res = least_squares(resid, res.x, bounds=(lo, hi), x_scale="jac",
+                                max_nfev=max_nfev, diff_step=1e-6)
+        except (ValueError, FloatingPointError, OverflowError) as exc:
+            raise IdentificationError(f"fit failed numerically: {exc}") from None
+        if res.status <= 0 or not np.all(np.isfinite(res.x)):
+            raise IdentificationError(f"fit with the noise model did not converge "
+                                      f"({res.message})")
+        mdl = _from_p(res.x)
+        r = (simulate(mdl, v, T, x0, tau)[mask] - x[mask])
+        rms = float(np.sqrt(np.mean(r ** 2)))
+        r = res.fun * scale
     share = rms / scale
     if share > MAX_NOISE_SHARE:
         raise IdentificationError(
@@ -265,7 +322,8 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
         notes.append(f"the profile of {', '.join(better)} found a lower cost than the fit: the "
                      "fit stopped short of its minimum, the intervals are approximate")
     return FitResult(mdl, low, high, det, rms, share, infl, len(t), 1.0 / T, tau,
-                     simulate(mdl, v, T, x0, tau), notes, open_lo, open_hi, method)
+                     simulate(mdl, v, T, x0, tau), notes, open_lo, open_hi, method,
+                     tuple(float(c) for c in wf))
 
 
 def _notes(low, high, det, open_lo, open_hi, floor) -> list:
