@@ -101,38 +101,47 @@ def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: floa
     vl = np.asarray(v, dtype=float).tolist()
     ET = math.exp(-T / tau) if tau > 0.0 else 0.0
     a, beta, gamma = model.a, model.beta, model.gamma
-    rows, us, hs = [], [], []
+    n = len(vl)
+    c0, c1, ds, qs, ks = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+    us, hs = [0.0] * n, [0.0] * n
     u, h = u0, h0
     hyst = a != 0.0 or beta != 0.0
+    series = tau > 0.0 and terms > 1 and hyst
     branch = _h_branch
-    pad = [0.0] * (terms - 1)
-    for vq in vl:
-        us.append(u)
-        hs.append(h)
+    exp = math.exp
+    for i, vq in enumerate(vl):
+        us[i] = u
+        hs[i] = h
         d = vq - u
         h_inf = branch(h, d, a, beta, gamma) if hyst else 0.0
-        row = [vq - h_inf, h_inf - h - d] + pad
-        if tau > 0.0 and terms > 1 and hyst and d != 0.0:
+        c0[i] = vq - h_inf
+        c1[i] = h_inf - h - d
+        if series and d != 0.0:
+            # c of the sample's start (with gamma != 0 and a sign change of h: approximate)
             sigma = 1.0 if d > 0.0 else -1.0
             c = beta * sigma + gamma * (sigma if h == 0.0 else (1.0 if h > 0.0 else -1.0))
-            if c != 0.0:    # (a sign change of h with gamma != 0: c of the start, approximate)
+            if c != 0.0:
                 q = c * d
-                coef = (h - a / c) * math.exp(-q)
-                rest = row[1] + d                  # sum of the E^n coefficients of -h
-                for j in range(1, terms):
-                    coef *= q / j
-                    row[j] = -coef - (d if j == 1 else 0.0)
-                    rest += coef
-                row[terms] = rest
-        rows.append(row)
+                ds[i], qs[i], ks[i] = d, q, (h - a / c) * exp(-q)
         if tau > 0.0:
             u_next = vq - d * ET
             h = branch(h, u_next - u, a, beta, gamma) if hyst else 0.0
             u = u_next
         else:
             u, h = vq, h_inf
-    C = np.array(rows)
-    C[:, 0] -= model.v_dc
+    C = np.zeros((n, terms + 1))
+    C[:, 0] = np.array(c0) - model.v_dc
+    C[:, 1] = c1
+    if series:
+        ks_a = np.array(ks)
+        on = ks_a != 0.0
+        d_a, q_a, term = np.array(ds)[on], np.array(qs)[on], ks_a[on]
+        rest = C[on, 1] + d_a                # h_inf - h: the sum of the E^n coefficients of -h
+        for j in range(1, terms):
+            term = term * (q_a / j)          # K exp(-q) q^j / j!
+            C[on, j] = -term - (d_a if j == 1 else 0.0)
+            rest = rest + term
+        C[on, terms] = rest
     return C, np.array(us), np.array(hs)
 
 
