@@ -18,7 +18,7 @@ T = 1.0 / FS
 
 def test_a_noiseless_linear_stage_is_recovered_exactly():
     true = Model(m=0.105, b=3000.0, k=2e6, a=0.0, beta=0.0, gamma=0.0, v_dc=1.5)
-    v = design(Design(), FS, Limits())
+    v = design(Design(binary_s=0.0), FS, Limits())     # (the binary sequence is not needed)
     x = simulate(true, v, T)
     start = Model(0.2, 2000.0, 1.5e6, 0.1, 0.05, 0.0, 0.0)   # hysteresis free to go to zero
     r = fit(np.arange(len(v)) * T, v, x, start=start)

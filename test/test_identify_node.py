@@ -23,8 +23,8 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "-p", "use_sim_time:=true",
                        "-p", f"output:={bag}", "-p", f"params_file:={params}",
                        "-p", f"figures:={fig}", "-p", "n_random:=2", "-p", "n_starts:=1",
-                       "-p", "loops:=1", "-p", "chirp_s:=0.75", "-p", "binary_s:=0.4")
-    # (a short excitation, 4770 + 25 + 1000 = 5795 samples, and a small gain search: the search
+                       "-p", "loops:=1", "-p", "chirp_s:=0.75", "-p", "binary_s:=0.1")
+    # (a short excitation, 4770 + 25 + 250 = 5045 samples, and a small gain search: the search
     # and its budget are tested in process, test_tune_identified.py)
     code = ident.wait_exit(540)
     plant.proc.kill()
@@ -35,7 +35,7 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
     assert os.path.getsize(f"{fig}_response.png") > 0 and os.path.getsize(f"{fig}_loop.png") > 0
     # the bag holds the run: the offline fit of it gives the same stiffness
     t, v, x = load_response(str(bag))
-    assert len(t) >= 5795 and abs(fit(t, v, x, tau=1 / (2 * 3.141592653589793 * 5000),
+    assert len(t) >= 5045 and abs(fit(t, v, x, tau=1 / (2 * 3.141592653589793 * 5000),
                                              profile=False).model.k
                                  / k_hat - 1) < 1e-3
 
