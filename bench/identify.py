@@ -1,5 +1,6 @@
 """Identification verified on the simulator: N random stages of the robustness sweep's
-distribution, each identified from its own excitation (in process), then gains tuned on the
+distribution, each identified from its own excitation (in process: bit for bit the identify
+node's lockstep run through the ROS graph, as test_identify_node checks), then gains tuned on the
 identified model against gains tuned on the true model, both run on the true stage.
 
     python -m bench.identify [--n 20] [--seed 6] [--n-random 30] [--n-starts N] [--jobs 2] [--only 4,18]
@@ -112,7 +113,8 @@ def markdown(res) -> str:
              f"{res['n']} random stages of the robustness sweep's distribution (seed "
              f"{res['seed']}), each identified in process from its own {res['samples']}-sample "
              f"excitation ({res['v_lo']:g}..{res['v_hi']:g} V), load step held off during the "
-             "identification.", "",
+             "identification. The in-process run is the identify node's through the ROS graph "
+             "in lockstep, bit for bit (`test/test_identify_node.py`).", "",
              "| quantity | median | max | bound |", "|---|---|---|---|",
              f"| k error | {np.median(ke):.3%} | {max(ke):.3%} | 2 % |",
              f"| b error | {np.median(be):.3%} | {max(be):.3%} | 5 % |",

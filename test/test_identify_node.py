@@ -8,7 +8,9 @@ import yaml
 from conftest import lockstep_args
 from piezo_control.identification.data import load_response
 from piezo_control.identification.fit import fit
-from piezo_sim.core.plant import StageParams
+from piezo_control.identification.schema import IDENTIFY
+from piezo_sim.core.plant import Stage, StageParams
+from piezo_sim.graph.commands import axis_config
 
 CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config",
                       "paper.yaml")
@@ -20,10 +22,11 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
                        "-p", "use_sim_time:=true", *sum((["-p", a] for a in
                                                          lockstep_args("piezo_plant")), []))
     bag, params, fig = tmp_path / "bag", tmp_path / "id.yaml", tmp_path / "id"
+    short = {"n_random": 2, "n_starts": 1, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1}
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "-p", "use_sim_time:=true",
                        "-p", f"output:={bag}", "-p", f"params_file:={params}",
-                       "-p", f"figures:={fig}", "-p", "n_random:=2", "-p", "n_starts:=1",
-                       "-p", "loops:=1", "-p", "chirp_s:=0.75", "-p", "binary_s:=0.1")
+                       "-p", f"figures:={fig}", *sum((["-p", f"{k}:={v}"] for k, v in
+                                                      short.items()), []))
     # (a short excitation, 4770 + 25 + 250 = 5045 samples, and a small gain search: the search
     # and its budget are tested in process, test_tune_identified.py)
     code = ident.wait_exit(540)
@@ -35,6 +38,16 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
     assert os.path.getsize(f"{fig}_response.png") > 0 and os.path.getsize(f"{fig}_loop.png") > 0
     # the bag holds the run: the offline fit of it gives the same stiffness
     t, v, x = load_response(str(bag))
+    # and it is the in-process open-loop run of the same excitation on the same stage, bit for
+    # bit (so identifying in process, as bench.identify does, is identifying through the graph)
+    v_ref = IDENTIFY.build(IDENTIFY.validate(short)).excitation
+    stage = Stage(axis_config(CONFIG).stage)
+    x_ref = []
+    for vi in v_ref:
+        x_ref.append(stage.measure())
+        stage.step(float(vi))
+    assert len(x) == len(v_ref) and list(v) == [float(u) for u in v_ref]
+    assert list(x) == x_ref
     assert len(t) >= 5045 and abs(fit(t, v, x, tau=1 / (2 * 3.141592653589793 * 5000),
                                              profile=False).model.k
                                  / k_hat - 1) < 1e-3
