@@ -75,7 +75,9 @@ def test_a_bag_without_the_needed_topics_is_refused(tmp_path):
 def simulated():
     from piezo_sim.core.plant import Stage, StageParams
     p = StageParams()
-    v = design(Design(), p.fs, Limits())
+    # the default excitation with 1 s of the binary sequence instead of 4 (the suite's time;
+    # the bench runs the default on 20 stages)
+    v = design(Design(binary_s=1.0), p.fs, Limits())
     st = Stage(p)
     y, vq = np.empty(len(v)), np.empty(len(v))
     for i, vi in enumerate(v):
