@@ -19,12 +19,17 @@ import sys
 import tempfile
 import time
 
-import pytest
+# One BLAS thread in the tests and their processes (set before numpy loads): with -n 2 on two
+# cores, OpenBLAS's second thread spun beside the other worker (a fit: 27.6 s of CPU for 15.7 s
+# of wall with two threads, 16.4 s for 16.4 s with one).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from piezo_control.core.timebase import set_stamp, stamp_ns
-from piezo_control.interfaces import names
-from piezo_sim.graph.children import Child
-from piezo_sim.graph.commands import lockstep_params, param_assignments
+import pytest  # noqa: E402
+
+from piezo_control.core.timebase import set_stamp, stamp_ns  # noqa: E402
+from piezo_control.interfaces import names  # noqa: E402
+from piezo_sim.graph.children import Child  # noqa: E402
+from piezo_sim.graph.commands import lockstep_params, param_assignments  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
