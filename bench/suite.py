@@ -1,0 +1,48 @@
+"""The test suite's wall time and CPU time, all of its processes counted: ``python -m bench.suite
+[PYTEST ARGS]`` runs ``python -m pytest -q -n 2 test`` (or the given arguments) and prints one
+line. The CPU is read from a cgroup-v1 ``cpuacct`` group of its own when the machine lets this
+process make one (root), which counts every descendant, also the forked nodes that outlive
+their parent's wait; otherwise from ``RUSAGE_CHILDREN``, which misses those (said in the line).
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+import time
+
+CPUACCT = "/sys/fs/cgroup/cpuacct"
+
+
+def main(argv=None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv) or ["-q", "-n", "2", "test"]
+    group = os.path.join(CPUACCT, f"piezo_suite_{os.getpid()}")
+    try:
+        os.makedirs(group)
+        with open(os.path.join(group, "cgroup.procs"), "w") as fh:
+            fh.write(str(os.getpid()))
+    except OSError:
+        group = ""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    t0 = time.monotonic()
+    code = subprocess.call([sys.executable, "-m", "pytest", *args], env=env)
+    wall = time.monotonic() - t0
+    if group:
+        with open(os.path.join(group, "cpuacct.usage")) as fh:
+            cpu, how = int(fh.read()) * 1e-9, "cgroup cpuacct, every process"
+        with open(os.path.join(CPUACCT, "cgroup.procs"), "w") as fh:   # leave, then remove it
+            fh.write(str(os.getpid()))
+        os.rmdir(group)
+    else:
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu, how = ru.ru_utime + ru.ru_stime, "RUSAGE_CHILDREN: forked nodes not counted"
+    load = os.getloadavg()[0]
+    print(f"suite: exit {code}, wall {wall:.1f} s, CPU {cpu:.1f} s ({how}), "
+          f"{cpu / wall:.2f} cores on average, load average {load:.1f} at the end")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
