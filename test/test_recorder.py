@@ -357,6 +357,16 @@ GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controll
 GRAPH_COUNTS = dict({t: GRAPH_STEPS for t in GRAPH_TOPICS}, **{"/setpoint": 50})
 
 
+def graph_counts(run) -> dict:
+    """GRAPH_COUNTS plus what a resent sample 0 adds: the plant sends /clock and the position
+    of sample 0 again when it is unanswered for a second (an endpoint that matched late, its
+    warning "sending it again"); the controller answers each copy and the trajectory sends the
+    first batch again on the repeated /clock."""
+    extra = run["logs"]["plant"].count("sending it again")
+    return dict(GRAPH_COUNTS, **{t: GRAPH_COUNTS[t] + extra
+                                 for t in ("/position", "/voltage", "/setpoint")})
+
+
 def _node_args(*params):
     return ["--ros-args", "--params-file", os.path.join(ROOT, "config", "paper.yaml"),
             "-p", "use_sim_time:=true", *[a for p in params for a in ("-p", p)]]
@@ -409,7 +419,7 @@ def test_graph_run_records_every_published_message(graph_run):
     # 409 points of 50 messages, of which 9 for samples that never come
     with Reader(graph_run["bag"]) as r:
         counts = {t: info.msgcount for t, info in r.topics.items()}
-    assert {t: counts.get(t) for t in GRAPH_TOPICS} == GRAPH_COUNTS
+    assert {t: counts.get(t) for t in GRAPH_TOPICS} == graph_counts(graph_run)
     assert counts.get("/diagnostics", 0) >= 1
 
 
@@ -421,8 +431,10 @@ def test_graph_run_stamps_are_monotonic_sim_time(graph_run):
             bag_t.append(t)
             h = TS.deserialize_cdr(raw, c.msgtype).header.stamp
             stamps.append(h.sec * 10**9 + h.nanosec)
-    assert stamps == [k * 400_000 for k in range(GRAPH_STEPS)]
+    resent = graph_run["logs"]["plant"].count("sending it again")   # copies of sample 0
+    assert stamps == [0] * resent + [k * 400_000 for k in range(GRAPH_STEPS)]
     assert bag_t == sorted(bag_t)
+    stamps, bag_t = stamps[resent:], bag_t[resent:]
     # The plant publishes the sample stamped t_k, then /clock = t_k: the recorder's clock reads
     # t_(k-1) or t_k when the sample arrives (two topics, no order between them), less if its
     # /clock reader is behind on a loaded machine, more if the sample had to be repaired
@@ -458,7 +470,7 @@ def test_graph_run_is_readable_by_the_mcap_reader(graph_run):
         for _, channel, _ in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
         stats = reader.get_summary().statistics
-    assert {t: counts.get(t) for t in GRAPH_TOPICS} == GRAPH_COUNTS
+    assert {t: counts.get(t) for t in GRAPH_TOPICS} == graph_counts(graph_run)
     assert stats.message_count == sum(counts.values())
 
 
