@@ -357,14 +357,19 @@ GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controll
 GRAPH_COUNTS = dict({t: GRAPH_STEPS for t in GRAPH_TOPICS}, **{"/setpoint": 50})
 
 
-def graph_counts(run) -> dict:
-    """GRAPH_COUNTS plus what a resent sample 0 adds: the plant sends /clock and the position
-    of sample 0 again when it is unanswered for a second (an endpoint that matched late, its
-    warning "sending it again"); the controller answers each copy and the trajectory sends the
-    first batch again on the repeated /clock."""
+def check_graph_counts(counts, run) -> None:
+    """``counts`` (topic -> messages) are what the lockstep nodes published: GRAPH_COUNTS, plus
+    the copies of a resent sample 0. The plant sends /clock and the position of sample 0 again
+    when it is unanswered for a second (an endpoint that matched late; its warning "sending it
+    again"); the controller answers each copy it got and the trajectory may send its first
+    batch again on the repeated /clock."""
     extra = run["logs"]["plant"].count("sending it again")
-    return dict(GRAPH_COUNTS, **{t: GRAPH_COUNTS[t] + extra
-                                 for t in ("/position", "/voltage", "/setpoint")})
+    got = {t: counts.get(t) for t in GRAPH_TOPICS}
+    assert got["/position"] == GRAPH_STEPS + extra, (got, extra)
+    for t in ("/voltage", "/setpoint"):
+        assert GRAPH_COUNTS[t] <= got[t] <= GRAPH_COUNTS[t] + extra, (got, extra)
+    for t in ("/robust_adaptive_controller/state", "/piezo_plant/ground_truth"):
+        assert got[t] == GRAPH_COUNTS[t], (got, extra)
 
 
 def _node_args(*params):
@@ -419,7 +424,7 @@ def test_graph_run_records_every_published_message(graph_run):
     # 409 points of 50 messages, of which 9 for samples that never come
     with Reader(graph_run["bag"]) as r:
         counts = {t: info.msgcount for t, info in r.topics.items()}
-    assert {t: counts.get(t) for t in GRAPH_TOPICS} == graph_counts(graph_run)
+    check_graph_counts(counts, graph_run)
     assert counts.get("/diagnostics", 0) >= 1
 
 
@@ -470,7 +475,7 @@ def test_graph_run_is_readable_by_the_mcap_reader(graph_run):
         for _, channel, _ in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
         stats = reader.get_summary().statistics
-    assert {t: counts.get(t) for t in GRAPH_TOPICS} == graph_counts(graph_run)
+    check_graph_counts(counts, graph_run)
     assert stats.message_count == sum(counts.values())
 
 
