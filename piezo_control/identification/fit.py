@@ -232,17 +232,19 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
     lo = np.array([-np.inf, -np.inf, -np.inf, 0.0, -np.inf, -1.0, -np.inf])
     hi = np.array([np.inf, np.inf, np.inf, 0.99, np.inf, 1.0, np.inf])
     p0 = np.clip(p0, lo + 1e-9, hi - 1e-9)
-    try:
-        res = least_squares(resid, p0, bounds=(lo, hi), x_scale="jac", max_nfev=max_nfev,
-                            diff_step=1e-6)
-    except (ValueError, FloatingPointError, OverflowError) as exc:
-        raise IdentificationError(f"fit failed numerically: {exc}") from None
-    if res.status <= 0 or not np.all(np.isfinite(res.x)):
-        raise IdentificationError(f"fit did not converge ({res.message}); a longer or richer "
-                                  "excitation is needed")
-    mdl = _from_p(res.x)
-    r = res.fun * scale
-    rms = float(np.sqrt(np.mean(r ** 2)))
+
+    def solve(fun, p_start, failure: str):
+        try:
+            res = least_squares(fun, p_start, bounds=(lo, hi), x_scale="jac",
+                                max_nfev=max_nfev, diff_step=1e-6)
+        except (ValueError, FloatingPointError, OverflowError) as exc:
+            raise IdentificationError(f"fit failed numerically: {exc}") from None
+        if res.status <= 0 or not np.all(np.isfinite(res.x)):
+            raise IdentificationError(failure.format(res.message))
+        return res
+
+    res = solve(resid, p0, "fit did not converge ({}); a longer or richer excitation is needed")
+    cost = resid          # the residuals the intervals are taken on
     wf = np.array([1.0])
     if noise_order > 0:
         idx = np.flatnonzero(mask)
@@ -251,22 +253,14 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
         wf = whitening(e0, noise_order, mask)
         keep = _runs(mask, noise_order)
 
-        def resid(p, _raw=resid):      # noqa: F811 - the prewhitened residuals
+        def cost(p):      # noqa: F811 - the prewhitened residuals
             e = np.zeros(len(t))
-            e[idx] = _raw(p)
+            e[idx] = resid(p)
             return lfilter(wf, [1.0], e)[keep]
-        try:
-            res = least_squares(resid, res.x, bounds=(lo, hi), x_scale="jac",
-                                max_nfev=max_nfev, diff_step=1e-6)
-        except (ValueError, FloatingPointError, OverflowError) as exc:
-            raise IdentificationError(f"fit failed numerically: {exc}") from None
-        if res.status <= 0 or not np.all(np.isfinite(res.x)):
-            raise IdentificationError(f"fit with the noise model did not converge "
-                                      f"({res.message})")
-        mdl = _from_p(res.x)
-        r = (simulate(mdl, v, T, x0, tau)[mask] - x[mask])
-        rms = float(np.sqrt(np.mean(r ** 2)))
-        r = res.fun * scale
+        res = solve(cost, res.x, "fit with the noise model did not converge ({})")
+    mdl = _from_p(res.x)
+    rms = float(np.sqrt(np.mean((simulate(mdl, v, T, x0, tau)[mask] - x[mask]) ** 2)))
+    r = res.fun * scale
     share = rms / scale
     if share > MAX_NOISE_SHARE:
         raise IdentificationError(
@@ -295,7 +289,7 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
         if profile and i in PROFILED:
             factor = PROFILED[i][1]
             lim_lo = min(math.log(floor) if n == "m" else p[i] - math.log(factor), p[i])
-            sides = [profile_bound(resid, p, i, s2, d, lim, step0=max(half[i], 0.01), lo=lo,
+            sides = [profile_bound(cost, p, i, s2, d, lim, step0=max(half[i], 0.01), lo=lo,
                                    hi=hi, ssr_hat=ssr, tol=max(0.02 * half[i], 1e-4))
                      for d, lim in ((-1, lim_lo), (1, p[i] + math.log(factor)))]
             low[n], high[n] = math.exp(sides[0].value), math.exp(sides[1].value)
