@@ -209,3 +209,17 @@ def test_the_noise_model_filter_of_an_alternating_and_a_sinusoidal_sequence():
     valid[200:225] = False         # one whole period out: the mean stays 0
     assert np.allclose(whitening(np.where(valid, r, 1e3), 2, valid),
                        [1.0, -2.0 * math.cos(w), 1.0], atol=1e-9)
+
+
+def test_the_node_parameters_of_the_excitation_are_the_design_and_limits_fields():
+    # the schema passes every parameter named as a field of Design or Limits; their defaults
+    # are the same, so the node and an in-process design() of Design() excite alike
+    from dataclasses import fields
+    from piezo_control.identification.schema import IDENTIFY
+    defaults = IDENTIFY.defaults()
+    for cls in (Design, Limits):
+        shared = {f.name: f.default for f in fields(cls) if f.name in defaults}
+        assert shared == {n: defaults[n] for n in shared}, cls.__name__
+    assert {f.name for f in fields(Limits)} <= set(defaults)
+    assert {f.name for f in fields(Design)} - set(defaults) == {"chirp_f0_hz", "chirp_share",
+                                                               "binary_seed"}

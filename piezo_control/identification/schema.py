@@ -7,7 +7,7 @@ excitation is a parameter error before the node publishes anything. No ROS impor
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 import numpy as np
@@ -38,16 +38,15 @@ class IdentifyConfig:
     sample_timeout: float
 
 
+def _named(cls, values: Mapping[str, Any]) -> dict:
+    """The values of the parameters named as fields of the dataclass ``cls``."""
+    return {f.name: values[f.name] for f in fields(cls) if f.name in values}
+
+
 def _build(values: Mapping[str, Any]) -> IdentifyConfig:
     try:
-        limits = Limits(v_min=values["v_min"], v_max=values["v_max"], x_min=values["x_min"],
-                        x_max=values["x_max"], gain_min=values["gain_min"],
-                        gain_max=values["gain_max"], offset_max=values["offset_max"])
-        d = Design(v_lo=values["v_lo"], v_hi=values["v_hi"], v_rest=values["v_rest"],
-                   loop_hz=values["loop_hz"], loops=values["loops"],
-                   step_hold_s=values["step_hold_s"], chirp_f1_hz=values["chirp_f1_hz"],
-                   chirp_s=values["chirp_s"], binary_s=values["binary_s"],
-                   binary_hold=values["binary_hold"])
+        limits = Limits(**_named(Limits, values))
+        d = Design(**_named(Design, values))   # fields without a parameter keep their default
         v = design(d, values["fs"], limits)
     except ExcitationError as exc:
         raise ParamError("v_lo/v_hi", (values["v_lo"], values["v_hi"]), str(exc)) from None
