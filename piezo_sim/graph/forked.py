@@ -25,6 +25,8 @@ import sys
 import threading
 import traceback
 
+from piezo_sim.graph.commands import child_env
+
 ENV_FLAG = "PIEZO_FORK_NODES"
 
 # What the nodes import; a module missing here is imported by the child instead (slower only).
@@ -77,9 +79,6 @@ class ForkedProcess:
             except ProcessLookupError:   # ended between the check and the signal
                 pass
 
-    def terminate(self) -> None:
-        self.send_signal(signal.SIGTERM)
-
     def kill(self) -> None:
         self.send_signal(signal.SIGKILL)
 
@@ -90,12 +89,9 @@ class _Server:
     def __init__(self):
         req_r, self._req_w = os.pipe()
         self._rep_r, rep_w = os.pipe()
-        root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        env = dict(os.environ)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
-                                    else "")
         self.proc = subprocess.Popen([sys.executable, "-m", __name__, str(req_r), str(rep_w)],
-                                     pass_fds=(req_r, rep_w), env=env, stdin=subprocess.DEVNULL)
+                                     pass_fds=(req_r, rep_w), env=child_env(),
+                                     stdin=subprocess.DEVNULL)
         os.close(req_r)
         os.close(rep_w)
         self._lock = threading.Lock()
