@@ -20,8 +20,7 @@ import tempfile
 import time
 
 # One BLAS thread in the tests and their processes (set before numpy loads): with -n 2 on two
-# cores, OpenBLAS's second thread spun beside the other worker (a fit: 27.6 s of CPU for 15.7 s
-# of wall with two threads, 16.4 s for 16.4 s with one).
+# cores, OpenBLAS's second thread spins beside the other worker (BENCHMARKS.md section 8).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
@@ -46,9 +45,9 @@ if os.environ.get("PYTHONDONTWRITEBYTECODE") and not os.environ.get("PYTHONPYCAC
                                                      f"piezo_control_pycache_{os.getuid()}")
 
 # The nodes of the tests are forked from a preloaded interpreter (piezo_sim.graph.forked): a
-# start costs ~0.17 s of CPU instead of ~0.55 s, and the suite starts a few hundred. Tests of
-# how a real executable starts and exits are marked ``real_processes``; PIEZO_FORK_NODES=0
-# runs every test on real processes.
+# start then skips the imports, and the suite starts a few hundred (BENCHMARKS.md section 8).
+# Tests of how a real executable starts and exits are marked ``real_processes``;
+# PIEZO_FORK_NODES=0 runs every test on real processes.
 os.environ.setdefault("PIEZO_FORK_NODES", "1")
 
 _counter = itertools.count()

@@ -357,13 +357,18 @@ GRAPH_TOPICS = ("/position", "/setpoint", "/voltage", "/robust_adaptive_controll
 GRAPH_COUNTS = dict({t: GRAPH_STEPS for t in GRAPH_TOPICS}, **{"/setpoint": 50})
 
 
+def resent(run) -> int:
+    """How often the graph run's plant sent sample 0 again (its warning, once a copy)."""
+    return run["logs"]["plant"].count("sending it again")
+
+
 def check_graph_counts(counts, run) -> None:
     """``counts`` (topic -> messages) are what the lockstep nodes published: GRAPH_COUNTS, plus
     the copies of a resent sample 0. The plant sends /clock and the position of sample 0 again
     when it is unanswered for a second (an endpoint that matched late; its warning "sending it
     again"); the controller answers each copy it got and the trajectory may send its first
     batch again on the repeated /clock."""
-    extra = run["logs"]["plant"].count("sending it again")
+    extra = resent(run)
     got = {t: counts.get(t) for t in GRAPH_TOPICS}
     assert got["/position"] == GRAPH_STEPS + extra, (got, extra)
     for t in ("/voltage", "/setpoint"):
@@ -436,10 +441,10 @@ def test_graph_run_stamps_are_monotonic_sim_time(graph_run):
             bag_t.append(t)
             h = TS.deserialize_cdr(raw, c.msgtype).header.stamp
             stamps.append(h.sec * 10**9 + h.nanosec)
-    resent = graph_run["logs"]["plant"].count("sending it again")   # copies of sample 0
-    assert stamps == [0] * resent + [k * 400_000 for k in range(GRAPH_STEPS)]
+    copies = resent(graph_run)        # of sample 0
+    assert stamps == [0] * copies + [k * 400_000 for k in range(GRAPH_STEPS)]
     assert bag_t == sorted(bag_t)
-    stamps, bag_t = stamps[resent:], bag_t[resent:]
+    stamps, bag_t = stamps[copies:], bag_t[copies:]
     # The plant publishes the sample stamped t_k, then /clock = t_k: the recorder's clock reads
     # t_(k-1) or t_k when the sample arrives (two topics, no order between them), less if its
     # /clock reader is behind on a loaded machine, more if the sample had to be repaired
