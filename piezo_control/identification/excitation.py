@@ -10,7 +10,8 @@ and b narrow in proportion to its amplitude. The random binary sequence (``binar
 switching between ``v_lo`` and ``v_hi`` with probability one half every ``binary_hold``
 samples, from a fixed seed) puts the whole range's power up to the Nyquist frequency, where the
 mass shows: per second it carries twice the chirp's power (a square of the full range against a
-sine of half of it), spread evenly over every frequency. :func:`check` refuses a command sequence whose voltage leaves
+sine of half of it), spread evenly over every frequency. :func:`check` refuses a command
+sequence whose voltage leaves
 ``[v_min, v_max]`` or whose displacement, predicted from the conservative static gain bound
 ``x in [gain_min v - offset_max, gain_max v + offset_max]``, leaves ``[x_min, x_max]``: the
 prediction is the only knowledge of the stage there is before it has been identified.

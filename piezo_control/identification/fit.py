@@ -16,7 +16,8 @@ high frequencies, where the mass and the damping show. Confidence intervals (95 
 profile_bound`: the parameter fixed, the others refitted, to ``chi2_1 = 3.84`` noise variances
 above the minimum), for the others the Jacobian's; the noise variance is the filtered
 residuals' inflated by their remaining correlation (``noise_order=0``: the raw residuals'
-inflated by theirs, since coloured disturbances make ``N`` samples worth fewer). Each profile runs within a
+inflated by theirs, since coloured disturbances make ``N`` samples worth fewer). Each profile
+runs within a
 physical range (b, k: a factor 10 either way; m: up to 30 times the fit's value, and down to
 the *mass floor* :func:`mass_floor`, the mass whose fast pole ``b/m`` is 10 times the sampling
 rate, ``2 pi 10 fs``: a lighter stage's fast pole would lag the response by less than 1/60 of a

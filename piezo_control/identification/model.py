@@ -12,7 +12,8 @@ exp(q E(s))`` (``K = h_0 - a/c``, ``q = c d``) is the power series ``sum_n K exp
 E(s)^n`` of the exponentials ``exp(-n s/tau)``; :func:`simulate` keeps its first
 :data:`SERIES_TERMS` powers and folds the rest into the last (exact at the sample's start); a
 sample in which ``h`` changes sign, and :class:`ModelStage`, take ``h(s)`` as moving with
-``E(s)`` alone (first order in ``beta |d|``). ``v_dc`` stands for every constant voltage (``v_dc + f_e``): the two
+``E(s)`` alone (first order in ``beta |d|``). ``v_dc`` stands for every constant voltage
+(``v_dc + f_e``): the two
 cannot be told apart from the response. Pure numpy/scipy, no simulator and no rclpy.
 """
 
