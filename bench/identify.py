@@ -31,23 +31,12 @@ from piezo_control.identification.excitation import Design, Limits, design
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.model import Model, loop_area
 from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
-from piezo_sim.core.plant import Stage
-
-
-def excite(params, v):
-    """Run the commands open loop on the simulated stage: (t, D/A output, measured x)."""
-    st = Stage(params)
-    y, vq = np.empty(len(v)), np.empty(len(v))
-    for i, vi in enumerate(v):
-        y[i] = st.measure()
-        vq[i] = st.quantise_command(vi)
-        st.step(float(vi))
-    return np.arange(len(v)) / params.fs, vq, y
+from piezo_sim.core.loop import open_loop
 
 
 def one(i, p, args, v):
     tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
-    t, vq, y = excite(replace(p, f_e_step=0.0), v)
+    t, vq, y = open_loop(replace(p, f_e_step=0.0), v)
     t0 = time.perf_counter()
     need = required_voltage(p)
     row = {"plant": i, "m": p.m, "b": p.b, "k": p.k, "bw_a": p.bw_a, "bw_beta": p.bw_beta,

@@ -73,20 +73,15 @@ def test_a_bag_without_the_needed_topics_is_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def simulated():
-    from piezo_sim.core.plant import Stage, StageParams
+    from piezo_sim.core.loop import open_loop
+    from piezo_sim.core.plant import StageParams
     p = StageParams()
     # the default excitation with 1 s of the binary sequence instead of 4 (the suite's time;
     # the bench runs the default on 20 stages)
-    v = design(Design(binary_s=1.0), p.fs, Limits())
-    st = Stage(p)
-    y, vq = np.empty(len(v)), np.empty(len(v))
-    for i, vi in enumerate(v):
-        y[i] = st.measure()
-        vq[i] = st.quantise_command(vi)
-        st.step(float(vi))
+    t, vq, y = open_loop(p, design(Design(binary_s=1.0), p.fs, Limits()))
     tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
     valid = (y > p.sensor_min) & (y < p.sensor_max)   # readings clipped by the sensor out
-    return p, fit(np.arange(len(v)) / p.fs, vq, y, tau=tau, valid=valid)
+    return p, fit(t, vq, y, tau=tau, valid=valid)
 
 
 def test_the_simulated_stage_is_identified(simulated):

@@ -9,7 +9,8 @@ from conftest import lockstep_args
 from piezo_control.identification.data import load_response
 from piezo_control.identification.fit import fit
 from piezo_control.identification.schema import IDENTIFY
-from piezo_sim.core.plant import Stage, StageParams
+from piezo_sim.core.loop import open_loop
+from piezo_sim.core.plant import StageParams
 from piezo_sim.graph.commands import axis_config
 
 CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config",
@@ -41,13 +42,9 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
     # and it is the in-process open-loop run of the same excitation on the same stage, bit for
     # bit (so identifying in process, as bench.identify does, is identifying through the graph)
     v_ref = IDENTIFY.build(IDENTIFY.validate(short)).excitation
-    stage = Stage(axis_config(CONFIG).stage)
-    x_ref = []
-    for vi in v_ref:
-        x_ref.append(stage.measure())
-        stage.step(float(vi))
+    _, _, x_ref = open_loop(axis_config(CONFIG).stage, v_ref)
     assert len(x) == len(v_ref) and list(v) == [float(u) for u in v_ref]
-    assert list(x) == x_ref
+    assert list(x) == list(x_ref)
     assert len(t) >= 5045 and abs(fit(t, v, x, tau=1 / (2 * 3.141592653589793 * 5000),
                                              profile=False).model.k
                                  / k_hat - 1) < 1e-3

@@ -160,3 +160,16 @@ def run(config: Config, steps: int | None = None, record_terms: bool = False,
     metrics["steps_per_second"] = steps / wall if wall > 0 else float("inf")
     metrics["real_time_factor"] = (steps / config.stage.fs) / wall if wall > 0 else float("inf")
     return RunResult(t, xm, xt, xtd, xd, xdd, xddd, vin, terms, metrics, wall)
+
+
+def open_loop(params, v) -> tuple:
+    """The stage driven open loop by the commands ``v``, one per sample, as the lockstep graph
+    does with the identify node: ``(t, D/A output, measured x)`` at each sample, from rest
+    (``params``: a ``StageParams``)."""
+    st = Stage(params)
+    y, vq = np.empty(len(v)), np.empty(len(v))
+    for i, vi in enumerate(v):
+        y[i] = st.measure()
+        vq[i] = st.quantise_command(vi)
+        st.step(float(vi))
+    return np.arange(len(v)) / params.fs, vq, y
