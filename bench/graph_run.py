@@ -81,8 +81,10 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
                "--ready", os.path.join(tmp, f"monitor_{mode}.ready")]
     if os.path.exists(mon_cmd[-1]):
         os.remove(mon_cmd[-1])
-    procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.DEVNULL)
+    mon_log = os.path.join(tmp, f"monitor_{mode}.log")
+    with open(mon_log, "w", encoding="utf-8") as fh:   # the child holds its own descriptor
+        procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=fh,
+                                            stderr=subprocess.STDOUT)
     # a loaded machine can take seconds to start the monitor: a short lockstep run would be
     # over before it listens
     deadline = time.monotonic() + 60.0
@@ -129,7 +131,8 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
            "alive_at_end": alive, "cpu_trace": cpu_trace}
     if not os.path.exists(rec):
         res["ok"] = False
-        res["reason"] = "monitor wrote nothing"
+        with open(mon_log, encoding="utf-8") as fh:
+            res["reason"] = f"monitor wrote nothing (exit {codes['monitor']}): {fh.read()[-600:]}"
         return res
     with open(rec, encoding="utf-8") as fh:
         res["record"] = json.load(fh)
