@@ -1,6 +1,7 @@
 """The package's shape: one direction of dependency, no ROS in the algorithm modules."""
 
 import ast
+import functools
 import os
 
 import pytest
@@ -86,6 +87,70 @@ def test_the_rules_catch_an_offender(tmp_path, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "ROOT", str(tmp_path))
     assert _offenders("piezo_control/core", RULES[0][1]) == {
         "piezo_control/core/bad.py": ["rclpy.node", "rclpy.node.Node"]}
+
+
+OWN = ("piezo_control", "piezo_sim", "bench")
+
+
+def _module_file(dotted):
+    """The file of an own module ``a.b.c`` (``a/b/c.py`` or ``a/b/c/__init__.py``), or None."""
+    base = os.path.join(ROOT, *dotted.split("."))
+    return next((f for f in (base + ".py", os.path.join(base, "__init__.py"))
+                 if os.path.exists(f)), None)
+
+
+@functools.lru_cache(maxsize=None)
+def _defined(path):
+    """The top-level names a module defines (functions, classes, assignments, imports)."""
+    names = set()
+    for node in ast.parse(open(path, encoding="utf-8").read()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for t in (node.targets if isinstance(node, ast.Assign) else [node.target]):
+                names |= {n.id for n in ast.walk(t) if isinstance(n, ast.Name)}
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names |= {(a.asname or a.name).split(".")[0] for a in node.names}
+    return names
+
+
+def _unresolved(path):
+    """``from own.module import name`` / ``import own.module`` in ``path`` that name a module
+    or a top-level name that does not exist: an import that fails when the line runs."""
+    tree = ast.parse(open(os.path.join(ROOT, path), encoding="utf-8").read())
+    bad = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            bad += [a.name for a in node.names
+                    if _top(a.name) in OWN and _module_file(a.name) is None]
+        elif isinstance(node, ast.ImportFrom) and not node.level and \
+                _top(node.module or "") in OWN:
+            where = _module_file(node.module)
+            if where is None:
+                bad.append(node.module)
+                continue
+            bad += [f"{node.module}.{a.name}" for a in node.names
+                    if a.name not in _defined(where)
+                    and _module_file(f"{node.module}.{a.name}") is None]
+    return bad
+
+
+@pytest.mark.parametrize("path", _modules("piezo_control") + _modules("piezo_sim") +
+                         _modules("bench") + _modules("test"))
+def test_every_import_of_the_package_resolves(path):
+    # also the imports inside functions, which only run on some paths (an example, a CLI)
+    assert _unresolved(path) == []
+
+
+def test_the_import_check_catches_a_moved_module(tmp_path, monkeypatch):
+    (tmp_path / "piezo_control" / "ros").mkdir(parents=True)
+    (tmp_path / "piezo_control" / "ros" / "process.py").write_text("def main():\n    pass\n")
+    (tmp_path / "bad.py").write_text(
+        "def f():\n    from piezo_control.ros.support import main\n"
+        "from piezo_control.ros.process import main, missing\nimport piezo_sim.gone\n")
+    monkeypatch.setattr(__import__(__name__), "ROOT", str(tmp_path))
+    assert sorted(_unresolved("bad.py")) == ["piezo_control.ros.process.missing",
+                                             "piezo_control.ros.support", "piezo_sim.gone"]
 
 
 @pytest.mark.parametrize("path", _modules("piezo_control") + _modules("piezo_sim") +

@@ -21,7 +21,7 @@ from std_msgs.msg import Bool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezo_control.core.timebase import set_stamp, to_ns
-from piezo_control.ros.support import main as run_main
+from piezo_control.ros.process import main as run_main
 
 NODE_NAME = "xyz_planner"
 JOINTS = ("x", "y", "z")

@@ -24,7 +24,9 @@ import tempfile
 import time
 
 from piezo_control.examples.planner import JOINTS, LEG_S, SETTLE_S, square_path
-from piezo_sim.graph.runner import Child, child_env, node_command
+from piezo_control.examples.planner import NODE_NAME as PLANNER_NAME
+from piezo_sim.graph.children import Child
+from piezo_sim.graph.commands import child_env, node_command
 
 PLANT, CONTROLLER = "piezo_sim.nodes.plant", "piezo_control.nodes.controller"
 RECORDER, PLANNER = "piezo_control.nodes.recorder", "piezo_control.examples.planner"
@@ -90,34 +92,49 @@ def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0) -
 
 
 def _wait_done(children, lockstep: bool, steps: int, timeout: float) -> None:
-    """Lockstep: until every plant's latched ``~/done``; real time: the path's duration after
-    the planner has sent it (its ``~/done``), plus a margin."""
+    """Lockstep: until every plant's latched ``~/done`` and every recorder's ``~/recorded``
+    counts hold the ``steps`` positions and commands of its axis; real time: the path's
+    duration after the planner has sent it (its ``~/done``), plus a margin, and a second for
+    the recorders (their counts cannot be checked against a number of samples there)."""
     import rclpy
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Bool
+    from std_msgs.msg import Bool, UInt64MultiArray
+
+    from piezo_control.interfaces import messages, names
 
     rclpy.init()
     node = rclpy.create_node("xyz_example")
     latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    done = set()
-    topics = ([f"/{a}/piezo_plant/done" for a in JOINTS] if lockstep
-              else ["/xyz_planner/done"])
+    done, counts = set(), {}
+    topics = ([f"/{a}/{names.PLANT}/{names.DONE}" for a in JOINTS] if lockstep
+              else [f"/{PLANNER_NAME}/{names.DONE}"])
     for t in topics:
         node.create_subscription(Bool, t, lambda m, t=t: m.data and done.add(t), latched)
+    for a in JOINTS:
+        node.create_subscription(
+            UInt64MultiArray, f"/{a}/{names.RECORDER}/{names.RECORDED_COUNTS}",
+            lambda m, a=a: counts.__setitem__(a, messages.recorded_counts(m)), latched)
+
+    def recorded() -> bool:
+        return all(min(counts.get(a, {}).get(t, 0) for t in (names.POSITION, names.VOLTAGE))
+                   >= steps for a in JOINTS)
     end = time.monotonic() + timeout
     try:
-        while len(done) < len(topics):
-            if time.monotonic() > end or any(not c.alive() for c in children):
-                raise RuntimeError(f"the run did not finish (done: {sorted(done)}); "
-                                   f"logs: {children[0].err_path}")
-            rclpy.spin_once(node, timeout_sec=0.1)
-        if not lockstep:
-            t_end = time.monotonic() + _duration() + 0.5
-            while time.monotonic() < t_end:
+        def spin_until(condition, what):
+            while not condition():
+                if time.monotonic() > end or any(not c.alive() for c in children):
+                    raise RuntimeError(f"the run did not finish ({what}; done: {sorted(done)}, "
+                                       f"recorded: {counts}); logs: {children[0].err_path}")
                 rclpy.spin_once(node, timeout_sec=0.1)
-        time.sleep(1.0)      # the recorders take the last messages
+        spin_until(lambda: len(done) == len(topics), "waiting for ~/done")
+        if lockstep:
+            spin_until(recorded, "waiting for the recorders")
+        else:
+            t_end = time.monotonic() + _duration() + 0.5
+            spin_until(lambda: time.monotonic() > t_end, "running")
+            time.sleep(1.0)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -1,0 +1,45 @@
+"""The README's XYZ example end to end: a planner's three-joint trajectory on three lockstep axes,
+each recorded and analysed, and the example's executables answer ``--help``."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+from piezo_control.core.metrics import PAPER_MAX_ERROR_MOTION_M, PAPER_MAX_ERROR_STEADY_M
+
+
+def _tail(logs, name):
+    path = os.path.join(logs, name.strip("/").replace("/", "_") + ".err")
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        return fh.read()[-1500:]
+
+
+def test_the_xyz_example_runs_every_axis_to_the_end_in_lockstep(ros_domain, tmp_path):
+    from piezo_sim.examples import xyz
+    res = xyz.run(os.path.join(ROOT, "config", "paper.yaml"), str(tmp_path / "xyz"))
+    assert set(res["codes"]) == {f"/{a}/{n}" for a in "xyz"
+                                 for n in ("plant", "controller", "recorder")} | {"/planner"}
+    failed = {n: (c, _tail(res["logs"], n)) for n, c in res["codes"].items() if c != 0}
+    assert failed == {}
+    steps = round(xyz._duration() * 2500) + 1          # 0.1 s dwell + 7 legs of 50 ms + tail
+    for a in "xyz":
+        m = res["metrics"][a]
+        assert m["samples"] == steps == 1126           # every sample of every axis recorded
+        # a planner's cubic legs (the acceleration jumps at each corner) within the paper's
+        # bounds of its quintic: during motion and at rest
+        assert m["max_abs_error_motion_m"] < PAPER_MAX_ERROR_MOTION_M
+        assert m["max_abs_error_steady_m"] < PAPER_MAX_ERROR_STEADY_M
+        assert os.path.isfile(tmp_path / "xyz" / f"{a}_analysis" / "metrics.json")
+    assert res["xy"]["samples"] == steps - 250         # from the end of the 0.1 s dwell on
+    assert res["xy"]["max_xy_error_um"] < 0.5
+    assert os.path.getsize(res["xy_png"]) > 1000
+
+
+@pytest.mark.parametrize("module", ["piezo_sim.examples.xyz", "piezo_control.examples.planner"])
+def test_the_example_executables_print_help(module):
+    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
+    assert r.returncode == 0 and r.stdout.startswith("usage: "), r.stderr
