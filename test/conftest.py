@@ -104,7 +104,9 @@ RUN_FIRST = (
     "test_bench.py",            # the bench smoke run (module fixture)
     "test_safety.py::test_three_axes_and_recorders_in_lockstep_lose_nothing_and_stay_flat",
     "test_safety.py::test_every_invalid_start_parameter_ends_the_node_with_one_line",
+    "test_safety.py::test_a_start_error_ends_a_real_interpreter_with_one_line",
     "test_identify_node.py::test_identify_node_lockstep_writes_bag_and_yaml",
+    "test_examples.py::test_the_xyz_example",
     "test_safety.py::test_a_killed_controller_makes_the_plant_ramp_to_safe_and_a_restarted_one",
     "test_colcon.py",           # colcon build (module fixture), pip install into a venv
     "test_graph.py",            # the paper run through the graph (module fixture)

@@ -889,15 +889,20 @@ START_CASES = [
 ]
 
 
-@pytest.mark.real_processes   # a real interpreter's exit after a start error
-def test_every_invalid_start_parameter_ends_the_node_with_one_line(node_procs, tmp_path):
-    """Every START_CASES process at once (each ends by itself within a second or two): exit
-    code 2, nothing on stdout, and on stderr the one line naming the node, the parameter, the
-    value and the rule (one test, so that the processes start once, on one worker)."""
+# a real interpreter's exit after a start error, once per executable and way of failing (a
+# node's own refusal, rcl's): the other cases check the line, from forked nodes (cheaper)
+REAL_START_CASES = ("p-epsilon", "p-unparsable", "plant-p-safe-voltage", "trajectory-p-cycles",
+                    "composed-p-one")
+
+
+def _start_errors(node_procs, tmp_path, cases):
+    """Every case at once (each ends by itself within a second or two): exit code 2, nothing
+    on stdout, and on stderr the one line naming the node, the parameter, the value and the
+    rule (one test, so that the processes start once, on one worker)."""
     procs = {case: node_procs(module, "--ros-args", "--params-file", CONFIG, *args(tmp_path),
-                              name=case) for case, module, _, args, _ in START_CASES}
+                              name=case) for case, module, _, args, _ in cases}
     got, want = {}, {}
-    for case, module, node, _, expected in START_CASES:
+    for case, module, node, _, expected in cases:
         p = procs[case]
         code = p.wait_exit(timeout=180)   # ~30 starts at once on a loaded machine
         lines = [x for x in p.stderr().splitlines() if x.strip()]
@@ -908,6 +913,17 @@ def test_every_invalid_start_parameter_ends_the_node_with_one_line(node_procs, t
         want[case] = (2, [f"{node}: {line}"], "")
     assert {c: g for c, g in got.items() if g != want[c]} == {}, \
         {c: want[c] for c in got if got[c] != want[c]}
+
+
+def test_every_invalid_start_parameter_ends_the_node_with_one_line(node_procs, tmp_path):
+    _start_errors(node_procs, tmp_path, [c for c in START_CASES if c[0] not in REAL_START_CASES])
+
+
+@pytest.mark.real_processes
+def test_a_start_error_ends_a_real_interpreter_with_one_line(node_procs, tmp_path):
+    cases = [c for c in START_CASES if c[0] in REAL_START_CASES]
+    assert len(cases) == len(REAL_START_CASES)
+    _start_errors(node_procs, tmp_path, cases)
 
 
 def test_override_files_of_the_same_or_an_integer_type_are_taken(node_procs, ros_probe,
