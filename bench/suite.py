@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     code = subprocess.call([sys.executable, "-m", "pytest", *args], env=env)
     wall = time.monotonic() - t0
+    stragglers = _wait_empty(group) if group else {}
     if group:
         with open(os.path.join(group, "cpuacct.usage")) as fh:
             cpu, how = int(fh.read()) * 1e-9, "cgroup cpuacct, every process"
@@ -41,7 +42,30 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0]
     print(f"suite: exit {code}, wall {wall:.1f} s, CPU {cpu:.1f} s ({how}), "
           f"{cpu / wall:.2f} cores on average, load average {load:.1f} at the end")
+    if stragglers:
+        print("suite: processes that outlived pytest (seconds after its exit, command): "
+              + "; ".join(f"{t:.1f} s {c}" for c, t in stragglers.items()))
     return code
+
+
+def _wait_empty(group: str, timeout: float = 30.0) -> dict:
+    """Wait until only this process is left in ``group``; ``{command: seconds it outlived
+    pytest}`` of the others (a process a test left behind)."""
+    me, seen, t0 = str(os.getpid()), {}, time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        with open(os.path.join(group, "cgroup.procs")) as fh:
+            others = [p for p in fh.read().split() if p != me]
+        if not others:
+            break
+        for pid in others:
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                    cmd = fh.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            except OSError:
+                continue
+            seen[cmd[:160]] = time.monotonic() - t0
+        time.sleep(0.05)
+    return seen
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ first use, one per process, and ends with that process (its request pipe closes)
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import importlib
 import json
@@ -102,6 +103,19 @@ class _Server:
         self._alive = True
         threading.Thread(target=self._read, name="fork-server-replies", daemon=True).start()
 
+    def close(self, timeout: float = 5.0) -> None:
+        """End the server (its request pipe closed) and reap it, so that it does not outlive
+        the client."""
+        try:
+            os.close(self._req_w)
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
     def start(self, process: ForkedProcess, spec: dict) -> int:
         with self._lock:
             if not self._alive:
@@ -156,6 +170,7 @@ def _get_server() -> _Server:
     with _server_lock:
         if _server is None or not _server._alive:
             _server = _Server()
+            atexit.register(_server.close)
         return _server
 
 
