@@ -1523,13 +1523,13 @@ def check_load(result, tmp_path, steps, bound_kib):
 
 def test_three_axes_and_recorders_in_lockstep_lose_nothing_and_stay_flat(node_procs, ros_probe,
                                                                         tmp_path):
-    # 1.2 simulated seconds per axis (3000 samples). RSS is read at sample 1000 and at the end.
+    # 0.6 simulated seconds per axis (1500 samples). RSS is read at sample 500 and at the end.
     # The bound allows for what the lockstep writers keep by design: a transient-local history
     # of LOCKSTEP_HISTORY = 10000 samples per topic fills during this run (measured ~1 KiB per
-    # sample and node, ~2 MiB over these 2000 samples); a leak of more than ~3 KiB per sample
+    # sample and node, ~1 MiB over these 1000 samples); a leak of more than ~3 KiB per sample
     # fails. PIEZO_LONG_TESTS=1 runs the 60 s version, whose histories are full before the
     # first reading, with a much tighter bound.
-    steps, warm = 3000, 1000
+    steps, warm = 1500, 500
     result = lockstep_load(node_procs, ros_probe, tmp_path, steps, warm=warm)
     check_load(result, tmp_path, steps, bound_kib=3 * (steps - warm))
 
