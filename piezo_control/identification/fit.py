@@ -39,7 +39,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
-from piezo_control.identification.model import NAMES, Model, simulate
+from piezo_control.identification.model import NAMES, Model, Simulator
 from piezo_control.identification.profile import profile_bound
 
 MIN_SAMPLES = 500
@@ -225,9 +225,10 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
     mdl0 = start or initial(v, x, T)
     scale = float(np.ptp(x[mask]))
     x0 = float(x[0])
+    sim = Simulator(v, T, x0, tau)     # finite differences in m, b, k, v_dc reuse its drive
 
     def resid(p):
-        return (simulate(_from_p(p), v, T, x0, tau)[mask] - x[mask]) / scale
+        return (sim(_from_p(p))[mask] - x[mask]) / scale
 
     p0 = _to_p(mdl0)
     lo = np.array([-np.inf, -np.inf, -np.inf, 0.0, -np.inf, -1.0, -np.inf])
@@ -260,7 +261,8 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
             return lfilter(wf, [1.0], e)[keep]
         res = solve(cost, res.x, "fit with the noise model did not converge ({})")
     mdl = _from_p(res.x)
-    rms = float(np.sqrt(np.mean((simulate(mdl, v, T, x0, tau)[mask] - x[mask]) ** 2)))
+    x_fit = sim(mdl)
+    rms = float(np.sqrt(np.mean((x_fit[mask] - x[mask]) ** 2)))
     r = res.fun * scale
     share = rms / scale
     if share > MAX_NOISE_SHARE:
@@ -317,7 +319,7 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
         notes.append(f"the profile of {', '.join(better)} found a lower cost than the fit: the "
                      "fit stopped short of its minimum, the intervals are approximate")
     return FitResult(mdl, low, high, det, rms, share, infl, len(t), 1.0 / T, tau,
-                     simulate(mdl, v, T, x0, tau), notes, open_lo, open_hi, method,
+                     x_fit, notes, open_lo, open_hi, method,
                      tuple(float(c) for c in wf))
 
 

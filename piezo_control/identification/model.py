@@ -94,44 +94,67 @@ def _h_branch(h0: float, du: float, a: float, beta: float, gamma: float) -> floa
     return h1
 
 
-def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: float = 0.0,
-          terms: int = 1):
-    """Per-sample drive coefficients ``(C, u, h)``: ``C[:, n]`` the coefficient of
-    ``exp(-n s/tau)``, ``n = 0..terms`` (module docstring), and the stack voltage and ``h`` at
-    each sample start, for held commands ``v``."""
-    vl = np.asarray(v, dtype=float).tolist()
+def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: float,
+                 u0: float, h0: float, terms: int) -> tuple:
+    """``drive`` without ``v_dc`` (``C[:, 0]`` is ``v - h_inf``): ``(C, u, h)`` of the held
+    commands ``vl`` (a list of floats); the branch of ``h`` is solved inline, with
+    :func:`_h_branch` only where it is not one exponential (``c = 0``, a sign change of ``h``)."""
     ET = math.exp(-T / tau) if tau > 0.0 else 0.0
-    a, beta, gamma = model.a, model.beta, model.gamma
     n = len(vl)
     c0, c1, ds, qs, ks = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
     us, hs = [0.0] * n, [0.0] * n
     u, h = u0, h0
     hyst = a != 0.0 or beta != 0.0
     series = tau > 0.0 and terms > 1 and hyst
+    lag = tau > 0.0
+    split = gamma != 0.0 and a > 0.0       # h may change sign within a sample
     branch = _h_branch
     exp = math.exp
     for i, vq in enumerate(vl):
         us[i] = u
         hs[i] = h
         d = vq - u
-        h_inf = branch(h, d, a, beta, gamma) if hyst else 0.0
-        c0[i] = vq - h_inf
-        c1[i] = h_inf - h - d
-        if series and d != 0.0:
-            # c of the sample's start (with gamma != 0 and a sign change of h: approximate)
+        c = 0.0
+        if not hyst:
+            h_inf = 0.0
+        elif d == 0.0:
+            h_inf = h
+        else:
             sigma = 1.0 if d > 0.0 else -1.0
             c = beta * sigma + gamma * (sigma if h == 0.0 else (1.0 if h > 0.0 else -1.0))
-            if c != 0.0:
-                q = c * d
-                ds[i], qs[i], ks[i] = d, q, (h - a / c) * exp(-q)
-        if tau > 0.0:
+            if c == 0.0:
+                h_inf = branch(h, d, a, beta, gamma)
+            else:
+                ac = a / c
+                K = h - ac
+                e = exp(-c * d)
+                h_inf = ac + K * e
+                if split and h != 0.0 and h_inf * h < 0.0:
+                    h_inf = branch(h, d, a, beta, gamma)
+                if series:
+                    # c of the sample's start (with gamma != 0 and a sign change of h: approximate)
+                    ds[i], qs[i], ks[i] = d, c * d, K * e
+        c0[i] = vq - h_inf
+        c1[i] = h_inf - h - d
+        if lag:
             u_next = vq - d * ET
-            h = branch(h, u_next - u, a, beta, gamma) if hyst else 0.0
+            if hyst:
+                du = u_next - u
+                if du == 0.0:
+                    pass
+                elif c != 0.0 and (du > 0.0) == (d > 0.0):
+                    h1 = ac + K * exp(-c * du)
+                    h = branch(h, du, a, beta, gamma) if split and h != 0.0 and h1 * h < 0.0 \
+                        else h1
+                else:
+                    h = branch(h, du, a, beta, gamma)
+            else:
+                h = 0.0
             u = u_next
         else:
             u, h = vq, h_inf
     C = np.zeros((n, terms + 1))
-    C[:, 0] = np.array(c0) - model.v_dc
+    C[:, 0] = c0
     C[:, 1] = c1
     if series:
         ks_a = np.array(ks)
@@ -146,33 +169,78 @@ def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: floa
     return C, np.array(us), np.array(hs)
 
 
+def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: float = 0.0,
+          terms: int = 1):
+    """Per-sample drive coefficients ``(C, u, h)``: ``C[:, n]`` the coefficient of
+    ``exp(-n s/tau)``, ``n = 0..terms`` (module docstring), and the stack voltage and ``h`` at
+    each sample start, for held commands ``v``."""
+    C, us, hs = _drive_terms(np.asarray(v, dtype=float).tolist(), T, tau, model.a, model.beta,
+                             model.gamma, u0, h0, terms)
+    C[:, 0] -= model.v_dc
+    return C, us, hs
+
+
+class Simulator:
+    """:func:`simulate` for one command sequence ``v`` (and ``T``, ``x0``, ``tau``, ``u0``,
+    ``h0``), called with a model: ``Simulator(v, T, x0, tau)(model)`` is ``simulate(model, v, T,
+    x0, tau)`` bit for bit. It keeps the drive of the last ``keep`` hysteresis parameters
+    ``(a, beta, gamma)``, which is all of the drive that is not linear in ``v_dc``, so models that
+    differ only in ``m``, ``b``, ``k`` or ``v_dc`` (a fit's finite differences) reuse it."""
+
+    def __init__(self, v, T: float, x0: float = 0.0, tau: float = 0.0, u0: float = 0.0,
+                 h0: float = 0.0, keep: int = 4):
+        self.v = np.asarray(v, dtype=float)
+        self._vl = self.v.tolist()
+        self.T, self.x0, self.tau, self.u0, self.h0 = T, x0, tau, u0, h0
+        self.terms = SERIES_TERMS if tau > 0.0 else 1
+        self.keep = keep
+        self._drives = {}
+
+    def drive(self, model: Model) -> np.ndarray:
+        """``C`` of :func:`drive` without ``v_dc`` (shared: not to be written to)."""
+        key = (model.a, model.beta, model.gamma)
+        C = self._drives.pop(key, None)
+        if C is None:
+            C = _drive_terms(self._vl, self.T, self.tau, model.a, model.beta, model.gamma,
+                             self.u0, self.h0, self.terms)[0]
+            if len(self._drives) >= self.keep:
+                del self._drives[next(iter(self._drives))]     # the least recently used
+        self._drives[key] = C
+        return C
+
+    def __call__(self, model: Model) -> np.ndarray:
+        v, T, x0 = self.v, self.T, self.x0
+        Phi, *Gs = discretise(model, T, self.tau, self.terms)
+        C = self.drive(model)
+        # state-space -> two SISO filters on x (input delayed by one sample: x_{k+1} depends
+        # on c_k)
+        out = np.empty(len(v))
+        out[0] = x0
+        if len(v) == 1:
+            return out
+        tr, det = Phi[0, 0] + Phi[1, 1], Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]
+        den = np.array([1.0, -tr, det])
+
+        def num(G):   # C (zI - Phi)^-1 G with C = [1, 0], times z^-1 already in the filter form
+            return np.array([0.0, G[0], G[1] * Phi[0, 1] - G[0] * Phi[1, 1]])
+
+        y = sum(lfilter(num(G), den, C[:, j] - model.v_dc if j == 0 else C[:, j])
+                for j, G in enumerate(Gs))
+        # free response from x0 at rest: x_0 = x0, x_1 = Phi00 x0, then the recursion of den
+        delta = np.zeros(len(v))
+        delta[0] = 1.0
+        free = lfilter([x0, Phi[0, 0] * x0 - tr * x0], den, delta)
+        out[:] = free
+        out[1:] += y[1:len(v)] if len(y) >= len(v) else y[1:]
+        return out
+
+
 def simulate(model: Model, v, T: float, x0: float = 0.0, tau: float = 0.0,
              u0: float = 0.0, h0: float = 0.0) -> np.ndarray:
     """Positions ``x(t_k)``, ``k = 0..len(v)-1``, from rest at ``x0`` (``x_dot = 0``), for the
-    command ``v[k]`` held over ``[t_k, t_k + T)``."""
-    v = np.asarray(v, dtype=float)
-    terms = SERIES_TERMS if tau > 0.0 else 1
-    Phi, *Gs = discretise(model, T, tau, terms)
-    C, _, _ = drive(model, v, T, tau, u0, h0, terms)
-    # state-space -> two SISO filters on x (input delayed by one sample: x_{k+1} depends on c_k)
-    out = np.empty(len(v))
-    out[0] = x0
-    if len(v) == 1:
-        return out
-    tr, det = Phi[0, 0] + Phi[1, 1], Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]
-    den = np.array([1.0, -tr, det])
-
-    def num(G):   # C (zI - Phi)^-1 G with C = [1, 0], times z^-1 already in the filter form
-        return np.array([0.0, G[0], G[1] * Phi[0, 1] - G[0] * Phi[1, 1]])
-
-    y = sum(lfilter(num(G), den, C[:, j]) for j, G in enumerate(Gs))
-    # free response from x0 at rest: x_0 = x0, x_1 = Phi00 x0, then the recursion of den
-    delta = np.zeros(len(v))
-    delta[0] = 1.0
-    free = lfilter([x0, Phi[0, 0] * x0 - tr * x0], den, delta)
-    out[:] = free
-    out[1:] += y[1:len(v)] if len(y) >= len(v) else y[1:]
-    return out
+    command ``v[k]`` held over ``[t_k, t_k + T)`` (:class:`Simulator`, to simulate one ``v``
+    for many models)."""
+    return Simulator(v, T, x0, tau, u0, h0, keep=1)(model)
 
 
 def static_loop(model: Model, v_lo: float, v_hi: float, points: int = 400, cycles: int = 3):
@@ -247,5 +315,5 @@ class ModelStage:
         self.t_ns += self.period_ns
 
 
-__all__ = ["Model", "ModelStage", "NAMES", "discretise", "drive", "loop_area", "simulate",
-           "static_loop"]
+__all__ = ["Model", "ModelStage", "NAMES", "Simulator", "discretise", "drive", "loop_area",
+           "simulate", "static_loop"]
