@@ -28,7 +28,7 @@ import numpy as np
 
 from piezo_control.core.law import Gains, RobustAdaptiveController
 from piezo_control.core.stability import check_stability
-from piezo_control.core.metrics import tracking_metrics
+from piezo_control.core.metrics import tracking_metrics, windows_from_setpoints
 from piezo_control.core.timebase import seconds
 from piezo_control.core.trajectory import Trajectory
 from piezo_control.identification.model import Model, ModelStage
@@ -103,29 +103,79 @@ def to_gains(x: dict) -> Gains:
                  velocity_cutoff_hz=x["velocity_cutoff_hz"])
 
 
+class Reference:
+    """A trajectory sampled on the grid of ``fs`` as :func:`closed_loop` runs it: the instants,
+    ``(x_d, x_d_dot, x_d_ddot)`` at each, and the metrics' motion and steady windows
+    (:func:`~piezo_control.core.metrics.windows_from_setpoints`), computed once for many runs."""
+
+    def __init__(self, trajectory: Trajectory | None = None, fs: float = 2500.0):
+        from piezo_control.core.timebase import period_ns
+        traj = trajectory or Trajectory.paper()
+        self.fs = fs
+        self.steps = int(round(traj.duration * fs)) + 1
+        dt = period_ns(fs)
+        self.t = [seconds(i * dt) for i in range(self.steps)]
+        self.x_d, self.x_d_dot, self.x_d_ddot = map(list, zip(*(traj.sample(tk)
+                                                                 for tk in self.t)))
+        motion, steady = windows_from_setpoints(self.t, self.x_d_dot, self.x_d_ddot)
+        self.motion, self.steady = motion.tolist(), steady.tolist()
+
+
 def closed_loop(model: Model, gains: Gains, fs: float = 2500.0, tau: float = 0.0,
-                trajectory: Trajectory | None = None) -> dict:
-    """One run of the law on the model: tracking metrics, ``stable`` (the bench's rule)."""
-    traj = trajectory or Trajectory.paper()
+                trajectory: Trajectory | None = None, *, reference: Reference | None = None,
+                motion_limit: float = math.inf, saturation_ends: bool = False,
+                steady_limit: float = math.inf) -> dict:
+    """One run of the law on the model: tracking metrics, ``stable`` (the bench's rule).
+
+    The run is abandoned as soon as its outcome is known to be bad: at the first motion sample
+    with ``|x - x_d| >= motion_limit``, the first saturated command (``saturation_ends``) or the
+    first steady sample with ``|x - x_d| > steady_limit``. An abandoned run's dict has
+    ``abandoned`` (``"motion"``, ``"saturated"`` or ``"steady"``) and the sample, and its
+    ``max_abs_error_motion_m`` and ``saturated_samples`` count the samples run so far only
+    (lower bounds). ``reference``: ``trajectory`` sampled at ``fs`` (:class:`Reference`)."""
+    ref = reference if reference is not None and reference.fs == fs else Reference(trajectory,
+                                                                                    fs)
     stage = ModelStage(model, fs, tau, gains.v_min, gains.v_max)
     ctrl = RobustAdaptiveController(gains)
-    steps = int(round(traj.duration * fs)) + 1
-    t, x, xd, xdd, xddd, vin = (np.empty(steps) for _ in range(6))
+    steps = ref.steps
+    x, vin = np.empty(steps), np.empty(steps)
+    T, R, RD, RDD, motion, steady = (ref.t, ref.x_d, ref.x_d_dot, ref.x_d_ddot, ref.motion,
+                                     ref.steady)
+    v_lo, v_hi = gains.v_min, gains.v_max
+    update, step, measure = ctrl.update, stage.step, stage.measure
+    worst, saturated, why, i = 0.0, 0, None, 0
     try:
         for i in range(steps):
-            tk = seconds(stage.t_ns)
-            y = stage.measure()
-            r, rd, rdd = traj.sample(tk)
-            v = ctrl.update(tk, y, r, rd, rdd)
-            t[i], x[i], xd[i], xdd[i], xddd[i], vin[i] = tk, y, r, rd, rdd, v
-            stage.step(v)
+            y = measure()
+            r = R[i]
+            v = update(T[i], y, r, RD[i], RDD[i])
+            x[i], vin[i] = y, v
+            if v >= v_hi or v <= v_lo:
+                saturated += 1
+                if saturation_ends:
+                    why = "saturated"
+                    break
+            if motion[i]:
+                e = abs(y - r)
+                if e > worst:
+                    worst = e
+                if e >= motion_limit:
+                    why = "motion"
+                    break
+            elif steady[i] and abs(y - r) > steady_limit:
+                why = "steady"
+                break
+            step(v)
     except (ValueError, OverflowError):
         return {"stable": False, "max_abs_error_motion_m": math.inf,
                 "max_abs_error_steady_m": math.inf, "saturated_samples": -1}
-    m = tracking_metrics(t, x, xd, xdd, xddd, voltage=vin,
+    if why is not None:
+        return {"stable": False, "abandoned": why, "abandoned_at": i,
+                "max_abs_error_motion_m": worst, "saturated_samples": saturated}
+    m = tracking_metrics(T, x, R, RD, RDD, voltage=vin,
                          saturated=(vin >= gains.v_max) | (vin <= gains.v_min))
     n_final = max(1, int(round(FINAL_WINDOW_S * fs)))
-    final = float(np.max(np.abs(x - xd)[-n_final:]))
+    final = float(np.max(np.abs(x - R)[-n_final:]))
     m["stable"] = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(vin))
                        and m["saturated_samples"] / steps <= SAT_SHARE_MAX
                        and final <= FINAL_ERROR_MAX_M)
@@ -195,6 +245,7 @@ class Tuner:
         self.names = list(self.space)
         traj = Trajectory.paper()
         x_top = max(traj.sample(i / fs)[0] for i in range(int(traj.duration * fs) + 1))
+        self.reference = Reference(traj, fs)
         self.k_drivable = drivable_k(model, x_top, _G.v_max)
         self.margin = margin_models(model, rel, self.k_drivable)
         self.seed, self.n_random, self.n_starts = seed, n_random, n_starts
@@ -223,25 +274,35 @@ class Tuner:
         return all(check_stability(g, m, b, k).ok for m in (m0, m1) for b in (b0, b1)
                    for k in (k0, k1))
 
-    def nominal(self, x):
+    def nominal(self, x, worse_than: float = math.inf):
+        """``(J, metrics)`` of candidate ``x`` on the model: ``J`` the max motion error of a run
+        that meets the constraints, ``inf`` for one that does not (or breaks (32)/(34)). Exact
+        when ``J < worse_than``; otherwise only some value ``>= worse_than`` (the run is
+        abandoned once its error reaches it: :func:`closed_loop`)."""
         key = tuple(x[n] for n in self.names)
-        if key in self._nom:
-            return self._nom[key]
+        hit = self._nom.get(key)
+        if hit is not None and (hit[2] or hit[0] >= worse_than):
+            return hit[:2]
         try:
             g = to_gains(x)
         except ValueError:
-            res = (math.inf, None)
+            res = (math.inf, None, True)
         else:
             if not self.proof_holds(g):
-                res = (math.inf, None)
+                res = (math.inf, None, True)
             else:
-                m = closed_loop(self.model, g, self.fs, self.tau)
+                m = closed_loop(self.model, g, self.fs, self.tau, reference=self.reference,
+                                motion_limit=worse_than, saturation_ends=True,
+                                steady_limit=STEADY_MAX_M)
                 self.runs += 1
-                ok = (m["stable"] and m["saturated_samples"] == 0
-                      and m["max_abs_error_steady_m"] <= STEADY_MAX_M)
-                res = (m["max_abs_error_motion_m"] if ok else math.inf, m)
+                if m.get("abandoned") == "motion":
+                    res = (m["max_abs_error_motion_m"], m, False)    # a lower bound
+                else:
+                    ok = (not m.get("abandoned") and m["stable"] and m["saturated_samples"] == 0
+                          and m["max_abs_error_steady_m"] <= STEADY_MAX_M)
+                    res = (m["max_abs_error_motion_m"] if ok else math.inf, m, True)
         self._nom[key] = res
-        return res
+        return res[:2]
 
     def feasible(self, x):
         key = tuple(x[n] for n in self.names)
@@ -251,10 +312,13 @@ class Tuner:
         ok = math.isfinite(J)
         if ok:
             g = to_gains(x)
+            # a margin run fails once its motion error exceeds MARGIN_RATIO * J, or it saturates
+            limit = math.nextafter(MARGIN_RATIO * J, math.inf)
             for i, mdl in enumerate(self.margin):
-                m = closed_loop(mdl, g, self.fs, self.tau)
+                m = closed_loop(mdl, g, self.fs, self.tau, reference=self.reference,
+                                motion_limit=limit, saturation_ends=True)
                 self.runs += 1
-                if (not m["stable"] or m["saturated_samples"] != 0
+                if (m.get("abandoned") or not m["stable"] or m["saturated_samples"] != 0
                         or m["max_abs_error_motion_m"] > MARGIN_RATIO * J):
                     ok = False
                     self.margin.insert(0, self.margin.pop(i))   # the next check starts here
@@ -308,7 +372,7 @@ class Tuner:
                         x = self.clip_round({**best, n: value})
                         if x == best:
                             continue
-                        J = self.nominal(x)[0]
+                        J = self.nominal(x, worse_than=best_J)[0]
                         if J < best_J and self.feasible(x):
                             best, best_J, improved = x, J, True
                             break
@@ -317,4 +381,5 @@ class Tuner:
         return best, best_J
 
 
-__all__ = ["BUDGET", "Tuner", "closed_loop", "margin_models", "to_gains", "uncertainty"]
+__all__ = ["BUDGET", "Reference", "Tuner", "closed_loop", "margin_models", "to_gains",
+           "uncertainty"]
