@@ -185,12 +185,22 @@ def test_a_stopped_node_leaves_the_graph(node_procs, ros_probe):
                          timeout=10.0, what="piezo_plant to leave the graph")
 
 
-@pytest.mark.parametrize("key", sorted(EXECUTABLES))
-def test_help_prints_the_parameters_and_exits_0_without_ros(key):
-    module, _ = EXECUTABLES[key]
+HELP = {**{key: module for key, (module, _) in EXECUTABLES.items()},
+        "identify": "piezo_control.nodes.identify"}
+
+
+@pytest.mark.parametrize("key", sorted(HELP))
+def test_help_prints_the_parameters_and_exits_0_without_ros(key, tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID="0", PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
-                       text=True, timeout=60, env=env, cwd=ROOT)
+    r = subprocess.run([sys.executable, "-m", HELP[key], "--help"], capture_output=True,
+                       text=True, timeout=60, env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("usage: ") and "--ros-args" in r.stdout
     assert "parameters of " in r.stdout and r.stderr == ""   # no node started, nothing logged
+    assert list(tmp_path.iterdir()) == []                    # nor a bag or file created
+    if key == "identify":   # the offline form too, and every parameter of its schema
+        from piezo_control.identification.schema import IDENTIFY
+        assert "\n   or: identify [-h] --bag BAG" in r.stdout
+        table = r.stdout.split("parameters of identify", 1)[1].splitlines()[1:]
+        listed = {ln.split()[0] for ln in table if ln.startswith("  ")}
+        assert listed == {p.name for p in IDENTIFY}

@@ -50,8 +50,8 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
     return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
 
 
-def cli(argv=None) -> int:
-    """``identify --bag BAG [--params-file F] [--figures P] [--amplifier-bandwidth-hz HZ]``."""
+def parser() -> argparse.ArgumentParser:
+    """The arguments of :func:`cli`, the offline form ``identify --bag BAG ...``."""
     ap = argparse.ArgumentParser(prog=PROG, description="identify a stage from a recorded bag "
                                  "and write controller parameters (eq. 2 + Bouc-Wen)")
     ap.add_argument("--bag", required=True, help="bag with 'position' and 'voltage'")
@@ -63,7 +63,12 @@ def cli(argv=None) -> int:
     ap.add_argument("--source", default=None)
     ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
     ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
-    a = ap.parse_args(argv)
+    return ap
+
+
+def cli(argv=None) -> int:
+    """``identify --bag BAG [--params-file F] [--figures P] [--amplifier-bandwidth-hz HZ]``."""
+    a = parser().parse_args(argv)
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
     try:
@@ -80,4 +85,4 @@ def cli(argv=None) -> int:
     return 0
 
 
-__all__ = ["cli", "identify"]
+__all__ = ["cli", "identify", "parser"]

@@ -2,6 +2,7 @@
 
     ros2 run piezo_control identify --ros-args -p output:=runs/id/bag -p params_file:=my.yaml
     identify --bag runs/id/bag [--params-file my.yaml]      # an existing bag, no ROS
+    identify --help                                         # both forms and the parameters
 
 The node owns the parameters (:data:`piezo_control.identification.schema.IDENTIFY`; building
 them checks the excitation against the safe range, so a refused excitation ends the process
@@ -14,32 +15,38 @@ plant's lockstep start also waits for both ends of ``setpoint``, which the node 
 (:class:`piezo_control.recording.bag.BagSink`; each command stamped with the sample it answers).
 After the last command's sample the bag is closed and the fit, tuning and files are
 :func:`piezo_control.identification.pipeline.identify` (no parameters from a failed fit: one
-line, exit 2). ``--bag`` skips the node and runs that pipeline on a recorded bag.
+line, exit 2). ``--bag`` skips the node and runs that pipeline on a recorded bag. The process
+uses one BLAS thread unless ``OPENBLAS_NUM_THREADS`` says otherwise: the fit's matrices are
+small, and further threads only spin beside the work.
 """
 
 from __future__ import annotations
 
 import datetime
+import os
 import sys
 
-import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
-from trajectory_msgs.msg import JointTrajectory
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads
 
-from piezo_control.identification.fit import IdentificationError
-from piezo_control.identification.pipeline import cli, identify
-from piezo_control.identification.schema import IDENTIFY, NODE_NAME
-from piezo_control.interfaces import names
-from piezo_control.interfaces.messages import BadInput, parse_position
-from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos
-from piezo_control.ros.clock import steady_clock
-from piezo_control.ros.diagnostics import guarded
-from piezo_control.ros.parameters import SchemaParameters, StartupError
-from piezo_control.ros.qos import loop_qos
+import numpy as np  # noqa: E402
+import rclpy  # noqa: E402
+from rclpy.executors import ExternalShutdownException  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory  # noqa: E402
+
+from piezo_control.identification.fit import IdentificationError  # noqa: E402
+from piezo_control.identification.pipeline import cli, identify, parser  # noqa: E402
+from piezo_control.identification.schema import IDENTIFY, NODE_NAME  # noqa: E402
+from piezo_control.interfaces import names  # noqa: E402
+from piezo_control.interfaces.messages import BadInput, parse_position  # noqa: E402
+from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos  # noqa: E402
+from piezo_control.ros.clock import steady_clock  # noqa: E402
+from piezo_control.ros.diagnostics import guarded  # noqa: E402
+from piezo_control.ros.parameters import SchemaParameters, StartupError, help_text  # noqa: E402
+from piezo_control.ros.process import wants_help  # noqa: E402
+from piezo_control.ros.qos import loop_qos  # noqa: E402
 
 
 def _say(text: str) -> None:
@@ -181,10 +188,21 @@ def run(args=None) -> int:
     return 0
 
 
+def usage() -> str:
+    """``--help``: the ros-args form, the offline ``--bag`` form and the node's parameters."""
+    node, rest = help_text(NODE_NAME, [IDENTIFY]).split("\n", 1)
+    offline = parser().format_usage().strip().removeprefix("usage: ")
+    return (f"{node}\n   or: {offline}\n       (a recorded bag, no ROS: "
+            f"{NODE_NAME} --bag BAG --help for its options)\n{rest}")
+
+
 def main(args=None) -> int:
     argv = sys.argv[1:] if args is None else list(args)
     if "--bag" in argv:
         return cli(argv)
+    if wants_help([NODE_NAME, *argv]):
+        print(usage())
+        return 0
     return run(args)
 
 
