@@ -23,13 +23,15 @@ def test_identify_node_lockstep_writes_bag_and_yaml(node_procs, tmp_path):
                        "-p", "use_sim_time:=true", *sum((["-p", a] for a in
                                                          lockstep_args("piezo_plant")), []))
     bag, params, fig = tmp_path / "bag", tmp_path / "id.yaml", tmp_path / "id"
-    short = {"n_random": 2, "n_starts": 1, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1}
+    short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1}
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "-p", "use_sim_time:=true",
                        "-p", f"output:={bag}", "-p", f"params_file:={params}",
                        "-p", f"figures:={fig}", *sum((["-p", f"{k}:={v}"] for k, v in
                                                       short.items()), []))
-    # (a short excitation, 4770 + 25 + 250 = 5045 samples, and a small gain search: the search
-    # and its budget are tested in process, test_tune_identified.py)
+    # (a short excitation, 4770 + 25 + 250 = 5045 samples, and the smallest gain search, the
+    # best feasible of four candidates without a coordinate search: the node passes the budget
+    # on and writes what the search found; the search itself is tested in process,
+    # test_tune_identified.py)
     code = ident.wait_exit(540)
     plant.proc.kill()
     assert code == 0, open(ident.err_path).read()[-2000:]

@@ -105,6 +105,17 @@ def test_the_search_finds_a_feasible_set(model, box, rel):
     assert 0.0 < res["objective_m"] < 1e-6
 
 
+def test_no_starts_take_the_best_feasible_candidate_without_a_coordinate_search():
+    box = point(NOMINAL)
+    quick = Tuner(NOMINAL, box, {}, fs=FS, tau=TAU, n_random=2, n_starts=0).search()
+    # TINY has no factors, so its coordinate search from the best feasible start moves nothing:
+    # the same set and the same runs, although the quick search has the default factors
+    still = Tuner(NOMINAL, box, {}, fs=FS, tau=TAU, **TINY).search()
+    assert quick["ok"] and still["ok"]
+    assert quick["x"] == still["x"] and quick["objective_m"] == still["objective_m"]
+    assert quick["runs"] == still["runs"]
+
+
 def test_an_unbounded_mass_interval_is_refused_not_capped():
     with pytest.raises(ValueError, match="m .* not bounded"):
         Tuner(NOMINAL, {**BOX, "m": (0.05, math.inf)}, {}, fs=FS, tau=TAU, **TINY)

@@ -111,7 +111,8 @@ IDENTIFY = Schema(NODE_NAME, [
           "(32)/(34) set (the bench's tune: 1500 over its whole box)",
           low=0, high=100000, read_only=True),
     Param("n_starts", 2, "best candidates the coordinate search of the gains starts from (more: "
-          "a better optimum, at the CPU of a search each)", low=1, high=100, read_only=True),
+          "a better optimum, at the CPU of a search each; 0: no coordinate search, the best "
+          "feasible candidate as it is)", low=0, high=100, read_only=True),
     Param("start_timeout", 30.0, "the longest wait for the stage's first position sample",
           unit="s", low=0.1, high=3600.0, read_only=True),
     Param("sample_timeout", 5.0, "the longest gap between position samples during the run",

@@ -11,9 +11,9 @@ least damped, softest corner; an interval that is not finite is refused, not cap
 search: the paper's gains and the bench's set tuned within (32)/(34) (:data:`START_PROOF`),
 ``n_random`` candidates drawn log-normally around the latter (geometric spread
 :data:`SPREAD`), all rounded to 3 significant digits, then a coordinate search with shrinking
-factors from the ``n_starts`` best feasible. The margin box is the bench's +-30 % widened by
-the identification's uncertainty (per parameter ``0.3 + the 95 % half-width (relative)``, at
-most 0.9); its stiff corners are held to the stiffest plant the amplifier can drive to the
+factors from the ``n_starts`` best feasible (``n_starts=0``: none, the best feasible candidate
+as it is). The margin box is the bench's +-30 % widened by the identification's uncertainty
+(per parameter ``0.3 + the 95 % half-width (relative)``, at most 0.9); its stiff corners are held to the stiffest plant the amplifier can drive to the
 trajectory's top (:func:`drivable_k`), as a stiffer one saturates under any gains.
 Closed-loop runs use :class:`~piezo_control.identification.model.ModelStage`; the budget of
 ``identify`` is :data:`BUDGET`.
@@ -345,15 +345,15 @@ class Tuner:
                         key=lambda s: (s[0], s[1]))
         starts = []
         for J, _, x in scored:
-            if not math.isfinite(J) or len(starts) >= self.n_starts:
+            if not math.isfinite(J) or len(starts) >= max(self.n_starts, 1):
                 break
             if self.feasible(x):
                 starts.append((x, J))
         if not starts:
             return {"ok": False, "runs": self.runs,
                     "reason": "no candidate met the constraints on the model"}
-        best, best_J = None, math.inf
-        for x0, J0 in starts:
+        best, best_J = starts[0] if self.n_starts == 0 else (None, math.inf)
+        for x0, J0 in starts if self.n_starts > 0 else ():
             x, J = self._coordinate(x0, J0)
             if J < best_J:
                 best, best_J = x, J
