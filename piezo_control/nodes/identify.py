@@ -45,7 +45,7 @@ from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos  # no
 from piezo_control.ros.clock import steady_clock  # noqa: E402
 from piezo_control.ros.diagnostics import guarded  # noqa: E402
 from piezo_control.ros.parameters import SchemaParameters, StartupError, help_text  # noqa: E402
-from piezo_control.ros.process import wants_help  # noqa: E402
+from piezo_control.ros.process import make_executor, spin, wants_help  # noqa: E402
 from piezo_control.ros.qos import loop_qos  # noqa: E402
 
 
@@ -157,18 +157,23 @@ def run(args=None) -> int:
     except Exception as exc:  # noqa: BLE001 - arguments rcl cannot parse
         _say(f"invalid arguments: {exc}")
         return 2
-    node = None
+    node = executor = None
     try:
         try:
             node = IdentifyNode()
         except StartupError as exc:
             _say(str(exc))
             return 2
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.05)
+        # the package's executor, in its own loop until the run is done (spin_once per message
+        # would build a wait set at every one of them)
+        executor = make_executor()
+        executor.add_node(node)
+        spin(executor, until=lambda: node.done, node=node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.sink.close()
             node.destroy_node()
