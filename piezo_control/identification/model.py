@@ -97,8 +97,8 @@ def _h_branch(h0: float, du: float, a: float, beta: float, gamma: float) -> floa
 def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: float,
                  u0: float, h0: float, terms: int) -> tuple:
     """``drive`` without ``v_dc`` (``C[:, 0]`` is ``v - h_inf``): ``(C, u, h)`` of the held
-    commands ``vl`` (a list of floats); the branch of ``h`` is solved inline, with
-    :func:`_h_branch` only where it is not one exponential (``c = 0``, a sign change of ``h``)."""
+    commands ``vl`` (a list of floats); the branch of ``h`` is solved inline, as
+    :func:`_h_branch` solves it (which it calls where ``c = 0`` or the sign of ``du`` differs)."""
     ET = math.exp(-T / tau) if tau > 0.0 else 0.0
     n = len(vl)
     c0, c1, ds, qs, ks = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
@@ -109,7 +109,7 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
     lag = tau > 0.0
     split = gamma != 0.0 and a > 0.0       # h may change sign within a sample
     branch = _h_branch
-    exp = math.exp
+    exp, log1p = math.exp, math.log1p
     for i, vq in enumerate(vl):
         us[i] = u
         hs[i] = h
@@ -129,8 +129,11 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
                 K = h - ac
                 e = exp(-c * d)
                 h_inf = ac + K * e
-                if split and h != 0.0 and h_inf * h < 0.0:
-                    h_inf = branch(h, d, a, beta, gamma)
+                if split and h != 0.0 and h_inf * h < 0.0:     # h crosses 0 (as _h_branch)
+                    w = log1p(-c * h / a) / c                   # u* - u0, h(u*) = 0
+                    c2 = (beta + gamma) * sigma
+                    rest = d - w
+                    h_inf = a * rest if c2 == 0.0 else (a / c2) * (1.0 - exp(-c2 * rest))
                 if series:
                     # c of the sample's start (with gamma != 0 and a sign change of h: approximate)
                     ds[i], qs[i], ks[i] = d, c * d, K * e
@@ -144,8 +147,12 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
                     pass
                 elif c != 0.0 and (du > 0.0) == (d > 0.0):
                     h1 = ac + K * exp(-c * du)
-                    h = branch(h, du, a, beta, gamma) if split and h != 0.0 and h1 * h < 0.0 \
-                        else h1
+                    if split and h != 0.0 and h1 * h < 0.0:
+                        w = log1p(-c * h / a) / c
+                        c2 = (beta + gamma) * sigma
+                        rest = du - w
+                        h1 = a * rest if c2 == 0.0 else (a / c2) * (1.0 - exp(-c2 * rest))
+                    h = h1
                 else:
                     h = branch(h, du, a, beta, gamma)
             else:
