@@ -13,8 +13,9 @@ search: the paper's gains and the bench's set tuned within (32)/(34) (:data:`STA
 :data:`SPREAD`), all rounded to 3 significant digits, then a coordinate search with shrinking
 factors from the ``n_starts`` best feasible (``n_starts=0``: none, the best feasible candidate
 as it is). The margin box is the bench's +-30 % widened by the identification's uncertainty
-(per parameter ``0.3 + the 95 % half-width (relative)``, at most 0.9); its stiff corners are held to the stiffest plant the amplifier can drive to the
-trajectory's top (:func:`drivable_k`), as a stiffer one saturates under any gains.
+(per parameter ``0.3 + the 95 % half-width (relative)``, at most 0.9); its stiff corners are
+held to the stiffest plant the amplifier can drive to the trajectory's top
+(:func:`drivable_k`), as a stiffer one saturates under any gains.
 Closed-loop runs use :class:`~piezo_control.identification.model.ModelStage`; the budget of
 ``identify`` is :data:`BUDGET`.
 """
@@ -125,14 +126,14 @@ def closed_loop(model: Model, gains: Gains, fs: float = 2500.0, tau: float = 0.0
                 trajectory: Trajectory | None = None, *, reference: Reference | None = None,
                 motion_limit: float = math.inf, saturation_ends: bool = False,
                 steady_limit: float = math.inf) -> dict:
-    """One run of the law on the model: tracking metrics, ``stable`` (the bench's rule).
-
-    The run is abandoned as soon as its outcome is known to be bad: at the first motion sample
-    with ``|x - x_d| >= motion_limit``, the first saturated command (``saturation_ends``) or the
-    first steady sample with ``|x - x_d| > steady_limit``. An abandoned run's dict has
-    ``abandoned`` (``"motion"``, ``"saturated"`` or ``"steady"``) and the sample, and its
-    ``max_abs_error_motion_m`` and ``saturated_samples`` count the samples run so far only
-    (lower bounds). ``reference``: ``trajectory`` sampled at ``fs`` (:class:`Reference`)."""
+    """One run of the law on the model: tracking metrics, ``stable`` (the bench's rule). The run
+    is abandoned as soon as its outcome is known to be bad: at the first motion sample with
+    ``|x - x_d| >= motion_limit``, the first saturated command (``saturation_ends``) or the
+    first steady sample with ``|x - x_d| > steady_limit``; an abandoned run's dict has
+    ``abandoned`` (``"motion"``, ``"saturated"`` or ``"steady"``) and ``abandoned_at`` (the
+    sample), and its ``max_abs_error_motion_m`` and ``saturated_samples`` count the samples run
+    so far only (lower bounds). ``reference``: ``trajectory`` sampled at ``fs``
+    (:class:`Reference`, to share between runs)."""
     ref = reference if reference is not None and reference.fs == fs else Reference(trajectory,
                                                                                     fs)
     stage = ModelStage(model, fs, tau, gains.v_min, gains.v_max)
