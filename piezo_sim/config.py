@@ -17,13 +17,14 @@ import sys
 from piezo_control.core import law, pid
 from piezo_control.recording.schema import RECORDER
 from piezo_control.core.schemas import CONTROLLER, STATE_EXTRA_DOCS, TRAJECTORY
+from piezo_control.examples.path import PLANNER
 from piezo_control.identification.schema import IDENTIFY
 from piezo_sim.core.schema import GROUND_TRUTH_DOCS, PLANT
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCHEMAS = (PLANT, TRAJECTORY, CONTROLLER, RECORDER)
 # nodes outside the closed loop: a README table, no section in the loop's paper.yaml
-OTHER_SCHEMAS = (IDENTIFY,)
+OTHER_SCHEMAS = (IDENTIFY, PLANNER)
 
 HEADER = """\
 # The paper's experiment (Section VI gains, Fig. 3 trajectory) on the default simulated stage.

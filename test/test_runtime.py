@@ -36,9 +36,15 @@ EXECUTABLES = {
     "trajectory": ("piezo_control.nodes.trajectory", []),
     "recorder": ("piezo_control.nodes.recorder", ["-p", "output:=bag"]),
     "composed": ("piezo_sim.nodes.composed", []),
+    "identify": ("piezo_control.nodes.identify", ["-p", "output:=bag"]),
+    "planner": ("piezo_control.examples.planner", []),
 }
 READY_TEXT = {"plant": "piezo_plant", "controller": "ready", "trajectory": "trajectory",
-              "recorder": "recorder", "composed": "piezo_plant"}
+              "recorder": "recorder", "composed": "piezo_plant", "identify": "exciting",
+              "planner": "ready"}
+# identify stopped before its excitation ends has no parameters to write: exit 2, one line
+STOPPED_CODE = {"identify": 2}
+STOPPED_LINE = {"identify": "identify: interrupted; no parameters written"}
 
 
 def _wait_for_text(path, text, proc, timeout):
@@ -153,7 +159,8 @@ def test_start_stop_cycles_end_cleanly(key, ros_domain, tmp_path):
         times.append(took)
         uses.append(use)
         codes[code] += 1
-        if code != 0 or "Traceback" in err:
+        if code != STOPPED_CODE.get(key, 0) or "Traceback" in err or \
+                STOPPED_LINE.get(key, "\n") not in err + "\n":
             failures.append((i, sig.name, code, err[-4000:]))
     ordered = sorted(times)
     p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)]

@@ -6,7 +6,8 @@
 The path (joints ``x``, ``y``, ``z``, metres): a dwell at the start (``SETTLE_S``: the stage
 settles on the first point, as in the paper's first dwell), a Z approach, a square in XY, a Z retract, each
 leg rest to rest with positions and velocities (cubic segments under
-joint_trajectory_controller's rules). :func:`square_path` gives its points; the node publishes
+joint_trajectory_controller's rules). :func:`piezo_control.examples.path.square_path` gives its
+points and :data:`~piezo_control.examples.path.PLANNER` the parameters; the node publishes
 them once on each topic of ``topics`` (default ``/x/setpoint``, ``/y/setpoint``,
 ``/z/setpoint``: one controller per axis, each taking its own joint) when every topic has
 ``min_subscribers`` subscribers (a recorder counts: it may match before the controller), stamped ``now + start_delay`` (``start_delay`` 0: stamp 0, "start now", which in
@@ -21,23 +22,9 @@ from std_msgs.msg import Bool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from piezo_control.core.timebase import set_stamp, to_ns
+from piezo_control.examples.path import JOINTS, NODE_NAME, PLANNER, square_path
+from piezo_control.ros.parameters import SchemaParameters
 from piezo_control.ros.process import main as run_main
-
-NODE_NAME = "xyz_planner"
-JOINTS = ("x", "y", "z")
-LEG_S = 0.05                 # each leg (s)
-SETTLE_S = 0.1               # the dwell at the first point (s)
-LOW, HIGH = 5e-6, 25e-6      # square corners in XY (m)
-Z_UP, Z_DOWN = 5e-6, 15e-6   # Z retracted / approached (m)
-
-
-def square_path() -> list:
-    """``[(time_from_start s, (x, y, z))]``: the dwell, approach, the square, retract, all legs
-    of LEG_S."""
-    corners = [(LOW, LOW, Z_UP), (LOW, LOW, Z_DOWN), (HIGH, LOW, Z_DOWN), (HIGH, HIGH, Z_DOWN),
-               (LOW, HIGH, Z_DOWN), (LOW, LOW, Z_DOWN), (LOW, LOW, Z_UP)]
-    return [(0.0, corners[0])] + [(SETTLE_S + i * LEG_S, c) for i, c in enumerate(corners)]
-
 
 def trajectory_message(stamp_ns: int, joints=JOINTS) -> JointTrajectory:
     """The path as one JointTrajectory: positions and velocities (0 at each corner)."""
@@ -58,10 +45,9 @@ class PlannerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        topics = self.declare_parameter("topics", ["/x/setpoint", "/y/setpoint",
-                                                    "/z/setpoint"]).value
-        self.start_delay = float(self.declare_parameter("start_delay", 0.0).value)
-        self.min_subscribers = int(self.declare_parameter("min_subscribers", 1).value)
+        v = SchemaParameters(self, PLANNER).values
+        topics, self.start_delay, self.min_subscribers = (v["topics"], v["start_delay"],
+                                                          v["min_subscribers"])
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -90,7 +76,7 @@ class PlannerNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``xyz_planner``."""
-    return run_main(PlannerNode, NODE_NAME, args)
+    return run_main(PlannerNode, NODE_NAME, args, schemas=[PLANNER])
 
 
 if __name__ == "__main__":

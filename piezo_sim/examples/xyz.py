@@ -23,8 +23,8 @@ import sys
 import tempfile
 import time
 
-from piezo_control.examples.planner import JOINTS, LEG_S, SETTLE_S, square_path
-from piezo_control.examples.planner import NODE_NAME as PLANNER_NAME
+from piezo_control.examples.path import JOINTS, LEG_S, SETTLE_S, square_path
+from piezo_control.examples.path import NODE_NAME as PLANNER_NAME
 from piezo_sim.graph.children import Child
 from piezo_sim.graph.commands import child_env, node_command
 
