@@ -17,7 +17,7 @@ import sys
 import tempfile
 import time
 
-from bench import common, report, robustness, ros_loop, simulator, tracking, tune
+from bench import common, procs, report, robustness, ros_loop, simulator, tracking, tune
 
 
 def _clean(obj):
@@ -165,6 +165,8 @@ def _ros(args, mode: str, log) -> dict:
             return ros_loop.bench(tmp, mode, log=log, domain_base=args.ros_domain_base)
         except Exception as exc:  # noqa: BLE001 - report, do not lose the other sections
             return {"skipped": True, "reason": f"ROS bench failed: {exc!r}"}
+        finally:
+            procs.end_fork_server()
 
 
 def main(argv=None) -> int:

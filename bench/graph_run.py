@@ -3,8 +3,10 @@
 :func:`run_graph` starts the monitor (``python -m bench.ros_loop monitor``) and the three node
 executables (or ``piezo_loop``, the three in one process; optionally the recorder, or
 subscribers that take nothing) in a domain of their own, in real time or in lockstep exactly as
-``piezo_sim.graph.runner`` starts them, polls each process's CPU time, stops them and returns
-the monitor's record. :func:`analyse_realtime` and :func:`analyse_lockstep` turn a record into
+``piezo_sim.graph.runner`` starts them (forked from a preloaded interpreter with
+``PIEZO_FORK_NODES=1``, as the runner does), each once the last is up (real time) or all gated
+by the monitor (lockstep), polls each process's CPU time, stops them and returns the monitor's
+record. :func:`analyse_realtime` and :func:`analyse_lockstep` turn a record into
 rates, latencies, deadline misses and CPU shares (the definitions are in their docstrings).
 """
 
@@ -12,12 +14,11 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import time
 
 from bench.common import REPO
 from bench.pingpong import null_types
-from bench.procs import PY, cpu_seconds, ros_env, stop
+from bench.procs import PY, cpu_seconds, ros_env, start, stop
 from piezo_control.interfaces import names
 from piezo_sim.graph.commands import (COMPOSED_MODULE, NODES, RECORDER_MODULE, lockstep_params,
                                       node_command, params_file as params_file_of)
@@ -34,6 +35,22 @@ def nodes_available() -> tuple:
     files = [os.path.join(*module.split(".")) + ".py" for module in NODE_MODULES.values()]
     missing = [f for f in files if not os.path.exists(os.path.join(REPO, f))]
     return (not missing, ", ".join(missing))
+
+
+def _wait_for(predicate, proc, timeout: float = 60.0) -> None:
+    """Poll ``predicate`` until true, ``proc`` has ended or ``timeout`` seconds passed."""
+    deadline = time.monotonic() + timeout
+    while not predicate() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def _count(path: str) -> int:
+    """The number in the file ``path`` (the monitor's ``--writers-file``), 0 if none yet."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return int(fh.read())
+    except (OSError, ValueError):
+        return 0
 
 
 def _pctl(values, q):
@@ -70,33 +87,31 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
         extra["controller"]["state_publish_rate"] = 2500.0
         extra["plant"]["diagnostics_period"] = 1.0 if duration >= 10.0 else 0.2
     extra["recorder"] = {"output": record, "nice_middleware": True}   # as piezo_sim.graph.runner
-    logs = {}
     procs = {}
+    ready = os.path.join(tmp, f"monitor_{mode}.ready")
+    matched = os.path.join(tmp, f"null_subscribers_{mode}.matched")
+    writers = os.path.join(tmp, f"monitor_{mode}.writers")
+    for f in (ready, matched, writers):
+        if os.path.exists(f):
+            os.remove(f)
     mon_cmd = [PY, "-m", "bench.ros_loop", "monitor", "--out", rec,
                "--duration", str(0 if lock else duration),
                "--topics", "diagnostics,done" if lock else "state,diagnostics",
                "--wait-recorded", str(steps if (lock and record) else 0),
-               *(("--gate", gate, "--gate-nodes", "3") if lock else ()),
+               *(("--gate", gate, "--gate-nodes", "3", "--steps", str(steps)) if lock else
+                 ("--writers-file", writers)),
                *(("--gate-recorder",) if lock and record else ()),
-               "--ready", os.path.join(tmp, f"monitor_{mode}.ready")]
-    if os.path.exists(mon_cmd[-1]):
-        os.remove(mon_cmd[-1])
+               *(("--gate-file", matched) if lock and null_subs else ()),
+               "--ready", ready]
     mon_log = os.path.join(tmp, f"monitor_{mode}.log")
-    with open(mon_log, "w", encoding="utf-8") as fh:   # the child holds its own descriptor
-        procs["monitor"] = subprocess.Popen(mon_cmd, cwd=REPO, env=env, stdout=fh,
-                                            stderr=subprocess.STDOUT)
+    procs["monitor"] = start(mon_cmd, env, mon_log)
     # a loaded machine can take seconds to start the monitor: a short lockstep run would be
     # over before it listens
-    deadline = time.monotonic() + 60.0
-    while (not os.path.exists(mon_cmd[-1]) and procs["monitor"].poll() is None
-           and time.monotonic() < deadline):
-        time.sleep(0.05)
-    if null_subs:
-        procs["null_subscribers"] = subprocess.Popen(
+    _wait_for(lambda: os.path.exists(ready), procs["monitor"])
+    if null_subs:   # the monitor's gate opens once they are matched (--gate-file)
+        procs["null_subscribers"] = start(
             [PY, "-m", "bench.ros_loop", "null-subscribers", "--topics",
-             ",".join(null_types())], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL)
-    time.sleep(1.0)
+             ",".join(null_types()), "--matched", matched], env)
     cmds = {}
     if record:
         cmds["recorder"] = node_command(RECORDER_MODULE, [params_file], "", True,
@@ -109,12 +124,12 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
         for short in ("controller", "trajectory", "plant"):
             cmds[short] = node_command(NODE_MODULES[short], [params_file], "", lock,
                                        extra[short])
+    up = 0
     for name, cmd in cmds.items():
-        logs[name] = open(os.path.join(tmp, f"{mode}_{name}.log"), "w", encoding="utf-8")
-        procs[name] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=logs[name],
-                                       stderr=subprocess.STDOUT)
+        procs[name] = start(cmd, env, os.path.join(tmp, f"{mode}_{name}.log"))
         if name not in ("plant", "composed") and not lock:   # real time: the plant samples
-            time.sleep(1.5)                                      # at once; in lockstep it waits
+            up += 1    # at once (in lockstep it waits): on once the monitor hears this node
+            _wait_for(lambda: _count(writers) >= up, procs[name])
     t0 = time.perf_counter()
     timeout = (duration + 60.0) if not lock else max(60.0, steps / 200.0)
     cpu_trace = []          # (wall ns, {node: cpu s}) every 0.1 s, for the measurement window
@@ -125,8 +140,6 @@ def run_graph(tmp: str, domain: int, mode: str, duration: float = 10.0, steps: i
     wall = time.perf_counter() - t0
     alive = {n: p.poll() is None for n, p in procs.items()}
     codes = stop(procs)
-    for fh in logs.values():
-        fh.close()
     res = {"mode": mode, "domain": domain, "wall_s": wall, "exit_codes": codes,
            "alive_at_end": alive, "cpu_trace": cpu_trace}
     if not os.path.exists(rec):

@@ -16,7 +16,7 @@ import sys
 import time
 
 from bench.common import REPO
-from bench.procs import PY, cpu_seconds, ros_env, stop
+from bench.procs import PY, cpu_seconds, ros_env, start, stop
 from piezo_control.core.timebase import set_stamp
 from piezo_control.interfaces import names
 
@@ -114,16 +114,15 @@ def pingpong_drive(n: int, out_path: str, executor: str = "single", warmup: int 
     rclpy.init()
     node = rclpy.create_node("bench_ping")
     driver = _PingDriver(node.create_publisher(JointState, "ping", _qos()), n, warmup)
-    node.create_subscription(Float64, "pong", driver.on_pong, _qos())
+    pong = node.create_subscription(Float64, "pong", driver.on_pong, _qos())
     ex = make_executor(executor)
     ex.add_node(node)
     # wait until the echo is matched both ways, then start
     t_start = time.monotonic()
-    while driver.pub.get_subscription_count() < 1 or node.count_publishers("pong") < 1:
-        time.sleep(0.05)
+    while driver.pub.get_subscription_count() < 1 or pong.get_publisher_count() < 1:
+        time.sleep(0.02)
         if time.monotonic() - t_start > timeout:
             break
-    time.sleep(0.5)
     driver.send()
     ex.spin_until_future_complete(driver.done, timeout_sec=timeout)
     res = driver.result(executor=executor)
@@ -169,15 +168,26 @@ def pingpong_inprocess(n: int, out_path: str, warmup: int = 200, timeout: float 
     os._exit(0 if res["ok"] else 1)   # the EventsExecutor's teardown (see piezo_control.ros.process)
 
 
+def _run(cmd: list, env: dict, log: str, timeout: float) -> tuple:
+    """Run ``cmd`` to its end (:func:`bench.procs.start`): ``(exit code, its output's tail)``."""
+    p = start(cmd, env, log)
+    try:
+        code = p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        code = stop({"p": p})["p"]
+    with open(log, encoding="utf-8", errors="replace") as fh:
+        return code, fh.read()[-400:]
+
+
 def pingpong_one_process(n: int, tmp: str, domain: int) -> dict:
     """:func:`pingpong_inprocess` in a process of its own; its result."""
     out = os.path.join(tmp, "pingpong_inprocess.json")
-    r = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-inprocess", "--n", str(n),
-                        "--out", out], cwd=REPO, env=ros_env(domain), capture_output=True,
-                       text=True, timeout=180)
-    if r.returncode != 0 or not os.path.exists(out):
-        return {"ok": False, "reason": f"in-process ping-pong failed (rc {r.returncode}): "
-                f"{r.stderr[-400:]}"}
+    if os.path.exists(out):
+        os.remove(out)
+    code, tail = _run([PY, "-m", "bench.ros_loop", "pingpong-inprocess", "--n", str(n),
+                       "--out", out], ros_env(domain), out + ".log", 180)
+    if code != 0 or not os.path.exists(out):
+        return {"ok": False, "reason": f"in-process ping-pong failed (rc {code}): {tail}"}
     with open(out, encoding="utf-8") as fh:
         return dict(json.load(fh), domain=domain)
 
@@ -198,22 +208,22 @@ def pingpong(n: int, tmp: str, domain: int, executor: str = "single") -> dict:
     """Round trips per second between two processes (see the module docstring)."""
     env = ros_env(domain)
     out = os.path.join(tmp, f"pingpong_{executor}.json")
-    echo = subprocess.Popen([PY, "-m", "bench.ros_loop", "pingpong-echo", "--executor",
-                             executor], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    if os.path.exists(out):
+        os.remove(out)
+    echo = start([PY, "-m", "bench.ros_loop", "pingpong-echo", "--executor", executor], env,
+                 os.path.join(tmp, f"pingpong_{executor}_echo.log"))
     t0 = time.perf_counter()
     c0 = _settled_cpu(echo.pid)    # after its start-up: from here it only answers pings
     try:
-        drive = subprocess.run([PY, "-m", "bench.ros_loop", "pingpong-drive", "--n", str(n),
-                                "--out", out, "--executor", executor], cwd=REPO, env=env,
-                               capture_output=True, text=True, timeout=120)
+        code, tail = _run([PY, "-m", "bench.ros_loop", "pingpong-drive", "--n", str(n),
+                           "--out", out, "--executor", executor], env, out + ".log", 120)
         c1 = cpu_seconds(echo.pid)
     finally:
         codes = stop({"echo": echo})
     wall = time.perf_counter() - t0
-    if drive.returncode != 0 or not os.path.exists(out):
+    if code != 0 or not os.path.exists(out):
         return {"ok": False, "executor": executor, "reason": f"ping-pong failed (rc "
-                f"{drive.returncode}): {drive.stderr[-400:]}"}
+                f"{code}): {tail}"}
     with open(out, encoding="utf-8") as fh:
         res = json.load(fh)
     res["echo_exit_code"] = codes["echo"]
@@ -226,11 +236,12 @@ def pingpong(n: int, tmp: str, domain: int, executor: str = "single") -> dict:
     return res
 
 
-def null_subscribers(topics: str) -> int:
+def null_subscribers(topics: str, matched: str = "") -> int:
     """Subscriptions to ``topics`` (the recorder's defaults and ``/clock``) that are matched and
     never taken: no executor, KEEP_LAST 1, raw. What the loop pays for delivering its messages
     to one more process, whatever that process then does with them (the floor of any
-    recorder's cost)."""
+    recorder's cost). ``matched``: a file written once every subscription has a writer (or
+    after 60 s), which the monitor's gate waits for: the loop steps with them in place."""
     import rclpy
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     rclpy.init()
@@ -240,7 +251,14 @@ def null_subscribers(topics: str) -> int:
     types = null_types()
     subs = [node.create_subscription(types[t], t, lambda _m: None, qos, raw=True)
             for t in topics.split(",")]
+    t_end = time.monotonic() + 60.0
     try:
+        while matched and time.monotonic() < t_end and min(
+                s.get_publisher_count() for s in subs) < 1:
+            time.sleep(0.02)
+        if matched:
+            with open(matched, "w", encoding="utf-8") as fh:
+                fh.write("matched\n")
         while rclpy.ok():
             time.sleep(0.2)
     except KeyboardInterrupt:

@@ -1,5 +1,7 @@
 """Process plumbing of the ROS benchmarks: the environment of a measurement's processes (its own
-``ROS_DOMAIN_ID``, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, this repository on the path), a
+``ROS_DOMAIN_ID``, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, this repository on the path),
+starting one (:func:`start`: a new interpreter, or with ``PIEZO_FORK_NODES=1`` in the bench's
+environment a child of the fork server ``piezo_sim.graph.forked``, as the tests start nodes), a
 process's CPU time from ``/proc``, and stopping what the bench started (SIGINT, then SIGKILL)."""
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import sys
 import time
 
 from bench.common import REPO
+from piezo_sim.graph import forked
 
 PY = sys.executable
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -24,6 +27,44 @@ def ros_env(domain: int) -> dict:
     env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+def forking() -> bool:
+    """True when the bench's processes are forked (``PIEZO_FORK_NODES=1`` in its environment)."""
+    return str(os.environ.get(forked.ENV_FLAG, "")).strip() == "1"
+
+
+def start(cmd: list, env: dict, log_path: str | None = None, cwd: str = REPO):
+    """Start ``cmd`` (``PY -m module ...``), its stdout and stderr to ``log_path`` (or nowhere):
+    forked from the preloaded fork server when :func:`forking`, else a new interpreter. Either
+    has ``pid`` (the process itself: ``/proc`` gives its CPU), ``poll``, ``wait``,
+    ``send_signal`` and ``kill``."""
+    path = log_path or os.devnull
+    if forking() and len(cmd) >= 3 and cmd[0] == PY and cmd[1] == "-m":
+        if log_path:
+            open(log_path, "w", encoding="utf-8").close()   # the child appends to it
+        return forked.ForkedProcess(cmd, env, cwd, path, path)
+    with open(path, "w", encoding="utf-8") as fh:   # the child holds its own descriptor
+        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+
+
+def end_fork_server() -> None:
+    """Close this process's fork server (if it started one) and wait for it, so that its CPU,
+    and that of the children it reaped, is counted in this process's children."""
+    server = getattr(forked, "_server", None)
+    if server is None:
+        return
+    forked._server = None
+    try:
+        os.close(server._req_w)
+    except OSError:
+        pass
+    try:
+        server.proc.wait(10.0)
+    except subprocess.TimeoutExpired:
+        server.proc.kill()
+        server.proc.wait()
 
 
 def cpu_seconds(pid: int) -> float | None:

@@ -24,7 +24,7 @@ from bench.graph_run import (NODE_MODULES, NODE_NAMES, analyse_lockstep,  # noqa
 from bench.pingpong import (make_executor, null_subscribers, pingpong, pingpong_beside,
                             pingpong_drive, pingpong_echo, pingpong_inprocess,
                             pingpong_one_process)
-from bench.procs import cpu_seconds, ros_env  # noqa: F401
+from bench.procs import cpu_seconds, forking, ros_env  # noqa: F401
 from piezo_control.core.timebase import stamp_ns
 from piezo_control.interfaces import messages, names
 
@@ -38,7 +38,8 @@ PINGPONG_EXECUTORS = ("single", "events")
 def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: float = 10.0,
             executor: str = "events", topics: str = "state,diagnostics",
             wait_recorded: int = 0, ready: str = "", gate: str = "", gate_nodes: int = 0,
-            gate_recorder: bool = False) -> int:
+            gate_recorder: bool = False, gate_file: str = "", steps: int = 0,
+            writers_file: str = "") -> int:
     """Record arrival times of ``position`` and ``robust_adaptive_controller/state``, and the
     last ``/diagnostics`` status of every node. Reader queues are deep (KEEP_LAST 1000) so the
     monitor does not drop what it falls behind on; it never publishes. ``wait_recorded``: at
@@ -47,8 +48,13 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     ``ready``: a file written once the subscriptions exist (the graph starts after it).
     ``gate``: a latched Bool the monitor publishes once ``gate_nodes`` writers of
     ``/diagnostics`` have matched its reader (and, with ``gate_recorder``, the recorder's
-    ``~/ready`` came): a lockstep plant waiting for it (``lockstep_wait_for``) steps only when
-    every report it makes will be heard, however slowly discovery goes."""
+    ``~/ready`` came, and with ``gate_file`` that file exists): a lockstep plant waiting for it
+    (``lockstep_wait_for``) steps only when every report it makes will be heard, however slowly
+    discovery goes. With ``duration`` it records that long from the first ``~/state`` (and
+    until two plant reports came), then 1.2 s more of ``/diagnostics``; after ``~/done``, until
+    the plant's report of ``steps`` samples came (at most 5 s; without ``steps``, 1.2 s).
+    ``writers_file``: rewritten with the number of ``/diagnostics`` writers matched whenever it
+    changes (the starter waits on it for a node to be up)."""
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
@@ -113,7 +119,8 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         t_end = time.monotonic() + 120.0
         while time.monotonic() < t_end and not (
                 diag_sub.get_publisher_count() >= gate_nodes
-                and (recorder_ready or not gate_recorder)):
+                and (recorder_ready or not gate_recorder)
+                and (not gate_file or os.path.exists(gate_file))):
             ex.spin_until_future_complete(never, timeout_sec=0.05)
         gate_pub.publish(Bool(data=True))    # after 120 s anyway: the run then reports it
     t_start = time.monotonic()
@@ -125,7 +132,23 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
             n += len(h)
         return n
 
+    writers = -1
+
+    def plant_reports() -> list:
+        return [h for k, v in diags.items() if names.PLANT in k for h in v
+                if "samples" in h["values"]]
+
+    def note_writers():
+        nonlocal writers
+        n = diag_sub.get_publisher_count()
+        if writers_file and n != writers:
+            writers = n
+            with open(writers_file + ".tmp", "w", encoding="utf-8") as fh:
+                fh.write(f"{n}\n")
+            os.replace(writers_file + ".tmp", writers_file)
+
     while rclpy.ok():
+        note_writers()
         ex.spin_until_future_complete(never, timeout_sec=0.1)
         now = time.monotonic()
         if (pos_arrival or st_arrival) and first is None:
@@ -133,7 +156,8 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         n = progress()
         if n != last_n:
             last_n, last_change = n, now
-        if first is not None and duration > 0 and now - first >= duration:
+        if first is not None and duration > 0 and now - first >= duration \
+                and len(plant_reports()) >= 2:   # a plant heard late: its reports span the run
             break
         if max_samples and len(st_arrival) >= max_samples:
             break
@@ -145,10 +169,16 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
             break
         if now - t_start > 600.0:
             break
-    # a last look at /diagnostics (the nodes publish about once a second)
-    t_end = time.monotonic() + 1.2
-    while time.monotonic() < t_end:
-        ex.spin_until_future_complete(never, timeout_sec=0.1)
+    def plant_finished() -> bool:   # its report at the finish: every earlier one came before
+        return any(float(h["values"]["samples"]) >= steps for h in plant_reports())
+    if done and steps:
+        t_end = time.monotonic() + 5.0
+        while not plant_finished() and time.monotonic() < t_end:
+            ex.spin_until_future_complete(never, timeout_sec=0.05)
+    else:   # a last look at /diagnostics (the nodes publish about once a second)
+        t_end = time.monotonic() + 1.2
+        while time.monotonic() < t_end:
+            ex.spin_until_future_complete(never, timeout_sec=0.1)
 
     def recorded() -> int:
         return messages.recorded_counts(counts[-1]).get(names.POSITION, 0) if counts else 0
@@ -345,7 +375,7 @@ def bench(tmp: str, mode: str = "quick", log=None, domain_base: int = DOMAIN_BAS
     log = log or (lambda s: None)
     size = SIZES[mode]
     dom = {k: domain_base + v for k, v in DOMAINS.items()}
-    out = {}
+    out = {"forked_processes": forking()}   # PIEZO_FORK_NODES=1: see bench.procs.start
     for ex in PINGPONG_EXECUTORS:
         log(f"[ros] ping-pong ({ex} executor), {size['pingpong']} round trips")
         out[f"pingpong_{ex}"] = pingpong(size["pingpong"], tmp, executor=ex,
@@ -397,8 +427,12 @@ def main(argv=None) -> int:
     m.add_argument("--gate", default="")
     m.add_argument("--gate-nodes", type=int, default=0)
     m.add_argument("--gate-recorder", action="store_true")
+    m.add_argument("--gate-file", default="")
+    m.add_argument("--steps", type=int, default=0)
+    m.add_argument("--writers-file", default="")
     z = sub.add_parser("null-subscribers")
     z.add_argument("--topics", required=True)
+    z.add_argument("--matched", default="")
     q = sub.add_parser("pingpong-inprocess")
     q.add_argument("--n", type=int, default=10000)
     q.add_argument("--out", required=True)
@@ -421,14 +455,15 @@ def main(argv=None) -> int:
     if args.cmd == "pingpong-inprocess":
         return pingpong_inprocess(args.n, args.out)
     if args.cmd == "null-subscribers":
-        return null_subscribers(args.topics)
+        return null_subscribers(args.topics, args.matched)
     if args.cmd == "pingpong-echo":
         return pingpong_echo(args.executor)
     if args.cmd == "pingpong-drive":
         return pingpong_drive(args.n, args.out, args.executor)
     return monitor(args.duration, args.out, args.max_samples, topics=args.topics,
                    wait_recorded=args.wait_recorded, ready=args.ready, gate=args.gate,
-                   gate_nodes=args.gate_nodes, gate_recorder=args.gate_recorder)
+                   gate_nodes=args.gate_nodes, gate_recorder=args.gate_recorder,
+                   gate_file=args.gate_file, steps=args.steps, writers_file=args.writers_file)
 
 
 if __name__ == "__main__":
