@@ -51,8 +51,8 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
     ``~/ready`` came, and with ``gate_file`` that file exists): a lockstep plant waiting for it
     (``lockstep_wait_for``) steps only when every report it makes will be heard, however slowly
     discovery goes. With ``duration`` it records that long from the first ``~/state`` (and
-    until two plant reports came), then 1.2 s more of ``/diagnostics``; after ``~/done``, until
-    the plant's report of ``steps`` samples came (at most 5 s; without ``steps``, 1.2 s).
+    until two plant reports came), then until the plant's next report and 0.3 s (at most
+    1.2 s); after ``~/done``, until the plant's report of ``steps`` samples came (at most 5 s).
     ``writers_file``: rewritten with the number of ``/diagnostics`` writers matched whenever it
     changes (the starter waits on it for a node to be up)."""
     import rclpy
@@ -175,10 +175,14 @@ def monitor(duration: float, out_path: str, max_samples: int = 0, idle_timeout: 
         t_end = time.monotonic() + 5.0
         while not plant_finished() and time.monotonic() < t_end:
             ex.spin_until_future_complete(never, timeout_sec=0.05)
-    else:   # a last look at /diagnostics (the nodes publish about once a second)
+    else:   # a last look at /diagnostics: until the plant's next report, and 0.3 s for the
+        # outputs stamped before it; at most 1.2 s (the nodes publish about once a second)
+        n0, seen = len(plant_reports()), None
         t_end = time.monotonic() + 1.2
-        while time.monotonic() < t_end:
-            ex.spin_until_future_complete(never, timeout_sec=0.1)
+        while time.monotonic() < min(t_end, seen + 0.3 if seen else t_end):
+            ex.spin_until_future_complete(never, timeout_sec=0.05)
+            if seen is None and len(plant_reports()) > n0:
+                seen = time.monotonic()
 
     def recorded() -> int:
         return messages.recorded_counts(counts[-1]).get(names.POSITION, 0) if counts else 0
@@ -318,7 +322,7 @@ SIZES = {
              "composed_steps": 30000, "beside": 5000, "composed_beside": 5000},
     "quick": {"pingpong": 2000, "realtime_s": 4.0, "steps": 5000, "pairs": 1,
               "composed_steps": 20000, "beside": 2000, "composed_beside": 5000},
-    "smoke": {"pingpong": 100, "realtime_s": 1.0, "steps": 400, "pairs": 1,
+    "smoke": {"pingpong": 100, "realtime_s": 0.5, "steps": 400, "pairs": 1,
               "composed_steps": 1000, "beside": 100, "composed_beside": 100},
 }
 
