@@ -15,7 +15,6 @@ import subprocess
 import sys
 import time
 
-from bench.common import REPO
 from bench.procs import PY, cpu_seconds, ros_env, start, stop
 from piezo_control.core.timebase import set_stamp
 from piezo_control.interfaces import names
