@@ -144,4 +144,7 @@ def test_real_time_is_also_measured_with_the_three_nodes_in_one_process(quick_ru
     assert rc["ok"], rc
     assert rc["exit_codes"]["composed"] == 0
     assert set(rc["cpu_share"]) == {"composed"}
+    assert rc["cpu_share"]["composed"] > 0       # /proc/PID/stat of the process it started
+    # the bench says how it started them: forked as the tests' nodes (conftest), or not
+    assert ros["forked_processes"] == (os.environ.get("PIEZO_FORK_NODES") == "1")
     assert "three nodes in one process (`piezo_loop`)" in md.read_text(encoding="utf-8")
