@@ -136,13 +136,15 @@ def _stored_sets(log) -> dict:
 
 
 def _tuning(stored: dict, mode: str, retune: bool, log) -> dict:
-    """The stored sets checked; quick/smoke: a tiny search; full: the reproducibility re-run."""
+    """The stored sets checked; quick: a tiny search of the law and the PID; smoke: of the PID
+    only (the same search; the law's objective and constraints are in the check); full: the
+    reproducibility re-run."""
     out = {"check": _tune_check(stored, log), "procedure": tune.__doc__,
            "spaces": tune.SPACES, "start": tune.START}
     if mode != "full":
         n_random = 12 if mode == "quick" else 2
         out["quick_search"] = {w: tune.tune(w, quick=True, n_random=n_random)
-                               for w in ("law", "pid")}
+                               for w in (("law", "pid") if mode == "quick" else ("pid",))}
     elif retune:
         rerun = {}
         for w in ("law", "law_proof", "pid", "pid_ff"):

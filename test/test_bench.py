@@ -78,7 +78,7 @@ def test_simulator_tuning_ros_and_goal_sections_are_present(quick_run):
     assert s["simulator"]["throughput"]["loop_law_steps_per_s"] > 0
     assert "max_dev_x_m" in s["simulator"]["accuracy"]
     assert set(s["tuning"]["check"]) >= {"law", "pid"}
-    assert "quick_search" in s["tuning"]
+    assert s["tuning"]["quick_search"]["pid"]["ok"]             # the search ran to its end
     # the ROS part either measured or says why not
     for part in ("pingpong_single", "realtime", "lockstep"):
         assert "ok" in s["ros"][part] or s["ros"].get("skipped")
