@@ -17,7 +17,7 @@ import sys
 import tempfile
 import time
 
-from bench import common, report, robustness, ros_loop, simulator, tracking, tune
+from bench import common, procs, report, robustness, ros_loop, simulator, tracking, tune
 
 
 def _clean(obj):
@@ -136,13 +136,15 @@ def _stored_sets(log) -> dict:
 
 
 def _tuning(stored: dict, mode: str, retune: bool, log) -> dict:
-    """The stored sets checked; quick/smoke: a tiny search; full: the reproducibility re-run."""
+    """The stored sets checked; quick: a tiny search of the law and the PID; smoke: of the PID
+    only (the same search; the law's objective and constraints are in the check); full: the
+    reproducibility re-run."""
     out = {"check": _tune_check(stored, log), "procedure": tune.__doc__,
            "spaces": tune.SPACES, "start": tune.START}
     if mode != "full":
         n_random = 12 if mode == "quick" else 2
         out["quick_search"] = {w: tune.tune(w, quick=True, n_random=n_random)
-                               for w in ("law", "pid")}
+                               for w in (("law", "pid") if mode == "quick" else ("pid",))}
     elif retune:
         rerun = {}
         for w in ("law", "law_proof", "pid", "pid_ff"):
@@ -165,6 +167,8 @@ def _ros(args, mode: str, log) -> dict:
             return ros_loop.bench(tmp, mode, log=log, domain_base=args.ros_domain_base)
         except Exception as exc:  # noqa: BLE001 - report, do not lose the other sections
             return {"skipped": True, "reason": f"ROS bench failed: {exc!r}"}
+        finally:
+            procs.end_fork_server()
 
 
 def main(argv=None) -> int:
