@@ -52,19 +52,7 @@ def start(cmd: list, env: dict, log_path: str | None = None, cwd: str = REPO):
 def end_fork_server() -> None:
     """Close this process's fork server (if it started one) and wait for it, so that its CPU,
     and that of the children it reaped, is counted in this process's children."""
-    server = getattr(forked, "_server", None)
-    if server is None:
-        return
-    forked._server = None
-    try:
-        os.close(server._req_w)
-    except OSError:
-        pass
-    try:
-        server.proc.wait(10.0)
-    except subprocess.TimeoutExpired:
-        server.proc.kill()
-        server.proc.wait()
+    forked.shutdown(10.0)
 
 
 def cpu_seconds(pid: int) -> float | None:

@@ -106,10 +106,11 @@ class _Server:
     def close(self, timeout: float = 5.0) -> None:
         """End the server (its request pipe closed) and reap it, so that it does not outlive
         the client."""
-        try:
-            os.close(self._req_w)
-        except OSError:
-            pass
+        with self._lock:               # no request after this; the fd closed once (its
+            self._alive = False        # number may name another file afterwards)
+            fd, self._req_w = self._req_w, None
+        if fd is not None:
+            os.close(fd)
         try:
             self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -172,6 +173,16 @@ def _get_server() -> _Server:
             _server = _Server()
             atexit.register(_server.close)
         return _server
+
+
+def shutdown(timeout: float = 5.0) -> None:
+    """End this process's fork server, if it started one, and reap it (its CPU, and that of the
+    children it reaped, then counts among this process's children)."""
+    global _server
+    with _server_lock:
+        server, _server = _server, None
+    if server is not None:
+        server.close(timeout)
 
 
 def serve(req_fd: int, rep_fd: int) -> None:
