@@ -131,8 +131,9 @@ class Rig:
         s = self.sample(t_ns, **kw)
         return None if s is None else (s["x_d"], s["x_d_dot"])
 
-    def diag(self, pred, what):
-        n = len(self.diags)
+    def diag(self, pred, what, since=None):
+        """The first report from now on (or from ``self.diags[since]``) that meets ``pred``."""
+        n = len(self.diags) if since is None else since
         self.spin_until(lambda: any(pred(*d) for d in self.diags[n:]), 60.0, what)
         return next(d for d in self.diags[n:] if pred(*d))
 
@@ -226,8 +227,11 @@ def test_a_message_without_its_joint_or_with_bad_values_is_refused_whole(rig):
                    "positions must hold one value per joint", "points not in time order"):
         assert f"setpoint {reason}" in values["rejects"], values["rejects"]
     # positions without its joint: refused, and /diagnostics is WARN while most are refused
+    # (the report may come while they are still being sent: looked for from their start on)
+    before = len(rig.diags)
     for k in range(4, 40):
         rig.position(BASE + k * P, names=["x", "z"], positions=[1e-6, 2e-6])
         rig.spin(0.01)
-    level, message, _ = rig.diag(lambda lv, m, v: lv == 1 and "refused" in m, "WARN while blind")
+    level, message, _ = rig.diag(lambda lv, m, v: lv == 1 and "refused" in m, "WARN while blind",
+                                 since=before)
     assert "another joint" in message
