@@ -19,7 +19,9 @@ def _tail(logs, name):
 
 def test_the_xyz_example_runs_every_axis_to_the_end_in_lockstep(ros_domain, tmp_path):
     from piezo_sim.examples import xyz
-    res = xyz.run(os.path.join(ROOT, "config", "paper.yaml"), str(tmp_path / "xyz"))
+    # (the per-axis figures are analyze's, tested in test_analyze.py)
+    res = xyz.run(os.path.join(ROOT, "config", "paper.yaml"), str(tmp_path / "xyz"),
+                  figures=False)
     assert set(res["codes"]) == {f"/{a}/{n}" for a in "xyz"
                                  for n in ("plant", "controller", "recorder")} | {"/planner"}
     failed = {n: (c, _tail(res["logs"], n)) for n, c in res["codes"].items() if c != 0}

@@ -37,9 +37,11 @@ def _duration() -> float:
     return square_path()[-1][0] + TAIL_S
 
 
-def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0) -> dict:
+def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0,
+        figures: bool = True) -> dict:
     """Run the example; return ``{"codes": {node: exit code}, "metrics": {axis: ...},
-    "xy_png": path}``."""
+    "xy_png": path}`` (``figures=False``: each axis's analysis without its PNGs, the XY path
+    still drawn)."""
     from piezo_control.analysis import analyze
     from piezo_sim.core.loop import Config
 
@@ -84,7 +86,7 @@ def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0) -
     for a in JOINTS:
         d = analyze.load_bag(os.path.join(out, a), joint=a)
         m = analyze.compute_metrics(d)
-        analyze.write_outputs(d, m, os.path.join(out, f"{a}_analysis"))
+        analyze.write_outputs(d, m, os.path.join(out, f"{a}_analysis"), figures=figures)
         data[a], metrics[a] = d, m
     png = os.path.join(out, "xy_path.png")
     xy = xy_figure(data["x"], data["y"], png)
