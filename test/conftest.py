@@ -121,6 +121,18 @@ RUN_FIRST = (
 )
 
 
+@pytest.hookimpl(trylast=True)
+def pytest_configure(config):
+    """pytest-rerunfailures asks its status server (the xdist controller) about every test over
+    a TCP socket, a small write then a read: with Nagle's algorithm each of those waits for the
+    server's delayed ACK, ~40 ms a test (about 20 s of the suite's wall time here). The worker's
+    socket sends at once with TCP_NODELAY; the answers are the same."""
+    import socket
+    sock = getattr(getattr(config, "failures_db", None), "sock", None)
+    if isinstance(sock, socket.socket) and sock.family == socket.AF_INET:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
 def pytest_collection_modifyitems(config, items):
     def rank(item):
         nodeid = item.nodeid.split("/")[-1]
