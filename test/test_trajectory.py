@@ -639,6 +639,19 @@ def test_a_repeated_cycle_shorter_than_one_sample_is_refused():
     assert TRAJECTORY.validate(dict(short, cycles=2, fs=5000.0))["cycles"] == 2   # one sample
 
 
+def test_a_cycle_whose_point_times_do_not_fit_builtin_duration_is_refused():
+    # a move of 1e8 s and the paper's other move and dwells last over 1e8 s; 9e7 s does not
+    from piezo_control.core.params import ParamError
+    from piezo_control.core.schemas import TRAJECTORY
+    assert TRAJECTORY.validate({"move_durations": [0.051, 9e7]})["move_durations"] == \
+        (0.051, 9e7)
+    with pytest.raises(ParamError, match=r"^move_durations=\[0.051, 100000000.0\]: a cycle "
+                                         r"\(moves and dwells\) must last at most 1e\+08 s, so "
+                                         r"that its points' times fit builtin_interfaces/"
+                                         r"Duration \(it lasts 1e\+08 s\)"):
+        TRAJECTORY.validate({"move_durations": [0.051, 1e8]})
+
+
 def test_a_start_time_whose_stamps_do_not_fit_builtin_time_is_refused():
     from piezo_control.core.params import ParamError
     from piezo_control.core.schemas import TRAJECTORY

@@ -198,6 +198,9 @@ CONTROLLER = Schema(
 )
 
 
+MAX_CYCLE_S = 1e8     # 3 years: a cycle's points fit builtin_interfaces' int32 seconds
+
+
 def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
     batch, lead = values.get("points_per_message", 1), values.get("lead_samples", 0)
     if batch > lead + 1:   # a tick must still see its own point out (timebase.lead_stamps)
@@ -207,6 +210,13 @@ def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
         values["waypoints"], values["move_durations"], values["dwells"],
         velocities=values["velocities"], accelerations=values["accelerations"],
         cycles=values["cycles"], start_time=values["start_time"])
+    # a cycle is sent as one message whose time_from_start values (builtin_interfaces/Duration,
+    # int32 seconds) must fit, with start_time's bound of the same size
+    if tr.period > MAX_CYCLE_S:
+        raise ParamError("move_durations", list(values["move_durations"]),
+                         f"a cycle (moves and dwells) must last at most {MAX_CYCLE_S:g} s, so "
+                         f"that its points' times fit builtin_interfaces/Duration (it lasts "
+                         f"{tr.period:g} s)")
     fs = values.get("fs")
     # a loop sampled at fs cannot see a shorter cycle, and in real time its knots would come
     # faster than they can be sent
