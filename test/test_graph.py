@@ -558,7 +558,7 @@ def test_a_lockstep_plant_waits_for_its_lockstep_wait_for_topic(config, node_pro
     ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1
                          and pub_v.get_subscription_count() >= 1
                          and ready.get_subscription_count() >= 1, what="the plant", timeout=30)
-    ros_probe.spin_for(3.0)   # the plant's own settle time is 0.5 s once the loop is connected
+    ros_probe.spin_for(1.5)   # 3x the plant's own settle time (0.5 s once the loop is connected)
     assert seen == [] and done == [False], (seen, done)
     ready.publish(Bool(data=True))
     ros_probe.spin_until(lambda: True in done, timeout=60, what="the plant's run to finish")
