@@ -36,8 +36,6 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
-from piezo_control.identification.fit import IdentificationError  # noqa: E402
-from piezo_control.identification.pipeline import cli, identify, parser  # noqa: E402
 from piezo_control.identification.schema import IDENTIFY, NODE_NAME  # noqa: E402
 from piezo_control.interfaces import names  # noqa: E402
 from piezo_control.interfaces.messages import BadInput, parse_position  # noqa: E402
@@ -183,6 +181,9 @@ def run(args=None) -> int:
         return 2
     c = node.config
     t = [(k - node.t[0]) * 1e-9 for k in node.t]
+    # the fit's scipy is imported only now: a second of every start otherwise
+    from piezo_control.identification.fit import IdentificationError
+    from piezo_control.identification.pipeline import identify
     try:
         identify(t, node.sent, node.x, tau=c.tau, params_file=c.params_file,
                  figures=c.figures, source=c.source, n_random=c.n_random,
@@ -196,6 +197,7 @@ def run(args=None) -> int:
 def usage() -> str:
     """``--help``: the ros-args form, the offline ``--bag`` form and the node's parameters."""
     node, rest = help_text(NODE_NAME, [IDENTIFY]).split("\n", 1)
+    from piezo_control.identification.pipeline import parser
     offline = parser().format_usage().strip().removeprefix("usage: ")
     return (f"{node}\n   or: {offline}\n       (a recorded bag, no ROS: "
             f"{NODE_NAME} --bag BAG --help for its options)\n{rest}")
@@ -204,6 +206,7 @@ def usage() -> str:
 def main(args=None) -> int:
     argv = sys.argv[1:] if args is None else list(args)
     if "--bag" in argv:
+        from piezo_control.identification.pipeline import cli
         return cli(argv)
     if wants_help([NODE_NAME, *argv]):
         print(usage())

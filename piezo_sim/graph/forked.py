@@ -35,7 +35,7 @@ PRELOAD = (
     "numpy", "rclpy", "rclpy.node", "rclpy.executors", "rclpy.experimental",
     "piezo_sim.nodes.plant", "piezo_sim.nodes.composed", "piezo_control.nodes.controller",
     "piezo_control.nodes.trajectory", "piezo_control.nodes.recorder",
-    "piezo_control.examples.planner",
+    "piezo_control.examples.planner", "piezo_control.nodes.identify",
 )
 _server_lock = threading.Lock()
 _server = None      # this process's fork server (a helper process), started on first use
