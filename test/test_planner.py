@@ -162,6 +162,8 @@ def approx(v, w, tol=1e-12):
 def test_stamp_zero_starts_now_and_a_single_point_is_a_move(rig):
     # nothing yet: real time answers the safe voltage, lockstep waits for a trajectory
     rig.position(BASE, x=2e-6)
+    if not rig.sim:    # (a loaded machine can take a while to answer)
+        rig.spin_until(lambda: rig.voltages, what="the safe voltage")
     rig.spin(0.3)
     assert rig.states == {} and len(rig.voltages) == (0 if rig.sim else 1)
     # stamp 0 = now (the first sample from here: lockstep the waiting one, real time the
