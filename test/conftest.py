@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-# One BLAS thread in the tests and their processes (set before numpy loads): with -n 2 on two
+# One BLAS thread in the tests and their processes (set before numpy loads): with workers on two
 # cores, OpenBLAS's second thread spins beside the other worker (BENCHMARKS.md section 8).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -94,9 +94,9 @@ def allocate_domains(n: int) -> int:
     return first + k
 
 
-# The longest tests first (measured: CPU and wall of each test of the suite at -n 2), the
+# The longest tests first (measured: CPU and wall of each test of the suite), the
 # rest in file order. pytest-xdist's worksteal scheduler (pyproject addopts) hands each worker
-# half of this order and lets an idle one take the tail of the other's queue: the workers then
+# a share of this order and lets an idle one take the tail of another's queue: the workers then
 # end together among short tests, instead of one of them starting a long test last. A module
 # whose module-scoped fixture is expensive is listed whole, so its tests stay together (and the
 # fixture runs once) at the head of a queue, where no steal splits it.
