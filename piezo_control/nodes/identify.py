@@ -29,8 +29,6 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads
 
 import numpy as np  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.executors import ExternalShutdownException  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
@@ -43,7 +41,7 @@ from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos  # no
 from piezo_control.ros.clock import steady_clock  # noqa: E402
 from piezo_control.ros.diagnostics import guarded  # noqa: E402
 from piezo_control.ros.parameters import SchemaParameters, StartupError, help_text  # noqa: E402
-from piezo_control.ros.process import make_executor, spin, wants_help  # noqa: E402
+from piezo_control.ros.process import main as run_main, wants_help  # noqa: E402
 from piezo_control.ros.qos import loop_qos  # noqa: E402
 
 
@@ -133,6 +131,12 @@ class IdentifyNode(Node):
         return bytes(st.serialize_cdr(st.types["std_msgs/msg/Float64"](data=v),
                                       "std_msgs/msg/Float64"))
 
+    def exit_report(self) -> str:
+        """On the way out (a signal, the end of the run, or a bug): the bag closed, whatever
+        it holds."""
+        self.sink.close()
+        return f"bag closed: {len(self.t)} of {len(self.v)} samples in {self.sink.path}"
+
     def _on_watch(self) -> None:
         now = steady_clock().now()
         if self._last_wall is None:
@@ -148,42 +152,21 @@ class IdentifyNode(Node):
             self.done = True
 
 
-def run(args=None) -> int:
-    """Excite, record, then fit and write; the exit code (0, or 2 with one line)."""
-    try:
-        rclpy.init(args=args)
-    except Exception as exc:  # noqa: BLE001 - arguments rcl cannot parse
-        _say(f"invalid arguments: {exc}")
-        return 2
-    node = executor = None
-    try:
-        try:
-            node = IdentifyNode()
-        except StartupError as exc:
-            _say(str(exc))
-            return 2
-        # the package's executor, in its own loop until the run is done (spin_once per message
-        # would build a wait set at every one of them)
-        executor = make_executor()
-        executor.add_node(node)
-        spin(executor, until=lambda: node.done, node=node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.sink.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+def finished(node: IdentifyNode) -> bool:
+    return node.done
+
+
+def fit_and_write(node: IdentifyNode) -> int:
+    """After the run (ROS shut down): fit, tune and write; the exit code (0, or 2 with one
+    line: a stage that stopped answering, a signal before the last sample, a failed fit)."""
     if node.error or not node.done:
         _say((node.error or "interrupted") + "; no parameters written")
         return 2
-    c = node.config
-    t = [(k - node.t[0]) * 1e-9 for k in node.t]
     # the fit's scipy is imported only now: a second of every start otherwise
     from piezo_control.identification.fit import IdentificationError
     from piezo_control.identification.pipeline import identify
+    c = node.config
+    t = [(k - node.t[0]) * 1e-9 for k in node.t]
     try:
         identify(t, node.sent, node.x, tau=c.tau, params_file=c.params_file,
                  figures=c.figures, source=c.source, n_random=c.n_random,
@@ -211,7 +194,8 @@ def main(args=None) -> int:
     if wants_help([NODE_NAME, *argv]):
         print(usage())
         return 0
-    return run(args)
+    return run_main(IdentifyNode, NODE_NAME, None if args is None else [NODE_NAME, *argv],
+                    until=finished, after=fit_and_write)
 
 
 if __name__ == "__main__":

@@ -104,10 +104,14 @@ def wants_help(argv: Sequence[str]) -> bool:
 
 
 def main(node_factory: Callable[..., Any], node_name: str, args=None,
-         schemas: Sequence[Schema] = ()) -> int:
+         schemas: Sequence[Schema] = (), until: Callable[[Any], bool] | None = None,
+         after: Callable[[Any], int] | None = None) -> int:
     """Run the node (or the sequence of nodes) ``node_factory(context=...)`` builds, on one
-    executor, and return the exit code (see the module docstring). The process is meant to end
-    then: the garbage collector is frozen (``gc.freeze()``) on the way out."""
+    executor, and return the exit code (see the module docstring). A node with a finite job
+    ends it with ``until(node)`` (checked every slice: spinning stops when true) and
+    ``after(node)``, called once ROS is shut down unless the start failed, gives the exit code.
+    The process is meant to end then: the garbage collector is frozen (``gc.freeze()``) on the
+    way out."""
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
         print(help_text(node_name, schemas))
@@ -126,7 +130,7 @@ def main(node_factory: Callable[..., Any], node_name: str, args=None,
             print(f"{node_name}: invalid arguments: {_rcl_reason(exc)}", file=sys.stderr,
                   flush=True)
             return 2
-        return _run(node_factory, node_name, context, watcher)
+        return _run(node_factory, node_name, context, watcher, until, after)
     finally:
         watcher.close()
         for s, handler in previous.items():
@@ -184,20 +188,22 @@ class _SignalWatcher:
         os.close(self._write)
 
 
-def _run(node_factory, node_name: str, context, watcher) -> int:
+def _run(node_factory, node_name: str, context, watcher, until=None, after=None) -> int:
     stop = watcher.stop
     nodes: list = []
+    first = None
     executor = None
     code = 0
     try:
         built = node_factory(context=context)
         nodes = list(built) if isinstance(built, (list, tuple)) else [built]
+        first = nodes[0]
         if not stop:
             executor = make_executor(context)
             for node in nodes:
                 executor.add_node(node)
-            spin(executor, context, until=lambda: bool(stop), node=nodes[0],
-                 wake_hook=watcher.set_wake)
+            spin(executor, context, node=nodes[0], wake_hook=watcher.set_wake,
+                 until=lambda: bool(stop) or (until is not None and until(first)))
     except StartupError as exc:
         print(f"{node_name}: {exc}", file=sys.stderr, flush=True)
         code = 2
@@ -217,6 +223,8 @@ def _run(node_factory, node_name: str, context, watcher) -> int:
             node.destroy_node()
         del nodes
         rclpy.try_shutdown(context=context)
+    if code == 0 and after is not None and first is not None:
+        code = after(first)
     return code
 
 
