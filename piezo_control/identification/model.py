@@ -87,11 +87,19 @@ def _h_branch(h0: float, du: float, a: float, beta: float, gamma: float) -> floa
     else:
         h1 = a / c + (h0 - a / c) * math.exp(-c * du)
     if gamma != 0.0 and h0 != 0.0 and h1 * h0 < 0.0 and a > 0.0:
-        w = -h0 / a if c == 0.0 else math.log1p(-c * h0 / a) / c   # u* - u0, h(u*) = 0
-        c2 = (beta + gamma) * sigma
-        rest = du - w
-        return a * rest if c2 == 0.0 else (a / c2) * (1.0 - math.exp(-c2 * rest))
+        return _past_zero(h0, du, a, beta, gamma, c, sigma)
     return h1
+
+
+def _past_zero(h0: float, du: float, a: float, beta: float, gamma: float, c: float,
+               sigma: float) -> float:
+    """``h`` after a monotone move ``du`` (direction ``sigma``) from ``h0`` that crosses
+    ``h = 0``: the branch of rate ``c`` up to the crossing, then that of ``(beta + gamma)
+    sigma`` (``a > 0``)."""
+    w = -h0 / a if c == 0.0 else math.log1p(-c * h0 / a) / c   # u* - u0, h(u*) = 0
+    c2 = (beta + gamma) * sigma
+    rest = du - w
+    return a * rest if c2 == 0.0 else (a / c2) * (1.0 - math.exp(-c2 * rest))
 
 
 def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: float,
@@ -108,8 +116,8 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
     series = tau > 0.0 and terms > 1 and hyst
     lag = tau > 0.0
     split = gamma != 0.0 and a > 0.0       # h may change sign within a sample
-    branch = _h_branch
-    exp, log1p = math.exp, math.log1p
+    branch, past_zero = _h_branch, _past_zero
+    exp = math.exp
     for i, vq in enumerate(vl):
         us[i] = u
         hs[i] = h
@@ -130,10 +138,7 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
                 e = exp(-c * d)
                 h_inf = ac + K * e
                 if split and h != 0.0 and h_inf * h < 0.0:     # h crosses 0 (as _h_branch)
-                    w = log1p(-c * h / a) / c                   # u* - u0, h(u*) = 0
-                    c2 = (beta + gamma) * sigma
-                    rest = d - w
-                    h_inf = a * rest if c2 == 0.0 else (a / c2) * (1.0 - exp(-c2 * rest))
+                    h_inf = past_zero(h, d, a, beta, gamma, c, sigma)
                 if series:
                     # c of the sample's start (with gamma != 0 and a sign change of h: approximate)
                     ds[i], qs[i], ks[i] = d, c * d, K * e
@@ -148,10 +153,7 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
                 elif c != 0.0 and (du > 0.0) == (d > 0.0):
                     h1 = ac + K * exp(-c * du)
                     if split and h != 0.0 and h1 * h < 0.0:
-                        w = log1p(-c * h / a) / c
-                        c2 = (beta + gamma) * sigma
-                        rest = du - w
-                        h1 = a * rest if c2 == 0.0 else (a / c2) * (1.0 - exp(-c2 * rest))
+                        h1 = past_zero(h, du, a, beta, gamma, c, sigma)
                     h = h1
                 else:
                     h = branch(h, du, a, beta, gamma)
