@@ -59,43 +59,45 @@ def _build(values: Mapping[str, Any]) -> IdentifyConfig:
                           values["sample_timeout"])
 
 
+_D, _L = Design(), Limits()   # the excitation's parameter defaults are theirs
+
 IDENTIFY = Schema(NODE_NAME, [
     Param("joint_name", "piezo", "the position message's joint", read_only=True),
     Param("fs", 2500.0, "the stage's sample rate (one command answers each position sample)",
           unit="Hz", low=1.0, high=1e6, low_open=True, read_only=True),
-    Param("v_min", 0.0, "lowest voltage the excitation may command", unit="V",
+    Param("v_min", _L.v_min, "lowest voltage the excitation may command", unit="V",
           low=-1000.0, high=1000.0, read_only=True),
-    Param("v_max", 100.0, "highest voltage the excitation may command", unit="V",
+    Param("v_max", _L.v_max, "highest voltage the excitation may command", unit="V",
           low=-1000.0, high=1000.0, read_only=True),
-    Param("x_min", -50e-6, "lowest displacement the stage may reach", unit="m",
+    Param("x_min", _L.x_min, "lowest displacement the stage may reach", unit="m",
           low=-1.0, high=1.0, read_only=True),
-    Param("x_max", 45e-6, "highest displacement the stage may reach", unit="m",
+    Param("x_max", _L.x_max, "highest displacement the stage may reach", unit="m",
           low=-1.0, high=1.0, read_only=True),
-    Param("gain_min", 0.0, "lowest static gain the stage can have (for the predicted range)",
-          unit="m/V", low=0.0, high=1.0, read_only=True),
-    Param("gain_max", 1.0e-6, "highest static gain the stage can have (for the predicted "
+    Param("gain_min", _L.gain_min, "lowest static gain the stage can have (for the predicted "
+          "range)", unit="m/V", low=0.0, high=1.0, read_only=True),
+    Param("gain_max", _L.gain_max, "highest static gain the stage can have (for the predicted "
           "range)", unit="m/V", low=0.0, high=1.0, low_open=True, read_only=True),
-    Param("offset_max", 5e-6, "largest |v_dc + f_e| / k of the stage", unit="m", low=0.0,
+    Param("offset_max", _L.offset_max, "largest |v_dc + f_e| / k of the stage", unit="m", low=0.0,
           high=1.0, read_only=True),
-    Param("v_lo", 20.0, "the excitation's lower voltage", unit="V", low=-1000.0, high=1000.0,
+    Param("v_lo", _D.v_lo, "the excitation's lower voltage", unit="V", low=-1000.0, high=1000.0,
           read_only=True),
-    Param("v_hi", 34.0, "the excitation's upper voltage", unit="V", low=-1000.0, high=1000.0,
+    Param("v_hi", _D.v_hi, "the excitation's upper voltage", unit="V", low=-1000.0, high=1000.0,
           read_only=True),
-    Param("v_rest", 0.0, "voltage before and after the excitation", unit="V", low=-1000.0,
+    Param("v_rest", _D.v_rest, "voltage before and after the excitation", unit="V", low=-1000.0,
           high=1000.0, read_only=True),
-    Param("loop_hz", 5.0, "frequency of the quasi-static hysteresis loops", unit="Hz",
+    Param("loop_hz", _D.loop_hz, "frequency of the quasi-static hysteresis loops", unit="Hz",
           low=0.01, high=1000.0, read_only=True),
-    Param("loops", 2, "full-amplitude loops (then one of half, one of quarter amplitude)",
+    Param("loops", _D.loops, "full-amplitude loops (then one of half, one of quarter amplitude)",
           low=1, high=100, read_only=True),
-    Param("step_hold_s", 0.025, "hold of each step of the staircase", unit="s", low=0.001,
+    Param("step_hold_s", _D.step_hold_s, "hold of each step of the staircase", unit="s", low=0.001,
           high=10.0, read_only=True),
-    Param("chirp_f1_hz", 1250.0, "end frequency of the chirp (from 2 Hz; at most fs/2)", unit="Hz", low=3.0,
-          high=1e5, read_only=True),
-    Param("chirp_s", 1.5, "duration of the chirp", unit="s", low=0.01, high=100.0,
+    Param("chirp_f1_hz", _D.chirp_f1_hz, f"end frequency of the chirp (from "
+          f"{_D.chirp_f0_hz:g} Hz; at most fs/2)", unit="Hz", low=3.0, high=1e5, read_only=True),
+    Param("chirp_s", _D.chirp_s, "duration of the chirp", unit="s", low=0.01, high=100.0,
           read_only=True),
-    Param("binary_s", 4.0, "duration of the random binary sequence between v_lo and v_hi after "
-          "the chirp (0: none)", unit="s", low=0.0, high=100.0, read_only=True),
-    Param("binary_hold", 1, "samples each value of the random binary sequence is held",
+    Param("binary_s", _D.binary_s, "duration of the random binary sequence between v_lo and "
+          "v_hi after the chirp (0: none)", unit="s", low=0.0, high=100.0, read_only=True),
+    Param("binary_hold", _D.binary_hold, "samples each value of the random binary sequence is held",
           low=1, high=1000, read_only=True),
     Param("amplifier_bandwidth_hz", 5000.0, "the amplifier's -3 dB bandwidth (datasheet; a "
           "known first-order lag, not identified; 0: ideal)", unit="Hz", low=0.0, high=1e7,
