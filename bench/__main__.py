@@ -17,7 +17,8 @@ import sys
 import tempfile
 import time
 
-from bench import common, procs, report, robustness, ros_loop, simulator, tracking, tune
+from bench import common, report, robustness, ros_loop, simulator, tracking, tune
+from piezo_sim.graph import forked
 
 
 def _clean(obj):
@@ -168,7 +169,7 @@ def _ros(args, mode: str, log) -> dict:
         except Exception as exc:  # noqa: BLE001 - report, do not lose the other sections
             return {"skipped": True, "reason": f"ROS bench failed: {exc!r}"}
         finally:
-            procs.end_fork_server()
+            forked.shutdown(10.0)   # reaped: its children's CPU counts in the bench's
 
 
 def main(argv=None) -> int:

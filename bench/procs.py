@@ -29,30 +29,20 @@ def ros_env(domain: int) -> dict:
     return env
 
 
-def forking() -> bool:
-    """True when the bench's processes are forked (``PIEZO_FORK_NODES=1`` in its environment)."""
-    return str(os.environ.get(forked.ENV_FLAG, "")).strip() == "1"
-
-
 def start(cmd: list, env: dict, log_path: str | None = None, cwd: str = REPO):
     """Start ``cmd`` (``PY -m module ...``), its stdout and stderr to ``log_path`` (or nowhere):
-    forked from the preloaded fork server when :func:`forking`, else a new interpreter. Either
-    has ``pid`` (the process itself: ``/proc`` gives its CPU), ``poll``, ``wait``,
+    forked from the preloaded fork server with ``PIEZO_FORK_NODES=1`` in ``env``
+    (``piezo_sim.graph.forked.wanted``; the bench's own helpers too), else a new interpreter.
+    Either has ``pid`` (the process itself: ``/proc`` gives its CPU), ``poll``, ``wait``,
     ``send_signal`` and ``kill``."""
     path = log_path or os.devnull
-    if forking() and len(cmd) >= 3 and cmd[0] == PY and cmd[1] == "-m":
+    if forked.wanted(cmd, env, packages=("bench", *forked.PACKAGES)):
         if log_path:
             open(log_path, "w", encoding="utf-8").close()   # the child appends to it
         return forked.ForkedProcess(cmd, env, cwd, path, path)
     with open(path, "w", encoding="utf-8") as fh:   # the child holds its own descriptor
         return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
-
-
-def end_fork_server() -> None:
-    """Close this process's fork server (if it started one) and wait for it, so that its CPU,
-    and that of the children it reaped, is counted in this process's children."""
-    forked.shutdown(10.0)
 
 
 def cpu_seconds(pid: int) -> float | None:

@@ -24,9 +24,10 @@ from bench.graph_run import (NODE_MODULES, NODE_NAMES, analyse_lockstep,  # noqa
 from bench.pingpong import (make_executor, null_subscribers, pingpong, pingpong_beside,
                             pingpong_drive, pingpong_echo, pingpong_inprocess,
                             pingpong_one_process)
-from bench.procs import cpu_seconds, forking, ros_env  # noqa: F401
+from bench.procs import cpu_seconds, ros_env  # noqa: F401
 from piezo_control.core.timebase import stamp_ns
 from piezo_control.interfaces import messages, names
+from piezo_sim.graph import forked
 
 DOMAIN_BASE = 121      # this bench's ROS_DOMAIN_IDs: base + 0..3
 DOMAINS = {"pingpong_single": 0, "pingpong_events": 1, "realtime": 2, "lockstep": 3}
@@ -379,7 +380,7 @@ def bench(tmp: str, mode: str = "quick", log=None, domain_base: int = DOMAIN_BAS
     log = log or (lambda s: None)
     size = SIZES[mode]
     dom = {k: domain_base + v for k, v in DOMAINS.items()}
-    out = {"forked_processes": forking()}   # PIEZO_FORK_NODES=1: see bench.procs.start
+    out = {"forked_processes": forked.enabled(os.environ)}   # see bench.procs.start
     for ex in PINGPONG_EXECUTORS:
         log(f"[ros] ping-pong ({ex} executor), {size['pingpong']} round trips")
         out[f"pingpong_{ex}"] = pingpong(size["pingpong"], tmp, executor=ex,

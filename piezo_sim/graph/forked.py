@@ -41,11 +41,19 @@ _server_lock = threading.Lock()
 _server = None      # this process's fork server (a helper process), started on first use
 
 
-def wanted(cmd, env) -> bool:
-    """A command to fork: ``sys.executable -m <piezo module>`` with ``PIEZO_FORK_NODES=1``."""
-    return (str((env or {}).get(ENV_FLAG, "")).strip() == "1" and len(cmd) >= 3
-            and cmd[0] == sys.executable and cmd[1] == "-m"
-            and str(cmd[2]).split(".", 1)[0] in ("piezo_sim", "piezo_control"))
+PACKAGES = ("piezo_sim", "piezo_control")
+
+
+def enabled(env) -> bool:
+    """``PIEZO_FORK_NODES=1`` in ``env``."""
+    return str((env or {}).get(ENV_FLAG, "")).strip() == "1"
+
+
+def wanted(cmd, env, packages=PACKAGES) -> bool:
+    """A command to fork: ``sys.executable -m <module of packages>`` with
+    ``PIEZO_FORK_NODES=1`` in ``env``."""
+    return (enabled(env) and len(cmd) >= 3 and cmd[0] == sys.executable and cmd[1] == "-m"
+            and str(cmd[2]).split(".", 1)[0] in packages)
 
 
 class ForkedProcess:
