@@ -25,7 +25,7 @@ import time
 
 from piezo_control.examples.path import JOINTS, LEG_S, SETTLE_S, square_path
 from piezo_control.examples.path import NODE_NAME as PLANNER_NAME
-from piezo_sim.graph.children import Child
+from piezo_sim.graph.children import Child, stop_all
 from piezo_sim.graph.commands import child_env, node_command
 
 PLANT, CONTROLLER = "piezo_sim.nodes.plant", "piezo_control.nodes.controller"
@@ -76,12 +76,7 @@ def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0,
     try:
         _wait_done(children, lockstep, steps, timeout)
     finally:
-        for group in ([c for c in children if not c.name.endswith("/recorder")],
-                      [c for c in children if c.name.endswith("/recorder")]):
-            for c in reversed(group):
-                c.send_signal()
-            for c in group:
-                codes[c.name] = c.wait(30.0)
+        stop_all(children, codes)
     metrics, data = {}, {}
     for a in JOINTS:
         d = analyze.load_bag(os.path.join(out, a), joint=a)

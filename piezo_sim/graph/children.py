@@ -3,6 +3,7 @@ signal timed from the signal to the exit.
 
 :meth:`Child.stop` sends SIGINT (or another signal) and waits; a process still running after the
 timeout gets SIGUSR1 (the nodes dump their stacks) and is killed, its code then < 0.
+:func:`stop_all` stops a graph's children, its recorders last.
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ import subprocess
 import threading
 import time
 
+from piezo_control.interfaces import names
 from piezo_sim.graph import forked
 
 STOP_TIMEOUT_S = 10.0   # generous: a node exits in ~0.2 s, but a loaded machine can starve it
+RECORDER_STOP_S = 30.0   # the recorders' exit: they write what they hold first
 
 
 class Child:
@@ -92,6 +95,18 @@ class Child:
         """Signal, wait: ``(exit code, seconds from the signal to the exit)``."""
         self.send_signal(sig)
         return self.wait(timeout), self.stop_seconds
+
+
+def stop_all(children, codes: dict) -> None:
+    """SIGINT the loop's nodes first, the recorders (names ending in ``/recorder``) last so that
+    they see everything; each one's exit code into ``codes``."""
+    recorders = [ch for ch in children if ch.name.endswith("/" + names.RECORDER)]
+    loop = [ch for ch in children if ch not in recorders]
+    for group, limit in ((loop, STOP_TIMEOUT_S), (recorders, RECORDER_STOP_S)):
+        for ch in group:
+            ch.send_signal(signal.SIGINT)
+        for ch in group:
+            codes[ch.name] = ch.wait(limit)
 
 
 def tail(text: str, n: int = 20) -> str:

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import tempfile
 import time
@@ -39,7 +38,7 @@ from typing import Mapping, Sequence
 from piezo_control.core.metrics import format_table
 from piezo_control.core.params import ParamError
 from piezo_control.interfaces import names
-from piezo_sim.graph.children import STOP_TIMEOUT_S, Child, tail
+from piezo_sim.graph.children import Child, stop_all, tail
 from piezo_sim.graph.collector import Collector, unrecorded
 from piezo_sim.graph.commands import (COMPOSED_MODULE, NODES, RECORDER_MODULE, Axis, axis_config,
                                       axis_file, bag_dir, child_env, lockstep_params, node_command,
@@ -48,7 +47,6 @@ from piezo_sim.graph.progress import Progress
 from piezo_sim.graph.results import GraphError, lockstep_result, realtime_result
 
 RECORD_SETTLE_S = 30.0   # lockstep --record: how long the recorder may take to hold every message
-RECORDER_STOP_S = 30.0   # the recorders' exit: they write what they hold first
 
 
 def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = True,
@@ -168,7 +166,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
     finally:
         if bar is not None:
             bar.close(state)
-        _stop(children, codes)
+        stop_all(children, codes)
         executor.shutdown(timeout_sec=1.0) if hasattr(executor, "shutdown") else None
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
@@ -228,18 +226,6 @@ def _start_axis(a: Axis, config: str, log_dir: str, env: dict, lockstep: bool, s
             started.append(Child(f"{a.ns}/{name}", node_command(
                 module, files, a.ns, lockstep, params, remaps), env, log_dir))
     return started
-
-
-def _stop(children: list, codes: dict) -> None:
-    """SIGINT the loop nodes first (reverse start order), the recorders last so that they see
-    everything; each one's exit code into ``codes``."""
-    recorders = [ch for ch in children if ch.name.endswith("/" + names.RECORDER)]
-    loop = [ch for ch in children if ch not in recorders]
-    for group, limit in ((loop, STOP_TIMEOUT_S), (recorders, RECORDER_STOP_S)):
-        for ch in group:
-            ch.send_signal(signal.SIGINT)
-        for ch in group:
-            codes[ch.name] = ch.wait(limit)
 
 
 def _check(children: list) -> None:
