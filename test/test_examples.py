@@ -1,11 +1,9 @@
 """The README's XYZ example end to end: a planner's three-joint trajectory on three lockstep axes,
-each recorded and analysed, and the example's executables answer ``--help``."""
+each recorded and analysed, and its ``--help``."""
 
 import os
 import subprocess
 import sys
-
-import pytest
 
 from conftest import ROOT
 from piezo_control.core.metrics import PAPER_MAX_ERROR_MOTION_M, PAPER_MAX_ERROR_STEADY_M
@@ -40,8 +38,9 @@ def test_the_xyz_example_runs_every_axis_to_the_end_in_lockstep(ros_domain, tmp_
     assert os.path.getsize(res["xy_png"]) > 1000
 
 
-@pytest.mark.parametrize("module", ["piezo_sim.examples.xyz", "piezo_control.examples.planner"])
-def test_the_example_executables_print_help(module):
-    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
-                       timeout=60, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
+def test_the_example_prints_help():
+    # (xyz_planner's --help is test_runtime's, with every node's)
+    r = subprocess.run([sys.executable, "-m", "piezo_sim.examples.xyz", "--help"],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT,
+                       env=dict(os.environ, PYTHONPATH=ROOT))
     assert r.returncode == 0 and r.stdout.startswith("usage: "), r.stderr

@@ -173,15 +173,12 @@ def test_the_model_follows_the_stage_through_hysteresis_and_the_amplifier_lag(mo
     # noise, disturbances and converters off, the stage and the model are the same equations:
     # steps of 14 V through the 5 kHz amplifier move h along the exact series of exp(-n s/tau)
     import piezo_control.identification.model as model_mod
-    from piezo_sim.core.plant import Stage, StageParams
+    from piezo_sim.core.loop import open_loop
+    from piezo_sim.core.plant import StageParams
     p = replace(StageParams(), v_dn_amplitudes=(0.0, 0.0), v_dn_noise_std=0.0,
                 sensor_noise_std=0.0, adc_bits=32, dac_bits=32, v_dc=0.0, f_e=0.0)
     v = np.repeat([20.0, 34.0, 20.0, 27.0, 34.0, 20.0], 6)
-    st = Stage(p)
-    y = np.empty(len(v))
-    for i, vi in enumerate(v):
-        y[i] = st.measure()
-        st.step(float(vi))
+    _, _, y = open_loop(p, v)
     tau = 1.0 / (2.0 * math.pi * p.amp_bandwidth_hz)
     mdl = Model(p.m, p.b, p.k, p.bw_a, p.bw_beta, p.bw_gamma, 0.0)
     assert np.max(np.abs(simulate(mdl, v, T, 0.0, tau) - y)) < 1e-12     # 0.001 nm

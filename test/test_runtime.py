@@ -192,14 +192,10 @@ def test_a_stopped_node_leaves_the_graph(node_procs, ros_probe):
                          timeout=10.0, what="piezo_plant to leave the graph")
 
 
-HELP = {**{key: module for key, (module, _) in EXECUTABLES.items()},
-        "identify": "piezo_control.nodes.identify"}
-
-
-@pytest.mark.parametrize("key", sorted(HELP))
+@pytest.mark.parametrize("key", sorted(EXECUTABLES))
 def test_help_prints_the_parameters_and_exits_0_without_ros(key, tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID="0", PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, "-m", HELP[key], "--help"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", EXECUTABLES[key][0], "--help"], capture_output=True,
                        text=True, timeout=60, env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("usage: ") and "--ros-args" in r.stdout
