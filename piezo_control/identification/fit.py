@@ -255,10 +255,11 @@ def fit(t, v, x, tau: float = 0.0, valid=None, start: Model | None = None,
         wf = whitening(e0, noise_order, mask)
         keep = _runs(mask, noise_order)
 
-        def cost(p):      # noqa: F811 - the prewhitened residuals
+        def whitened(p):
             e = np.zeros(len(t))
             e[idx] = resid(p)
             return lfilter(wf, [1.0], e)[keep]
+        cost = whitened
         res = solve(cost, res.x, "fit with the noise model did not converge ({})")
     mdl = _from_p(res.x)
     x_fit = sim(mdl)
