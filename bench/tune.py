@@ -18,20 +18,24 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import replace
 
 import numpy as np
 
-from bench.common import (TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML, TUNED_PID_FF_YAML,
-                          TUNED_PID_YAML, Candidate, evaluate, machine)
+from bench.common import (FINAL_ERROR_MAX_M, REPO, TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML,
+                          TUNED_PID_FF_YAML, TUNED_PID_YAML, Candidate, evaluate, machine)
 from piezo_control.core.law import Gains
 from piezo_control.core.stability import check_stability
 from piezo_control.core.pid import PidGains
+from piezo_control.realtime import timing
+from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
 from piezo_sim.core.plant import StageParams
 
 STEADY_MAX_M = 0.1e-6
+PAPER_YAML = os.path.join(REPO, "config", "paper.yaml")
 MARGIN_RATIO = 2.0
 MARGIN_SCALE = 0.3
 NOMINAL = StageParams()
@@ -106,8 +110,14 @@ class Tuner:
     """The search of the module docstring for one controller kind."""
 
     def __init__(self, which: str, seed: int = 1, n_random: int = 1500, n_starts: int = 3,
-                 factors=FACTORS, max_sweeps: int = 3, log=None):
+                 factors=FACTORS, max_sweeps: int = 3, log=None,
+                 timing_model: timing.TimingModel | None = timing.DEFAULT,
+                 seeds=timing.SEEDS, starvation: bool = True):
         self.which = which
+        self.timing = timing_model
+        self.seeds = tuple(seeds)
+        self.starvation = starvation and timing_model is not None
+        self._loop = None             # (paper controller values, trajectory, plant, factory)
         self.kind = "law" if which in LAWS else "pid"
         self.space = SPACES[which]
         self.names = list(self.space)
@@ -163,10 +173,58 @@ class Tuner:
             why = "saturates at nominal"
         elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
             why = "steady error > 0.1 um at nominal"
-        res = {"J": J if why is None else math.inf, "J_raw": J, "ok": why is None, "why": why,
-               "metrics": m}
+        res = {"J": J if why is None else math.inf, "J_raw": J, "J_lockstep": J,
+               "ok": why is None, "why": why, "metrics": m}
+        if why is None and self.timing is not None:
+            res.update(self._timed(x, J))
         self._nominal_cache[key] = res
         return res
+
+    def loop_setup(self) -> tuple:
+        """(config/paper.yaml's controller values, its trajectory, its plant values, the
+        ``sim`` driver's factory): what the real loop's runs of a candidate share."""
+        if self._loop is None:
+            from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
+            from piezo_control.interfaces.params_files import load_schema_values
+            from piezo_control.realtime import driver
+            from piezo_sim.core.schema import PLANT
+            self._loop = (load_schema_values(CONTROLLER, PAPER_YAML, ""),
+                          TRAJECTORY.build(load_schema_values(TRAJECTORY, PAPER_YAML, "")),
+                          load_schema_values(PLANT, PAPER_YAML, ""), driver.load("sim"))
+        return self._loop
+
+    def controller_values(self, x: dict) -> dict:
+        """The controller node's parameters of a candidate: config/paper.yaml's, with the
+        tuned file's (:func:`overrides`) on top, as ``--params-file`` stacks them."""
+        from piezo_control.core.schemas import CONTROLLER
+        base = self.loop_setup()[0]
+        return CONTROLLER.validate({**base, **overrides(self.which, x)})
+
+    def _timed(self, x: dict, J_lockstep: float) -> dict:
+        """Timing constraint and objective: the real loop on the nominal stage under the timing
+        model, once per seed (:func:`piezo_control.realtime.timing.timed_runs`); each run
+        finite, unsaturated, steady error <= ``STEADY_MAX_M``, last 50 ms within 1 um. ``J``
+        becomes the largest motion error of the lockstep run and of these."""
+        _, traj, plant, factory = self.loop_setup()
+        runs = timing.timed_runs(self.controller_values(x), traj, self.timing, self.seeds,
+                                 driver_values=plant, factory=factory)
+        self.runs += len(runs)
+        J = max([J_lockstep] + [m["max_abs_error_motion_m"] for m in runs])
+        why = None
+        for m in runs:
+            if not m["finite"] or not m["final_error_m"] <= FINAL_ERROR_MAX_M:
+                why = f"unstable under the timing model (seed {m['seed']})"
+            elif m["saturated_samples"] != 0:
+                why = f"saturates under the timing model (seed {m['seed']})"
+            elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
+                why = f"steady error > 0.1 um under the timing model (seed {m['seed']})"
+            if why:
+                break
+        timed = {"max_m": J, "rms_m": max(m["rms_error_motion_m"] for m in runs),
+                 "steady_m": max(m["max_abs_error_steady_m"] for m in runs),
+                 "late_ticks": [m["late_ticks"] for m in runs]}
+        return {"J": J if why is None else math.inf, "J_raw": J, "ok": why is None,
+                "why": why, "timed": timed}
 
     def feasible(self, x: dict) -> tuple:
         """(ok, worst margin-plant ratio, reason): constraint 2 for a nominal-feasible point."""
@@ -183,7 +241,7 @@ class Tuner:
         for sp in self.margin:
             m = evaluate(sp, Candidate("x", self.kind, gains))
             self.runs += 1
-            ratio = m["max_abs_error_motion_m"] / nom["J"]
+            ratio = m["max_abs_error_motion_m"] / nom["J_lockstep"]
             worst = max(worst, ratio)
             if not m["stable"]:
                 res = (False, math.inf, f"unstable at m={sp.m:.4g} b={sp.b:.4g} k={sp.k:.4g}")
@@ -197,6 +255,16 @@ class Tuner:
                 break
         else:
             res = (True, worst, None)
+        if res[0] and self.starvation:
+            _, traj, plant, factory = self.loop_setup()
+            cells = timing.starvation_cells(self.controller_values(x), traj, driver_values=plant,
+                                            factory=factory, first_miss=True)
+            self.runs += 1 + len(cells) * len(STARVATION_SEEDS)
+            bad = [c for c in cells if not c["met"]]
+            if bad:
+                c = bad[0]
+                res = (False, worst, f"starvation {c['where']} {c['burst']}: "
+                       f"{c['loop_m'] * 1e6:.3f} um > {c['goal_m'] * 1e6:.3f} um")
         self._feasible_cache[key] = res
         return res
 

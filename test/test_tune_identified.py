@@ -3,6 +3,8 @@ hand-checked numbers, the margin corners, and a feasible set found on fixed stag
 
 import math
 
+import numpy as np
+
 import pytest
 
 from piezo_control.core.stability import check_stability
@@ -136,3 +138,66 @@ def test_the_profile_interval_feeds_the_box_and_an_open_upper_end_is_refused():
     assert box["m"] == (0.027, math.inf)
     with pytest.raises(ValueError, match="m .* not bounded"):
         Tuner(NOMINAL, box, rel, fs=FS, tau=TAU, **TINY)
+
+
+# --- the model under the real loop, and the timing model in the search --------------------------
+
+def test_a_piecewise_interval_is_the_ode_with_the_command_switched_inside_it():
+    # eq. (2) without hysteresis, the amplifier's lag: m x'' + b x' + k x = u - v_dc,
+    # tau u' = v - u, with v = 10 V until 123 us into the 400 us interval, then 50 V
+    from scipy.integrate import solve_ivp
+    from piezo_control.identification.model_driver import PiecewiseModelStage
+    mdl = Model(m=0.105, b=3000.0, k=2e6, v_dc=2.0)
+    st = PiecewiseModelStage(mdl, FS, TAU, x0=0.0)
+
+    def f(t, y, v):
+        x, xd, u = y
+        return [xd, (u - mdl.v_dc - mdl.b * xd - mdl.k * x) / mdl.m, (v - y[2]) / TAU]
+    y = [0.0, 0.0, 0.0]
+    for k in range(5):
+        st.step_piecewise(10.0, [(123_000, 50.0)])
+        a = solve_ivp(f, (0, 123e-6), y, args=(10.0,), rtol=1e-11, atol=1e-16, method="LSODA")
+        b = solve_ivp(f, (123e-6, 400e-6), a.y[:, -1], args=(50.0,), rtol=1e-11, atol=1e-16,
+                      method="LSODA")
+        y = b.y[:, -1]
+        assert st.x == pytest.approx(y[0], rel=1e-7, abs=1e-14)
+    # a switch at the interval's start is the whole step with the new command, bit for bit
+    p, q = PiecewiseModelStage(NOMINAL, FS, TAU), PiecewiseModelStage(NOMINAL, FS, TAU)
+    for k in range(10):
+        p.step_piecewise(3.0 * k, [(0, 7.0 * k)])
+        q.step(7.0 * k)
+    assert (p.x, p._v, p._u, p._h) == (q.x, q._v, q._u, q._h)
+
+
+def test_on_time_the_model_under_the_real_loop_is_the_lockstep_run():
+    from piezo_control.identification import model_driver
+    from piezo_control.realtime import starvation as sv
+    from piezo_control.identification.tuning import closed_loop
+    t = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, **TINY)
+    g = to_gains(t.clip_round(START_PROOF))
+    lock = closed_loop(NOMINAL, g, FS, TAU)
+    run = sv.run(t.controller_values(g), t.trajectory, factory=model_driver.factory(
+        NOMINAL, FS, TAU))
+    x = run.rows[:t.reference.steps, sv._COL["x_true"]]
+    x_d = run.rows[:t.reference.steps, sv._COL["x_d"]]
+    # the loop's reference is the trajectory's knots (joint_trajectory), the same to 1e-19 m
+    assert np.max(np.abs(x_d - np.array(t.reference.x_d))) < 1e-18
+    e = np.abs(x - np.array(t.reference.x_d))[np.array(t.reference.motion)]
+    assert e.max() == pytest.approx(lock["max_abs_error_motion_m"], rel=1e-9)
+
+
+def test_the_search_judges_a_candidate_under_the_timing_model():
+    from piezo_control.realtime import timing
+    x = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, **TINY).clip_round(START_PROOF)
+    lock = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, timing_model=None, **TINY)
+    timed = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, **TINY)
+    J0, m0 = lock.nominal(x)
+    J1, m1 = timed.nominal(x)
+    assert lock.runs == 1 and timed.runs == 1 + len(timing.SEEDS)
+    assert J0 == m0["max_abs_error_motion_m"] and "timed" not in m0
+    # the objective: the worst of the lockstep run and the timed runs
+    assert J1 == max([J0] + [r["max_abs_error_motion_m"] for r in m1["timed"]]) > J0
+    # a host that delays every command by 0.35 T: this set rings, and is refused
+    slow = timing.TimingModel(timing.Quantiles(samples=(140e-6,)))
+    bad = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, timing_model=slow, **TINY)
+    assert bad.nominal(x)[0] == math.inf

@@ -32,7 +32,10 @@ from piezo_control.core.stability import check_stability
 from piezo_control.core.metrics import tracking_metrics, windows_from_setpoints
 from piezo_control.core.timebase import seconds
 from piezo_control.core.trajectory import Trajectory
+from piezo_control.identification import model_driver
 from piezo_control.identification.model import Model, ModelStage
+from piezo_control.realtime import timing
+from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
 
 STEADY_MAX_M = 0.1e-6
 MARGIN_RATIO = 2.0
@@ -229,8 +232,12 @@ class Tuner:
     def __init__(self, model: Model, box: dict, rel: dict, fs: float = 2500.0, tau: float = 0.0,
                  seed: int = 1, n_random: int = 1500, n_starts: int = 3,
                  factors=(4.0, 2.0, 1.41, 1.19, 1.09), max_sweeps: int = 3,
-                 repair: bool = True, spread: float | None = SPREAD):
+                 repair: bool = True, spread: float | None = SPREAD,
+                 timing_model: timing.TimingModel | None = timing.DEFAULT,
+                 seeds=timing.SEEDS, starvation: bool = True):
         self.model, self.fs, self.tau = model, fs, tau
+        self.timing, self.seeds = timing_model, tuple(seeds)
+        self.starvation = starvation and timing_model is not None
         self.repair, self.spread = repair, spread
         self.box = box
         self.space = dict(SPACE)
@@ -247,6 +254,8 @@ class Tuner:
         traj = Trajectory.paper()
         x_top = max(traj.sample(i / fs)[0] for i in range(int(traj.duration * fs) + 1))
         self.reference = Reference(traj, fs)
+        self.trajectory = traj
+        self.driver = model_driver.factory(model, fs, tau, _G.v_min, _G.v_max)
         self.k_drivable = drivable_k(model, x_top, _G.v_max)
         self.margin = margin_models(model, rel, self.k_drivable)
         self.seed, self.n_random, self.n_starts = seed, n_random, n_starts
@@ -302,28 +311,73 @@ class Tuner:
                     ok = (not m.get("abandoned") and m["stable"] and m["saturated_samples"] == 0
                           and m["max_abs_error_steady_m"] <= STEADY_MAX_M)
                     res = (m["max_abs_error_motion_m"] if ok else math.inf, m, True)
+                    if ok and self.timing is not None:
+                        res = self._timed(x, g, res[0], m, worse_than)
         self._nom[key] = res
         return res[:2]
+
+    def controller_values(self, g: Gains) -> dict:
+        """The controller node's parameters of gains ``g`` on this model: the schema's
+        defaults at ``fs``, the file identify writes on top (the model's ``m_hat``, ``b_hat``,
+        ``k_hat``, which the late-tick rules use, and the gains)."""
+        from piezo_control.core.schemas import CONTROLLER
+        mdl = self.model
+        return CONTROLLER.validate({
+            **CONTROLLER.defaults(), "fs": self.fs, "m_hat": mdl.m, "b_hat": mdl.b,
+            "k_hat": mdl.k, "k_p": g.k_p, "k_v": g.k_v, "K_inv": list(g.K_inv),
+            "alpha": g.alpha, "m_eq": g.m_eq, "boundary_layer": g.boundary_layer,
+            "delta_v_hd": g.delta_v_hd, "d": g.d, "k_s": g.k_s,
+            "velocity_estimator": g.velocity_estimator,
+            "velocity_cutoff_hz": g.velocity_cutoff_hz})
+
+    def _timed(self, x, g: Gains, J: float, m: dict, worse_than: float) -> tuple:
+        """The timing constraint and objective: the real loop on the model (its driver,
+        :mod:`~piezo_control.identification.model_driver`) under the timing model, once per
+        seed; each run finite, unsaturated, steady error <= ``STEADY_MAX_M``, the last 50 ms
+        within ``FINAL_ERROR_MAX_M``. ``(J, metrics, exact)``: ``J`` the largest motion error
+        of the lockstep run and these, a lower bound (not exact) once a run passes
+        ``worse_than``."""
+        runs = timing.timed_runs(self.controller_values(g), self.trajectory, self.timing,
+                                 self.seeds, factory=self.driver, stop_above=worse_than)
+        self.runs += len(runs)
+        J = max([J] + [r["max_abs_error_motion_m"] for r in runs])
+        m = {**m, "timed": runs}
+        if not J < worse_than:
+            return (J, m, False)
+        for r in runs:
+            if (not r["finite"] or not r["final_error_m"] <= FINAL_ERROR_MAX_M
+                    or r["saturated_samples"] != 0
+                    or not r["max_abs_error_steady_m"] <= STEADY_MAX_M):
+                return (math.inf, m, True)
+        return (J, m, True)
 
     def feasible(self, x):
         key = tuple(x[n] for n in self.names)
         if key in self._feas:
             return self._feas[key]
-        J, _ = self.nominal(x)
+        J, m = self.nominal(x)
         ok = math.isfinite(J)
         if ok:
             g = to_gains(x)
-            # a margin run fails once its motion error exceeds MARGIN_RATIO * J, or it saturates
-            limit = math.nextafter(MARGIN_RATIO * J, math.inf)
+            J_lockstep = m["max_abs_error_motion_m"]
+            # a margin run fails once its motion error exceeds MARGIN_RATIO times the nominal
+            # lockstep error, or it saturates
+            limit = math.nextafter(MARGIN_RATIO * J_lockstep, math.inf)
             for i, mdl in enumerate(self.margin):
                 m = closed_loop(mdl, g, self.fs, self.tau, reference=self.reference,
                                 motion_limit=limit, saturation_ends=True)
                 self.runs += 1
                 if (m.get("abandoned") or not m["stable"] or m["saturated_samples"] != 0
-                        or m["max_abs_error_motion_m"] > MARGIN_RATIO * J):
+                        or m["max_abs_error_motion_m"] > MARGIN_RATIO * J_lockstep):
                     ok = False
                     self.margin.insert(0, self.margin.pop(i))   # the next check starts here
                     break
+        if ok and self.starvation:
+            cells = timing.starvation_cells(self.controller_values(to_gains(x)),
+                                            self.trajectory, factory=self.driver,
+                                            first_miss=True)
+            self.runs += 1 + len(cells) * len(STARVATION_SEEDS)
+            ok = all(c["met"] for c in cells)
         self._feas[key] = ok
         return ok
 
