@@ -3,6 +3,7 @@
 
     python -m bench.realtime_tuned [--pairs 3] [--duration 60] [--tuned config/tuned_law.yaml]
                                    [--ros-domain-id N] [--out bench/results] [--smoke]
+                                   [--keep DIR]
 
 Each pair is two runs of ``python -m piezo_sim.graph --realtime --record`` (as
 :func:`bench.realtime.loop_run` makes them: the controller with the ``sim`` stage driver, its
@@ -23,6 +24,7 @@ Writes ``OUT/realtime_tuned.json`` and ``OUT/realtime_tuned.md``; ``--smoke`` is
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -173,6 +175,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ros-domain-id", type=int, default=None)
     ap.add_argument("--out", default=RESULTS)
     ap.add_argument("--smoke", action="store_true", help="one pair of 3 s runs")
+    ap.add_argument("--keep", default=None, metavar="DIR",
+                    help="keep the bags and logs in DIR (default: a temporary folder)")
     a = ap.parse_args(argv)
     if a.smoke:
         a.pairs, a.duration = SMOKE["pairs"], SMOKE["duration"]
@@ -193,7 +197,10 @@ def main(argv=None) -> int:
            "date": m["date"], "cores": m["cores"], "cpu": m["cpu"],
            "tuned": os.path.relpath(os.path.abspath(a.tuned), REPO), "duration_s": a.duration,
            "pairs": []}
-    with tempfile.TemporaryDirectory(prefix="piezo_rttuned_") as tmp:
+    if a.keep:
+        os.makedirs(a.keep, exist_ok=True)
+    with (contextlib.nullcontext(a.keep) if a.keep else
+          tempfile.TemporaryDirectory(prefix="piezo_rttuned_")) as tmp:
         for i in range(a.pairs):
             order = ("paper", "tuned") if i % 2 == 0 else ("tuned", "paper")
             pair = {"pair": i + 1, "order": list(order)}

@@ -1,16 +1,25 @@
 """Reproducible gain tuning in the in-process simulator: the PID baseline and the law, by one
 seeded procedure for every controller (``python -m bench.tune [--which law|law_proof|pid|pid_ff|all]
-[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3]``). Objective: the max |x - x_d|
-during motion of the Fig. 3 trajectory on the nominal stage. Constraints: the nominal run
-stable, unsaturated, with steady error <= ``STEADY_MAX_M``; the same gains on the 8 corner
-plants of the +-``MARGIN_SCALE`` (m, b, k) box stable, unsaturated and within ``MARGIN_RATIO``
-of the nominal error; ``law_proof`` also meets the paper's (32), (34) and m* > 0 at the nominal
-plant. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
+[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3] [--timing FILE|none]
+[--timing-seeds 1,2,3]``). Every candidate is judged twice on the nominal stage: in lockstep
+(``evaluate``, the in-process loop) and under a timing model (:mod:`piezo_control.realtime.
+timing`: the real loop, :func:`piezo_control.realtime.starvation.run` with the ``sim`` driver,
+every deadline as late as the host's measured lateness draws it, once per seed of
+``--timing-seeds``; default :data:`piezo_control.realtime.timing.DEFAULT`, this machine's).
+Objective: the max |x - x_d| during motion of the Fig. 3 trajectory, the worst of the lockstep
+run and the timed runs. Constraints: the lockstep run and every timed run stable, unsaturated,
+with steady error <= ``STEADY_MAX_M``; the same gains on the 8 corner plants of the
++-``MARGIN_SCALE`` (m, b, k) box stable, unsaturated and within ``MARGIN_RATIO`` of the nominal
+lockstep error (lockstep); the starvation cells' goals
+(:func:`piezo_control.realtime.timing.starvation_cells`: bursts of late ticks in motion and at
+rest, motion <= max(1 um, 1.2 x the oracle), rest <= 0.1 um); ``law_proof`` also meets the
+paper's (32), (34) and m* > 0 at the nominal plant. ``--timing none`` is the lockstep procedure
+alone. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
 digits before evaluation, so the stored numbers are the evaluated ones) from
 ``numpy.random.default_rng(seed)`` plus :data:`START`, then a coordinate search with the step
 factors :data:`FACTORS` from the ``n_starts`` best feasible ones. ``--write`` stores the results
-as ROS parameter files (``config/tuned_*.yaml``, ``bench/tuned_pid_ff.yaml``); BENCHMARKS.md
-states the procedure and the results.
+as ROS parameter files (``config/tuned_*.yaml``, ``bench/tuned_pid_ff.yaml``) whose header says
+what the gains do (:func:`figure_lines`); BENCHMARKS.md states the procedure and the results.
 """
 
 from __future__ import annotations
@@ -30,6 +39,8 @@ from bench.common import (FINAL_ERROR_MAX_M, REPO, TUNED_LAW_PROOF_YAML, TUNED_L
 from piezo_control.core.law import Gains
 from piezo_control.core.stability import check_stability
 from piezo_control.core.pid import PidGains
+from piezo_control.core.trajectory import Trajectory
+from piezo_control.identification.tuning import DRIFT_CYCLES, cycle_errors, repeated
 from piezo_control.realtime import timing
 from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
 from piezo_sim.core.plant import StageParams
@@ -112,8 +123,10 @@ class Tuner:
     def __init__(self, which: str, seed: int = 1, n_random: int = 1500, n_starts: int = 3,
                  factors=FACTORS, max_sweeps: int = 3, log=None,
                  timing_model: timing.TimingModel | None = timing.DEFAULT,
-                 seeds=timing.SEEDS, starvation: bool = True):
+                 seeds=timing.SEEDS, starvation: bool = True,
+                 drift_cycles: int = DRIFT_CYCLES):
         self.which = which
+        self.drift_cycles, self._long_traj = drift_cycles, None
         self.timing = timing_model
         self.seeds = tuple(seeds)
         self.starvation = starvation and timing_model is not None
@@ -131,6 +144,17 @@ class Tuner:
         self.runs = 0
         self._nominal_cache = {}
         self._feasible_cache = {}
+
+    def timing_text(self) -> str:
+        """The timing model and seeds, as the tuned file's header states them."""
+        if self.timing is None:
+            return "none (lockstep only)"
+        f = self.timing.summary()
+        return (f"{f['source'] or 'a timing model'}: lateness p50 / p99 / p99.9 / max "
+                f"{f['late_p50_us']:.0f} / {f['late_p99_us']:.0f} / {f['late_p999_us']:.0f} / "
+                f"{f['late_max_us']:.0f} us, {100 * f['late_over_period']:.2f} % of ticks > 1 "
+                f"period late, work p50 / p99 {f['work_p50_us']:.0f} / {f['work_p99_us']:.0f} us;"
+                f" seeds {', '.join(map(str, self.seeds))}")
 
     def _key(self, x):
         return tuple(x[n] for n in self.names)
@@ -255,6 +279,8 @@ class Tuner:
                 break
         else:
             res = (True, worst, None)
+        if res[0] and self.drift_cycles > 1:
+            res = self._long_run(x, worst)
         if res[0] and self.starvation:
             _, traj, plant, factory = self.loop_setup()
             cells = timing.starvation_cells(self.controller_values(x), traj, driver_values=plant,
@@ -267,6 +293,26 @@ class Tuner:
                        f"{c['loop_m'] * 1e6:.3f} um > {c['goal_m'] * 1e6:.3f} um")
         self._feasible_cache[key] = res
         return res
+
+    def _long_run(self, x: dict, worst: float) -> tuple:
+        """The long-run constraint: the pattern repeated ``drift_cycles`` times on the nominal
+        plant, lockstep; the last cycle within ``DRIFT_RATIO`` of the first in motion, steady
+        within ``STEADY_MAX_M`` (``identification.tuning.cycle_errors``)."""
+        from piezo_sim.core.loop import Config, run
+        if self._long_traj is None:
+            self._long_traj = repeated(Trajectory.paper(), self.drift_cycles)
+        try:
+            r = run(Config(stage=NOMINAL, gains=Gains(), trajectory=self._long_traj),
+                    controller=Candidate("x", self.kind, to_gains(self.which, x)).make())
+        except ValueError:
+            return (False, worst, f"overflows over {self.drift_cycles} cycles")
+        self.runs += 1
+        c = cycle_errors(r.t, r.x_true, r.x_d, r.x_d_dot, r.x_d_ddot, self._long_traj)
+        if c["ok"]:
+            return (True, worst, None)
+        return (False, worst, f"drifts over {self.drift_cycles} cycles: last cycle "
+                f"{c['last_motion_m'] * 1e6:.3f} um in motion against the first's "
+                f"{c['first_motion_m'] * 1e6:.3f}, {c['last_steady_m'] * 1e6:.3f} steady")
 
     def _coordinate(self, best: dict, best_J: float) -> tuple:
         """Coordinate search from a feasible point (module docstring, phase 2)."""
@@ -340,6 +386,9 @@ class Tuner:
         ok, worst, _ = self.feasible(best)
         return {"which": self.which, "ok": ok, "x": best, "objective_m": best_J,
                 "worst_margin_ratio": worst, "nominal_metrics": _jsonable(nom["metrics"]),
+                "timed": nom.get("timed"), "timing": self.timing_text(),
+                "seeds": list(self.seeds) if self.timing is not None else [],
+                "starvation": self.starvation,
                 "runs": self.runs, "seconds": time.perf_counter() - t0,
                 "history": history, "seed": self.seed, "n_random": self.n_random,
                 "n_starts": self.n_starts,
@@ -379,22 +428,38 @@ _WHAT = {"law": "the paper's law (eq. 46)",
          "pid_ff": "the PID baseline (piezo_control.core.pid)"}
 
 
+def figure_lines(result: dict) -> list:
+    """The header lines of a tuned file that state what its gains do (from the evaluations of
+    its point alone, so a test can make them again from the file's gains)."""
+    m = result["nominal_metrics"]
+    out = [f"# Nominal plant, lockstep: max error during motion "
+           f"{m['max_abs_error_motion_m'] * 1e6:.4f} um, steady "
+           f"{m['max_abs_error_steady_m'] * 1e6:.4f} um, max {m['max_voltage_v']:.2f} V, "
+           "no saturation;",
+           f"# worst of the 8 +-30 % (m, b, k) corner plants: x{result['worst_margin_ratio']:.2f} "
+           "of the nominal error."]
+    out.append(f"# Timing model: {result['timing']}.")
+    t = result.get("timed")
+    if t:
+        out.append(f"# Under it (the real loop, nominal plant): max error during motion "
+                   f"{t['max_m'] * 1e6:.4f} um (the objective), RMS {t['rms_m'] * 1e6:.4f} um, "
+                   f"steady {t['steady_m'] * 1e6:.4f} um"
+                   + ("; the starvation cells' goals met." if result.get("starvation") else "."))
+    return out
+
+
 def yaml_text(which: str, result: dict, command: str) -> str:
     """A ROS parameter file with only the overridden controller parameters, and its origin."""
     import yaml
     ov = overrides(which, result["x"])
-    m = result["nominal_metrics"]
     what = _WHAT[which]
     lines = [
         f"# Tuned gains of {what} for the simulated stage: GENERATED by",
         f"#   {command}",
         f"# (seed {result['seed']}, {result['n_random']} random candidates + coordinate search, "
         f"{result['runs']} runs; procedure: bench/tune.py, BENCHMARKS.md).",
-        f"# Nominal plant: max error during motion {m['max_abs_error_motion_m'] * 1e6:.4f} um, "
-        f"steady {m['max_abs_error_steady_m'] * 1e6:.4f} um, max {m['max_voltage_v']:.2f} V, "
-        f"no saturation;",
-        f"# worst of the 8 +-30 % (m, b, k) corner plants: x{result['worst_margin_ratio']:.2f} "
-        "of the nominal error.",
+        *figure_lines(result)]
+    lines += [
         "# Use it on top of config/paper.yaml: --params-file config/paper.yaml --params-file "
         + _FILES[which],
     ]
@@ -418,15 +483,19 @@ def yaml_text(which: str, result: dict, command: str) -> str:
 
 
 def tune(which: str, seed: int = 1, quick: bool = False, log=None, n_random: int | None = None,
-         n_starts: int = 3) -> dict:
-    """Run the tuning of one controller kind (quick: a tiny budget, ``n_random`` candidates
-    (default 12), one start, one sweep at factor 2: a check of the harness, not a tuning)."""
+         n_starts: int = 3, timing_model: timing.TimingModel | None = timing.DEFAULT,
+         seeds=timing.SEEDS) -> dict:
+    """Run the tuning of one controller kind under ``timing_model`` (None: lockstep only, the
+    procedure before the timing model). ``quick``: a tiny budget, ``n_random`` candidates
+    (default 12), one start, one sweep at factor 2, the first of ``seeds`` only: a check of
+    the harness, not a tuning."""
     if quick:
         t = Tuner(which, seed=seed, n_random=12 if n_random is None else n_random, n_starts=1,
-                  factors=(2.0,), max_sweeps=1, log=log)
+                  factors=(2.0,), max_sweeps=1, log=log, timing_model=timing_model,
+                  seeds=tuple(seeds)[:1])
     else:
         t = Tuner(which, seed=seed, n_random=1500 if n_random is None else n_random,
-                  n_starts=n_starts, log=log)
+                  n_starts=n_starts, log=log, timing_model=timing_model, seeds=seeds)
     return t.search()
 
 
@@ -443,15 +512,35 @@ def main(argv=None) -> int:
     ap.add_argument("--n-random", type=int, default=None,
                     help="phase 1 candidates (a larger budget: does a result depend on it?)")
     ap.add_argument("--n-starts", type=int, default=3, help="phase 2 start points")
+    ap.add_argument("--timing", default=None, metavar="FILE|none",
+                    help="the timing model candidates are judged under: a JSON/YAML file of "
+                    "lateness figures (piezo_control.realtime.timing.load), or 'none' for "
+                    "lockstep only (default: this machine's, timing.DEFAULT)")
+    ap.add_argument("--timing-seeds", default=",".join(map(str, timing.SEEDS)),
+                    help="seeds of the timed runs of every candidate")
     args = ap.parse_args(argv)
     if (args.n_random is not None and args.n_random < 1) or args.n_starts < 1:
         ap.error("--n-random and --n-starts must be >= 1")
+    try:
+        seeds = tuple(int(v) for v in args.timing_seeds.split(","))
+    except ValueError:
+        ap.error(f"--timing-seeds {args.timing_seeds!r}: comma-separated integers")
+    if args.timing is None:
+        model = timing.DEFAULT
+    elif args.timing == "none":
+        model = None
+    else:
+        try:
+            model = timing.load(args.timing)
+        except ValueError as exc:
+            ap.error(str(exc))
     which = tuple(_FILES) if args.which == "all" else (args.which,)
     cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     results = {}
     for w in which:
         res = tune(w, seed=args.seed, quick=args.quick, log=lambda s: print(s, flush=True),
-                   n_random=args.n_random, n_starts=args.n_starts)
+                   n_random=args.n_random, n_starts=args.n_starts, timing_model=model,
+                   seeds=seeds)
         results[w] = res
         if res.get("ok"):
             print(f"{w}: objective {res['objective_m'] * 1e6:.4f} um, worst margin "

@@ -31,9 +31,11 @@ def test_between_two_quantiles_the_value_is_linear_in_log_one_minus_p():
     assert v[5] == 100 * US                               # the last point caps every draw
 
 
-def test_points_out_of_order_are_made_monotone_and_bad_ones_refused():
-    q = timing.Quantiles(((0.99, 50 * US), (0.5, 80 * US)))
-    assert q.points == ((0.0, 0.0), (0.5, 80 * US), (0.99, 80 * US))
+def test_a_point_below_a_lower_quantile_is_left_out_and_bad_ones_refused():
+    # a p99 of 95 us where 1.45 % of the ticks were more than 400 us late: p99 is left out
+    q = timing.Quantiles(((0.5, 30 * US), (0.9855, 400 * US), (0.99, 95 * US)))
+    assert q.points == ((0.0, 0.0), (0.5, 30 * US), (0.9855, 400 * US))
+    assert q.share_above(400 * US) == 0.0            # the cap: nothing beyond the last point
     for bad in (((1.0, 1e-3),), ((0.5, -1e-6),), ((0.5, math.nan),)):
         with pytest.raises(ValueError, match="quantile point"):
             timing.Quantiles(bad)
@@ -55,18 +57,27 @@ def test_the_figures_of_a_run_place_the_late_share_at_a_period_and_the_max_at_on
     assert (s["work_p50_us"], s["work_p99_us"]) == pytest.approx((50, 90))
 
 
-def test_the_default_is_this_machines_section_9_figures():
-    s = timing.DEFAULT.summary()
-    assert (s["late_p50_us"], s["late_p99_us"], s["late_p999_us"], s["late_max_us"]) == \
-        pytest.approx((29.1, 95.5, 752.3, 3811.7))
-    assert s["late_over_period"] == pytest.approx(0.00338, abs=3e-5)
+def test_quiet_is_section_9s_quiet_runs_and_the_default_the_busy_host_on_them():
     with open("bench/results/realtime_loop.json", encoding="utf-8") as fh:
         runs = [r for r in json.load(fh)["runs"] if r.get("timing")]
     quiet = [r["timing"] for r in runs if r["mode"] == "quiet"]
-    for key in ("late_p50_us", "late_p99_us", "late_p999_us", "late_max_us"):
+    s = timing.QUIET.summary()
+    for key in ("late_p50_us", "late_p99_us", "late_p999_us", "late_max_us", "work_p50_us",
+                "work_p99_us"):
         assert s[key] == pytest.approx(max(t[key] for t in quiet), abs=0.05), key
-    hog = [r["timing"] for r in runs if r["mode"] == "hog"]
-    assert 0.00338 == pytest.approx(max(t["late_over_period"] for t in hog), abs=5e-6)
+    assert s["late_over_period"] == pytest.approx(max(t["late_over_period"] for t in quiet),
+                                                  abs=2e-5)
+    d = timing.DEFAULT.summary()
+    # 1.45 % late, the worst 12.5 ms, p99.9 1.8 ms; on time as quiet: p50 29.1 us at
+    # p = 0.5 (1 - 0.0145) / (1 - 0.00157) = 0.49355, so the median a little above it
+    assert d["late_over_period"] == pytest.approx(0.0145, abs=2e-5)
+    assert (d["late_p999_us"], d["late_max_us"]) == pytest.approx((1800.0, 12500.0))
+    assert 29.1 < d["late_p50_us"] < 29.6 and timing.DEFAULT.work == timing.QUIET.work
+    # 1.8 ms at p99.9 makes the model sample the run's 97.1 % of the grid: a tick late by L
+    # skips floor(L / T) deadlines
+    u = (np.arange(2_000_000) + 0.5) / 2_000_000
+    skips = np.floor(timing.DEFAULT.lateness.value(u) / 400e-6).mean()
+    assert 1.0 / (1.0 + skips) == pytest.approx(0.971, abs=5e-4)
 
 
 def test_draws_are_per_deadline_seeded_and_the_sum_of_lateness_and_work():
@@ -189,7 +200,7 @@ def test_the_default_model_makes_late_ticks_and_a_run_is_a_function_of_its_seed(
     a = timing.timed_runs(cv, tr, timing.DEFAULT, seeds=(1, 2), driver_values=pv, factory=f)
     b = timing.timed_runs(cv, tr, timing.DEFAULT, seeds=(1, 2), driver_values=pv, factory=f)
     assert a == b
-    assert all(m["late_ticks"] > 0 for m in a)           # 0.34 % of ~1500 ticks
+    assert all(m["late_ticks"] > 10 for m in a)          # 1.45 % of ~1500 ticks
     assert a[0]["max_abs_error_motion_m"] != a[1]["max_abs_error_motion_m"]
     # stop_above: the first run already worse, the second not run
     assert len(timing.timed_runs(cv, tr, timing.DEFAULT, seeds=(1, 2), driver_values=pv,

@@ -104,7 +104,9 @@ def test_the_search_finds_a_feasible_set(model, box, rel):
     res = t.search()
     assert res["ok"], res
     assert t.proof_holds(res["gains"]) and t.feasible(res["x"])
-    assert 0.0 < res["objective_m"] < 1e-6
+    # the worst of the lockstep run and three runs on the busy host of timing.DEFAULT (1.45 %
+    # of the ticks late, up to 12.5 ms): the paper's gains there, 1.47 um
+    assert 0.0 < res["objective_m"] < 3e-6
 
 
 def test_no_starts_take_the_best_feasible_candidate_without_a_coordinate_search():
@@ -201,3 +203,25 @@ def test_the_search_judges_a_candidate_under_the_timing_model():
     slow = timing.TimingModel(timing.Quantiles(samples=(140e-6,)))
     bad = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, timing_model=slow, **TINY)
     assert bad.nominal(x)[0] == math.inf
+
+
+@pytest.mark.parametrize("last, steady, ok", [(1.2e-7, 5e-8, True), (1.3e-7, 5e-8, False),
+                                              (1.2e-7, 1.1e-7, False)])
+def test_the_long_run_constraint_compares_the_last_cycle_with_the_first(last, steady, ok):
+    from piezo_control.core.metrics import windows_from_setpoints
+    from piezo_control.core.trajectory import Trajectory
+    from piezo_control.identification.tuning import cycle_errors, repeated
+    tr = repeated(Trajectory.paper(), 3)
+    assert tr.cycles == 3 and tr.period == pytest.approx(0.602)
+    t = np.arange(int(tr.duration * FS) + 1) / FS
+    ref = np.array([tr.sample(v) for v in t])
+    motion, rest = windows_from_setpoints(t, ref[:, 1], ref[:, 2])
+    e = np.zeros(len(t))
+    first, third = t < 0.602, t >= 2 * 0.602
+    e[motion & first] = 1e-7           # the first cycle: 0.1 um in motion, nothing at rest
+    e[motion & third] = last           # the last: 1.2 or 1.3 x that (DRIFT_RATIO 1.25) ...
+    e[rest & third] = steady           # ... and 0.05 or 0.11 um steady (STEADY_MAX_M 0.1)
+    c = cycle_errors(t, ref[:, 0] + e, ref[:, 0], ref[:, 1], ref[:, 2], tr)
+    assert (c["first_motion_m"], c["last_motion_m"], c["last_steady_m"]) == \
+        pytest.approx((1e-7, last, steady))
+    assert c["ok"] is ok

@@ -23,16 +23,21 @@ import numpy as np
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
 from piezo_control.identification.write import yaml_text
+from piezo_control.realtime.timing import DEFAULT as DEFAULT_TIMING
+from piezo_control.realtime.timing import load as load_timing
 
 PROG = "identify"
 
 
 def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
              source: str = "the stage", n_random: int = BUDGET["n_random"],
-             n_starts: int = BUDGET["n_starts"], log=None, lag: float = 0.0) -> dict:
+             n_starts: int = BUDGET["n_starts"], log=None, lag: float = 0.0,
+             timing_model=DEFAULT_TIMING) -> dict:
     """Fit, tune and write; returns ``{"fit", "tuning", "params_file", "figures"}``. ``lag``:
     how long after their samples the commands took effect (s, the median; the real-time
-    loop's read -> write), a dead time the fit models (``fit(delay=...)``)."""
+    loop's read -> write), a dead time the fit models (``fit(delay=...)``). ``timing_model``:
+    the host the gains are judged on (:mod:`piezo_control.realtime.timing`; None: lockstep
+    only)."""
     say = log or (lambda s: None)
     T = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     delay = min(max(lag, 0.0), 0.5 * T)
@@ -54,7 +59,7 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
         say(n)
     box, rel = uncertainty(r)
     try:
-        res = Tuner(r.model, box, rel, fs=r.fs, tau=tau,
+        res = Tuner(r.model, box, rel, fs=r.fs, tau=tau, timing_model=timing_model,
                     **{**BUDGET, "n_random": n_random, "n_starts": n_starts}).search()
     except ValueError as exc:
         raise IdentificationError(f"no gains: {exc}") from None
@@ -84,19 +89,33 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--source", default=None)
     ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
     ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
+    ap.add_argument("--timing", default=None, metavar="FILE|none",
+                    help="the host's timing model the gains are judged under (lateness "
+                    "figures, JSON or YAML: piezo_control.realtime.timing.load; 'none': "
+                    "lockstep only; default: the built-in one)")
     return ap
 
 
 def cli(argv=None) -> int:
     """``identify --bag BAG [--params-file F] [--figures P] [--amplifier-bandwidth-hz HZ]``."""
-    a = parser().parse_args(argv)
+    ap = parser()
+    a = ap.parse_args(argv)
+    model = DEFAULT_TIMING
+    if a.timing == "none":
+        model = None
+    elif a.timing is not None:
+        try:
+            model = load_timing(a.timing)
+        except ValueError as exc:
+            ap.error(str(exc))
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
     try:
         t, v, x, lag = load_response(a.bag, a.joint, with_lag=True)
         out = identify(t, v, x, tau=tau, params_file=a.params_file, figures=a.figures,
                        source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
-                       log=lambda s: print(f"{PROG}: {s}", file=sys.stderr), lag=lag)
+                       log=lambda s: print(f"{PROG}: {s}", file=sys.stderr), lag=lag,
+                       timing_model=model)
     except IdentificationError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2

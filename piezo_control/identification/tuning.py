@@ -115,6 +115,7 @@ class Reference:
     def __init__(self, trajectory: Trajectory | None = None, fs: float = 2500.0):
         from piezo_control.core.timebase import period_ns
         traj = trajectory or Trajectory.paper()
+        self.trajectory = traj
         self.fs = fs
         self.steps = int(round(traj.duration * fs)) + 1
         dt = period_ns(fs)
@@ -207,6 +208,43 @@ def margin_models(model: Model, rel: dict, k_drivable: float = math.inf) -> list
             for kk in (model.k * (1 - s["k"]), k_hi)]
 
 
+#: the long-run constraint: the pattern repeated this often (lockstep), its last cycle's max
+#: error in motion within DRIFT_RATIO of the first's and its steady error within STEADY_MAX_M
+#: (a real-time run repeats the pattern a hundred times a minute; an adaptation that drifts
+#: shows in 20 cycles)
+DRIFT_CYCLES = 20
+DRIFT_RATIO = 1.25
+
+
+def repeated(trajectory: Trajectory, cycles: int) -> Trajectory:
+    """``trajectory`` (one cycle) repeated ``cycles`` times."""
+    tr = trajectory
+    return Trajectory.from_waypoints(tr.waypoints, tr.move_durations, tr.dwells,
+                                     tr.velocities, tr.accelerations, cycles=cycles,
+                                     start_time=tr.start_time)
+
+
+def cycle_errors(t, x, x_d, x_d_dot, x_d_ddot, trajectory: Trajectory) -> dict:
+    """The first and the last cycle of a run over a repeated ``trajectory``: their max error in
+    motion and steady error (``tracking_metrics``' windows over the whole run), and ``ok``: the
+    long-run constraint (:data:`DRIFT_RATIO`, ``STEADY_MAX_M``) met."""
+    t = np.asarray(t, dtype=float)
+    e = np.abs(np.asarray(x, dtype=float) - np.asarray(x_d, dtype=float))
+    motion, steady = windows_from_setpoints(t, x_d_dot, x_d_ddot)
+    n = trajectory.cycles
+    edges = [trajectory.start_time + c * trajectory.period for c in (0, 1, n - 1, n)]
+
+    def worst(mask, lo, hi):
+        m = mask & (t >= lo) & (t < hi)
+        return float(np.max(e[m])) if m.any() else math.nan
+    out = {"first_motion_m": worst(motion, edges[0], edges[1]),
+           "last_motion_m": worst(motion, edges[2], edges[3] + 1.0),
+           "last_steady_m": worst(steady, edges[2], edges[3] + 1.0)}
+    out["ok"] = bool(np.all(np.isfinite(e)) and out["last_motion_m"] <= DRIFT_RATIO
+                     * out["first_motion_m"] and out["last_steady_m"] <= STEADY_MAX_M)
+    return out
+
+
 SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound)
 SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 
@@ -234,8 +272,10 @@ class Tuner:
                  factors=(4.0, 2.0, 1.41, 1.19, 1.09), max_sweeps: int = 3,
                  repair: bool = True, spread: float | None = SPREAD,
                  timing_model: timing.TimingModel | None = timing.DEFAULT,
-                 seeds=timing.SEEDS, starvation: bool = True):
+                 seeds=timing.SEEDS, starvation: bool = True,
+                 drift_cycles: int = DRIFT_CYCLES):
         self.model, self.fs, self.tau = model, fs, tau
+        self.drift_cycles, self._long_ref = drift_cycles, None
         self.timing, self.seeds = timing_model, tuple(seeds)
         self.starvation = starvation and timing_model is not None
         self.repair, self.spread = repair, spread
@@ -372,6 +412,8 @@ class Tuner:
                     ok = False
                     self.margin.insert(0, self.margin.pop(i))   # the next check starts here
                     break
+        if ok and self.drift_cycles > 1:
+            ok = self._long_run(to_gains(x))
         if ok and self.starvation:
             cells = timing.starvation_cells(self.controller_values(to_gains(x)),
                                             self.trajectory, factory=self.driver,
@@ -380,6 +422,26 @@ class Tuner:
             ok = all(c["met"] for c in cells)
         self._feas[key] = ok
         return ok
+
+    def _long_run(self, g: Gains) -> bool:
+        """The long-run constraint (:func:`cycle_errors`) on the model, in lockstep."""
+        if self._long_ref is None:
+            self._long_ref = Reference(repeated(self.trajectory, self.drift_cycles), self.fs)
+        ref = self._long_ref
+        stage = ModelStage(self.model, self.fs, self.tau, g.v_min, g.v_max)
+        ctrl = RobustAdaptiveController(g)
+        x = np.empty(ref.steps)
+        try:
+            for i in range(ref.steps):
+                y = stage.measure()
+                x[i] = y
+                stage.step(ctrl.update(ref.t[i], y, ref.x_d[i], ref.x_d_dot[i],
+                                       ref.x_d_ddot[i]))
+        except (ValueError, OverflowError):
+            return False
+        self.runs += 1
+        return cycle_errors(ref.t, x, ref.x_d, ref.x_d_dot, ref.x_d_ddot,
+                            ref.trajectory)["ok"]
 
     def search(self) -> dict:
         rng = np.random.default_rng(self.seed)
@@ -436,5 +498,5 @@ class Tuner:
         return best, best_J
 
 
-__all__ = ["BUDGET", "Reference", "Tuner", "closed_loop", "margin_models", "to_gains",
-           "uncertainty"]
+__all__ = ["BUDGET", "DRIFT_CYCLES", "DRIFT_RATIO", "Reference", "Tuner", "closed_loop",
+           "cycle_errors", "margin_models", "repeated", "to_gains", "uncertainty"]

@@ -12,8 +12,9 @@ and ring at ``L + W`` of a fifth of a period. A :class:`TimingModel` is the host
   than a period late); ``work``: that of ``W`` (p50 / p99 of ``work_us``);
 * between two quantile points the value is linear in ``log(1 - p)`` (an exponential tail), from
   ``(0, 0)``; the share late puts the point ``(1 - late_share, T)``; the max is the quantile
-  ``1 - 1/ticks`` of the run that measured it and the cap of every draw; points out of order
-  are made monotone (each value at least those below it).
+  ``1 - 1/ticks`` of the run that measured it and the cap of every draw; a point below one of
+  lower ``p`` (figures that contradict each other, e.g. a p99 under the period when more than
+  1 % of the ticks were late) is left out.
 
 :meth:`TimingModel.hook` is the ``on_sleep`` hook of an
 :class:`~piezo_control.realtime.clock.IdealClock` (as :class:`~piezo_control.realtime.
@@ -26,12 +27,15 @@ work is part of the wake-up: the rows' ``late_us`` is ``L + W`` (a tick counts l
 ``L + W > T``; with ``W`` < 0.25 T the two differ only for the ticks with ``L`` within ``W`` of a
 period).
 
-:data:`DEFAULT` is this machine's: the worst of each figure over the three quiet runs of
-``python -m bench.realtime`` (BENCHMARKS section 9, ``bench/results/realtime_loop.json``), with
-late ticks as often as ``hog`` made them (0.34 %: a busy host, and four times the late ticks
-per run of the quiet one for the tuner to see). :func:`load` reads a user's model from a JSON or
-YAML file (:func:`from_figures`'s keys; or a bench/preflight JSON holding them, flat or under
-``timing``; or ``lateness_us: [samples]``). No rclpy.
+:data:`DEFAULT` is this machine on a busy day: the ticks on time as quiet runs of
+``python -m bench.realtime`` measured them (:data:`QUIET`, BENCHMARKS section 9), late ones as
+often and as late as a 5-minute real-time run under ~3 % steal had them (1.45 % of ticks, the
+worst 12.5 ms). A tuner judges a candidate on about 20 late ticks a run under it, where the
+quiet host gives two or three, and gains that hold there hold when the host is quiet. :func:`load`
+reads a user's model from a JSON or YAML file (:func:`from_figures`'s keys; or a bench or
+preflight JSON holding them, flat or under ``timing``; or ``lateness_us: [samples]``). Also the
+runs a tuner judges by: :func:`timed_runs` (the real loop under a model, its tracking metrics)
+and :func:`starvation_cells` (the starvation table's cells with their goals). No rclpy.
 """
 
 from __future__ import annotations
@@ -70,13 +74,14 @@ class Quantiles:
                                  "value finite and >= 0")
         if pts[0][0] > 0.0:
             pts.insert(0, (0.0, 0.0))
-        mono, top = [], 0.0
-        for p, v in pts:
-            top = max(top, v)
-            if mono and mono[-1][0] == p:
-                mono[-1] = (p, top)
+        mono = [pts[0]]
+        for p, v in pts[1:]:
+            if v < mono[-1][1]:
+                continue                 # below a lower quantile: inconsistent, left out
+            if p == mono[-1][0]:
+                mono[-1] = (p, v)
             else:
-                mono.append((p, top))
+                mono.append((p, v))
         object.__setattr__(self, "points", tuple(mono))
 
     @property
@@ -341,14 +346,25 @@ def starvation_cells(controller_values: dict, trajectory, *, driver_values: dict
     return out
 
 
-#: this machine, ``python -m bench.realtime`` (section 9, 2026-12-22): the worst of each figure
-#: over the three ``quiet`` runs, the late share of the worst ``hog`` run (module docstring)
-DEFAULT = from_figures(late_p50_us=29.1, late_p99_us=95.5, late_p999_us=752.3,
-                       late_max_us=3811.7, late_over_period=0.00338, ticks=150_000,
-                       work_p50_us=59.3, work_p99_us=91.1,
-                       source="this machine (bench.realtime, section 9): quiet runs, the hog "
-                              "run's late share")
+#: this machine quiet: the worst of each figure over the three quiet runs of
+#: ``python -m bench.realtime`` (BENCHMARKS section 9, 2026-12-22)
+QUIET = from_figures(late_p50_us=29.1, late_p99_us=95.5, late_p999_us=752.3,
+                     late_max_us=3811.7, late_over_period=0.00157, ticks=150_000,
+                     work_p50_us=59.3, work_p99_us=91.1, source="this machine, quiet "
+                     "(timing.QUIET)")
+_LATE_BUSY = 0.0145       # the 5-minute run under ~3 % steal: ticks more than a period late
+_ON_TIME = (1.0 - _LATE_BUSY) / (1.0 - 0.00157)   # QUIET's on-time quantiles, rescaled
+#: this machine busy (the default, module docstring): the ticks on time as QUIET's (its p50 and
+#: p99 at ``p x (1 - 0.0145) / (1 - 0.00157)``), late ones as often and as late as the 5-minute
+#: real-time run under ~3 % steal had them (``python -m piezo_sim.graph --realtime --duration
+#: 300 --record``: 1.45 % more than a period late, the worst 12.5 ms of 750000 ticks, 97.1 % of
+#: the grid sampled); its p99.9 was not recorded: 1.8 ms makes the model sample 97.1 % of the
+#: grid too (each tick late by L skips floor(L / T) deadlines)
+DEFAULT = TimingModel(
+    Quantiles(((0.5 * _ON_TIME, 29.1e-6), (0.99 * _ON_TIME, 95.5e-6),
+               (1.0 - _LATE_BUSY, T_DEFAULT_S), (0.999, 1.8e-3), (1.0 - 1.0 / 750_000, 12.5e-3))),
+    QUIET.work, source="this machine, busy (timing.DEFAULT)")
 
-__all__ = ["DEFAULT", "MOTION_FLOOR_M", "MOTION_RATIO", "Quantiles", "REST_MAX_M", "SEEDS",
+__all__ = ["DEFAULT", "QUIET", "MOTION_FLOOR_M", "MOTION_RATIO", "Quantiles", "REST_MAX_M", "SEEDS",
            "TickLateness", "TimingModel", "from_dict", "from_figures", "load", "run_metrics",
            "starvation_cells", "starvation_goal_m", "timed_runs"]
