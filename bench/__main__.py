@@ -30,8 +30,9 @@ def _tune_check(stored: dict, log) -> dict:
         x = _point_of(which, gains)
         nom = t.nominal(x)
         feas = t.feasible(x)
-        out[which] = {"objective_m": nom.get("J_raw"), "feasible": feas[0],
-                      "worst_margin_ratio": feas[1], "reason": feas[2],
+        out[which] = {"objective_m": nom.get("J_raw"), "lockstep_m": nom.get("J_lockstep"),
+                      "timed": nom.get("timed"), "feasible": feas[0],
+                      "worst_margin_ratio": feas[1], "reason": feas[2] or nom.get("why"),
                       "check_stability_ok": None}
         if which in tune.LAWS:
             from piezo_control.core.stability import check_stability
@@ -113,7 +114,7 @@ def _tuning(stored: dict, mode: str, retune: bool, log) -> dict:
     only (the same search; the law's objective and constraints are in the check); full: the
     reproducibility re-run."""
     out = {"check": _tune_check(stored, log), "procedure": tune.__doc__,
-           "spaces": tune.SPACES, "start": tune.START}
+           "spaces": tune.SPACES, "start": tune.START, "timing": tune.Tuner("law").timing_text()}
     if mode != "full":
         n_random = 12 if mode == "quick" else 2
         out["quick_search"] = {w: tune.tune(w, quick=True, n_random=n_random)

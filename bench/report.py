@@ -76,10 +76,15 @@ def _starvation(res: dict) -> str:
     return starvation.markdown(_unclean(res)).split("\n", 2)[2]
 
 
+def _realtime_tuned(res: dict) -> str:
+    from bench import realtime_tuned
+    return realtime_tuned.markdown(_unclean(res)).split("\n", 2)[2]
+
+
 # KIND of a ``<!-- generated: KIND PATH -->`` line -> its rendering of the JSON at PATH
 # (each the result's own Markdown, ``bench/results/KIND.md``, without its heading)
 RENDERERS = {"identify": _identify, "realtime": _realtime, "realtime_loop": _realtime_loop,
-             "starvation": _starvation}
+             "starvation": _starvation, "realtime_tuned": _realtime_tuned}
 
 
 def kept_sections(folder: str = SECTIONS) -> str:
@@ -202,20 +207,38 @@ def _tracking(w, S: dict) -> None:
 
 def _tuning(w, T: dict) -> None:
     """The tuning procedure, its search boxes and the stored sets re-checked."""
+    from piezo_control.realtime import starvation as sv
+    from piezo_control.realtime import timing
+    from piezo_control.identification.tuning import DRIFT_CYCLES, DRIFT_RATIO
     w("## Tuning (`bench/tune.py`)")
     w("")
     w("`python -m bench.tune --which all --write` (seed 1) produced `config/tuned_law.yaml`, "
       "`config/tuned_law_proof.yaml`, `config/tuned_pid.yaml` and `bench/tuned_pid_ff.yaml`. "
       "The same procedure and budget for every controller:")
     w("")
-    w("* scenario: the paper trajectory on the nominal stage; **objective**: max |x - x_d| "
-      "during motion, minimised;")
-    w(f"* **constraints**: nominal run stable, no saturated sample, steady error <= "
-      f"{tune.STEADY_MAX_M * 1e6:g} um; **stability margin**: the same gains on the 8 plants "
+    w("* scenario: the paper trajectory on the nominal stage, run twice: in lockstep (the "
+      "in-process loop) and in the real-time loop under a **timing model** of the host "
+      "(`piezo_control.realtime.timing`: `piezo_control.realtime.starvation.run` with the "
+      "`sim` driver under the ideal clock, every deadline woken as late as the model draws "
+      "it, lateness plus the loop's work, seeded per deadline, once per seed); the default "
+      f"model is `piezo_control.realtime.timing.DEFAULT`, {T.get('timing') or 'this machine on a busy day'} "
+      "(`--timing FILE` takes a user's figures, `--timing none` is lockstep alone);")
+    w("* **objective**: max |x - x_d| during motion, the worst of the lockstep run and the "
+      "timed runs, minimised;")
+    w(f"* **constraints**: the lockstep run and every timed run stable, no saturated sample, "
+      f"steady error <= {tune.STEADY_MAX_M * 1e6:g} um; **long run**: the pattern repeated "
+      f"{DRIFT_CYCLES} times (lockstep), its last cycle's RMS error in motion within "
+      f"{DRIFT_RATIO:g}x of the first's and its steady error within {tune.STEADY_MAX_M * 1e6:g} um (an "
+      "adaptation that drifts shows there, not in one cycle); **starvation**: the cells of "
+      f"section 12 ({len(sv.PLACES) * len(sv.BURSTS)} bursts of late ticks, seeds "
+      f"{', '.join(map(str, sv.SEEDS))}), motion <= max({timing.MOTION_FLOOR_M * 1e6:g} um, "
+      f"{timing.MOTION_RATIO:g}x the oracle), rest <= {timing.REST_MAX_M * 1e6:g} um; "
+      f"**stability margin**: the same gains on the 8 plants "
       f"with m, b, k at {1 - tune.MARGIN_SCALE:g}x / {1 + tune.MARGIN_SCALE:g}x nominal (every "
-      f"corner of the +-30 % box) stable, never saturating, and within {tune.MARGIN_RATIO:g}x "
-      f"of the nominal error; `{TUNED_LAW_PROOF}` (`law_proof`) must also satisfy the paper's "
-      "(32), (34) and m* > 0 at the nominal plant (`piezo_control.core.stability.check_stability`); `tuned law`, the "
+      f"corner of the +-30 % box, lockstep) stable, never saturating, and within "
+      f"{tune.MARGIN_RATIO:g}x of the nominal lockstep error; `{TUNED_LAW_PROOF}` (`law_proof`) "
+      "must also satisfy the paper's (32), (34) and m* > 0 at the nominal plant "
+      "(`piezo_control.core.stability.check_stability`); `tuned law`, the "
       "set compared with the PID, is held to the PID's constraints only (the PID has no such "
       "condition, and the proof's are sufficient, far from necessary: see section 2);")
     w("* **search**: log-uniform random search (1500 candidates, `numpy.random.default_rng(1)`, "
@@ -235,11 +258,18 @@ def _tuning(w, T: dict) -> None:
                          else f"{k} [{v[0]:g}, {v[1]:g}]")
         w(f"* {which}: " + "; ".join(parts))
     w("")
-    w("| set | objective (um) | feasible | worst margin plant (x nominal error) | (32)/(34)/m*>0 at "
-      "nominal |")
-    w("|---|---|---|---|---|")
+    w("The stored sets checked again by this run (objective: the worst of lockstep and the "
+      "timed runs; the constraint a set misses, if any):")
+    w("")
+    w("| set | objective (um) | lockstep (um) | timed RMS (um) | feasible | worst margin plant "
+      "(x nominal error) | (32)/(34)/m*>0 at nominal |")
+    w("|---|---|---|---|---|---|---|")
     for which, c in T.get("check", {}).items():
-        w(f"| {which} | {um(c['objective_m'], 4)} | {c['feasible']} | "
+        timed = c.get("timed") or {}
+        feas = str(c["feasible"]) if c["feasible"] or not c.get("reason") else \
+            f"False: {c['reason']}"
+        w(f"| {which} | {um(c['objective_m'], 4)} | {um(c.get('lockstep_m'), 4)} | "
+          f"{um(timed.get('rms_m'), 4)} | {feas} | "
           f"{num(c['worst_margin_ratio'], '{:.2f}')} | "
           f"{'-' if c['check_stability_ok'] is None else c['check_stability_ok']} |")
     w("")

@@ -78,9 +78,11 @@ START = {
             "alpha": _G.alpha, "boundary_layer": _G.boundary_layer, "m_eq": _G.m_eq,
             "d": _G.d, "velocity_estimator": _G.velocity_estimator,
             "velocity_cutoff_hz": _G.velocity_cutoff_hz},
-    "pid": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
+    # a PID that holds on the busy host of the timing model (p 1e6, i 1e9, d 100 with a
+    # filtered difference, the start before it, rings there)
+    "pid": {"p": 5e5, "i": 1e9, "d": 3000.0, "velocity_estimator": "backward_difference",
             "velocity_cutoff_hz": 500.0},
-    "pid_ff": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
+    "pid_ff": {"p": 5e5, "i": 1e9, "d": 3000.0, "velocity_estimator": "backward_difference",
                "velocity_cutoff_hz": 500.0, "ff_velocity": 3000.0, "ff_acceleration": 0.1},
 }
 START["law_proof"] = START["law"]
@@ -169,11 +171,13 @@ class Tuner:
             out[n] = round_sig(min(max(x[n], lo), hi))
         return out
 
-    def nominal(self, x: dict) -> dict:
-        """Objective and nominal constraints of a point (cached)."""
+    def nominal(self, x: dict, worse_than: float = math.inf) -> dict:
+        """Objective and nominal constraints of a point (cached). Exact when ``J <
+        worse_than``; otherwise ``J`` is only some value ``>= worse_than`` (the timed runs stop
+        at the first whose error passes it; ``exact`` False)."""
         key = self._key(x)
         got = self._nominal_cache.get(key)
-        if got is not None:
+        if got is not None and (got.get("exact", True) or got["J"] >= worse_than):
             return got
         try:
             gains = to_gains(self.which, x)
@@ -200,7 +204,7 @@ class Tuner:
         res = {"J": J if why is None else math.inf, "J_raw": J, "J_lockstep": J,
                "ok": why is None, "why": why, "metrics": m}
         if why is None and self.timing is not None:
-            res.update(self._timed(x, J))
+            res.update(self._timed(x, J, worse_than))
         self._nominal_cache[key] = res
         return res
 
@@ -224,31 +228,35 @@ class Tuner:
         base = self.loop_setup()[0]
         return CONTROLLER.validate({**base, **overrides(self.which, x)})
 
-    def _timed(self, x: dict, J_lockstep: float) -> dict:
+    def _timed(self, x: dict, J_lockstep: float, worse_than: float = math.inf) -> dict:
         """Timing constraint and objective: the real loop on the nominal stage under the timing
         model, once per seed (:func:`piezo_control.realtime.timing.timed_runs`); each run
         finite, unsaturated, steady error <= ``STEADY_MAX_M``, last 50 ms within 1 um. ``J``
-        becomes the largest motion error of the lockstep run and of these."""
+        becomes the largest motion error of the lockstep run and of these. The seeds stop at
+        the first run that fails, or whose error passes ``worse_than``."""
         _, traj, plant, factory = self.loop_setup()
-        runs = timing.timed_runs(self.controller_values(x), traj, self.timing, self.seeds,
-                                 driver_values=plant, factory=factory)
-        self.runs += len(runs)
-        J = max([J_lockstep] + [m["max_abs_error_motion_m"] for m in runs])
-        why = None
-        for m in runs:
+        cv = self.controller_values(x)
+        runs, why = [], None
+        for seed in self.seeds:
+            (m,) = timing.timed_runs(cv, traj, self.timing, (seed,), driver_values=plant,
+                                     factory=factory)
+            runs.append(m)
+            self.runs += 1
             if not m["finite"] or not m["final_error_m"] <= FINAL_ERROR_MAX_M:
                 why = f"unstable under the timing model (seed {m['seed']})"
             elif m["saturated_samples"] != 0:
                 why = f"saturates under the timing model (seed {m['seed']})"
             elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
                 why = f"steady error > 0.1 um under the timing model (seed {m['seed']})"
-            if why:
+            if why or not m["max_abs_error_motion_m"] < worse_than:
                 break
+        J = max([J_lockstep] + [m["max_abs_error_motion_m"] for m in runs])
+        exact = why is not None or len(runs) == len(self.seeds)
         timed = {"max_m": J, "rms_m": max(m["rms_error_motion_m"] for m in runs),
                  "steady_m": max(m["max_abs_error_steady_m"] for m in runs),
                  "late_ticks": [m["late_ticks"] for m in runs]}
         return {"J": J if why is None else math.inf, "J_raw": J, "ok": why is None,
-                "why": why, "timed": timed}
+                "why": why, "timed": timed, "exact": exact}
 
     def feasible(self, x: dict) -> tuple:
         """(ok, worst margin-plant ratio, reason): constraint 2 for a nominal-feasible point."""
@@ -296,7 +304,7 @@ class Tuner:
 
     def _long_run(self, x: dict, worst: float) -> tuple:
         """The long-run constraint: the pattern repeated ``drift_cycles`` times on the nominal
-        plant, lockstep; the last cycle within ``DRIFT_RATIO`` of the first in motion, steady
+        plant, lockstep; the last cycle within ``DRIFT_RATIO`` of the first's RMS in motion, steady
         within ``STEADY_MAX_M`` (``identification.tuning.cycle_errors``)."""
         from piezo_sim.core.loop import Config, run
         if self._long_traj is None:
@@ -310,9 +318,9 @@ class Tuner:
         c = cycle_errors(r.t, r.x_true, r.x_d, r.x_d_dot, r.x_d_ddot, self._long_traj)
         if c["ok"]:
             return (True, worst, None)
-        return (False, worst, f"drifts over {self.drift_cycles} cycles: last cycle "
-                f"{c['last_motion_m'] * 1e6:.3f} um in motion against the first's "
-                f"{c['first_motion_m'] * 1e6:.3f}, {c['last_steady_m'] * 1e6:.3f} steady")
+        return (False, worst, f"drifts over {self.drift_cycles} cycles: last cycle RMS "
+                f"{c['last_rms_m'] * 1e6:.4f} um in motion against the first's "
+                f"{c['first_rms_m'] * 1e6:.4f}, {c['last_steady_m'] * 1e6:.4f} um steady")
 
     def _coordinate(self, best: dict, best_J: float) -> tuple:
         """Coordinate search from a feasible point (module docstring, phase 2)."""
@@ -331,7 +339,7 @@ class Tuner:
                         x = self.clip_round(x)
                         if x == best:
                             continue
-                        J = self.nominal(x)["J"]
+                        J = self.nominal(x, worse_than=best_J)["J"]
                         if J < best_J and self.feasible(x)[0]:
                             best, best_J, improved = x, J, True
                             break

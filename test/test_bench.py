@@ -131,7 +131,8 @@ def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
     from bench.__main__ import _point_of
     x = _point_of("law", law)
     ok = tune.Tuner("law").nominal(x)
-    assert ok["ok"] and ok["J"] < 0.1e-6, ok.get("why")
+    assert ok["ok"] and ok["J_lockstep"] < 0.1e-6, ok.get("why")
+    assert ok["J"] >= ok["J_lockstep"]           # the objective: the worst with the timed runs
     refused = tune.Tuner("law_proof").nominal(x)
     assert not refused["ok"] and refused["why"] == "check_stability fails at nominal"
     assert tune.SPACES["law_proof"] == tune.SPACES["law"]

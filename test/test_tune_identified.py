@@ -205,8 +205,8 @@ def test_the_search_judges_a_candidate_under_the_timing_model():
     assert bad.nominal(x)[0] == math.inf
 
 
-@pytest.mark.parametrize("last, steady, ok", [(1.2e-7, 5e-8, True), (1.3e-7, 5e-8, False),
-                                              (1.2e-7, 1.1e-7, False)])
+@pytest.mark.parametrize("last, steady, ok", [(1.05e-7, 5e-8, True), (1.15e-7, 5e-8, False),
+                                              (1.05e-7, 1.1e-7, False)])
 def test_the_long_run_constraint_compares_the_last_cycle_with_the_first(last, steady, ok):
     from piezo_control.core.metrics import windows_from_setpoints
     from piezo_control.core.trajectory import Trajectory
@@ -219,9 +219,10 @@ def test_the_long_run_constraint_compares_the_last_cycle_with_the_first(last, st
     e = np.zeros(len(t))
     first, third = t < 0.602, t >= 2 * 0.602
     e[motion & first] = 1e-7           # the first cycle: 0.1 um in motion, nothing at rest
-    e[motion & third] = last           # the last: 1.2 or 1.3 x that (DRIFT_RATIO 1.25) ...
+    e[motion & third] = last           # the last: 1.05 or 1.15 x that (DRIFT_RATIO 1.1) ...
     e[rest & third] = steady           # ... and 0.05 or 0.11 um steady (STEADY_MAX_M 0.1)
     c = cycle_errors(t, ref[:, 0] + e, ref[:, 0], ref[:, 1], ref[:, 2], tr)
-    assert (c["first_motion_m"], c["last_motion_m"], c["last_steady_m"]) == \
+    assert (c["first_rms_m"], c["last_rms_m"], c["last_steady_m"]) == \
         pytest.approx((1e-7, last, steady))
+    assert (c["first_motion_m"], c["last_motion_m"]) == pytest.approx((1e-7, last))
     assert c["ok"] is ok

@@ -208,12 +208,12 @@ def margin_models(model: Model, rel: dict, k_drivable: float = math.inf) -> list
             for kk in (model.k * (1 - s["k"]), k_hi)]
 
 
-#: the long-run constraint: the pattern repeated this often (lockstep), its last cycle's max
+#: the long-run constraint: the pattern repeated this often (lockstep), its last cycle's RMS
 #: error in motion within DRIFT_RATIO of the first's and its steady error within STEADY_MAX_M
 #: (a real-time run repeats the pattern a hundred times a minute; an adaptation that drifts
-#: shows in 20 cycles)
+#: shows in 20 cycles: the paper's gains 1.065x, a set tuned without this 2.7x)
 DRIFT_CYCLES = 20
-DRIFT_RATIO = 1.25
+DRIFT_RATIO = 1.1
 
 
 def repeated(trajectory: Trajectory, cycles: int) -> Trajectory:
@@ -225,23 +225,25 @@ def repeated(trajectory: Trajectory, cycles: int) -> Trajectory:
 
 
 def cycle_errors(t, x, x_d, x_d_dot, x_d_ddot, trajectory: Trajectory) -> dict:
-    """The first and the last cycle of a run over a repeated ``trajectory``: their max error in
-    motion and steady error (``tracking_metrics``' windows over the whole run), and ``ok``: the
-    long-run constraint (:data:`DRIFT_RATIO`, ``STEADY_MAX_M``) met."""
+    """The first and the last cycle of a run over a repeated ``trajectory``: their RMS and max
+    error in motion, the last one's steady error (``tracking_metrics``' windows over the whole
+    run), and ``ok``: the long-run constraint (:data:`DRIFT_RATIO`, ``STEADY_MAX_M``) met."""
     t = np.asarray(t, dtype=float)
     e = np.abs(np.asarray(x, dtype=float) - np.asarray(x_d, dtype=float))
     motion, steady = windows_from_setpoints(t, x_d_dot, x_d_ddot)
     n = trajectory.cycles
     edges = [trajectory.start_time + c * trajectory.period for c in (0, 1, n - 1, n)]
 
-    def worst(mask, lo, hi):
+    def part(mask, lo, hi):
         m = mask & (t >= lo) & (t < hi)
-        return float(np.max(e[m])) if m.any() else math.nan
-    out = {"first_motion_m": worst(motion, edges[0], edges[1]),
-           "last_motion_m": worst(motion, edges[2], edges[3] + 1.0),
-           "last_steady_m": worst(steady, edges[2], edges[3] + 1.0)}
-    out["ok"] = bool(np.all(np.isfinite(e)) and out["last_motion_m"] <= DRIFT_RATIO
-                     * out["first_motion_m"] and out["last_steady_m"] <= STEADY_MAX_M)
+        return e[m] if m.any() else np.array([math.nan])
+    first, last = part(motion, edges[0], edges[1]), part(motion, edges[2], edges[3] + 1.0)
+    out = {"first_rms_m": float(np.sqrt(np.mean(first ** 2))),
+           "last_rms_m": float(np.sqrt(np.mean(last ** 2))),
+           "first_motion_m": float(np.max(first)), "last_motion_m": float(np.max(last)),
+           "last_steady_m": float(np.max(part(steady, edges[2], edges[3] + 1.0)))}
+    out["ok"] = bool(np.all(np.isfinite(e)) and out["last_rms_m"] <= DRIFT_RATIO
+                     * out["first_rms_m"] and out["last_steady_m"] <= STEADY_MAX_M)
     return out
 
 
