@@ -1,10 +1,13 @@
 """python -m bench [--quick | --smoke] [--out DIR] [--write-md] [--md PATH] [--no-ros] [--no-retune]
+[--tuned-parts]
 
 Runs every benchmark and writes ``DIR/benchmarks.json`` (always), ``DIR/robustness.png`` and, in
 full mode (or with ``--write-md``), ``BENCHMARKS.md``. ``--quick`` runs small sizes and a tiny
 tuning budget; ``--smoke`` the smallest run through every part (the harness test's); full mode
 also re-runs the seeded tuning and states whether it reproduces the stored sets. The stored
-tuned sets are what the tables use in every mode.
+tuned sets are what the tables use in every mode. ``--tuned-parts`` (after ``python -m
+bench.tune --write``): full mode for the parts the tuned sets change (tracking, tuning,
+robustness), the simulator's and the ROS sections kept from ``OUT/benchmarks.json``.
 """
 
 from __future__ import annotations
@@ -78,6 +81,10 @@ def _arguments(argv):
                     help="where BENCHMARKS.md goes")
     ap.add_argument("--no-ros", action="store_true", help="skip the ROS measurements")
     ap.add_argument("--no-retune", action="store_true", help="full mode: skip the re-tuning")
+    ap.add_argument("--tuned-parts", action="store_true",
+                    help="full mode, only the parts the tuned sets change (tracking, tuning, "
+                    "robustness); the simulator's and the ROS measurements kept from "
+                    "OUT/benchmarks.json (after a re-tuning: python -m bench.tune --write)")
     ap.add_argument("--ros-domain-base", type=int, default=ros_loop.DOMAIN_BASE,
                     help=f"first of the 4 ROS_DOMAIN_IDs used (default {ros_loop.DOMAIN_BASE})")
     ap.add_argument("--md-from", default=None, metavar="JSON",
@@ -162,6 +169,17 @@ def main(argv=None) -> int:
     res = {"command": command, "mode": mode, "machine": common.machine(),
            "stable_rule": common.STABLE_RULE, "sections": {}}
     S = res["sections"]
+    kept = None
+    if args.tuned_parts:
+        path = os.path.join(args.out, "benchmarks.json")
+        try:
+            with open(path, encoding="utf-8") as fh:
+                kept = report._unclean(json.load(fh))
+        except (OSError, ValueError) as exc:
+            print(f"python -m bench: --tuned-parts needs {path}: {exc}", file=sys.stderr)
+            return 2
+        res["kept"] = {"from": kept.get("command"), "date": kept.get("machine", {}).get("date"),
+                       "sections": ["simulator", "ros"]}
     stored = _stored_sets(log)
     cands = common.candidates(stored["law"], stored["pid"], stored["pid_ff"],
                               stored["law_proof"])
@@ -173,11 +191,16 @@ def main(argv=None) -> int:
     png = os.path.join(args.out, "robustness.png")
     robustness.plot(rob, png)
     S["robustness"] = dict(rob, png=png)
-    log("[simulator] throughput and accuracy")
-    S["simulator"] = {"throughput": simulator.throughput(size["throughput"],
-                                                         stored["pid"] or common.PidGains()),
-                      "accuracy": simulator.accuracy(size["accuracy"])}
-    S["ros"] = _ros(args, mode, log)
+    if kept is not None:
+        log(f"[kept] simulator and ROS sections of {kept.get('command')} "
+            f"({kept.get('machine', {}).get('date')})")
+        S["simulator"], S["ros"] = kept["sections"]["simulator"], kept["sections"]["ros"]
+    else:
+        log("[simulator] throughput and accuracy")
+        S["simulator"] = {"throughput": simulator.throughput(size["throughput"],
+                                                             stored["pid"] or common.PidGains()),
+                          "accuracy": simulator.accuracy(size["accuracy"])}
+        S["ros"] = _ros(args, mode, log)
     res["goals"] = report.goals(res)
     res["seconds"] = time.perf_counter() - t_all
     path = os.path.join(args.out, "benchmarks.json")

@@ -66,18 +66,13 @@ def _nominal(tr: dict) -> list:
                      f"plant, which the PID has no counterpart of, it reaches {um(c, 4)} um, "
                      f"{against_pid(c)}.")
         text += (
-            " How much depends on the search (measured on 2026-12-15 with `python -m "
-            "bench.tune --which law|pid --seed N` and `--n-random 6000 --n-starts 10`): seeds "
-            "1-4 give 0.0705, 0.0570, 0.0701 and 0.0656 um for the law against 0.0715, 0.0712, "
-            "0.0690 and 0.0747 um for the PID -- the law ahead by 1, 20 and 12 % at seeds 1, 2 "
-            "and 4, behind by 2 % at seed 3 -- and four times the candidates with 10 starts "
-            "give 0.0566 um against 0.0670 um (16 % ahead); within (32)/(34) the law's best "
-            "over seeds 1-4 was 0.0706 um (2026-12-14) and 0.0717 um with the larger budget, "
-            "behind the PID. The simulated stage is overdamped and almost linear along the "
-            "trajectory, sampled at 2.5 kHz with 2 nm noise: a high-gain PI(D) (integral gain "
-            "~4e10 V/(m s), a closed-loop bandwidth near the sampling limit) already does well, "
-            "and what the law adds on the plant it was tuned on is its adaptive feed-forward of "
-            "x_d, when the proof's conditions do not hold its gains back.")
+            " Both are tuned for the clock the loop has (section \"Tuning\"): every candidate "
+            "is also run in the real loop under the busy host's timing model and on the "
+            "starvation cells, which the PID, without the law's late-tick rules, holds only "
+            "with low gains; its lockstep error above is what that costs it. Tuned in lockstep "
+            "alone (2026-12-15, seed 1) the law reached 0.0705 um and the PID 0.0715 um, and "
+            "neither set held under the busy host's timing (the PID rings there, the law "
+            "misses its rest constraint: `test/test_tune.py`).")
         lines.append(text)
     return lines
 
@@ -95,14 +90,10 @@ def _pid_in_the_sweep(R: dict) -> list:
             share_all = sum(1 for p, r in zip(plants, reach) if r and p["b"] < 0.75 * 3000.0) \
                 / max(1, sum(reach))
             lines.append(
-                f"* **Why the PID loses the sweep.** Of the {len(bad)} reachable plants on which "
-                f"the tuned PID is not stable, {low_b} have b < 0.75x nominal (against "
-                f"{100 * share_all:.0f} % of all reachable plants): with its proportional gain "
-                "above the stiffness, less damping turns it into a sustained oscillation of "
-                "several um (no saturation, no divergence; 'unstable' by the final-error rule). "
-                "Its margin check covered +-30 %, the sweep goes to +-50 %. The law's robust and "
-                "adaptive terms keep its worst cases near 1-3 um, so its p95 is a fraction of "
-                "the PID's even though the medians are close.")
+                f"* **Where the PID is not stable in the sweep.** Of the {len(bad)} reachable "
+                f"plants on which the tuned PID is not stable, {low_b} have b < 0.75x nominal "
+                f"(against {100 * share_all:.0f} % of all reachable plants). Its margin check "
+                "covered +-30 %, the sweep goes to +-50 %.")
     return lines
 
 

@@ -81,10 +81,15 @@ def _realtime_tuned(res: dict) -> str:
     return realtime_tuned.markdown(_unclean(res)).split("\n", 2)[2]
 
 
+def _timed(res: dict) -> str:
+    from bench import timed
+    return timed.markdown(_unclean(res)).split("\n", 2)[2]
+
+
 # KIND of a ``<!-- generated: KIND PATH -->`` line -> its rendering of the JSON at PATH
 # (each the result's own Markdown, ``bench/results/KIND.md``, without its heading)
 RENDERERS = {"identify": _identify, "realtime": _realtime, "realtime_loop": _realtime_loop,
-             "starvation": _starvation, "realtime_tuned": _realtime_tuned}
+             "starvation": _starvation, "realtime_tuned": _realtime_tuned, "timed": _timed}
 
 
 def kept_sections(folder: str = SECTIONS) -> str:
@@ -163,6 +168,12 @@ def _header(w, res: dict) -> None:
       "one file, `bench/sections/<NN>-<name>.md` (`## NN. Title` first), and run "
       "`python -m bench.report`.")
     w("")
+    if res.get("kept"):
+        k = res["kept"]
+        w(f"That run measured the parts the tuned sets change (tracking, tuning, robustness) "
+          f"and kept sections {', '.join(k['sections'])} (the simulator's throughput and "
+          f"accuracy, the ROS loop) from `{k['from']}` of {k['date']}.")
+        w("")
     w(f"Machine: {m['cores']} cores ({m['cpu'] or 'unknown CPU'}), {m['implementation']} "
       f"{m['python']}, numpy {m['numpy']}, rclpy {m['rclpy'] or 'not installed'}, "
       f"{m['platform']}; load average at start "

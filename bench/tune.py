@@ -10,11 +10,14 @@ Objective: the max |x - x_d| during motion of the Fig. 3 trajectory, the worst o
 run and the timed runs. Constraints: the lockstep run and every timed run stable, unsaturated,
 with steady error <= ``STEADY_MAX_M``; the same gains on the 8 corner plants of the
 +-``MARGIN_SCALE`` (m, b, k) box stable, unsaturated and within ``MARGIN_RATIO`` of the nominal
-lockstep error (lockstep); the starvation cells' goals
+lockstep error (lockstep); the delay margin (every command ``timing.margin_delay_s``, twice the
+model's median lateness + work, after its sample: stable, unsaturated, within ``MARGIN_RATIO``
+of the lockstep error); the pattern repeated ``DRIFT_CYCLES`` times without drifting; the
+starvation cells' goals
 (:func:`piezo_control.realtime.timing.starvation_cells`: bursts of late ticks in motion and at
 rest, motion <= max(1 um, 1.2 x the oracle), rest <= 0.1 um); ``law_proof`` also meets the
-paper's (32), (34) and m* > 0 at the nominal plant. ``--timing none`` is the lockstep procedure
-alone. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
+paper's (32), (34) and m* > 0 at the nominal plant. ``--timing none`` leaves out the timed
+runs, the delay margin and the starvation cells. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
 digits before evaluation, so the stored numbers are the evaluated ones) from
 ``numpy.random.default_rng(seed)`` plus :data:`START`, then a coordinate search with the step
 factors :data:`FACTORS` from the ``n_starts`` best feasible ones. ``--write`` stores the results
@@ -156,7 +159,8 @@ class Tuner:
                 f"{f['late_p50_us']:.0f} / {f['late_p99_us']:.0f} / {f['late_p999_us']:.0f} / "
                 f"{f['late_max_us']:.0f} us, {100 * f['late_over_period']:.2f} % of ticks > 1 "
                 f"period late, work p50 / p99 {f['work_p50_us']:.0f} / {f['work_p99_us']:.0f} us;"
-                f" seeds {', '.join(map(str, self.seeds))}")
+                f" seeds {', '.join(map(str, self.seeds))}; delay margin "
+                f"{timing.margin_delay_s(self.timing) * 1e6:.0f} us")
 
     def _key(self, x):
         return tuple(x[n] for n in self.names)
@@ -289,6 +293,8 @@ class Tuner:
             res = (True, worst, None)
         if res[0] and self.drift_cycles > 1:
             res = self._long_run(x, worst)
+        if res[0] and self.timing is not None:
+            res = self._delay_margin(x, nom["J_lockstep"], worst)
         if res[0] and self.starvation:
             _, traj, plant, factory = self.loop_setup()
             cells = timing.starvation_cells(self.controller_values(x), traj, driver_values=plant,
@@ -301,6 +307,23 @@ class Tuner:
                        f"{c['loop_m'] * 1e6:.3f} um > {c['goal_m'] * 1e6:.3f} um")
         self._feasible_cache[key] = res
         return res
+
+    def _delay_margin(self, x: dict, J_lockstep: float, worst: float) -> tuple:
+        """The delay margin: the real loop with every command ``timing.margin_delay_s`` of the
+        model (2x its median lateness + work) after its sample stable, unsaturated, steady
+        within ``STEADY_MAX_M`` and within ``MARGIN_RATIO`` of the lockstep error."""
+        _, traj, plant, factory = self.loop_setup()
+        d = timing.margin_delay_s(self.timing)
+        (m,) = timing.timed_runs(self.controller_values(x), traj, timing.constant_delay(d),
+                                 (1,), driver_values=plant, factory=factory)
+        self.runs += 1
+        if (m["finite"] and m["saturated_samples"] == 0
+                and m["max_abs_error_steady_m"] <= STEADY_MAX_M
+                and m["max_abs_error_motion_m"] <= MARGIN_RATIO * J_lockstep):
+            return (True, worst, None)
+        return (False, worst, f"no delay margin: {m['max_abs_error_motion_m'] * 1e6:.3f} um in "
+                f"motion, {m['max_abs_error_steady_m'] * 1e6:.3f} um steady with every command "
+                f"{d * 1e6:.0f} us late")
 
     def _long_run(self, x: dict, worst: float) -> tuple:
         """The long-run constraint: the pattern repeated ``drift_cycles`` times on the nominal

@@ -16,14 +16,14 @@
     m_hat: 0.1056355170732888
     b_hat: 3015.3406624023773
     k_hat: 2010513.5555015015
-    k_p: 6570000.0
-    k_v: 1.0
-    K_inv: [20900.0, 74900.0, 6870000000.0, 5750000.0]
-    alpha: 0.00688
-    m_eq: 0.0174
+    k_p: 740000.0
+    k_v: 2.22
+    K_inv: [5750000.0, 6650000000.0, 41800000000.0, 7770000.0]
+    alpha: 0.00382
+    m_eq: 0.0141
     boundary_layer: 1.0
-    delta_v_hd: 0.0
-    d: 1.0
-    k_s: 1.04
-    velocity_estimator: filtered_difference
-    velocity_cutoff_hz: 50.0
+    delta_v_hd: 0.97
+    d: 1.97
+    k_s: 1.0
+    velocity_estimator: backward_difference
+    velocity_cutoff_hz: 200.0

@@ -54,8 +54,10 @@ def test_the_objective_is_the_worst_of_lockstep_and_the_timed_runs():
 
 
 def test_gains_tuned_in_lockstep_alone_are_refused_under_the_busy_host():
-    # the PID tuned without a timing model (p 7.1e6 V/m) rings with the busy host's late ticks
-    x = _point_of("pid", common.load_tuned_pid(common.TUNED_PID_YAML))
+    # the PID config/tuned_pid.yaml held when it was tuned in lockstep alone (2026-12-15): the
+    # best there, it rings with the busy host's late ticks
+    x = {"p": 7.09e6, "i": 3.96e10, "d": 85.8, "velocity_estimator": "filtered_difference",
+         "velocity_cutoff_hz": 777.0}
     lock = tune.Tuner("pid", timing_model=None).nominal(x)
     busy = tune.Tuner("pid").nominal(x)
     assert lock["ok"] and lock["J"] < 0.1e-6

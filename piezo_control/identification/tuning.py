@@ -416,6 +416,14 @@ class Tuner:
                     break
         if ok and self.drift_cycles > 1:
             ok = self._long_run(to_gains(x))
+        if ok and self.timing is not None:
+            d = timing.margin_delay_s(self.timing)
+            (r,) = timing.timed_runs(self.controller_values(to_gains(x)), self.trajectory,
+                                     timing.constant_delay(d), (1,), factory=self.driver)
+            self.runs += 1
+            ok = (r["finite"] and r["saturated_samples"] == 0
+                  and r["max_abs_error_steady_m"] <= STEADY_MAX_M
+                  and r["max_abs_error_motion_m"] <= MARGIN_RATIO * J_lockstep)
         if ok and self.starvation:
             cells = timing.starvation_cells(self.controller_values(to_gains(x)),
                                             self.trajectory, factory=self.driver,

@@ -252,6 +252,23 @@ MOTION_FLOOR_M, MOTION_RATIO, REST_MAX_M = 1e-6, 1.2, 0.1e-6
 _FINAL_S = 0.05           # the last 50 ms: the final dwell (the bench's stable rule)
 
 
+#: the delay margin: gains must also hold when every command takes effect this many times the
+#: model's median delay (lateness + work) after its sample, on every tick (a phase margin: a
+#: set tuned to the edge rings when the host is a little slower than the model)
+DELAY_MARGIN = 2.0
+
+
+def margin_delay_s(model: TimingModel, factor: float = DELAY_MARGIN) -> float:
+    """The constant delay of the delay margin: ``factor`` x (median lateness + median work)."""
+    return factor * float(model.lateness.value(0.5) + model.work.value(0.5))
+
+
+def constant_delay(delay_s: float) -> TimingModel:
+    """Every tick ``delay_s`` late: its command ``delay_s`` after its sample, none skipped
+    (``delay_s`` < a period)."""
+    return TimingModel(Quantiles(samples=(float(delay_s),)), source=f"{delay_s * 1e6:.0f} us")
+
+
 def starvation_goal_m(where: str, oracle_m: float) -> float:
     """The goal of a starvation cell: ``motion`` <= max(1 um, 1.2 x oracle), rest <= 0.1 um."""
     if where == "motion":
@@ -365,6 +382,6 @@ DEFAULT = TimingModel(
                (1.0 - _LATE_BUSY, T_DEFAULT_S), (0.999, 1.8e-3), (1.0 - 1.0 / 750_000, 12.5e-3))),
     QUIET.work, source="this machine, busy (timing.DEFAULT)")
 
-__all__ = ["DEFAULT", "QUIET", "MOTION_FLOOR_M", "MOTION_RATIO", "Quantiles", "REST_MAX_M", "SEEDS",
+__all__ = ["DEFAULT", "DELAY_MARGIN", "QUIET", "constant_delay", "margin_delay_s", "MOTION_FLOOR_M", "MOTION_RATIO", "Quantiles", "REST_MAX_M", "SEEDS",
            "TickLateness", "TimingModel", "from_dict", "from_figures", "load", "run_metrics",
            "starvation_cells", "starvation_goal_m", "timed_runs"]
