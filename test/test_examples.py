@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from conftest import ROOT
 from piezo_control.core.metrics import PAPER_MAX_ERROR_MOTION_M, PAPER_MAX_ERROR_STEADY_M
 
@@ -64,3 +66,17 @@ def test_the_example_prints_help():
                        capture_output=True, text=True, timeout=60, cwd=ROOT,
                        env=dict(os.environ, PYTHONPATH=ROOT))
     assert r.returncode == 0 and r.stdout.startswith("usage: "), r.stderr
+
+
+def test_the_path_repeats_its_approach_square_and_retract_and_ends_where_it_started():
+    from piezo_control.examples.path import LEG_S, SETTLE_S, cycle_s, square_path
+    from piezo_sim.examples import xyz
+    one, three = square_path(), square_path(3)
+    assert len(one) == 8 and one[-1][0] == SETTLE_S + 6 * LEG_S     # the example unchanged
+    assert three[:len(one)] == one and len(three) == 2 + 3 * 6
+    assert three[-1] == (SETTLE_S + 18 * LEG_S, one[0][1])          # back at the start
+    assert [p for _, p in three[8:14]] == [p for _, p in one[2:]]   # the next cycle
+    times = [t for t, _ in three]
+    assert all(b > a for a, b in zip(times, times[1:]))
+    assert cycle_s() == pytest.approx(6 * LEG_S)
+    assert xyz._duration(3) - xyz._duration() == pytest.approx(2 * cycle_s())

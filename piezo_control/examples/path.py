@@ -15,6 +15,10 @@ PLANNER = Schema(NODE_NAME, [
           unit="s", low=0.0, high=3600.0, read_only=True),
     Param("min_subscribers", 1, "send when every topic has this many subscribers",
           low=1, high=1000, read_only=True),
+    Param("cycles", 1, "times the approach, square and retract are run after the first dwell "
+          "(each cycle 6 legs; the path ends where it started, so the next one follows on): "
+          "a benchmark's minute of the stage in one message",
+          low=1, high=2000, read_only=True),
 ], build=dict, description="A planner stand-in: one three-joint JointTrajectory, as MoveIt "
    "would send it.")
 JOINTS = ("x", "y", "z")
@@ -24,9 +28,15 @@ LOW, HIGH = 5e-6, 25e-6      # square corners in XY (m)
 Z_UP, Z_DOWN = 5e-6, 15e-6   # Z retracted / approached (m)
 
 
-def square_path() -> list:
-    """``[(time_from_start s, (x, y, z))]``: the dwell, approach, the square, retract, all legs
-    of LEG_S."""
+def square_path(cycles: int = 1) -> list:
+    """``[(time_from_start s, (x, y, z))]``: the dwell, then ``cycles`` times the approach,
+    the square and the retract, all legs of LEG_S."""
     corners = [(LOW, LOW, Z_UP), (LOW, LOW, Z_DOWN), (HIGH, LOW, Z_DOWN), (HIGH, HIGH, Z_DOWN),
                (LOW, HIGH, Z_DOWN), (LOW, LOW, Z_DOWN), (LOW, LOW, Z_UP)]
-    return [(0.0, corners[0])] + [(SETTLE_S + i * LEG_S, c) for i, c in enumerate(corners)]
+    legs = corners[:1] + corners[1:] * int(cycles)     # each cycle ends at the first corner
+    return [(0.0, corners[0])] + [(SETTLE_S + i * LEG_S, c) for i, c in enumerate(legs)]
+
+
+def cycle_s() -> float:
+    """The duration of one cycle of :func:`square_path` after the dwell (s)."""
+    return (len(square_path(1)) - 2) * LEG_S

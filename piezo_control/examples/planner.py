@@ -4,7 +4,8 @@
     python -m piezo_control.examples.planner --ros-args -p start_delay:=0.2
 
 The path (joints ``x``, ``y``, ``z``, metres): a dwell at the start (``SETTLE_S``: the stage
-settles on the first point, as in the paper's first dwell), a Z approach, a square in XY, a Z retract, each
+settles on the first point, as in the paper's first dwell), a Z approach, a square in XY, a Z retract
+(``cycles`` times: the path ends where it started), each
 leg rest to rest with positions and velocities (cubic segments under
 joint_trajectory_controller's rules). :func:`piezo_control.examples.path.square_path` gives its
 points and :data:`~piezo_control.examples.path.PLANNER` the parameters; the node publishes
@@ -27,12 +28,13 @@ from piezo_control.examples.path import JOINTS, NODE_NAME, PLANNER, square_path
 from piezo_control.ros.parameters import SchemaParameters
 from piezo_control.ros.process import main as run_main
 
-def trajectory_message(stamp_ns: int, joints=JOINTS) -> JointTrajectory:
-    """The path as one JointTrajectory: positions and velocities (0 at each corner)."""
+def trajectory_message(stamp_ns: int, joints=JOINTS, cycles: int = 1) -> JointTrajectory:
+    """The path (``cycles`` of it after the dwell) as one JointTrajectory: positions and
+    velocities (0 at each corner)."""
     m = JointTrajectory()
     set_stamp(m.header.stamp, stamp_ns)
     m.joint_names = list(joints)
-    for t, pos in square_path():
+    for t, pos in square_path(cycles):
         p = JointTrajectoryPoint()
         p.positions = [float(v) for v in pos]
         p.velocities = [0.0] * len(pos)
@@ -49,6 +51,7 @@ class PlannerNode(Node):
         v = SchemaParameters(self, PLANNER).values
         topics, self.start_delay, self.min_subscribers = (v["topics"], v["start_delay"],
                                                           v["min_subscribers"])
+        self.cycles = v["cycles"]
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -59,7 +62,8 @@ class PlannerNode(Node):
         self.pub_done = self.create_publisher(Bool, "~/done", latched)
         self.sent = False
         self.timer = self.create_timer(0.05, self._on_timer)
-        self.get_logger().info(f"ready: {len(square_path())} points on {list(topics)}")
+        self.get_logger().info(f"ready: {len(square_path(self.cycles))} points on "
+                               f"{list(topics)}")
 
     def _on_timer(self) -> None:
         if self.sent or any(p.get_subscription_count() < self.min_subscribers
@@ -67,7 +71,7 @@ class PlannerNode(Node):
             return
         stamp = 0 if self.start_delay <= 0.0 else (
             self.get_clock().now().nanoseconds + to_ns(self.start_delay))
-        msg = trajectory_message(stamp)
+        msg = trajectory_message(stamp, cycles=self.cycles)
         for p in self.pubs:
             p.publish(msg)
         self.sent = True

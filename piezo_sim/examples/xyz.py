@@ -24,7 +24,9 @@ first sample. The bags are analysed per axis (``OUT/<axis>_analysis``) and ``OUT
 draws the XY path, desired against actual.
 
 The XY path's numbers are from the end of the path's first dwell (``SETTLE_S`` after its
-start) on. Exit code 0 when every node exited 0 and the analysis ran.
+start) on. ``--cycles N``: the approach, square and retract N times (``bench.realtime``'s
+``xyz`` mode runs a minute of it; :func:`record_one_loop` is ``--realtime`` without the
+analysis). Exit code 0 when every node exited 0 and the analysis ran.
 """
 
 from __future__ import annotations
@@ -49,24 +51,25 @@ TAIL_S = 0.05          # run on past the path's end (the axes at goal)
 START_DELAY_S = 0.2    # real time: the planner stamps its path this far ahead
 
 
-def _duration() -> float:
-    return square_path()[-1][0] + TAIL_S
+def _duration(cycles: int = 1) -> float:
+    return square_path(cycles)[-1][0] + TAIL_S
 
 
 def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0,
-        figures: bool = True, namespaces: bool = False) -> dict:
+        figures: bool = True, namespaces: bool = False, cycles: int = 1) -> dict:
     """Run the example; return ``{"codes": {node: exit code}, "metrics": {axis: ...}, "xy":
     the XY path's numbers, "xy_png": path, "loop": the controller's last timing figures (one
     loop) or {}}`` (``figures=False``: the analysis without its per-axis PNGs, the XY path
     still drawn). ``realtime`` without ``namespaces``: one controller and one loop for the
-    three joints; else one plant, controller and recorder per axis."""
+    three joints; else one plant, controller and recorder per axis. ``cycles``: the planner's
+    (the approach, square and retract that many times)."""
     if realtime and not namespaces:
-        return _run_one_loop(config, out, timeout, figures)
+        return _run_one_loop(config, out, timeout, figures, cycles)
     from piezo_control.analysis import analyze, xy
     from piezo_sim.core.loop import Config
 
     cfg = Config.from_yaml(config)
-    steps = int(round(_duration() * cfg.stage.fs)) + 1
+    steps = int(round(_duration(cycles) * cfg.stage.fs)) + 1
     lockstep = not realtime
     env = child_env()
     logs = tempfile.mkdtemp(prefix="piezo_xyz_")
@@ -91,11 +94,12 @@ def run(config: str, out: str, realtime: bool = False, timeout: float = 600.0,
             remaps), env, logs))
     children.append(Child("/planner", node_command(
         PLANNER, [], "", False, {"start_delay": 0.0 if lockstep else START_DELAY_S,
-                                 "min_subscribers": 2}), env, logs))   # controller, recorder
-    codes = {}
+                                 "min_subscribers": 2, "cycles": cycles}), env, logs))
+    codes = {}                                          # (2 subscribers: controller, recorder)
     try:
         _wait_done(children, lockstep, steps, timeout,
-                   recorders=[f"/{a}/{names.RECORDER}" for a in JOINTS])
+                   recorders=[f"/{a}/{names.RECORDER}" for a in JOINTS],
+                   duration=_duration(cycles))
     finally:
         stop_all(children, codes)
     metrics, data = {}, {}
@@ -117,13 +121,49 @@ def _xy_start(dx, dy) -> int:
     return int(max(dx.t_ns[0], dy.t_ns[0])) + int(SETTLE_S * 1e9)
 
 
-def _run_one_loop(config: str, out: str, timeout: float, figures: bool) -> dict:
+def _run_one_loop(config: str, out: str, timeout: float, figures: bool,
+                  cycles: int = 1) -> dict:
     """``--realtime``: one controller process, one loop for x, y, z, one recorder, one bag."""
     from piezo_control.analysis import analyze, xy
     from piezo_control.analysis.joints import until
 
+    run_ = record_one_loop(config, out, timeout, cycles)
+    bag = run_["bag"]
+    datas = analyze.load_joints(bag)
+    if set(datas) != set(JOINTS):
+        raise RuntimeError(f"{bag}: expected the joints {list(JOINTS)} in the loop's "
+                           f"~/samples, found {sorted(map(str, datas))}")
+    late = [n for d in datas.values() for n in d.notes if n.startswith("the bag begins")]
+    if late:
+        raise RuntimeError(f"{bag}: {late[0]}")
+    # the path and its tail, as lockstep runs it (the bag goes on while the nodes stop)
+    end = path_end_ns(datas, cycles)
+    datas = {j: until(d, end) for j, d in datas.items()}
+    res = analyze.analyze_joints(datas, os.path.join(out, "analysis"), xy_pair=("x", "y"),
+                                 figures=figures,
+                                 xy_start_ns=_xy_start(datas["x"], datas["y"]))
+    path = res["xy"]
+    return {"codes": run_["codes"], "metrics": res["joints"],
+            "xy": dict(xy.numbers(path), leg_s=LEG_S), "xy_png": res["paths"]["xy"],
+            "logs": run_["logs"], "loop": dict(run_["loop"], **timing(datas)),
+            "host": run_["host"]}
+
+
+def path_end_ns(datas: dict, cycles: int = 1) -> int:
+    """The end of the path and its tail in a one-loop bag's joints (``load_joints``): the
+    path's duration after the first sample of the trajectory."""
+    return min(int(d.t_ns[0]) for d in datas.values()) + int(round(_duration(cycles) * 1e9))
+
+
+def record_one_loop(config: str, out: str, timeout: float = 600.0, cycles: int = 1,
+                    logs: str | None = None) -> dict:
+    """The stage of ``--realtime`` without its analysis: one controller process with the loop
+    for x, y, z, one recorder (``OUT/bag``) and the planner sending ``cycles`` of the path
+    (the nodes' logs in ``logs``, default a new temporary folder); ``{"bag", "codes", "loop":
+    the controller's last /diagnostics values, "host", "logs"}``."""
     env = child_env()
-    logs = tempfile.mkdtemp(prefix="piezo_xyz_")
+    logs = logs or tempfile.mkdtemp(prefix="piezo_xyz_")
+    os.makedirs(logs, exist_ok=True)
     os.makedirs(out, exist_ok=True)
     files = [os.path.abspath(config)]
     bag = os.path.join(out, "bag")
@@ -138,6 +178,7 @@ def _run_one_loop(config: str, out: str, timeout: float, figures: bool) -> dict:
     def start_planner():
         children.append(Child("/planner", node_command(
             PLANNER, [], "", False, {"start_delay": START_DELAY_S, "min_subscribers": 2,
+                                     "cycles": cycles,
                                      "topics": quoted_list([names.topic("", names.SETPOINT)])}),
             env, logs))                                        # controller, recorder
     codes = {}
@@ -147,27 +188,12 @@ def _run_one_loop(config: str, out: str, timeout: float, figures: bool) -> dict:
         # else discovery under load lets the recorder in after the path has started
         loop = _wait_done(children, False, 0, timeout, recorders=[f"/{names.RECORDER}"],
                           diagnostics=names.CONTROLLER,
-                          gate=(f"{names.CONTROLLER}/{names.SAMPLES}", start_planner))
+                          gate=(f"{names.CONTROLLER}/{names.SAMPLES}", start_planner),
+                          duration=_duration(cycles))
     finally:
         host = host_load(before, host_counters())
         stop_all(children, codes)
-    datas = analyze.load_joints(bag)
-    if set(datas) != set(JOINTS):
-        raise RuntimeError(f"{bag}: expected the joints {list(JOINTS)} in the loop's "
-                           f"~/samples, found {sorted(map(str, datas))}")
-    late = [n for d in datas.values() for n in d.notes if n.startswith("the bag begins")]
-    if late:
-        raise RuntimeError(f"{bag}: {late[0]}")
-    # the path and its tail, as lockstep runs it (the bag goes on while the nodes stop)
-    end = min(int(d.t_ns[0]) for d in datas.values()) + int(round(_duration() * 1e9))
-    datas = {j: until(d, end) for j, d in datas.items()}
-    res = analyze.analyze_joints(datas, os.path.join(out, "analysis"), xy_pair=("x", "y"),
-                                 figures=figures,
-                                 xy_start_ns=_xy_start(datas["x"], datas["y"]))
-    path = res["xy"]
-    return {"codes": codes, "metrics": res["joints"], "xy": dict(xy.numbers(path), leg_s=LEG_S),
-            "xy_png": res["paths"]["xy"], "logs": logs, "loop": dict(loop, **timing(datas)),
-            "host": host}
+    return {"bag": bag, "codes": codes, "loop": loop, "host": host, "logs": logs}
 
 
 def host_counters() -> tuple:
@@ -211,13 +237,14 @@ def timing(datas: dict) -> dict:
 
 
 def _wait_done(children, lockstep: bool, steps: int, timeout: float, recorders=(),
-               diagnostics: str = "", gate=None) -> dict:
+               diagnostics: str = "", gate=None, duration: float | None = None) -> dict:
     """Lockstep: until every plant's latched ``~/done`` and every recorder's (``recorders``:
     their node names) ``~/recorded`` counts hold the ``steps`` positions and commands of its
     axis; real time: the path's duration after the planner has sent it (its ``~/done``), plus
     a margin, and a second for the recorders (their counts cannot be checked against a number
     of samples there). ``gate``: ``(topic, start)``: first wait until the first recorder has
-    written messages of ``topic``, then call ``start()`` (which starts the planner). Returns
+    written messages of ``topic``, then call ``start()`` (which starts the planner).
+    ``duration``: the path's (default one cycle's). Returns
     the last ``/diagnostics`` values of the status named ``diagnostics`` ({} without)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -267,7 +294,7 @@ def _wait_done(children, lockstep: bool, steps: int, timeout: float, recorders=(
         if lockstep:
             spin_until(recorded, "waiting for the recorders")
         else:
-            t_end = time.monotonic() + _duration() + 0.5
+            t_end = time.monotonic() + (duration or _duration()) + 0.5
             spin_until(lambda: time.monotonic() > t_end, "running")
             t_end = time.monotonic() + 1.0      # the recorders' tail
             spin_until(lambda: time.monotonic() > t_end, "running")
@@ -296,15 +323,20 @@ def main(argv=None) -> int:
     ap.add_argument("--namespaces", action="store_true",
                     help="with --realtime: three namespaces x, y, z instead, a plant, "
                          "controller and recorder each")
+    ap.add_argument("--cycles", type=int, default=1,
+                    help="the approach, square and retract this many times (1..2000)")
     ap.add_argument("--timeout", type=float, default=600.0, help="wall seconds at most")
     args = ap.parse_args(argv)
+    if not 1 <= args.cycles <= 2000:
+        print(f"piezo_xyz: --cycles {args.cycles}: 1 to 2000", file=sys.stderr)
+        return 2
     if args.namespaces and not args.realtime:
         print("piezo_xyz: --namespaces is a form of --realtime (lockstep always runs three "
               "namespaces)", file=sys.stderr)
         return 2
     try:
         res = run(args.config, args.out, args.realtime, args.timeout,
-                  namespaces=args.namespaces)
+                  namespaces=args.namespaces, cycles=args.cycles)
     except (RuntimeError, OSError) as exc:
         print(f"piezo_xyz: {exc}", file=sys.stderr)
         return 1
