@@ -144,14 +144,22 @@ def _within(r) -> float:
     return 1.0 - _f(r["timing"]["late_over_period"])
 
 
+HOG_MODES = ("hog", "xyz_hog")     # the modes run beside one busy process
+XYZ_MODES = ("xyz", "xyz_hog")     # one controller, one loop for the joints x, y, z
+
+
 def condition(r: dict) -> str:
     """The host of a run of ``bench.realtime``: quiet, steal, hog, loaded or unknown."""
     from piezo_control.realtime.host import condition as of
-    return of(r.get("host"), hog=r.get("mode") == "hog")
+    return of(r.get("host"), hog=r.get("mode") in HOG_MODES)
 
 
 def _host(key):
     return lambda r: (r.get("host") or {}).get(key)
+
+
+def _xy(key):
+    return lambda r: (r.get("xy") or {}).get(key)     # a run of one joint has no XY path
 
 
 #: a run's figures: name -> (label, of a run, True: more is better, format)
@@ -174,6 +182,10 @@ FIGURES = {
                            "{:.0f}"),
     "work_p50_us": ("loop work (median)", lambda r: r["timing"]["work_p50_us"], False,
                     "{:.1f} us"),
+    "xy_max_um": ("XY path max error", _xy("max_xy_error_um"), False, "{:.3f} um"),
+    "xy_rms_um": ("XY path RMS error", _xy("rms_xy_error_um"), False, "{:.3f} um"),
+    "cpu_loop_thread_us": ("loop CPU per tick", lambda r: r.get("cpu_loop_thread_us"), False,
+                           "{:.1f} us"),
     "steal": ("steal", _host("steal"), False, "{:.1%}"),
     "other_cores": ("other work", _host("other_cores"), False, "{:.2f} CPUs"),
 }
@@ -183,7 +195,7 @@ QUIET = ("quiet",)
 STRESSED = ("steal", "hog")
 #: the host conditions a goal group is judged on, and what the text calls them
 GROUPS = {"quiet host": QUIET, "steal >= 2 % or one CPU hog": STRESSED,
-          "5-minute run": ("quiet", "steal")}
+          "5-minute run": ("quiet", "steal"), "in process": ()}
 
 # (goal, group, modes, figure, limit): at least ``limit`` where more is better, else at most
 LOOP_GOALS = (
@@ -212,7 +224,27 @@ LOOP_GOALS = (
      "quiet host", ("tuned",), "rms_motion_um", 0.05),
     ("quiet host, stretch, config/tuned_law.yaml: p99.9 error in motion <= 0.2 um",
      "quiet host", ("tuned",), "p999_motion_um", 0.2),
+    # the whole stage: one controller, one loop for x, y, z (each axis: the worst of the three)
+    ("quiet host, 3 joints in one loop: XY path max error <= 1 um", "quiet host", ("xyz",),
+     "xy_max_um", 1.0),
+    ("quiet host, 3 joints in one loop: XY path RMS error <= 0.3 um", "quiet host", ("xyz",),
+     "xy_rms_um", 0.3),
+    ("quiet host, 3 joints in one loop: each axis's max error in motion <= 1 um", "quiet host",
+     ("xyz",), "max_motion_um", 1.0),
+    ("quiet host, 3 joints in one loop: each axis's max error at rest <= 0.06 um",
+     "quiet host", ("xyz",), "max_rest_um", 0.06),
+    ("quiet host, 3 joints in one loop: ticks within one period >= 99.8 %", "quiet host",
+     ("xyz",), "within", 0.998),
+    ("steal >= 2 % or one CPU hog, 3 joints in one loop: each axis's max error in motion "
+     "<= 1.5 um", "steal >= 2 % or one CPU hog", XYZ_MODES, "max_motion_um", 1.5),
+    ("steal >= 2 % or one CPU hog, 3 joints in one loop: each axis's max error at rest "
+     "<= 0.1 um", "steal >= 2 % or one CPU hog", XYZ_MODES, "max_rest_um", 0.1),
 )
+CPU_RATIO = 2.0     # the loop's CPU per tick with 3 joints at most this many times one joint's
+CPU_GOAL = ("quiet host, 3 joints in one loop: loop CPU per tick <= 2 x one joint's (the "
+            "quiet run of the same round)")
+TRAVEL_GOAL = ("in process: out-of-travel setpoints (100 um, 30 m, -50 um) refused, 0 um "
+               "moved")
 LONG_S = 300.0
 LONG_GOALS = (
     ("5-minute run: max error in motion <= 2 um", "max_motion_um", 2.0),
@@ -270,6 +302,7 @@ def realtime_loop(doc: dict) -> list:
         judged = [r for r in mine if condition(r) in GROUPS[group]]
         out.append(_judge(goal, group, judged, figure, limit,
                           [r for r in mine if r not in judged]))
+    out.append(cpu_goal(doc))
     long = doc.get("long")
     for goal, figure, limit in LONG_GOALS:
         ok = [long] if long and long.get("ok") and _f(long["duration_s"]) >= LONG_S else []
@@ -303,7 +336,67 @@ def realtime_loop(doc: dict) -> list:
                     "detail": "not measured" + (
                         f": {mem.get('reason') or mem.get('rss', {}).get('reason')}" if mem
                         else " (python -m bench.realtime --memory)")})
+    return out + travel(doc)
+
+
+def cpu_pairs(doc: dict) -> list:
+    """Each ``xyz`` run beside the one-joint ``quiet`` run of the same round of the same bench
+    command (``batch``, ``round``: the same minutes): ``{"round", "three_us", "one_us",
+    "ratio", "hosts": (the xyz run's, the quiet run's)}``, the loop thread's CPU per tick
+    (``cpu_loop_thread_us``) of each."""
+    runs = [r for r in doc.get("runs", []) if r.get("ok") and r.get("round") is not None]
+    one = {(r.get("batch"), r["round"]): r for r in runs if r["mode"] == "quiet"}
+    out = []
+    for r in runs:
+        q = one.get((r.get("batch"), r["round"])) if r["mode"] == "xyz" else None
+        if q is None:
+            continue
+        a, b = _f(r.get("cpu_loop_thread_us")), _f(q.get("cpu_loop_thread_us"))
+        out.append({"round": r["round"], "three_us": a, "one_us": b,
+                    "ratio": a / b if b > 0 else math.nan,
+                    "hosts": (condition(r), condition(q))})
     return out
+
+
+def cpu_goal(doc: dict) -> dict:
+    """:data:`CPU_GOAL` over the pairs of :func:`cpu_pairs` whose two runs had a quiet host,
+    by the largest ratio (the median beside); the others' ratios said, not judged."""
+    pairs = cpu_pairs(doc)
+    judged = [p for p in pairs if p["hosts"] == ("quiet", "quiet")]
+    others = [p for p in pairs if p not in judged]
+    skipped = ("; not judged: " + ", ".join(f"{p['ratio']:.2f} (hosts {p['hosts'][0]} / "
+                                            f"{p['hosts'][1]})" for p in others)
+               if others else "")
+    if not judged:
+        return {"goal": CPU_GOAL, "group": "quiet host", "met": None, "runs": 0,
+                "detail": "not measured" + ("" if pairs else " (an xyz run is set against the "
+                                            "quiet run of its round: run both)") + skipped}
+    ratios = [p["ratio"] for p in judged]
+    worst = max(ratios) if all(math.isfinite(v) for v in ratios) else math.nan
+    each = ", ".join(f"{p['three_us']:.0f} / {p['one_us']:.0f} us" for p in judged)
+    return {"goal": CPU_GOAL, "group": "quiet host", "runs": len(judged),
+            "met": bool(all(_meets(v, CPU_RATIO, False) for v in ratios)),
+            "detail": f"median {np.median(ratios):.2f}, worst {worst:.2f} ({len(judged)} "
+                      f"pair(s), 3 joints / 1 joint: {each})" + skipped}
+
+
+def travel(doc: dict) -> list:
+    """:data:`TRAVEL_GOAL` from the JSON's ``travel`` (``bench.realtime.travel_check``)."""
+    t = doc.get("travel")
+    if not t:
+        return [{"goal": TRAVEL_GOAL, "group": "in process", "met": None, "runs": 0,
+                 "detail": "not measured (python -m bench.realtime runs it)"}]
+    moved = max(t["moved_um"].values())
+    hold = max(t["hold_range_um"].values())
+    said = "; ".join(f"{g['setpoint']}: " + (r["detail"] if r else "taken")
+                     for g, r in zip(t["goals"], t["refused"] + [None] * len(t["goals"])))
+    return [{"goal": TRAVEL_GOAL, "group": "in process", "met": bool(t["met"]), "runs": 1,
+             "detail": f"{len(t['refused'])} of {len(t['goals'])} refused ({said}); the stage "
+                       f"moved {moved:g} um for them (the largest difference of any joint's "
+                       "true position from the same run without them"
+                       + (", bit for bit the same" if t["met"] else "") + f"; the hold itself "
+                       f"spans {hold:.4f} um); the loop of x, y, z under the ideal clock, "
+                       "test/test_joints.py tests the limits at their boundary +- 1 nm"}]
 
 
 def holds(judged: list) -> dict:
@@ -328,7 +421,8 @@ def summary(doc: dict) -> list:
     for r in doc.get("runs", []):
         if r.get("ok") and r["mode"] != "over_topics":
             groups.setdefault((r["mode"], condition(r)), []).append(r)
-    order = {m: i for i, m in enumerate(("quiet", "no_recorder", "hog", "no_fifo", "tuned"))}
+    order = {m: i for i, m in enumerate(("quiet", "no_recorder", "hog", "no_fifo", "tuned",
+                                         "xyz", "xyz_hog"))}
     return [{"mode": m, "condition": c, "runs": len(rs),
              "figures": {f: median_worst(rs, f) for f in FIGURES}}
             for (m, c), rs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 9),

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import math
 
+from bench.goals import XYZ_MODES
+
+
 def _f(v, fmt="{:.3f}") -> str:
     try:
         return "-" if v is None or not math.isfinite(float(v)) else fmt.format(float(v))
@@ -91,6 +94,45 @@ def _summary_rows(doc: dict) -> list:
     return out
 
 
+def _xyz_rows(doc: dict) -> list:
+    """The runs of the stage of three joints (``xyz``, ``xyz_hog``), each joint's figures and
+    the loop's CPU per tick against the quiet run of the same round."""
+    from bench.goals import cpu_pairs
+    runs = [r for r in doc.get("runs", []) if r["mode"] in XYZ_MODES]
+    if not runs:
+        return []
+    pairs = {p["round"]: p for p in cpu_pairs(doc)}
+    out = ["", "The whole stage, one controller and one loop for x, y and z (`xyz`: "
+           "`python -m piezo_sim.examples.xyz --realtime`'s stage, the planner's XY square, "
+           "its approach, square and retract repeated for the run; `xyz_hog` beside the hog), "
+           "analysed per joint from the bag and as the XY path (from the end of the first "
+           "dwell); the loop thread's CPU per tick against the one-joint `quiet` run of the "
+           "same round:", "",
+           "| run | s | load | steal | other work (CPUs) | host | XY path max / RMS (um) | "
+           "motion max x / y / z (um) | rest max x / y / z (um) | ticks within one period | "
+           "grid sampled | deadlines skipped | loop CPU us/tick: 3 joints / 1 joint (ratio) | "
+           "safe-state entries |", "|" + "---|" * 14]
+    for r in runs:
+        if not r.get("ok"):
+            out.append(f"| {r['mode']} | {r['duration_s']:g} | {_load(r)} | {_host(r)} | "
+                       f"failed: {r['reason'][:200]} |" + " |" * 7)
+            continue
+        tm, je, xy = r["timing"], r["joint_errors"], r["xy"]
+        p = pairs.get(r.get("round")) if r["mode"] == "xyz" else None
+        cpu = _f(r["cpu_loop_thread_us"], "{:.0f}") + (
+            f" / {_f(p['one_us'], '{:.0f}')} ({_f(p['ratio'], '{:.2f}')})" if p else " / -")
+        out.append(
+            f"| {r['mode']} | {r['errors']['samples'] / 2500.0:.0f} | {_load(r)} | {_host(r)} | "
+            f"{_f(xy['max_xy_error_um'])} / {_f(xy['rms_xy_error_um'])} | "
+            + " / ".join(_f(je[j]["max_motion_um"]) for j in r["joints"]) + " | "
+            + " / ".join(_f(je[j]["max_rest_um"], "{:.4f}") for j in r["joints"]) + " | "
+            f"{_f(100 * (1 - tm['late_over_period']), '{:.2f}')} % | "
+            f"{_f(100 * tm['grid_sampled'], '{:.2f}')} % | "
+            f"{_f(r['skipped_deadlines'], '{:.0f}')} | {cpu} | "
+            f"{_f(r['safe_state_entries'], '{:.0f}')} |")
+    return out
+
+
 def starvation_goals(doc: dict) -> str:
     """The in-process goal of a starved host, per set of gains, from ``bench.starvation``'s
     JSON (section 12 has the table)."""
@@ -130,7 +172,7 @@ def markdown(doc: dict) -> str:
             "|" + "---|" * 15]
     long = doc.get("long")
     for r in doc.get("runs", []) + ([long] if long else []):
-        if r["mode"] == "over_topics":
+        if r["mode"] == "over_topics" or r["mode"] in XYZ_MODES:
             continue
         if not r.get("ok"):
             out.append(f"| {r['mode']} | {r['duration_s']:g} | {_load(r)} | {_host(r)} | "
@@ -147,7 +189,8 @@ def markdown(doc: dict) -> str:
             f"{_f(e['max_motion_um'])} / {_f(e['p999_motion_um'])} / {_f(e['rms_motion_um'])} | "
             f"{_f(e['max_rest_um'], '{:.4f}')} / {_f(e['p999_rest_um'], '{:.4f}')} | "
             f"{_f(r['safe_state_entries'], '{:.0f}')} |")
-    bags = [r for r in doc.get("runs", []) if r.get("ok") and r.get("source") == "bag"]
+    bags = [r for r in doc.get("runs", []) if r.get("ok") and r.get("source") == "bag"
+            and "bag" in r]         # (an xyz run's bag starts with the loop: record_one_loop)
     if bags:
         out += ["", "s: the samples analysed, in seconds at fs. The bags (recorded runs in order) "
                 "start " + ", ".join(_f(r["bag"]["starts_after_runner_s"], "{:.1f}")
@@ -155,6 +198,7 @@ def markdown(doc: dict) -> str:
                 + " s after the runner's first sample and lack "
                 + ", ".join(str(r["bag"]["runner_samples_missing"]) for r in bags)
                 + " of the runner's samples after their own first."]
+    out += _xyz_rows(doc)
     three = [r for r in doc.get("runs", []) if r["mode"] == "over_topics"]
     if three:
         out += ["", "The three-process real time beside them (`bench.realtime_topics`: plant, "

@@ -45,7 +45,8 @@ MODES = ("plain", "hog", "composed")
 NODE_KEYS = (("piezo_sim.nodes.composed", "composed"), ("piezo_sim.nodes.plant", "plant"),
              ("piezo_control.nodes.controller", "controller"),
              ("piezo_control.nodes.trajectory", "trajectory"),
-             ("piezo_control.nodes.recorder", "recorder"))
+             ("piezo_control.nodes.recorder", "recorder"),
+             ("piezo_control.examples.planner", "planner"))       # bench.realtime's xyz
 STARTUP_S = 4.0        # CPU of the first seconds (imports, discovery) is not per-sample cost
 DELAYS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)
 

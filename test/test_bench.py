@@ -377,16 +377,27 @@ def test_every_mode_runs_as_often_interleaved_each_three_process_run_in_a_folder
         calls.append(("over_topics", index))
         return {"mode": "over_topics", "duration_s": duration, "ok": False, "reason": "not run",
                 "load_before": [0.0] * 3, "load_after": [0.0] * 3}
+    def fake_xyz(mode, duration, tmp, index=0):
+        calls.append((mode, index))
+        return {"mode": mode, "duration_s": duration, "ok": False, "reason": "not run",
+                "load_before": [0.0] * 3, "load_after": [0.0] * 3}
     monkeypatch.setattr(realtime, "loop_run", fake_loop)
     monkeypatch.setattr(realtime, "topics_run", fake_topics)
+    monkeypatch.setattr(realtime, "xyz_run", fake_xyz)
     assert realtime.main(["--runs", "3", "--only", "quiet", "--only", "over_topics",
-                          "--only", "hog", "--out", str(tmp_path)]) == 0
-    assert calls == [("quiet", 0), ("over_topics", 0), ("hog", 0), ("quiet", 1),
-                     ("over_topics", 1), ("hog", 1), ("quiet", 2), ("over_topics", 2),
-                     ("hog", 2)]
+                          "--only", "hog", "--only", "xyz_hog", "--only", "xyz",
+                          "--out", str(tmp_path)]) == 0
+    order = ("quiet", "over_topics", "hog", "xyz_hog", "xyz")
+    assert calls == [(m, i) for i in range(3) for m in order]
     doc = json.loads((tmp_path / "realtime_loop.json").read_text(encoding="utf-8"))
     assert [r["mode"] for r in doc["runs"]] == [c[0] for c in calls]
+    # the round of each run, and one batch for the command: the xyz run's quiet run is known
+    assert [r["round"] for r in doc["runs"]] == [c[1] for c in calls]
+    assert len({r["batch"] for r in doc["runs"]}) == 1
+    assert doc["travel"]["met"] is True                  # in process, with every command
     assert realtime.RUNS == 5
+    # all modes: the stage of three joints right after the one joint it is set against
+    assert realtime.MODES[:2] == ("quiet", "xyz") and "xyz_hog" in realtime.MODES
 
 
 def test_the_hog_is_busy_and_ends_by_itself():
@@ -436,3 +447,165 @@ def test_the_identification_bench_reads_steal_the_written_file_and_the_old_grid(
     assert plan == [s2(k * T) for k in range(20000)] and min(plan) >= 0
     assert 0.004 < np.mean(np.array(plan) > 0.5e6) < 0.05      # late ticks and bursts
     assert 40e3 < np.median(plan) < 80e3                       # the jitter's median, 60 us
+
+
+# --- bench.realtime's xyz mode: the whole stage in one loop ------------------------------------
+
+def _joint(t_ns, e, v, x_d=0.0):
+    """A joint's samples as ``load_joints`` gives them: the error ``e`` hand-placed."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    x_d = np.full(len(t_ns), x_d)
+    return SimpleNamespace(t_ns=t_ns, t=(t_ns - t_ns[0]) * 1e-9, x=x_d + np.asarray(e),
+                           x_d=x_d, x_d_dot=np.asarray(v), x_d_ddot=np.zeros(len(t_ns)),
+                           x_source="ground_truth")
+
+
+def test_the_xyz_figures_are_computed_as_defined():
+    import numpy as np
+
+    from bench import realtime
+    from piezo_control.realtime.handover import ENABLED, SAFE_STATE, sample_fields
+    from piezo_sim.core.loop import Config
+    cfg = Config.from_yaml(os.path.join(REPO, "config", "paper.yaml"))
+    # a dwell of 10 samples, a move of 1000, a dwell of 10 (as the loop figures' test)
+    n_move, T = 1000, 400_000
+    n = 10 + n_move + 10
+    t_ns = 10**18 + T * np.arange(n)
+    v = [0.0] * 10 + [1e-3] * n_move + [0.0] * 10
+    ex, ey, ez = np.zeros(n), np.zeros(n), np.zeros(n)
+    ex[10:10 + n_move] = 1e-9 * np.arange(n_move)       # x: 0 .. 999 nm in motion
+    ex[-1] = 5e-9                                       # at rest (the dwell's second half)
+    ey[10:10 + n_move] = 2e-9                           # y: 2 nm in motion, 7 nm at rest
+    ey[-1] = 7e-9
+    ez[500] = -1.5e-6                                   # z: one excursion in motion
+    datas = {"x": _joint(t_ns, ex, v, 5e-6), "y": _joint(t_ns, ey, v, 5e-6),
+             "z": _joint(t_ns, ez, v, 15e-6)}
+    cols = sample_fields(realtime.JOINTS)
+    col = {c: i for i, c in enumerate(cols)}
+    # the ticks: 5 before the first sample and 5 after the end, both late, are not the run's
+    stamps = np.concatenate([t_ns[0] - T * np.arange(5, 0, -1), t_ns, t_ns[-1] + T * np.arange(
+        1, 6)])
+    rows = np.zeros((len(stamps), len(cols)))
+    rows[:, col["sec"]], rows[:, col["nanosec"]] = stamps // 10**9, stamps % 10**9
+    rows[:, col["late_us"]] = 20.0
+    rows[:5, col["late_us"]] = rows[-5:, col["late_us"]] = 5000.0
+    rows[[100, 300, 700], col["late_us"]] = 401.0         # 3 ticks more than a period late
+    rows[:, col["work_us"]] = 50.0
+    for j in realtime.JOINTS:
+        rows[:, col[f"{j}.flags"]] = ENABLED
+    rows[100:110, col["x.flags"]] = rows[200, col["x.flags"]] = SAFE_STATE | ENABLED
+    rows[400, col["y.flags"]] = SAFE_STATE | ENABLED
+    fig = realtime.xyz_figures(datas, rows, cols, cfg, xy_start_ns=int(t_ns[10]),
+                               end_ns=int(t_ns[-1]))
+    je = fig["joint_errors"]
+    assert je["x"]["max_motion_um"] == pytest.approx(0.999)
+    assert je["y"]["max_motion_um"] == pytest.approx(0.002)
+    assert je["z"]["max_motion_um"] == pytest.approx(1.5)
+    assert [je[j]["max_rest_um"] for j in "xyz"] == pytest.approx([0.005, 0.007, 0.0])
+    # each axis: the worst joint's figure
+    assert fig["errors"]["max_motion_um"] == pytest.approx(1.5) and fig["worst_joint"] == "z"
+    assert fig["errors"]["max_rest_um"] == pytest.approx(0.007)
+    assert fig["errors"]["rms_motion_um"] == pytest.approx(je["x"]["rms_motion_um"])
+    # the XY path from the move's start: hypot(i nm, 2 nm) for i = 0..999, then the dwell,
+    # 0 but its last, hypot(5, 7) nm; z is no part of it
+    assert fig["xy"]["samples"] == n_move + 10
+    assert fig["xy"]["max_xy_error_um"] == pytest.approx(math.hypot(999, 2) * 1e-3)
+    sum_sq = 999 * 1000 * 1999 / 6 + 4 * n_move + 5 ** 2 + 7 ** 2       # nm^2
+    assert fig["xy"]["rms_xy_error_um"] == pytest.approx(math.sqrt(sum_sq / (n_move + 10)) * 1e-3)
+    # the ticks of the run only: 3 of its 1020 late, every grid point sampled
+    tm = fig["timing"]
+    assert tm["ticks"] == n and tm["late_over_period"] == pytest.approx(3 / n)
+    assert tm["grid_sampled"] == 1.0 and tm["late_max_us"] == 401.0
+    assert fig["safe_entries_in_rows"] == 2 and fig["span_ns"] == [t_ns[0], t_ns[-1]]
+    # the goals read the same figures
+    from bench import goals
+    r = dict(fig, mode="xyz")
+    assert goals.FIGURES["xy_max_um"][1](r) == fig["xy"]["max_xy_error_um"]
+    assert goals.FIGURES["within"][1](r) == pytest.approx(1 - 3 / n)
+
+
+def _xyz(mode="xyz", steal=0.0, other=0.1, xy_max=0.8, motion=0.9, rest=0.05, cpu=100.0,
+         rnd=0, batch="b1", ok=True):
+    """A run of bench.realtime's xyz mode as its JSON holds it."""
+    r = _run(mode, steal, other, motion, ok=ok)
+    r["errors"]["max_rest_um"] = rest
+    r.update(xy={"max_xy_error_um": xy_max, "rms_xy_error_um": 0.15}, cpu_loop_thread_us=cpu,
+             round=rnd, batch=batch)
+    return r
+
+
+def test_the_xyz_goals_are_judged_per_host_and_the_cpu_against_the_quiet_run_of_its_round():
+    from bench import goals
+
+    def quiet(cpu, rnd, batch="b1", other=0.1):
+        return dict(_run(other=other), cpu_loop_thread_us=cpu, round=rnd, batch=batch)
+    doc = {"runs": [quiet(60.0, 0), _xyz(xy_max=0.7, cpu=105.0, rnd=0),
+                    quiet(50.0, 1), _xyz(xy_max=0.9, cpu=110.0, rnd=1),      # ratio 2.2
+                    quiet(55.0, 2, other=2.0), _xyz(xy_max=3.0, cpu=99.0, rnd=2, other=2.0),
+                    _xyz("xyz_hog", other=1.1, motion=1.4, rest=0.08),       # the hog's host
+                    _xyz("xyz_hog", other=1.1, motion=1.2, rest=0.12),
+                    _xyz(cpu=90.0, rnd=0, batch="b0")]}      # another command: no pair
+    assert [goals.condition(r) for r in doc["runs"][6:8]] == ["hog", "hog"]
+    judged = {g["goal"]: g for g in goals.realtime_loop(doc)}
+    xy = judged["quiet host, 3 joints in one loop: XY path max error <= 1 um"]
+    assert xy["met"] is True and xy["runs"] == 3                 # 0.7, 0.9 and b0's 0.8
+    assert xy["detail"].startswith("median 0.800 um, worst 0.900 um (3 run(s)); not judged: "
+                                   "1 run(s) with host loaded")
+    rest = judged["steal >= 2 % or one CPU hog, 3 joints in one loop: each axis's max error "
+                  "at rest <= 0.1 um"]
+    assert rest["met"] is False and rest["runs"] == 2 and "worst 0.1200 um" in rest["detail"]
+    motion = judged["steal >= 2 % or one CPU hog, 3 joints in one loop: each axis's max error "
+                    "in motion <= 1.5 um"]
+    assert motion["met"] is True
+    # one joint's goals do not take the xyz runs
+    assert judged["quiet host: max error in motion <= 1 um"]["runs"] == 2
+    # CPU: 105 / 60 = 1.75 and 110 / 50 = 2.2 judged; the loaded round said, not judged
+    assert [p["ratio"] for p in goals.cpu_pairs(doc)] == pytest.approx([1.75, 2.2, 99 / 55])
+    cpu = judged[goals.CPU_GOAL]
+    assert cpu["met"] is False and cpu["runs"] == 2
+    assert cpu["detail"] == ("median 1.98, worst 2.20 (2 pair(s), 3 joints / 1 joint: 105 / 60 "
+                             "us, 110 / 50 us); not judged: 1.80 (hosts loaded / loaded)")
+    doc["runs"][3]["cpu_loop_thread_us"] = 95.0                  # 1.9: met
+    assert {g["goal"]: g for g in goals.realtime_loop(doc)}[goals.CPU_GOAL]["met"] is True
+    alone = goals.cpu_goal({"runs": [_xyz()]})
+    assert alone["met"] is None and "run both" in alone["detail"]
+
+
+def test_out_of_travel_setpoints_are_refused_in_process_and_the_stage_stays_bit_for_bit():
+    from bench import goals, realtime
+    t = realtime.travel_check()
+    assert t["met"] and len(t["refused"]) == 3 and t["refused_without"] == 0
+    assert [r["reason"] for r in t["refused"]] == ["beyond the travel limits"] * 3
+    assert "x = 30 m above position_max = 4.5e-05 m" in t["refused"][1]["detail"]
+    assert "joint 'z'" in t["refused"][2]["detail"]         # x and y in travel: refused whole
+    assert t["moved_um"] == {"x": 0.0, "y": 0.0, "z": 0.0} and t["voltage_difference_v"] == 0.0
+    assert 0.0 < max(t["hold_range_um"].values()) < 0.1     # the hold's own noise, not zero
+    g = goals.travel({"travel": t})[0]
+    assert g["met"] is True and "3 of 3 refused" in g["detail"]
+    assert goals.travel({"travel": dict(t, met=False, refused=t["refused"][:2])})[0]["met"] \
+        is False
+    assert goals.travel({})[0]["met"] is None
+
+
+def test_the_xyz_runs_render_with_each_joint_and_the_cpu_ratio():
+    from bench import realtime_md
+    x = _xyz(cpu=105.0)
+    x.update(duration_s=8.0, load_before=[1.0] * 3, load_after=[1.2] * 3, skipped_deadlines=0,
+             joints=["x", "y", "z"], joint_errors={j: {"max_motion_um": m, "max_rest_um": 0.01}
+                                                   for j, m in zip("xyz", (0.3, 0.9, 0.2))})
+    x["errors"]["samples"] = 20000
+    x["timing"].update(grid_sampled=0.999)
+    q = dict(_run(), cpu_loop_thread_us=60.0, round=0, batch="b1", duration_s=8.0,
+             load_before=[1.0] * 3, load_after=[1.2] * 3, skipped_deadlines=0,
+             cpu_process_us=90.0, safe_state_entries=0)
+    q["errors"]["samples"] = 20000
+    q["timing"].update(late_p50_us=20.0, late_p99_us=100.0, grid_sampled=0.999)
+    md = realtime_md.markdown({"runs": [q, x], "travel": None})
+    assert len([ln for ln in md.splitlines() if ln.startswith("| quiet | 8 |")]) == 1
+    row = [ln for ln in md.splitlines() if ln.startswith("| xyz | 8 |")]
+    assert len(row) == 1
+    assert ("| 0.800 / 0.150 | 0.300 / 0.900 / 0.200 | 0.0100 / 0.0100 / 0.0100 | 99.90 % | "
+            "99.90 % | 0 | 105 / 60 (1.75) | 0 |") in row[0]
