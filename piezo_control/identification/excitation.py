@@ -14,7 +14,14 @@ sine of half of it), spread evenly over every frequency. :func:`check` refuses a
 sequence whose voltage leaves
 ``[v_min, v_max]`` or whose displacement, predicted from the conservative static gain bound
 ``x in [gain_min v - offset_max, gain_max v + offset_max]``, leaves ``[x_min, x_max]``: the
-prediction is the only knowledge of the stage there is before it has been identified.
+prediction is the only knowledge of the stage there is before it has been identified. The
+identify node's ``[x_min, x_max]`` are the controller's travel limits (``position_min``,
+``position_max``, per joint); there the range is widened to hold the rest's own prediction
+(``rest``: the stage starts and ends at ``v_rest``, and is held there while another joint is
+excited): with ``gain_min = 0`` the bound says the stage may not move at all, so the rest is
+predicted ``offset_max`` either side of zero, and a lower limit at the sensor's zero would
+refuse every excitation, although only a command below the rest can move the stage further
+down than it already is.
 """
 
 from __future__ import annotations
@@ -82,9 +89,11 @@ def predicted_range(v, limits: Limits) -> tuple:
     return min(xs) - limits.offset_max, max(xs) + limits.offset_max
 
 
-def check(v, limits: Limits) -> None:
+def check(v, limits: Limits, rest: float | None = None, what: str = "") -> None:
     """Raise :class:`ExcitationError` unless every command and the predicted displacement are
-    inside the limits (called before a single sample is sent)."""
+    inside the limits (called before a single sample is sent). ``rest``: the voltage the stage
+    rests at, whose own predicted range widens ``[x_min, x_max]`` (see the module docstring);
+    ``what`` names the limits in the message (``"the travel limits of joint 'y'"``)."""
     v = np.asarray(v, dtype=float)
     if v.size == 0 or not np.all(np.isfinite(v)):
         raise ExcitationError("excitation: empty or not finite")
@@ -92,20 +101,28 @@ def check(v, limits: Limits) -> None:
         raise ExcitationError(f"excitation refused: voltage {v.min():.3g}..{v.max():.3g} V leaves "
                               f"the limits {limits.v_min:g}..{limits.v_max:g} V")
     x_lo, x_hi = predicted_range(v, limits)
-    if x_lo < limits.x_min or x_hi > limits.x_max:
+    lo, hi, at_rest = limits.x_min, limits.x_max, ""
+    if rest is not None:
+        r_lo, r_hi = predicted_range([rest], limits)
+        lo, hi = min(lo, r_lo), max(hi, r_hi)
+        at_rest = f" (or as far as the rest at {rest:g} V: {r_lo * 1e6:.3g}..{r_hi * 1e6:.3g} um)"
+    if x_lo < lo or x_hi > hi:
         raise ExcitationError(
             f"excitation refused: predicted displacement {x_lo * 1e6:.3g}..{x_hi * 1e6:.3g} um "
             f"(gain {limits.gain_min:g}..{limits.gain_max:g} m/V, offset "
-            f"{limits.offset_max * 1e6:g} um) leaves {limits.x_min * 1e6:g}..{limits.x_max * 1e6:g}"
-            " um; lower v_hi / raise v_lo, or give tighter gain bounds")
+            f"{limits.offset_max * 1e6:g} um) leaves {what + ' ' if what else ''}"
+            f"{limits.x_min * 1e6:.4g}..{limits.x_max * 1e6:.4g} um{at_rest}; lower v_hi / raise "
+            "v_lo, or give tighter gain bounds")
 
 
 def _ramp(a, b, n):
     return np.linspace(a, b, max(2, n), endpoint=False)
 
 
-def design(d: Design, fs: float, limits: Limits) -> np.ndarray:
-    """The command sequence (one value per sample at ``fs``), checked by :func:`check`."""
+def design(d: Design, fs: float, limits: Limits, rest: bool = False,
+           what: str = "") -> np.ndarray:
+    """The command sequence (one value per sample at ``fs``), checked by :func:`check`
+    (``rest``: with ``d.v_rest``'s own range allowed; ``what``: as there)."""
     if not fs > 0 or not math.isfinite(fs):
         raise ExcitationError(f"fs={fs!r}: must be > 0")
     if not d.v_lo < d.v_hi:
@@ -138,7 +155,7 @@ def design(d: Design, fs: float, limits: Limits) -> np.ndarray:
         parts += [np.full(n(0.01), mid), np.where(np.repeat(bits, hold)[:nb] > 0, hi, lo)]
     parts += [np.full(n(0.02), mid), _ramp(mid, d.v_rest, n(0.1)), np.full(n(0.02), d.v_rest)]
     v = np.concatenate(parts)
-    check(v, limits)
+    check(v, limits, d.v_rest if rest else None, what)
     return v
 
 

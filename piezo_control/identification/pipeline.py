@@ -10,7 +10,10 @@ written. A position that is NaN is a grid instant whose sample was not read
 (:func:`~piezo_control.identification.data.on_grid`): the model is driven through it by the
 voltage held there and fitted without it; so are the readings the sensor clipped
 (:func:`clipped`); each command is modelled from the instant it took effect (``commands``).
-:func:`cli` is the offline entry (``identify --bag BAG``,
+:func:`identify_joints` does the same for each joint of a stage identified joint after joint
+(every joint's fit, tuning and checks those of one joint) and writes one file of them all
+(:func:`~piezo_control.identification.write.joints_yaml_text`); one joint's failure writes
+nothing. :func:`cli` is the offline entry (``identify --bag BAG``,
 ``python -m piezo_control.identification``). No rclpy.
 """
 
@@ -24,7 +27,7 @@ import numpy as np
 
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
-from piezo_control.identification.write import yaml_text
+from piezo_control.identification.write import joints_yaml_text, yaml_text
 
 PROG = "identify"
 CLIP_RUN = 5            # the same extreme reading this many samples in a row: the sensor clips
@@ -36,7 +39,20 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
     """Fit (:func:`fit_response`), tune and write; returns ``{"fit", "tuning", "params_file",
     "figures"}``."""
     say = log or (lambda s: None)
-    r = fit_response(t, v, x, tau=tau, commands=commands, log=say)
+    r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say)
+    text = yaml_text(r, res["gains"], source)       # refuses failed checks before any write
+    paths = []
+    if figures:
+        from piezo_control.identification.plots import draw
+        paths = draw(r, t, v, np.asarray(x, dtype=float), figures)
+    with open(params_file, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    say(f"wrote {params_file}" + (f", {', '.join(paths)}" if paths else ""))
+    return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
+
+
+def _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say, **kw):
+    r = fit_response(t, v, x, tau=tau, commands=commands, log=say, **kw)
     for n in r.notes:
         say(n)
     box, rel = uncertainty(r)
@@ -47,15 +63,47 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
         raise IdentificationError(f"no gains: {exc}") from None
     if not res.get("ok"):
         raise IdentificationError(f"no gains: {res.get('reason')}; no parameters written")
-    text = yaml_text(r, res["gains"], source)       # refuses failed checks before any write
+    return r, res
+
+
+def identify_joints(responses: dict, *, tau: float, params_file: str, stage_driver: str,
+                    figures: str = "", source: str = "the stage",
+                    n_random: int = BUDGET["n_random"], n_starts: int = BUDGET["n_starts"],
+                    log=None, profile: bool = True) -> dict:
+    """Every joint of ``responses`` (``{joint: (t, v, x, commands)}``, in the controller's
+    ``joints`` order) fitted and tuned as :func:`identify` does one, then one file of them
+    all; ``figures``: ``<figures>_<joint>_*.png``; ``profile=False``: Jacobian intervals only
+    (quicker, for checks of the estimates). Returns ``{"joints": {joint: {"fit", "tuning",
+    "figures"}}, "params_file"}``; an :class:`IdentificationError` naming the joint writes
+    nothing."""
+    say = log or (lambda s: None)
+    out = {}
+    for joint, (t, v, x, commands) in responses.items():
+        said = lambda s, j=joint: say(f"joint {j!r}: {s}")   # noqa: E731
+        try:
+            r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, said,
+                                   profile=profile)
+        except IdentificationError as exc:
+            raise IdentificationError(f"joint {joint!r}: {exc}") from None
+        out[joint] = {"fit": r, "tuning": res, "figures": [], "response": (t, v, x)}
+        m = r.model
+        said(f"k = {m.k:.6g} V/m, b = {m.b:.6g} V s/m, m = {m.m:.4g} V s^2/m")
+    text = joints_yaml_text([(j, o["fit"], o["tuning"]["gains"]) for j, o in out.items()],
+                            source, stage_driver)   # refuses failed checks before any write
     paths = []
     if figures:
         from piezo_control.identification.plots import draw
-        paths = draw(r, t, v, np.asarray(x, dtype=float), figures)
+        for joint, o in out.items():
+            t, v, x = o.pop("response")
+            o["figures"] = draw(o["fit"], t, v, np.asarray(x, dtype=float),
+                                f"{figures}_{joint}")
+            paths += o["figures"]
+    for o in out.values():
+        o.pop("response", None)
     with open(params_file, "w", encoding="utf-8") as fh:
         fh.write(text)
-    say(f"wrote {params_file}" + (f", {', '.join(paths)}" if paths else ""))
-    return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
+    say(f"wrote {params_file} ({', '.join(out)})" + (f", {', '.join(paths)}" if paths else ""))
+    return {"joints": out, "params_file": params_file}
 
 
 def fit_response(t, v, x, *, tau: float, commands=None, log=None, **kw):
@@ -145,4 +193,5 @@ def cli(argv=None) -> int:
     return 0
 
 
-__all__ = ["CLIP_RUN", "cli", "clipped", "fit_response", "identify", "parser"]
+__all__ = ["CLIP_RUN", "cli", "clipped", "fit_response", "identify", "identify_joints",
+           "parser"]

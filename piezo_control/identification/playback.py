@@ -20,8 +20,16 @@ sample writes nothing new and the stage holds its command; no new sample for
 excitation for good (:attr:`failed` says why) and ramps to ``safe_voltage`` at
 ``safe_ramp_rate``, as the loop's own stop does (:meth:`begin_stop`). There is no law and no
 reference: ``ctrl`` is the playback itself (the loop reads ``ctrl.enabled``, False: no law
-runs; ``ctrl.last_output``; ``ctrl.terms()``, none) and :meth:`accept` refuses setpoints. No
-rclpy.
+runs; ``ctrl.last_output``; ``ctrl.terms()``, none) and :meth:`accept` refuses setpoints.
+
+:class:`JointPlaybacks` is the excitation of several joints through one multi-channel driver,
+one joint after another, as the loop's cycles (one :class:`Playback` per joint, as
+:class:`~piezo_control.core.joints.JointCycles` holds one ``ControlCycle`` per joint): joint
+``i`` plays the excitation over the samples ``[i n, (i + 1) n)`` of the run and holds
+``safe_voltage`` (the rest) over every other joint's, so each joint's record is its own
+excitation with every other axis at rest (its cross-talk a constant offset). The loop's rules
+for several joints apply unchanged: one joint's early end (its channel's gap, a driver error)
+ends every joint's. No rclpy.
 """
 
 from __future__ import annotations
@@ -74,6 +82,11 @@ class Playback:
     def done(self) -> bool:
         """Every command given."""
         return self.count >= self.n
+
+    @property
+    def ramp_voltage(self) -> float:
+        """The voltage the ramp is at (what the stage holds after a write that failed)."""
+        return self._ramp_v
 
     def terms(self) -> dict:
         return {}
@@ -161,6 +174,74 @@ class Playback:
         return v
 
 
+class JointPlaybacks:
+    """The excitation ``commands`` of each of ``joints`` in turn (see the module docstring):
+    ``cycles``, one :class:`Playback` per joint, and what the loop and the node ask of them
+    together; the keywords are :class:`Playback`'s, ``safe_voltage`` the rest the joints not
+    excited hold. ``segments[i]``: ``(first, stop)``, the samples of joint ``i``'s
+    excitation."""
+
+    def __init__(self, joints, commands, clock, *, safe_voltage: float, **kw):
+        commands = [float(v) for v in commands]
+        n, m = len(commands), len(joints)
+        if not n:
+            raise ValueError("the excitation is empty")
+        self.joints = tuple(joints)
+        rest = [float(safe_voltage)] * n
+        self.cycles = [Playback(rest * i + commands + rest * (m - 1 - i), clock,
+                                safe_voltage=safe_voltage, log=self._relay(i), **kw)
+                       for i in range(m)]
+        self.segments = tuple((i * n, (i + 1) * n) for i in range(m))
+        self.n = n * m
+        self._log = _no_log
+        self._ended = []               # the joints' indices, in the order they ended
+
+    def _relay(self, i: int):
+        def log(level: str, text: str) -> None:
+            self._ended.append(i)
+            if len(self._ended) == 1:   # one line: every other joint ends with the first
+                self._log(level, text)
+        return log
+
+    @property
+    def log(self):
+        return self._log
+
+    @log.setter
+    def log(self, fn) -> None:
+        self._log = fn
+
+    @property
+    def count(self) -> int:
+        return self.cycles[0].count
+
+    @property
+    def done(self) -> bool:
+        return all(c.done for c in self.cycles)
+
+    @property
+    def failed(self) -> str | None:
+        """Why the excitation ended early (the first joint's reason; named when the joints'
+        reasons differ), or None."""
+        if not self._ended:
+            return None
+        first = self.cycles[self._ended[0]].failed
+        if all(c.failed == first for c in self.cycles):
+            return first
+        return f"joint {self.joints[self._ended[0]]!r}: {first}"
+
+    def wrote(self, t_ns: int) -> None:
+        for c in self.cycles:
+            c.wrote(t_ns)
+
+    def begin_stop(self, now_ns: int) -> None:
+        for c in self.cycles:
+            c.begin_stop(now_ns)
+
+    def accept(self, goal) -> None:
+        raise ValueError("identification plays its excitation open loop: no setpoints")
+
+
 class WriteInstants:
     """The stage driver the loop writes through, which tells the playback when each command
     took effect: the driver's own ``last_write_ns`` after the write when it has one (the sim
@@ -193,4 +274,4 @@ class WriteInstants:
         self._playback.wrote((t0 + now()) // 2)
 
 
-__all__ = ["Playback", "WriteInstants"]
+__all__ = ["JointPlaybacks", "Playback", "WriteInstants"]

@@ -18,7 +18,13 @@ the rows out of the ring; :meth:`LoopRecord.finish` serialises them into the bag
 has stopped (at the end, on a failure or a stop signal: the node's exit), so the loop's thread
 never waits for the interpreter while the bag is written. Rows the loop overwrote before they
 were taken are counted in ``lost`` (the node sizes the ring to the whole excitation, so there
-are none). No rclpy.
+are none).
+
+Several joints (:class:`~piezo_control.identification.playback.JointPlaybacks`): one
+:class:`LoopRecord` per joint, each into a bag of its own (the one-joint bag, so ``identify
+--bag`` reads it as it reads one joint's), from that joint's columns of the rows
+(``<joint>.x``, ``<joint>.v_in``) and the samples of its own excitation (``samples``); the rows
+are copied out of the ring once, by the first record (:class:`RingRows`, shared). No rclpy.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from piezo_control.identification.data import on_grid
-from piezo_control.realtime.handover import SAMPLE_FIELDS, stamps_ns
+from piezo_control.realtime.handover import SAMPLE_FIELDS, sample_fields, stamps_ns
 
 POSITION_TYPE = "sensor_msgs/msg/JointState"
 VOLTAGE_TYPE = "std_msgs/msg/Float64"
@@ -52,31 +58,67 @@ def cdr_voltage(typestore, v: float) -> bytes:
                                          VOLTAGE_TYPE))
 
 
+class RingRows:
+    """The rows of a loop's :class:`~piezo_control.realtime.handover.SampleRing`, copied out
+    (:meth:`take`: while the loop runs, a copy and no more) and joined once it has stopped
+    (:meth:`all`)."""
+
+    def __init__(self, ring):
+        self.ring = ring
+        self.read = 0                 # ring rows taken
+        self.lost = 0
+        self._chunks = []
+        self._all = None
+
+    def take(self) -> None:
+        rows, self.read, lost = self.ring.read(self.read)
+        self.lost += lost
+        if len(rows):
+            self._chunks.append(rows)
+
+    def all(self) -> np.ndarray:
+        """Every row taken, the last ones too (once the loop has stopped)."""
+        if self._all is None:
+            self.take()
+            self._all = (np.concatenate(self._chunks) if self._chunks
+                         else np.empty((0, self.ring.width)))
+            self._chunks = []
+        return self._all
+
+
 class LoopRecord:
     """The real-time loop's samples of the excitation into the bag (see the module docstring).
 
     ``sink``: a :class:`~piezo_control.recording.bag.BagSink` with the ``position`` and
     ``voltage`` connections ``c_pos``, ``c_volt``; ``epoch_ns``: ROS time minus the loop's clock
-    (the write instants are on the loop's clock, the stamps in ROS time)."""
+    (the write instants are on the loop's clock, the stamps in ROS time). Several joints:
+    ``joints`` the loop's (its rows' columns), ``joint`` one of them, ``samples`` ``(first,
+    stop)`` the playback's samples this record keeps, ``rows`` the :class:`RingRows` the
+    records share."""
 
-    def __init__(self, sink, c_pos, c_volt, joint: str, playback, ring, epoch_ns: int):
+    def __init__(self, sink, c_pos, c_volt, joint: str, playback, ring, epoch_ns: int, *,
+                 joints=None, samples=None, rows: RingRows | None = None):
         self.sink, self.c_pos, self.c_volt = sink, c_pos, c_volt
         self.joint = joint
         self.playback = playback
         self.ring = ring
         self.epoch_ns = int(epoch_ns)
-        self.read = 0                 # ring rows taken
-        self.lost = 0
-        self._chunks = []
+        self.rows = rows if rows is not None else RingRows(ring)
+        fields = sample_fields(tuple(joints)) if joints is not None else SAMPLE_FIELDS
+        pre = f"{joint}." if joints is not None else ""
+        self._x, self._v = fields.index(pre + "x"), fields.index(pre + "v_in")
+        self.samples = samples
         self.finished = False
         self.stamps, self.x, self.v, self.effect = [], [], [], []
 
+    @property
+    def lost(self) -> int:
+        """Rows the loop overwrote before they were taken."""
+        return self.rows.lost
+
     def take(self) -> None:
         """Copy the rows the loop made since the last call (while it runs: a copy, no more)."""
-        rows, self.read, lost = self.ring.read(self.read)
-        self.lost += lost
-        if len(rows):
-            self._chunks.append(rows)
+        self.rows.take()
 
     def finish(self) -> int:
         """Once the loop has stopped: the excitation's samples from the rows, into the bag
@@ -85,19 +127,21 @@ class LoopRecord:
         if self.finished:
             return len(self.stamps)
         self.finished = True
-        self.take()
-        if not self._chunks:
+        rows = self.rows.all()
+        if not len(rows):
             return 0
-        rows = np.concatenate(self._chunks)
-        self._chunks = []
         pb, st = self.playback, self.sink.typestore
+        first, stop = self.samples if self.samples is not None else (0, pb.n)
+        stop = min(stop, pb.count)
         items = []
-        i = 0
-        for stamp, x, v in zip(stamps_ns(rows).tolist(), rows[:, _X].tolist(),
-                               rows[:, _V].tolist()):
-            while i < pb.count and pb.stamp_ns[i] < stamp:
+        i = first
+        for stamp, x, v in zip(stamps_ns(rows).tolist(), rows[:, self._x].tolist(),
+                               rows[:, self._v].tolist()):
+            while i < stop and pb.stamp_ns[i] < stamp:
                 i += 1                # that sample's row was lost
-            if i >= pb.count or stamp != pb.stamp_ns[i]:
+            if i >= stop:
+                break
+            if stamp != pb.stamp_ns[i]:
                 continue              # no new sample, or not one the excitation answered
             w = pb.write_ns[i] + self.epoch_ns
             self.stamps.append(stamp)
@@ -122,4 +166,4 @@ class LoopRecord:
                 - np.array(self.stamps, dtype=np.int64)) * 1e-3
 
 
-__all__ = ["LoopRecord", "cdr_position", "cdr_voltage"]
+__all__ = ["LoopRecord", "RingRows", "cdr_position", "cdr_voltage"]

@@ -1,7 +1,11 @@
 """The ``identify`` node's parameters: one :class:`~piezo_control.core.params.Schema`, the single
 source of their names, defaults, ranges and descriptions. Building it checks the excitation
-against the safe range (:func:`piezo_control.identification.excitation.design`), so a refused
-excitation is a parameter error before the node publishes anything. No ROS import.
+against the safe range (:func:`piezo_control.identification.excitation.design`) of every joint,
+so a refused excitation is a parameter error before the node publishes anything. The travel
+limits are the controller's parameters, same names and meaning (``position_min``,
+``position_max``, per joint ``limits.<joint>.*``), as are ``joints`` (several: identified one
+after another through one stage driver, which they need) and the real-time loop's. No ROS
+import.
 """
 
 from __future__ import annotations
@@ -12,16 +16,19 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from piezo_control.core.params import Param, ParamError, Schema
-from piezo_control.core.schemas import CONTROLLER, loop_params, realtime_params
-from piezo_control.identification.excitation import Design, ExcitationError, Limits, design
+from piezo_control.core.params import JointMap, Param, ParamError, Schema
+from piezo_control.core.schemas import (CONTROLLER, LIMIT_NAMES, joints_param, loop_params,
+                                        realtime_params)
+from piezo_control.identification.excitation import (Design, ExcitationError, Limits, check,
+                                                     design)
 
 NODE_NAME = "identify"
 
 
 @dataclass(frozen=True)
 class IdentifyConfig:
-    """The identify node's validated settings (built by :data:`IDENTIFY`)."""
+    """The identify node's validated settings (built by :data:`IDENTIFY`). ``limits``: the
+    first joint's (the one joint's); ``joint_limits``: every joint's, in ``joints`` order."""
 
     joint_name: str
     fs: float
@@ -37,6 +44,9 @@ class IdentifyConfig:
     n_starts: int
     start_timeout: float
     sample_timeout: float
+    joints: tuple = ()
+    joint_limits: tuple = ()
+    stage_driver: str = ""
 
 
 def _named(cls, values: Mapping[str, Any]) -> dict:
@@ -44,23 +54,42 @@ def _named(cls, values: Mapping[str, Any]) -> dict:
     return {f.name: values[f.name] for f in fields(cls) if f.name in values}
 
 
+def joint_limits(values: Mapping[str, Any], joint: str) -> Limits:
+    """The excitation's safe range for ``joint``: its travel limits as the displacement's."""
+    vj = IDENTIFY.values_for(values, joint)
+    return Limits(x_min=vj["position_min"], x_max=vj["position_max"], **_named(Limits, vj))
+
+
 def _build(values: Mapping[str, Any]) -> IdentifyConfig:
+    joints = IDENTIFY.joints(values)
+    many = len(joints) > 1
+    if many and not values["stage_driver"]:
+        raise ParamError("joints", list(joints), "several joints are identified through one "
+                         "stage driver: set stage_driver (over topics identify drives one joint)")
     try:
-        limits = Limits(**_named(Limits, values))
+        limits = tuple(joint_limits(values, j) for j in joints)
         d = Design(**_named(Design, values))   # fields without a parameter keep their default
-        v = design(d, values["fs"], limits)
+        v = None
+        for j, lim in zip(joints, limits):
+            what = (f"the travel limits of joint {j!r} (limits.{j}.position_min..position_max)"
+                    if many else "the travel limits (position_min..position_max)")
+            if v is None:
+                v = design(d, values["fs"], lim, rest=True, what=what)
+            else:
+                check(v, lim, d.v_rest, what)
     except ExcitationError as exc:
         raise ParamError("v_lo/v_hi", (values["v_lo"], values["v_hi"]), str(exc)) from None
     bw = values["amplifier_bandwidth_hz"]
     tau = 0.0 if bw == 0.0 else 1.0 / (2.0 * math.pi * bw)
-    return IdentifyConfig(values["joint_name"], values["fs"], limits, d, v, tau,
+    return IdentifyConfig(joints[0], values["fs"], limits[0], d, v, tau,
                           values["output"], values["params_file"], values["figures"],
                           values["source"], values["n_random"], values["n_starts"],
                           values["start_timeout"],
-                          values["sample_timeout"])
+                          values["sample_timeout"], joints, limits, values["stage_driver"])
 
 
 _D, _L = Design(), Limits()   # the excitation's parameter defaults are theirs
+_C = CONTROLLER.by_name       # the travel limits' are the controller's
 # the real-time loop's parameters, the controller's (same names, same meaning)
 _LOOP = {p.name: p for p in loop_params() + realtime_params(loop=True)}
 LOOP_PARAMS = ("stage_driver", "thread_priority", "cpu_affinity", "lock_memory",
@@ -74,10 +103,14 @@ IDENTIFY = Schema(NODE_NAME, [
           low=-1000.0, high=1000.0, read_only=True),
     Param("v_max", _L.v_max, "highest voltage the excitation may command", unit="V",
           low=-1000.0, high=1000.0, read_only=True),
-    Param("x_min", _L.x_min, "lowest displacement the stage may reach", unit="m",
-          low=-1.0, high=1.0, read_only=True),
-    Param("x_max", _L.x_max, "highest displacement the stage may reach", unit="m",
-          low=-1.0, high=1.0, read_only=True),
+    joints_param("to identify, one after another through the one stage driver (its channels), "
+                 "into one params file"),
+    Param("position_min", _C["position_min"].default, "the controller's travel limit, lower "
+          "end: the excitation's predicted displacement may not go below it (nor below the "
+          "rest's own prediction, v_rest)", unit="m", low=-1.0, high=1.0, read_only=True),
+    Param("position_max", _C["position_max"].default, "the controller's travel limit, upper "
+          "end: the excitation's predicted displacement may not go above it (nor above the "
+          "rest's)", unit="m", low=-1.0, high=1.0, read_only=True),
     Param("gain_min", _L.gain_min, "lowest static gain the stage can have (for the predicted "
           "range)", unit="m/V", low=0.0, high=1.0, read_only=True),
     Param("gain_max", _L.gain_max, "highest static gain the stage can have (for the predicted "
@@ -107,12 +140,14 @@ IDENTIFY = Schema(NODE_NAME, [
     Param("amplifier_bandwidth_hz", 5000.0, "the amplifier's -3 dB bandwidth (datasheet; a "
           "known first-order lag, not identified; 0: ideal)", unit="Hz", low=0.0, high=1e7,
           read_only=True),
-    Param("output", "", "bag folder to create (must not exist); empty: "
-          "identify_YYYY_MM_DD-HH_MM_SS in the working directory", read_only=True),
-    Param("params_file", "identified.yaml", "the controller parameter YAML to write",
-          read_only=True),
+    Param("output", "", "bag folder to create (must not exist; several joints: a folder of "
+          "one bag per joint, <output>/<joint>); empty: identify_YYYY_MM_DD-HH_MM_SS in the "
+          "working directory", read_only=True),
+    Param("params_file", "identified.yaml", "the controller parameter YAML to write (several "
+          "joints: one file, every joint's values)", read_only=True),
     Param("figures", "identified", "prefix of the two PNGs (<prefix>_response.png, "
-          "<prefix>_loop.png); empty: none", read_only=True),
+          "<prefix>_loop.png; several joints: <prefix>_<joint>_...); empty: none",
+          read_only=True),
     Param("source", "the stage", "the stage's name, for the YAML's header", read_only=True),
     Param("n_random", 30, "random candidates of the gain search, drawn around the bench's "
           "(32)/(34) set (the bench's tune: 1500 over its whole box)",
@@ -129,7 +164,8 @@ IDENTIFY = Schema(NODE_NAME, [
           "limit of the ramp to v_rest when the excitation ends early (a driver error, no "
           "samples for sample_timeout, a stop signal)", unit="V/s", low=0.0, low_open=True,
           read_only=True),
-], _build, description="identifies a stage open loop and writes controller parameters")
+], _build, description="identifies a stage open loop and writes controller parameters",
+    maps=(JointMap("limits", LIMIT_NAMES, "the travel limits of one joint (the controller's)"),))
 
 
-__all__ = ["IDENTIFY", "IdentifyConfig", "LOOP_PARAMS", "NODE_NAME"]
+__all__ = ["IDENTIFY", "IdentifyConfig", "LOOP_PARAMS", "NODE_NAME", "joint_limits"]

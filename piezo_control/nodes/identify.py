@@ -31,6 +31,12 @@ exit. It runs the excitation one of two ways, as the controller closes its loop
   did not read as a gap (see ``doc/identification.md``). A driver error, no sample
   for ``sample_timeout`` or a stop signal end the excitation with a ramp to ``v_rest`` at
   ``safe_ramp_rate``; the loop leaves the stage there.
+* **several joints** (``joints``, the controller's parameter; only through a stage driver of
+  that many channels): every joint identified one after another in one run of the loop
+  (:class:`~piezo_control.identification.playback.JointPlaybacks`: each joint's excitation in
+  turn, every other joint held at ``v_rest``), a bag per joint (``<output>/<joint>``, each the
+  one-joint bag), each joint's fit and tuning as one joint's, one params file of them all
+  (:func:`piezo_control.identification.pipeline.identify_joints`).
 
 Positions and commands go to a bag (:class:`piezo_control.recording.bag.BagSink`,
 :mod:`piezo_control.identification.record`). After the last command's sample the bag is closed
@@ -58,15 +64,17 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from piezo_control.core.timebase import period_ns  # noqa: E402
 from piezo_control.drivers.daqmx import DAQMX  # noqa: E402
-from piezo_control.identification.playback import Playback, WriteInstants  # noqa: E402
+from piezo_control.identification.playback import (JointPlaybacks, Playback,  # noqa: E402
+                                                   WriteInstants)
 from piezo_control.identification.record import (POSITION_TYPE, VOLTAGE_TYPE,  # noqa: E402
-                                                 LoopRecord, cdr_position, cdr_voltage)
+                                                 LoopRecord, RingRows, cdr_position,
+                                                 cdr_voltage)
 from piezo_control.identification.schema import IDENTIFY, NODE_NAME  # noqa: E402
 from piezo_control.interfaces import names  # noqa: E402
 from piezo_control.interfaces.messages import BadInput, parse_position  # noqa: E402
 from piezo_control.realtime import driver as drivers  # noqa: E402
 from piezo_control.realtime.clock import MonotonicClock  # noqa: E402
-from piezo_control.realtime.handover import SampleRing  # noqa: E402
+from piezo_control.realtime.handover import SampleRing, sample_fields  # noqa: E402
 from piezo_control.realtime.loop import RealtimeLoop  # noqa: E402
 from piezo_control.recording.bag import BagSink, RecorderError, to_bag_qos  # noqa: E402
 from piezo_control.ros.clock import steady_clock  # noqa: E402
@@ -119,33 +127,59 @@ class DriverRun:
                 n.destroy_node()
             raise StartupError(f"stage driver {name!r}: {exc}") from None
         self.period_ns = period_ns(config.fs)
-        n = len(config.excitation)
-        self.playback = Playback(config.excitation, self.clock,
-                                 safe_voltage=config.design.v_rest,
-                                 safe_ramp_rate=values["safe_ramp_rate"],
-                                 sample_timeout=config.sample_timeout,
-                                 start_timeout=config.start_timeout)
+        self.joints = config.joints
+        many = len(self.joints) > 1
+        timing = {"safe_voltage": config.design.v_rest,
+                  "safe_ramp_rate": values["safe_ramp_rate"],
+                  "sample_timeout": config.sample_timeout,
+                  "start_timeout": config.start_timeout}
+        self.playback = (JointPlaybacks(self.joints, config.excitation, self.clock, **timing)
+                         if many else Playback(config.excitation, self.clock, **timing))
+        n = self.playback.n
         # ROS time = the loop's clock + a fixed offset, as the controller's loop has it
         self.epoch_ns = node.get_clock().now().nanoseconds - self.clock.now_ns()
-        self.ring = SampleRing(n + math.ceil(RING_SECONDS * config.fs))
-        self.loop = RealtimeLoop(
-            WriteInstants(self.driver, self.playback, self.clock), self.playback,
-            self.period_ns, self.clock, epoch_ns=self.epoch_ns,
-            state_every=n + 1, ring=self.ring,
-            sched={"priority": values["thread_priority"], "cpus": values["cpu_affinity"],
-                   "lock_memory": values["lock_memory"]})
-        self.record = None
+        self.ring = SampleRing(n + math.ceil(RING_SECONDS * config.fs),
+                               width=len(sample_fields(self.joints if many else None)))
+        try:       # (a driver whose channels are not the joints: one line)
+            self.loop = RealtimeLoop(
+                WriteInstants(self.driver, self.playback, self.clock), self.playback,
+                self.period_ns, self.clock, epoch_ns=self.epoch_ns,
+                state_every=n + 1, ring=self.ring,
+                sched={"priority": values["thread_priority"], "cpus": values["cpu_affinity"],
+                       "lock_memory": values["lock_memory"]})
+        except drivers.DriverError as exc:
+            for c in self.companions:
+                c.destroy_node()
+            raise StartupError(f"stage driver {name!r}: {exc}") from None
+        self.records = []
         self._closed = False
 
-    def start(self, record: LoopRecord) -> None:
-        self.record = record
+    @property
+    def record(self):
+        """The first joint's record (the one joint's), None before the start."""
+        return self.records[0] if self.records else None
+
+    def make_records(self, sinks) -> list:
+        """A :class:`LoopRecord` per joint into ``sinks`` (``[(sink, c_pos, c_volt)]`` in
+        ``joints`` order), sharing the rows they take."""
+        if len(self.joints) == 1:
+            return [LoopRecord(*sinks[0], self.joints[0], self.playback, self.ring,
+                               self.epoch_ns)]
+        rows = RingRows(self.ring)
+        return [LoopRecord(*sink, j, c, self.ring, self.epoch_ns, joints=self.joints,
+                           samples=seg, rows=rows)
+                for sink, j, c, seg in zip(sinks, self.joints, self.playback.cycles,
+                                           self.playback.segments)]
+
+    def start(self, records: list) -> None:
+        self.records = records
         self.node.create_timer(TAKE_PERIOD_S, guarded(self.node, self.take))
         self.loop.start()
 
     def take(self) -> None:
         """The ROS side's timer: the loop's log lines, its rows copied out, the end."""
         self._write_logs()
-        self.record.take()
+        self.records[0].take()          # (the records share the rows)
         node, pb, loop = self.node, self.playback, self.loop
         if pb.failed is not None:
             node.error = pb.failed + (f" ({loop.error})" if loop.error else "")
@@ -169,18 +203,21 @@ class DriverRun:
         self._closed = True
         ok = self.loop.stop(timeout=2.0)
         self._write_logs()
-        if self.record is not None:
-            self.record.finish()
-        loop, rec = self.loop, self.record
-        delays = rec.write_delays_us() if rec is not None and rec.stamps else np.zeros(1)
-        read = len(rec.stamps) if rec is not None else 0
-        grid = (rec.stamps[-1] - rec.stamps[0]) // self.period_ns + 1 if read else 0
+        for rec in self.records:
+            rec.finish()
+        loop = self.loop
+        stamps = [s for rec in self.records for s in rec.stamps]
+        delays = (np.concatenate([rec.write_delays_us() for rec in self.records])
+                  if stamps else np.zeros(1))
+        read = len(stamps)
+        grid = (stamps[-1] - stamps[0]) // self.period_ns + 1 if read else 0
+        left = ", ".join(f"{v:g}" for v in loop.vs)
         return (("" if ok else "the real-time loop did not stop within 2 s; ")
                 + f"loop: {loop.ticks} ticks, {loop.late_ticks} late by more than a period, "
                 f"{loop.skipped} deadlines skipped, {grid - read} grid samples not read; "
                 f"command written after its sample by {np.median(delays):.0f} us (median), "
                 f"{np.percentile(delays, 99):.0f} us (p99), {delays.max():.0f} us (max); "
-                f"stage left at {loop.v:g} V")
+                f"stage left at {left} V")
 
 
 class IdentifyNode(Node):
@@ -205,22 +242,29 @@ class IdentifyNode(Node):
             self.companions = self.rt.companions
         out = self.config.output or datetime.datetime.now().strftime(
             "identify_%Y_%m_%d-%H_%M_%S")
+        joints = self.config.joints
+        qos_in = loop_qos("reliable", 10000)
+        qos_out = loop_qos("reliable", 1, durable=durable)
         try:
-            self.sink = BagSink(out, recorder="piezo_control.nodes.identify")
-        except RecorderError as exc:
+            if len(joints) > 1:        # a bag per joint, each one joint's, in one folder
+                if os.path.exists(out):
+                    raise RecorderError(f"{out}: exists (the bags' folder must be new)")
+                os.makedirs(out)
+            self.sinks = [self._bag(os.path.join(out, j) if len(joints) > 1 else out,
+                                    qos_in, qos_out) for j in joints]
+        except (RecorderError, OSError) as exc:
+            for s in getattr(self, "sinks", ()):
+                s[0].close()
             for n in self.companions:
                 n.destroy_node()
             raise StartupError(str(exc)) from None
-        qos_in = loop_qos("reliable", 10000)
-        qos_out = loop_qos("reliable", 1, durable=durable)
-        self.c_pos = self.sink.add_topic(self.resolve_topic_name(names.POSITION),
-                                         POSITION_TYPE, [to_bag_qos(qos_in)])
-        self.c_volt = self.sink.add_topic(self.resolve_topic_name(names.VOLTAGE),
-                                          VOLTAGE_TYPE, [to_bag_qos(qos_out)])
+        self.sink, self.c_pos, self.c_volt = self.sinks[0]
+        self.out = out
         if self.rt is not None:
-            self.rt.start(LoopRecord(self.sink, self.c_pos, self.c_volt, self.config.joint_name,
-                                     self.rt.playback, self.rt.ring, self.rt.epoch_ns))
-            how = f"in the real-time loop, stage driver '{values['stage_driver']}'"
+            self.rt.start(self.rt.make_records(self.sinks))
+            how = (f"in the real-time loop, stage driver '{values['stage_driver']}'"
+                   + (f", joints {', '.join(joints)} one after another" if len(joints) > 1
+                      else ""))
         else:
             self._make_topic_path(qos_in, qos_out)
             how = "over the topics"
@@ -228,8 +272,18 @@ class IdentifyNode(Node):
                 apply_realtime(self.get_logger(), values["thread_priority"],
                                values["cpu_affinity"])
         self.get_logger().info(f"exciting {len(self.v)} samples "
-                               f"({self.config.design.v_lo:g}..{self.config.design.v_hi:g} V) "
-                               f"{how} into {self.sink.path}")
+                               f"({self.config.design.v_lo:g}..{self.config.design.v_hi:g} V)"
+                               f"{' per joint' if len(joints) > 1 else ''} {how} into "
+                               f"{out if len(joints) > 1 else self.sink.path}")
+
+    def _bag(self, path: str, qos_in, qos_out) -> tuple:
+        """``(sink, position connection, voltage connection)`` of a new bag at ``path``."""
+        sink = BagSink(path, recorder="piezo_control.nodes.identify")
+        return (sink,
+                sink.add_topic(self.resolve_topic_name(names.POSITION), POSITION_TYPE,
+                               [to_bag_qos(qos_in)]),
+                sink.add_topic(self.resolve_topic_name(names.VOLTAGE), VOLTAGE_TYPE,
+                               [to_bag_qos(qos_out)]))
 
     # -- over the topics ----------------------------------------------------------------------
     def _make_topic_path(self, qos_in, qos_out) -> None:
@@ -290,7 +344,9 @@ class IdentifyNode(Node):
 
     # -- the end ------------------------------------------------------------------------------
     def samples(self) -> int:
-        return len(self.rt.record.stamps) if self.rt is not None else len(self.t)
+        if self.rt is not None:
+            return sum(len(r.stamps) for r in self.rt.records)
+        return len(self.t)
 
     def response(self) -> tuple:
         """``(t, v, x, commands)`` as the fit takes it (the same as ``load_response`` of the
@@ -299,12 +355,21 @@ class IdentifyNode(Node):
             return self.rt.record.response(self.rt.period_ns)
         return [(k - self.t[0]) * 1e-9 for k in self.t], self.sent, self.x, None
 
+    def responses(self) -> dict:
+        """Several joints: ``{joint: (t, v, x, commands)}``, each joint's own excitation."""
+        return {j: r.response(self.rt.period_ns)
+                for j, r in zip(self.config.joints, self.rt.records)}
+
     def exit_report(self) -> str:
         """On the way out (a signal, the end of the run, or a bug): the loop stopped at the
         safe voltage, the bag closed, whatever it holds."""
         loop = self.rt.close() if self.rt is not None else ""
-        self.sink.close()
-        return (f"bag closed: {self.samples()} of {len(self.v)} samples in {self.sink.path}"
+        for sink, _, _ in self.sinks:
+            sink.close()
+        many = len(self.sinks) > 1
+        total = len(self.v) * len(self.sinks)
+        return (f"bag{'s' if many else ''} closed: {self.samples()} of {total} samples in "
+                f"{self.out + ' (a bag per joint)' if many else self.sink.path}"
                 + (f"; {loop}" if loop else ""))
 
     def destroy_node(self):
@@ -334,6 +399,12 @@ def fit_and_write(node: IdentifyNode) -> int:
     from piezo_control.identification.pipeline import identify
     c = node.config
     try:
+        if len(c.joints) > 1:
+            from piezo_control.identification.pipeline import identify_joints
+            identify_joints(node.responses(), tau=c.tau, params_file=c.params_file,
+                            stage_driver=c.stage_driver, figures=c.figures, source=c.source,
+                            n_random=c.n_random, n_starts=c.n_starts, log=_say)
+            return 0
         t, v, x, commands = node.response()
         identify(t, v, x, tau=c.tau, params_file=c.params_file,
                  figures=c.figures, source=c.source, n_random=c.n_random,
