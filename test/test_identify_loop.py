@@ -191,6 +191,31 @@ def test_a_driver_that_fails_ends_the_excitation_and_ramps_to_the_safe_voltage(t
     assert rig.loop.v == 0.0 and len(rig.record.stamps) == i0
 
 
+def test_a_write_that_fails_ends_the_excitation_and_ramps_from_the_command(tmp_path):
+    """A driver whose write raises: the excitation ends, the loop takes the playback's ramp
+    voltage and ramps from the command it could not write, as the controller's cycle does
+    (every command is inside the checked range), down to the safe voltage."""
+    class FailingWrite(Failing):
+        def read(self):
+            return self.sim.read()
+
+        def write(self, v):
+            self.n += 1
+            if self.n == self.at:
+                raise OSError("DAC gone")
+            self.sim.write(v)
+    v_ref = excitation()
+    i0 = int(np.argmax(v_ref >= 20.0)) + 5
+    rig = Rig(tmp_path, v_ref, driver=lambda sim: FailingWrite(sim, i0)).run()
+    pb = rig.playback
+    assert pb.failed == f"stage driver error after {i0} of {len(v_ref)} samples"
+    assert [v for _, v in rig.writes[:i0 - 1]] == [float(u) for u in v_ref[:i0 - 1]]
+    ramp = [v for _, v in rig.writes[i0 - 1:]]          # (the i0-th write did not happen)
+    assert ramp[0] == pytest.approx(float(v_ref[i0 - 1]) - 0.4)   # 1000 V/s: 0.4 V a tick
+    assert all(b <= a for a, b in zip(ramp, ramp[1:])) and ramp[-1] == 0.0
+    assert rig.loop.v == 0.0
+
+
 def test_a_stage_that_stops_giving_samples_ends_the_excitation(tmp_path):
     class Stale(Failing):
         def read(self):
