@@ -212,7 +212,10 @@ def test_the_node_parameters_of_the_excitation_are_the_design_and_limits_fields(
     for cls in (Design, Limits):
         shared = {f.name: f.default for f in fields(cls) if f.name in defaults}
         assert shared == {n: defaults[n] for n in shared}, cls.__name__
-    assert {f.name for f in fields(Limits)} <= set(defaults)
+    # but the displacement's: the node's are the controller's travel limits, per joint
+    assert {f.name for f in fields(Limits)} - set(defaults) == {"x_min", "x_max"}
+    limits = IDENTIFY.build(defaults).limits
+    assert (limits.x_min, limits.x_max) == (defaults["position_min"], defaults["position_max"])
     assert {f.name for f in fields(Design)} - set(defaults) == {"chirp_f0_hz", "chirp_share",
                                                                "binary_seed"}
 

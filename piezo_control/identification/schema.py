@@ -17,8 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from piezo_control.core.params import JointMap, Param, ParamError, Schema
-from piezo_control.core.schemas import (CONTROLLER, LIMIT_NAMES, joints_param, loop_params,
-                                        realtime_params)
+from piezo_control.core.schemas import CONTROLLER, LIMIT_NAMES, loop_params, realtime_params
 from piezo_control.identification.excitation import (Design, ExcitationError, Limits, check,
                                                      design)
 
@@ -103,8 +102,10 @@ IDENTIFY = Schema(NODE_NAME, [
           low=-1000.0, high=1000.0, read_only=True),
     Param("v_max", _L.v_max, "highest voltage the excitation may command", unit="V",
           low=-1000.0, high=1000.0, read_only=True),
-    joints_param("to identify, one after another through the one stage driver (its channels), "
-                 "into one params file"),
+    Param("joints", (), "the joints to identify, as the controller's joints (empty: the one "
+          "joint joint_name); several: one after another through the one stage driver "
+          "(stage_driver, its channels), the others held at v_rest, into one params file",
+          type="str[]", read_only=True),
     Param("position_min", _C["position_min"].default, "the controller's travel limit, lower "
           "end: the excitation's predicted displacement may not go below it (nor below the "
           "rest's own prediction, v_rest)", unit="m", low=-1.0, high=1.0, read_only=True),

@@ -245,16 +245,19 @@ class IdentifyNode(Node):
         joints = self.config.joints
         qos_in = loop_qos("reliable", 10000)
         qos_out = loop_qos("reliable", 1, durable=durable)
+        self.sinks = []
         try:
             if len(joints) > 1:        # a bag per joint, each one joint's, in one folder
-                if os.path.exists(out):
-                    raise RecorderError(f"{out}: exists (the bags' folder must be new)")
+                if os.path.lexists(out):
+                    raise RecorderError(f"output {out!r} exists already: refusing to overwrite "
+                                        "it (choose another output or remove it)")
                 os.makedirs(out)
-            self.sinks = [self._bag(os.path.join(out, j) if len(joints) > 1 else out,
-                                    qos_in, qos_out) for j in joints]
+            for j in joints:
+                self.sinks.append(self._bag(os.path.join(out, j) if len(joints) > 1 else out,
+                                            qos_in, qos_out))
         except (RecorderError, OSError) as exc:
-            for s in getattr(self, "sinks", ()):
-                s[0].close()
+            for sink in self.sinks:
+                sink[0].close()
             for n in self.companions:
                 n.destroy_node()
             raise StartupError(str(exc)) from None
