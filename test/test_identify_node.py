@@ -131,21 +131,21 @@ def test_a_refused_stage_driver_exits_2_before_writing(node_procs, tmp_path, arg
     assert not (tmp_path / "bag").exists() and not (tmp_path / "id.yaml").exists()
 
 
-STAGE_XYZ = {"joints": ["x", "y", "z"], "axes.x.k": 1.6e6, "axes.y.k": 2.0e6, "axes.z.k": 2.4e6,
-             "axes.y.seed": 2, "axes.z.seed": 3}
+STAGE_XY = {"axes.x.k": 1.6e6, "axes.y.k": 2.4e6, "axes.y.seed": 2}
 
 
 def test_identify_a_whole_stage_through_one_driver_and_run_it(node_procs, ros_probe, tmp_path):
-    """Three axes of the sim driver identified one after another in the identify process's
-    real-time loop, one params file; the controller with several joints runs on it. A
-    real-time run: the figures are bounded (the exact run is test_identify_joints.py's)."""
+    """Two axes of the sim driver identified one after another in the identify process's
+    real-time loop, one params file, the same offline from the bags; the controller with
+    several joints runs on it. A real-time run: the figures are bounded (the exact run, three
+    axes, is test_identify_joints.py's)."""
     from sensor_msgs.msg import JointState
     stage = tmp_path / "stage.yaml"       # (the names quoted: to rcl an unquoted y is true)
-    axes = "".join(f"    {k}: {v}\n" for k, v in STAGE_XYZ.items() if k != "joints")
-    stage.write_text('/**/piezo_plant:\n  ros__parameters:\n    joints: ["x", "y", "z"]\n'
+    axes = "".join(f"    {k}: {v}\n" for k, v in STAGE_XY.items())
+    stage.write_text('/**/piezo_plant:\n  ros__parameters:\n    joints: ["x", "y"]\n'
                      + axes + '/**/identify:\n  ros__parameters:\n'
-                     '    joints: ["x", "y", "z"]\n    stage_driver: sim\n')
-    bags, params = tmp_path / "bags", tmp_path / "xyz.yaml"
+                     '    joints: ["x", "y"]\n    stage_driver: sim\n')
+    bags, params = tmp_path / "bags", tmp_path / "xy.yaml"
     short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.05, "binary_s": 0.02,
              "step_hold_s": 0.005}
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "--params-file", CONFIG,
@@ -155,24 +155,31 @@ def test_identify_a_whole_stage_through_one_driver_and_run_it(node_procs, ros_pr
     code = ident.wait_exit(300)
     err = open(ident.err_path).read()
     assert code == 0, err[-2000:]
-    assert "joints x, y, z one after another" in err and "stage left at 0, 0, 0 V" in err
-    assert "bags closed: 7785 of 7785 samples" in err
+    assert "joints x, y one after another" in err and "stage left at 0, 0 V" in err
+    assert "bags closed: 5190 of 5190 samples" in err
     text = params.read_text()
-    assert '    joints: ["x", "y", "z"]\n' in text and text.count("samples at 2500 Hz") == 3
+    assert '    joints: ["x", "y"]\n' in text and text.count("samples at 2500 Hz") == 2
     doc = yaml.safe_load(text)[SECTION]["ros__parameters"]
-    for j in "xyz":
-        assert abs(doc[f"gains.{j}.k_hat"] / STAGE_XYZ[f"axes.{j}.k"] - 1) < 0.01
+    for j in "xy":
+        assert abs(doc[f"gains.{j}.k_hat"] / STAGE_XY[f"axes.{j}.k"] - 1) < 0.01
         t, v, x, cmd = load_response(str(bags / j))     # each joint's bag, as identify --bag
         assert int(np.isfinite(x).sum()) == len(cmd.v) == 2595
-    # the controller: one loop for the three joints, each with its own identified values
+    # the bags give the same file offline, bit for bit
+    from piezo_control.nodes.identify import main
+    again = tmp_path / "again.yaml"
+    assert main(["--bag", str(bags), "--joints", "x,y", "--stage-driver", "sim",
+                 "--params-file", str(again), "--figures", "", "--source", "the stage",
+                 "--n-random", "2", "--n-starts", "0"]) == 0
+    assert again.read_text() == text
+    # the controller: one loop for the joints, each with its own identified values
     ctrl = node_procs("piezo_control.nodes.controller", "--ros-args", "--params-file", CONFIG,
                       "--params-file", str(stage), "--params-file", str(params),
                       name="controller")
     got = []
     ros_probe.node.create_subscription(JointState, "/position", got.append, 10)
     ros_probe.spin_until(lambda: got, timeout=60, what="the controller's position")
-    assert list(got[-1].name) == ["x", "y", "z"]
-    names = [f"gains.{j}.k_hat" for j in "xyz"]
+    assert list(got[-1].name) == ["x", "y"]
+    names = [f"gains.{j}.k_hat" for j in "xy"]
     assert ros_probe.get_parameters("/robust_adaptive_controller", names) == {
         n: doc[n] for n in names}
     ctrl.send(signal.SIGINT)

@@ -14,7 +14,8 @@ voltage held there and fitted without it; so are the readings the sensor clipped
 (every joint's fit, tuning and checks those of one joint) and writes one file of them all
 (:func:`~piezo_control.identification.write.joints_yaml_text`); one joint's failure writes
 nothing. :func:`cli` is the offline entry (``identify --bag BAG``,
-``python -m piezo_control.identification``). No rclpy.
+``python -m piezo_control.identification``; ``--joints x,y,z`` with the node's folder of a bag
+per joint: its one file again). No rclpy.
 """
 
 from __future__ import annotations
@@ -168,6 +169,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--amplifier-bandwidth-hz", type=float, default=5000.0,
                     help="the amplifier's bandwidth (0: ideal)")
     ap.add_argument("--joint", default=None)
+    ap.add_argument("--joints", default=None, help="several joints, comma-separated, in the "
+                    "controller's order: BAG is the identify node's folder of a bag per joint "
+                    "(BAG/<joint>), and one file of them all is written")
+    ap.add_argument("--stage-driver", default=None, help="with --joints: the stage driver "
+                    "they were identified through (the file's stage_driver)")
     ap.add_argument("--source", default=None)
     ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
     ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
@@ -179,17 +185,42 @@ def cli(argv=None) -> int:
     a = parser().parse_args(argv)
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
+    say = lambda s: print(f"{PROG}: {s}", file=sys.stderr)   # noqa: E731
+    if a.joints is not None:
+        return _cli_joints(a, tau, say)
     try:
         t, v, x, commands = load_response(a.bag, a.joint)
         out = identify(t, v, x, tau=tau, params_file=a.params_file, figures=a.figures,
                        source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
-                       log=lambda s: print(f"{PROG}: {s}", file=sys.stderr), commands=commands)
+                       log=say, commands=commands)
     except IdentificationError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
     m = out["fit"].model
     print(f"{PROG}: k = {m.k:.6g} V/m, b = {m.b:.6g} V s/m, m = {m.m:.4g} V s^2/m "
           f"(determined: {out['fit'].determined['m']}), gains in {a.params_file}")
+    return 0
+
+
+def _cli_joints(a, tau: float, say) -> int:
+    """``identify --bag FOLDER --joints x,y,z --stage-driver D``: the node's file again."""
+    import os
+
+    from piezo_control.identification.data import load_response
+    joints = [j.strip() for j in a.joints.split(",") if j.strip()]
+    if len(joints) < 2 or len(set(joints)) != len(joints) or not a.stage_driver:
+        say("--joints needs two or more distinct names and --stage-driver (the driver they "
+            "were identified through)")
+        return 2
+    try:
+        responses = {j: load_response(os.path.join(a.bag, j)) for j in joints}
+        identify_joints(responses, tau=tau, params_file=a.params_file,
+                        stage_driver=a.stage_driver, figures=a.figures,
+                        source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
+                        log=say)
+    except IdentificationError as exc:
+        say(str(exc))
+        return 2
     return 0
 
 
