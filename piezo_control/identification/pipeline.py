@@ -10,8 +10,12 @@ written. A position that is NaN is a grid instant whose sample was not read
 (:func:`~piezo_control.identification.data.on_grid`): the model is driven through it by the
 voltage held there and fitted without it; so are the readings the sensor clipped
 (:func:`clipped`); each command is modelled from the instant it took effect (``commands``).
-:func:`cli` is the offline entry (``identify --bag BAG``,
-``python -m piezo_control.identification``). No rclpy.
+:func:`identify_joints` does the same for each joint of a stage identified joint after joint
+(every joint's fit, tuning and checks those of one joint) and writes one file of them all
+(:func:`~piezo_control.identification.write.joints_yaml_text`); one joint's failure writes
+nothing. :func:`cli` is the offline entry (``identify --bag BAG``,
+``python -m piezo_control.identification``; ``--joints x,y,z`` with the node's folder of a bag
+per joint: its one file again). No rclpy.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
-from piezo_control.identification.write import yaml_text
+from piezo_control.identification.write import joints_yaml_text, yaml_text
 
 PROG = "identify"
 CLIP_RUN = 5            # the same extreme reading this many samples in a row: the sensor clips
@@ -36,7 +40,20 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
     """Fit (:func:`fit_response`), tune and write; returns ``{"fit", "tuning", "params_file",
     "figures"}``."""
     say = log or (lambda s: None)
-    r = fit_response(t, v, x, tau=tau, commands=commands, log=say)
+    r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say)
+    text = yaml_text(r, res["gains"], source)       # refuses failed checks before any write
+    paths = []
+    if figures:
+        from piezo_control.identification.plots import draw
+        paths = draw(r, t, v, np.asarray(x, dtype=float), figures)
+    with open(params_file, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    say(f"wrote {params_file}" + (f", {', '.join(paths)}" if paths else ""))
+    return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
+
+
+def _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say, **kw):
+    r = fit_response(t, v, x, tau=tau, commands=commands, log=say, **kw)
     for n in r.notes:
         say(n)
     box, rel = uncertainty(r)
@@ -47,15 +64,47 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
         raise IdentificationError(f"no gains: {exc}") from None
     if not res.get("ok"):
         raise IdentificationError(f"no gains: {res.get('reason')}; no parameters written")
-    text = yaml_text(r, res["gains"], source)       # refuses failed checks before any write
+    return r, res
+
+
+def identify_joints(responses: dict, *, tau: float, params_file: str, stage_driver: str,
+                    figures: str = "", source: str = "the stage",
+                    n_random: int = BUDGET["n_random"], n_starts: int = BUDGET["n_starts"],
+                    log=None, profile: bool = True) -> dict:
+    """Every joint of ``responses`` (``{joint: (t, v, x, commands)}``, in the controller's
+    ``joints`` order) fitted and tuned as :func:`identify` does one, then one file of them
+    all; ``figures``: ``<figures>_<joint>_*.png``; ``profile=False``: Jacobian intervals only
+    (quicker, for checks of the estimates). Returns ``{"joints": {joint: {"fit", "tuning",
+    "figures"}}, "params_file"}``; an :class:`IdentificationError` naming the joint writes
+    nothing."""
+    say = log or (lambda s: None)
+    out = {}
+    for joint, (t, v, x, commands) in responses.items():
+        said = lambda s, j=joint: say(f"joint {j!r}: {s}")   # noqa: E731
+        try:
+            r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, said,
+                                   profile=profile)
+        except IdentificationError as exc:
+            raise IdentificationError(f"joint {joint!r}: {exc}") from None
+        out[joint] = {"fit": r, "tuning": res, "figures": [], "response": (t, v, x)}
+        m = r.model
+        said(f"k = {m.k:.6g} V/m, b = {m.b:.6g} V s/m, m = {m.m:.4g} V s^2/m")
+    text = joints_yaml_text([(j, o["fit"], o["tuning"]["gains"]) for j, o in out.items()],
+                            source, stage_driver)   # refuses failed checks before any write
     paths = []
     if figures:
         from piezo_control.identification.plots import draw
-        paths = draw(r, t, v, np.asarray(x, dtype=float), figures)
+        for joint, o in out.items():
+            t, v, x = o.pop("response")
+            o["figures"] = draw(o["fit"], t, v, np.asarray(x, dtype=float),
+                                f"{figures}_{joint}")
+            paths += o["figures"]
+    for o in out.values():
+        o.pop("response", None)
     with open(params_file, "w", encoding="utf-8") as fh:
         fh.write(text)
-    say(f"wrote {params_file}" + (f", {', '.join(paths)}" if paths else ""))
-    return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
+    say(f"wrote {params_file} ({', '.join(out)})" + (f", {', '.join(paths)}" if paths else ""))
+    return {"joints": out, "params_file": params_file}
 
 
 def fit_response(t, v, x, *, tau: float, commands=None, log=None, **kw):
@@ -120,6 +169,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--amplifier-bandwidth-hz", type=float, default=5000.0,
                     help="the amplifier's bandwidth (0: ideal)")
     ap.add_argument("--joint", default=None)
+    ap.add_argument("--joints", default=None, help="several joints, comma-separated, in the "
+                    "controller's order: BAG is the identify node's folder of a bag per joint "
+                    "(BAG/<joint>), and one file of them all is written")
+    ap.add_argument("--stage-driver", default=None, help="with --joints: the stage driver "
+                    "they were identified through (the file's stage_driver)")
     ap.add_argument("--source", default=None)
     ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
     ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
@@ -131,11 +185,14 @@ def cli(argv=None) -> int:
     a = parser().parse_args(argv)
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
+    say = lambda s: print(f"{PROG}: {s}", file=sys.stderr)   # noqa: E731
+    if a.joints is not None:
+        return _cli_joints(a, tau, say)
     try:
         t, v, x, commands = load_response(a.bag, a.joint)
         out = identify(t, v, x, tau=tau, params_file=a.params_file, figures=a.figures,
                        source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
-                       log=lambda s: print(f"{PROG}: {s}", file=sys.stderr), commands=commands)
+                       log=say, commands=commands)
     except IdentificationError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
@@ -145,4 +202,27 @@ def cli(argv=None) -> int:
     return 0
 
 
-__all__ = ["CLIP_RUN", "cli", "clipped", "fit_response", "identify", "parser"]
+def _cli_joints(a, tau: float, say) -> int:
+    """``identify --bag FOLDER --joints x,y,z --stage-driver D``: the node's file again."""
+    import os
+
+    from piezo_control.identification.data import load_response
+    joints = [j.strip() for j in a.joints.split(",") if j.strip()]
+    if len(joints) < 2 or len(set(joints)) != len(joints) or not a.stage_driver:
+        say("--joints needs two or more distinct names and --stage-driver (the driver they "
+            "were identified through)")
+        return 2
+    try:
+        responses = {j: load_response(os.path.join(a.bag, j)) for j in joints}
+        identify_joints(responses, tau=tau, params_file=a.params_file,
+                        stage_driver=a.stage_driver, figures=a.figures,
+                        source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
+                        log=say)
+    except IdentificationError as exc:
+        say(str(exc))
+        return 2
+    return 0
+
+
+__all__ = ["CLIP_RUN", "cli", "clipped", "fit_response", "identify", "identify_joints",
+           "parser"]
