@@ -14,6 +14,9 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        # the SROS2 policy and the profiles it includes (doc/security.md)
+        ("share/" + package_name + "/config/sros2", glob("config/sros2/*.xml")),
+        ("share/" + package_name + "/config/sros2/profiles", glob("config/sros2/profiles/*.xml")),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
     ],
     # rclpy and the message packages come from the ROS distribution (or, in a plain venv, from
@@ -23,9 +26,12 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # the recorder writes MCAP with mcap (zstd chunks: zstandard, lz4 chunks: lz4)
         "record": ["rosbags", "mcap", "zstandard", "lz4", "matplotlib"],
+        # the nidaqmx stage driver: NI's Python API (the NI-DAQmx runtime comes from ni.com)
+        "nidaqmx": ["nidaqmx>=1.7"],
         "test": ["pytest", "pytest-xdist", "scipy", "hypothesis", "mcap", "zstandard", "lz4",
-                 "rosbags",
-                 "matplotlib", "colcon-common-extensions", "wheel", "pytest-rerunfailures"],
+                 "rosbags", "nidaqmx>=1.7",
+                 "matplotlib", "colcon-common-extensions", "wheel", "pytest-rerunfailures",
+                 "lxml"],
     },
     zip_safe=True,
     maintainer="piezo_control developers",
@@ -52,6 +58,7 @@ setup(
         # stage drivers of the real-time loop (piezo_control.realtime.driver); a lab adds its own
         "piezo_control.stage_drivers": [
             "sim = piezo_sim.drivers.sim:SimDriver",
+            "nidaqmx = piezo_control.drivers.daqmx:DaqmxDriver",
         ],
     },
 )

@@ -6,8 +6,8 @@ process, ``piezo_sim.graph.runner.run_graph(..., lockstep=False, loop=True)``, a
 ``cycles`` raised to cover ``--duration`` wall seconds, 60 by default), recorded by the recorder
 and analysed from the bag: the loop's ``~/samples`` (every tick, with the true position the
 ``sim`` driver knows, ``piezo_control.analysis.samples``) from the start of the trajectory the
-run followed. Modes (:data:`MODES`), ``--runs`` each (3; ``no_fifo``, ``tuned`` and
-``over_topics`` once):
+run followed. Modes (:data:`MODES`), ``--runs`` each (5), interleaved (quiet, hog, ...,
+quiet, hog, ...: a change of the host's load falls on every mode alike):
 
 * ``quiet``: the loop thread at SCHED_FIFO (``thread_priority`` :data:`FIFO_PRIORITY`);
 * ``hog``: the same beside one busy process (``python -c 'while True: pass'`` with an end of
@@ -16,6 +16,12 @@ run followed. Modes (:data:`MODES`), ``--runs`` each (3; ``no_fifo``, ``tuned`` 
   ``~/samples`` (the same rows, ``piezo_sim.graph.results.loop_result``);
 * ``no_fifo``: ``thread_priority: 0`` (the default scheduler), reported apart;
 * ``tuned``: ``quiet`` with ``config/tuned_law.yaml`` (the stretch goal);
+* ``xyz``: the whole stage, one controller of the joints ``x``, ``y``, ``z`` with one loop
+  (``python -m piezo_sim.examples.xyz --realtime``'s stage, :func:`piezo_sim.examples.xyz.
+  record_one_loop`: the planner's XY square, its approach, square and retract repeated to cover
+  ``--duration``, sent as one three-joint JointTrajectory), recorded and analysed per joint
+  from the bag (:func:`xyz_figures`);
+* ``xyz_hog``: ``xyz`` beside the hog;
 * ``over_topics``: the three-process real time beside them (``bench.realtime_topics``).
 
 Figures of a run: tick lateness p50 / p99 / p99.9 / max and the share of ticks more than one
@@ -27,15 +33,28 @@ the run's first and last sample, per period), the threads at SCHED_FIFO seen in 
 error of the true position at
 every sample -- max, p99.9 and RMS in motion, max and p99.9 at rest (motion and rest, "steady",
 as ``piezo_control.core.metrics`` defines them; p99.9 of |error| over that window's samples) --
-and safe-state entries; the load average before and after. ``--memory``: one run (600 s by
+and safe-state entries; the load average before and after. A run of ``xyz`` has the same
+figures, each the worst of the three joints (``errors``; each joint's in ``joint_errors``),
+the XY path's max and RMS error (``xy``: ``piezo_control.analysis.xy.xy_path`` from the end of
+the first dwell on) and the ticks of the path (from its start to its end and tail,
+``piezo_sim.examples.xyz.path_end_ns``); its loop CPU per tick is set against the ``quiet`` run
+of the same round (:func:`bench.goals.cpu_pairs`, each run's ``batch`` and ``round``). Beside
+every run, the host over
+the same window (``host``: ``piezo_control.realtime.host``, the reader the preflight uses):
+CPU steal, the other work on the CPUs (the host's busy CPUs less this bench's process and its
+nodes; the hog is other work) and the 1-min load average; :func:`bench.goals.condition` names
+the host of a run from them (quiet, steal, hog, loaded). ``--memory``: one run (600 s by
 default, no recorder) sampling the controller's RSS (with the loop's process) every
-``--rss-every`` s; its growth after
-the first ``--settle`` s is the memory goal. The goals of the loop (:func:`bench.goals.
-realtime_loop`) are judged in the output.
+``--rss-every`` s; its growth after the first ``--settle`` s is the memory goal. ``--long``:
+one recorded run of ``quiet`` for ``--duration`` (300 s by default), the 5-minute goal. The
+goals of the loop (:func:`bench.goals.realtime_loop`: the median and the worst of each figure
+over the runs of a host condition) are judged in the output. Every command also runs
+:func:`travel_check` (in process, the ideal clock: out-of-travel setpoints sent to the loop of
+three joints; ``travel`` in the JSON).
 
 Writes ``OUT/realtime_loop.json`` and ``OUT/realtime_loop.md`` (the tables of BENCHMARKS.md's
-section, rendered by :func:`bench.realtime_md.markdown`). A run of some parts (``--only MODE``, ``--memory``)
-replaces those parts and keeps the others the JSON holds. ``--smoke``: two 3 s runs (``quiet``
+section, rendered by :func:`bench.realtime_md.markdown`). A run of some parts (``--only MODE``,
+``--memory``, ``--long``) replaces those parts and keeps the others the JSON holds. ``--smoke``: two 3 s runs (``quiet``
 and ``no_recorder``), the test suite's check of the harness; no timing is a requirement.
 """
 
@@ -57,15 +76,21 @@ import yaml
 
 from bench import realtime_topics
 from bench.common import REPO, jsonable
+from bench.goals import HOG_MODES, XYZ_MODES
 from bench.realtime_md import markdown
 
 RESULTS = os.path.join(REPO, "bench", "results")
 TUNED_LAW = os.path.join(REPO, "config", "tuned_law.yaml")
 CONTROLLER = "robust_adaptive_controller"
 FIFO_PRIORITY = 50         # ros2_control's controller_manager default thread_priority
-MODES = ("quiet", "hog", "no_recorder", "no_fifo", "tuned", "over_topics")
-ONCE = ("no_fifo", "tuned", "over_topics")      # one run each, whatever --runs says
+PAPER = os.path.join(REPO, "config", "paper.yaml")
+# xyz right after quiet: the three joints' CPU per tick is set against the one joint's run
+# of the same minutes
+MODES = ("quiet", "xyz", "hog", "xyz_hog", "no_recorder", "no_fifo", "tuned", "over_topics")
+JOINTS = ("x", "y", "z")
+RUNS = 5                   # runs of each mode
 SMOKE = {"duration": 3.0, "modes": ("quiet", "no_recorder"), "runs": 1}
+LONG_S = 300.0             # --long: the 5-minute run
 RSS_EVERY_S = 5.0
 SETTLE_S = 60.0
 MEMORY_S = 600.0
@@ -199,6 +224,62 @@ def from_runner(r) -> dict:
             "x_source": m["x_source"], "timing": timing}
 
 
+def xyz_figures(datas: dict, rows, columns, cfg, xy_start_ns: int, end_ns: int) -> dict:
+    """The figures of a run of the loop of several joints: ``datas`` its joints' samples
+    (``{joint: BagData}``, from the trajectory's start, up to ``end_ns``), ``rows`` / ``columns``
+    every tick of its ``~/samples``. Per joint the :func:`errors` of its samples
+    (``joint_errors``), ``errors`` the worst joint's of each (the largest), ``worst_joint`` the
+    joint of the largest error in motion, ``xy`` the XY path's numbers (joints ``x`` and ``y``,
+    from ``xy_start_ns`` on), ``timing`` :func:`~piezo_sim.graph.results.loop_timing` of the
+    ticks from the first sample to ``end_ns``, ``safe_entries_in_rows`` the most of any joint,
+    ``span_ns`` the first and last sample analysed."""
+    from piezo_control.analysis import samples, xy
+    from piezo_sim.graph.results import loop_timing
+    col = {n: i for i, n in enumerate(columns)}
+    per = {j: errors(d.t, d.x, d.x_d, d.x_d_dot, d.x_d_ddot) for j, d in datas.items()}
+    worst = {}
+    for k in ("max_motion_um", "p999_motion_um", "rms_motion_um", "max_rest_um",
+              "p999_rest_um"):
+        vals = [e[k] for e in per.values()]
+        worst[k] = math.nan if any(not math.isfinite(v) for v in vals) else max(vals)
+    first = next(iter(per.values()))
+    worst.update({k: first[k] for k in ("samples", "motion_samples", "rest_samples")})
+    d0 = next(iter(datas.values()))
+    start = min(int(d.t_ns[0]) for d in datas.values())
+    stamps = samples.stamps(rows, col)
+    ticks = rows[(stamps >= start) & (stamps <= end_ns)]
+    path = xy.xy_path(datas["x"], datas["y"], xy_start_ns)
+    return {"source": "bag", "joints": list(datas), "joint_errors": per, "errors": worst,
+            "worst_joint": max(per, key=lambda j: per[j]["max_motion_um"]),
+            "xy": xy.numbers(path), "x_source": d0.x_source,
+            "timing": loop_timing(ticks, col, d0.t_ns, cfg),
+            "safe_entries_in_rows": max(safe_entries(ticks[:, col[f"{j}.flags"]])
+                                        for j in datas),
+            "span_ns": [start, max(int(d.t_ns[-1]) for d in datas.values())]}
+
+
+def xyz_from_bag(bag: str, cfg, cycles: int) -> dict:
+    """:func:`xyz_figures` of an ``xyz`` run's bag (``cycles`` of the planner's path)."""
+    from rosbags.rosbag2 import Reader
+
+    from piezo_control.analysis import analyze, samples
+    from piezo_control.analysis.joints import until
+    from piezo_sim.examples import xyz
+    datas = analyze.load_joints(bag)
+    if set(datas) != set(JOINTS):
+        raise ValueError(f"expected the joints {list(JOINTS)} in ~/samples, found "
+                         f"{sorted(map(str, datas))}")
+    late = [n for d in datas.values() for n in d.notes if n.startswith("the bag begins")]
+    if late:
+        raise ValueError(late[0])
+    end = xyz.path_end_ns(datas, cycles)       # the path and its tail, as the example cuts it
+    datas = {j: until(datas[j], end) for j in JOINTS}
+    with Reader(bag) as reader:
+        topic = samples.samples_topic({c.topic: c.msgtype for c in reader.connections})
+        rows, columns = samples.read_rows(reader, topic)
+    return xyz_figures(datas, rows, columns, cfg, xyz._xy_start(datas["x"], datas["y"]), end)
+
+
 # --- one run ------------------------------------------------------------------------------------
 
 def _num(values: dict, key: str) -> float:
@@ -230,9 +311,7 @@ def loop_run(mode: str, duration: float, tmp: str, index: int = 0,
     out = {"mode": mode, "duration_s": duration, "load_before": os.getloadavg(),
            "thread_priority": overrides_of(mode)[CONTROLLER]["thread_priority"],
            "recorded": record is not None}
-    hog = None
-    if mode == "hog":    # killed with the run; ends by itself should the bench be killed
-        hog = subprocess.Popen([sys.executable, "-c", HOG.format(limit=120 + 4 * duration)])
+    hog = _hog(duration) if mode in HOG_MODES else None
     watch = realtime_topics.CpuWatch(every=rss_every)
     watch.start()
     t0 = time.monotonic()
@@ -242,12 +321,9 @@ def loop_run(mode: str, duration: float, tmp: str, index: int = 0,
                       log_dir=os.path.join(tmp, f"log_{tag}"))[0]
     except Exception as exc:  # noqa: BLE001 - one failed run is a result, not the end
         return dict(out, ok=False, reason=f"{type(exc).__name__}: {exc}"[:2000],
-                    load_after=os.getloadavg())
+                    load_after=os.getloadavg(), host=watch.host_figures())
     finally:
-        watch.stop()
-        if hog is not None:
-            hog.kill()
-            hog.wait()
+        _end(watch, hog)
     out["wall_s"] = time.monotonic() - t0
     out["load_after"] = os.getloadavg()
     out["exit_codes"] = r.exit_codes
@@ -258,14 +334,36 @@ def loop_run(mode: str, duration: float, tmp: str, index: int = 0,
             return dict(out, ok=False, reason=f"the bag: {type(exc).__name__}: {exc}"[:2000])
     else:
         out.update(from_runner(r))
-    ctrl = r.diagnostics.get(CONTROLLER, {})
-    fs = cfg.stage.fs
+    out.update(_loop_figures(watch, r.diagnostics.get(CONTROLLER, {}), cfg.stage.fs,
+                             (r.t_ns[0], r.t_ns[-1])))
+    if mode == "memory":
+        out["trace"] = _summed(watch.trace.get("controller", []), watch.trace.get("loop", []))
+    return out
+
+
+def _hog(duration: float):
+    """One busy process: killed with the run; ends by itself should the bench be killed."""
+    return subprocess.Popen([sys.executable, "-c", HOG.format(limit=120 + 4 * duration)])
+
+
+def _end(watch, hog) -> None:
+    watch.stop()
+    if hog is not None:
+        hog.kill()
+        hog.wait()
+
+
+def _loop_figures(watch, ctrl: dict, fs: float, span_ns) -> dict:
+    """A run's loop and host figures: the controller's last ``/diagnostics`` (``ctrl``), the
+    CPU of its processes and the host over the run's samples (``span_ns``: the first and last,
+    ROS time)."""
     # the controller's process and, with loop_process (the default), the loop's own
     trace = _summed(watch.trace.get("controller", []), watch.trace.get("loop", []))
     # the run: the samples' instants (ROS time: the system clock) on the watch's clock
-    t_from, t_to = (float(k) * 1e-9 - watch.wall_offset for k in (r.t_ns[0], r.t_ns[-1]))
-    out.update({
+    t_from, t_to = (float(k) * 1e-9 - watch.wall_offset for k in span_ns)
+    return {
         "ok": True,
+        "host": watch.host_figures(t_from, t_to),
         "safe_state_entries": _num(ctrl, "safe_state_entries"),
         "hold_episodes": _num(ctrl, "hold_episodes"),
         "loop_ticks": _num(ctrl, "ticks"), "late_ticks": _num(ctrl, "late_ticks"),
@@ -279,21 +377,137 @@ def loop_run(mode: str, duration: float, tmp: str, index: int = 0,
         "fifo_threads": [p for _, p in watch.fifo.get("controller", [])
                          + watch.fifo.get("loop", [])],
         "rss_mib": trace[-1][2] / MIB if trace else math.nan,
-    })
-    if mode == "memory":
-        out["trace"] = trace
+    }
+
+
+def xyz_run(mode: str, duration: float, tmp: str, index: int = 0) -> dict:
+    """One run of the stage of three joints (``xyz``, ``xyz_hog``): the XYZ example's one
+    loop, the planner's path repeated to cover ``duration``; its figures (the module
+    docstring), or ``ok: False`` with the reason."""
+    from piezo_control.examples.path import cycle_s
+    from piezo_sim.core.loop import Config
+    from piezo_sim.examples import xyz
+    from piezo_sim.graph.commands import LOOP_PRIORITY
+    tag = f"{mode}_{index}"
+    cycles = max(1, math.ceil(duration / cycle_s()))
+    cfg = Config.from_yaml(PAPER)
+    out = {"mode": mode, "duration_s": duration, "cycles": cycles, "load_before": os.getloadavg(),
+           "thread_priority": LOOP_PRIORITY, "recorded": True}
+    hog = _hog(duration) if mode in HOG_MODES else None
+    watch = realtime_topics.CpuWatch()
+    watch.start()
+    t0 = time.monotonic()
+    try:
+        rec = xyz.record_one_loop(PAPER, os.path.join(tmp, f"rec_{tag}"),
+                                  timeout=120.0 + 3 * duration, cycles=cycles,
+                                  logs=os.path.join(tmp, f"log_{tag}"))
+    except Exception as exc:  # noqa: BLE001 - one failed run is a result, not the end
+        return dict(out, ok=False, reason=f"{type(exc).__name__}: {exc}"[:2000],
+                    load_after=os.getloadavg(), host=watch.host_figures())
+    finally:
+        _end(watch, hog)
+    out["wall_s"] = time.monotonic() - t0
+    out["load_after"] = os.getloadavg()
+    out["exit_codes"] = {k.strip("/"): v for k, v in rec["codes"].items()}
+    try:
+        out.update(xyz_from_bag(rec["bag"], cfg, cycles))
+    except Exception as exc:  # noqa: BLE001 - a bag that cannot be read is a result
+        return dict(out, ok=False, reason=f"the bag: {type(exc).__name__}: {exc}"[:2000])
+    out.update(_loop_figures(watch, rec["loop"], cfg.stage.fs, out["span_ns"]))
     return out
 
 
-def topics_run(duration: float, tmp: str) -> dict:
+# --- out-of-travel setpoints, in process ----------------------------------------------------------
+
+T_NS = 400_000
+TRAVEL_HOLD_M = 5e-6                  # where every joint holds (the paper pattern's start)
+TRAVEL_TICKS = 1500                   # 0.6 s: settled at 0.4 s, the setpoints, 0.2 s on
+#: (tick, label, {joint: position m}): 100 um and 30 (metres, a units slip) on every joint, and
+#: -50 um on z with x and y in travel (refused as a whole: x and y stay too)
+TRAVEL_GOALS = ((1000, "100 um", {"x": 100e-6, "y": 100e-6, "z": 100e-6}),
+                (1100, "30 m", {"x": 30.0, "y": 30.0, "z": 30.0}),
+                (1200, "-50 um on z, x and y 10 um", {"x": 10e-6, "y": 10e-6, "z": -50e-6}))
+
+
+def _travel_loop(bad: bool):
+    """The loop of three joints (the paper's gains and stage, ``sim``) under the ideal clock,
+    holding :data:`TRAVEL_HOLD_M`; ``bad``: with the :data:`TRAVEL_GOALS` posted at their
+    ticks, each a move there in 50 ms. ``(rows, columns, refused)``."""
+    from piezo_control.core.joint_trajectory import JointTrajectory, Point
+    from piezo_control.core.joints import JointCycles
+    from piezo_control.core.schemas import CONTROLLER as SCHEMA
+    from piezo_control.realtime.clock import IdealClock
+    from piezo_control.realtime.handover import SampleRing, sample_fields
+    from piezo_control.realtime.loop import RealtimeLoop
+    from piezo_sim.core.loop import Config
+    from piezo_sim.core.schema import PLANT
+    from piezo_sim.drivers.sim import SimDriver
+    cfg = Config.from_yaml(PAPER)
+    due = {tick * T_NS: goal for tick, _, goal in TRAVEL_GOALS} if bad else {}
+    box = []
+
+    def on_sleep(t_ns):        # the goal reaches the loop before the tick of its deadline
+        goal = due.pop(t_ns, None)
+        if goal is not None:
+            box[0].post(("setpoint", {j: JointTrajectory(t_ns, [Point(0, TRAVEL_HOLD_M),
+                                                                Point(50_000_000, x)])
+                                      for j, x in goal.items()}))
+    clock = IdealClock(0, on_sleep=on_sleep)
+    cv = SCHEMA.validate({**cfg.controller_values, "joints": list(JOINTS), "stage_driver": "sim"})
+    pv = PLANT.validate({**cfg.plant_values, "joints": list(JOINTS)})
+    fields = sample_fields(JOINTS)
+    loop = RealtimeLoop(SimDriver(pv, clock), JointCycles(cv, origin_ns=None), T_NS, clock,
+                        max_ticks=TRAVEL_TICKS,
+                        ring=SampleRing(TRAVEL_TICKS + 16, width=len(fields)))
+    box.append(loop)
+    loop.post(("setpoint", {j: JointTrajectory(0, [Point(0, TRAVEL_HOLD_M)]) for j in JOINTS}))
+    loop.run()
+    refused = []
+    while (item := loop.refused.take()) is not None:
+        refused.append(item)
+    return loop.ring.read(0)[0], fields, refused
+
+
+def travel_check() -> dict:
+    """Out-of-travel setpoints sent to the loop of three joints, in process under the ideal
+    clock (:data:`TRAVEL_GOALS`, the default travel limits: the sensor's 0..45 um): each
+    refusal (reason, detail) and how far the stage moved for them: the largest difference of
+    any joint's true position (and voltage) from the same run without them (0: bit for bit),
+    and the hold's own range after the first of them (the loop's noise, not the setpoints).
+    ``met``: every one refused and the stage bit for bit where it was without them.
+    test/test_joints.py tests the limits at the boundary +- 1 nm."""
+    bad, cols, refused = _travel_loop(True)
+    good, _, none = _travel_loop(False)
+    col = {n: i for i, n in enumerate(cols)}
+    k0 = TRAVEL_GOALS[0][0]
+    moved = {j: float(np.max(np.abs(bad[:, col[f"{j}.x_true"]] - good[:, col[f"{j}.x_true"]])))
+             for j in JOINTS}
+    volts = max(float(np.max(np.abs(bad[:, col[f"{j}.v_in"]] - good[:, col[f"{j}.v_in"]])))
+                for j in JOINTS)
+    hold = {j: float(np.ptp(bad[k0:, col[f"{j}.x_true"]])) for j in JOINTS}
+    return {"goals": [{"tick": k, "setpoint": label, "positions_m": goal}
+                      for k, label, goal in TRAVEL_GOALS],
+            "refused": [{"reason": r, "detail": d} for r, d in refused],
+            "refused_without": len(none), "ticks": int(len(bad)),
+            "moved_um": {j: v * 1e6 for j, v in moved.items()},
+            "voltage_difference_v": volts,
+            "hold_range_um": {j: v * 1e6 for j, v in hold.items()},
+            "met": bool(len(refused) == len(TRAVEL_GOALS) and not none
+                        and np.array_equal(bad, good, equal_nan=True))}
+
+
+def topics_run(duration: float, tmp: str, index: int = 0) -> dict:
     """The three-process real time (``bench.realtime_topics``), as its ``plain`` mode."""
     out = {"mode": "over_topics", "duration_s": duration, "load_before": os.getloadavg()}
+    folder = os.path.join(tmp, f"over_topics_{index}")    # a bag of its own each run
     try:
-        r = realtime_topics.run_once("plain", duration, tmp)
+        os.makedirs(folder, exist_ok=True)
+        r = realtime_topics.run_once("plain", duration, folder)
     except Exception as exc:  # noqa: BLE001
         return dict(out, ok=False, reason=f"{type(exc).__name__}: {exc}"[:2000],
                     load_after=os.getloadavg())
-    return dict(out, ok=True, load_after=os.getloadavg(), three_processes=r)
+    return dict(out, ok=True, load_after=os.getloadavg(), host=r.get("host"),
+                three_processes=r)
 
 
 def memory_run(duration: float, tmp: str, every: float, settle: float) -> dict:
@@ -307,13 +521,15 @@ def memory_run(duration: float, tmp: str, every: float, settle: float) -> dict:
 
 # --- command ------------------------------------------------------------------------------------
 
-def _merge(old: dict, new: dict, modes, memory: bool, all_modes: bool) -> dict:
+def _merge(old: dict, new: dict, modes, memory: bool, all_modes: bool,
+           long: bool = False) -> dict:
     """The JSON to write: the parts measured now, the others kept from ``old``."""
     doc = dict(new)
     kept = [r for r in old.get("runs", []) if not all_modes and r["mode"] not in modes]
     doc["runs"] = kept + new.get("runs", []) if modes else old.get("runs", [])
-    if not memory and "memory" in old:
-        doc["memory"] = old["memory"]
+    for part, now in (("memory", memory), ("long", long)):
+        if not now and part in old:
+            doc[part] = old[part]
     return doc
 
 
@@ -321,15 +537,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.realtime",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=None,
-                    help="wall seconds per run (default 60; --memory: 600)")
-    ap.add_argument("--runs", type=int, default=3,
-                    help="runs of quiet, hog and no_recorder (the others run once)")
+                    help="wall seconds per run (default 60; --memory: 600; --long: 300)")
+    ap.add_argument("--runs", type=int, default=RUNS,
+                    help=f"runs of each mode, interleaved ({RUNS})")
     ap.add_argument("--only", action="append", choices=MODES, default=None, metavar="MODE",
                     help="run this mode only (repeatable): " + ", ".join(MODES))
     ap.add_argument("--memory", action="store_true",
                     help="only the memory run: the controller's RSS over --duration (600 s)")
     ap.add_argument("--rss-every", type=float, default=RSS_EVERY_S,
                     help="--memory: seconds between RSS samples")
+    ap.add_argument("--long", action="store_true",
+                    help="only the 5-minute run: one recorded quiet run of --duration (300 s)")
     ap.add_argument("--settle", type=float, default=SETTLE_S,
                     help="--memory: the growth counts from this many seconds on")
     ap.add_argument("--smoke", action="store_true",
@@ -343,8 +561,8 @@ def main(argv=None) -> int:
         ap.error("--duration: at least 1 s")
     if args.runs < 1:
         ap.error("--runs: at least 1")
-    if args.memory and (args.only or args.smoke):
-        ap.error("--memory runs alone (no --only, --smoke)")
+    if (args.memory and args.long) or ((args.memory or args.long) and (args.only or args.smoke)):
+        ap.error("--memory and --long run alone (no --only, --smoke, not both)")
     if args.ros_domain_id is not None:
         os.environ["ROS_DOMAIN_ID"] = str(args.ros_domain_id)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -357,9 +575,10 @@ def main(argv=None) -> int:
     new = {"command": "python -m bench.realtime" + "".join(" " + a for a in argv_s),
            "date": m["date"], "cores": m["cores"], "cpu": m["cpu"], "fifo_priority":
            FIFO_PRIORITY}
-    modes = [] if args.memory else list(SMOKE["modes"] if args.smoke else args.only or MODES)
-    duration = args.duration or (SMOKE["duration"] if args.smoke else
-                                 MEMORY_S if args.memory else 60.0)
+    alone = args.memory or args.long
+    modes = [] if alone else list(SMOKE["modes"] if args.smoke else args.only or MODES)
+    duration = args.duration or (SMOKE["duration"] if args.smoke else MEMORY_S if args.memory
+                                 else LONG_S if args.long else 60.0)
     runs = SMOKE["runs"] if args.smoke else args.runs
     os.makedirs(args.out, exist_ok=True)
     keep = os.path.join(args.out, "runs") if args.keep else None
@@ -371,27 +590,33 @@ def main(argv=None) -> int:
             print(f"[realtime] memory: {duration:g} s ...", file=sys.stderr, flush=True)
             new["memory"] = dict(memory_run(duration, tmp, args.rss_every, args.settle),
                                  command=new["command"], date=m["date"])
+        if args.long:
+            print(f"[realtime] long: {duration:g} s ...", file=sys.stderr, flush=True)
+            new["long"] = dict(loop_run("long", duration, tmp), command=new["command"],
+                               date=m["date"])
         done = []
         for i in range(runs):      # the modes interleaved: a change of load hits each
             for mode in modes:
-                if mode in ONCE and i > 0:
-                    continue
                 print(f"[realtime] {mode} {i + 1}: {duration:g} s ...", file=sys.stderr,
                       flush=True)
                 started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-                r = (topics_run(duration, tmp) if mode == "over_topics" else
+                r = (topics_run(duration, tmp, i) if mode == "over_topics" else
+                     xyz_run(mode, duration, tmp, i) if mode in XYZ_MODES else
                      loop_run(mode, duration, tmp, i))
-                done.append(dict(r, command=new["command"], date=started))
+                # batch and round: which runs were made in the same minutes (bench.goals)
+                done.append(dict(r, command=new["command"], date=started, batch=m["date"],
+                                 round=i))
                 print(f"[realtime] {mode} {i + 1}: " + ("ok" if r.get("ok") else
                       "FAILED: " + r.get("reason", "")), file=sys.stderr, flush=True)
         if modes:
             new["runs"] = done
+    new["travel"] = travel_check()      # in process: a fraction of a second
     path = os.path.join(args.out, "realtime_loop.json")
     old = {}
     if os.path.exists(path) and not args.smoke:
         with open(path, encoding="utf-8") as fh:
             old = json.load(fh)
-    doc = _merge(old, new, modes, args.memory, all_modes=not args.only)
+    doc = _merge(old, new, modes, args.memory, all_modes=not args.only, long=args.long)
     with open(path, "w", encoding="utf-8") as fh:
         json.dump(jsonable(doc), fh, indent=1)
         fh.write("\n")

@@ -86,10 +86,27 @@ def _timed(res: dict) -> str:
     return timed.markdown(_unclean(res)).split("\n", 2)[2]
 
 
+def _starvation_goals(res: dict) -> str:
+    from bench import realtime_md
+    return realtime_md.starvation_goals(_unclean(res))
+
+
+def _daqmx(res: dict) -> str:
+    from bench import daqmx
+    return daqmx.markdown(res).split("\n", 2)[2]
+
+
+def _identify_realtime(res: dict) -> str:
+    from bench import identify_realtime
+    return identify_realtime.markdown(_unclean(res)).split("\n", 2)[2]
+
+
 # KIND of a ``<!-- generated: KIND PATH -->`` line -> its rendering of the JSON at PATH
 # (each the result's own Markdown, ``bench/results/KIND.md``, without its heading)
 RENDERERS = {"identify": _identify, "realtime": _realtime, "realtime_loop": _realtime_loop,
-             "starvation": _starvation, "realtime_tuned": _realtime_tuned, "timed": _timed}
+             "starvation": _starvation, "starvation_goals": _starvation_goals,
+             "daqmx": _daqmx, "identify_realtime": _identify_realtime,
+             "realtime_tuned": _realtime_tuned, "timed": _timed}
 
 
 def kept_sections(folder: str = SECTIONS) -> str:

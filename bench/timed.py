@@ -11,7 +11,7 @@ held out), with each run's max error in motion (the median and the worst over th
 RMS in motion pooled over them and the worst steady error; and the pattern repeated
 ``--cycles`` times on time (the long run: the first and the last cycle's RMS in motion, as a
 minute of real time repeats it a hundred times). Deterministic, the same on any machine.
-Writes ``bench/results/timed.json`` and ``.md`` (BENCHMARKS section 13).
+Writes ``bench/results/timed.json`` and ``.md`` (BENCHMARKS section 15).
 """
 
 from __future__ import annotations

@@ -44,6 +44,9 @@
     safe_voltage: 0.0  # voltage the plant ramps to on a command timeout [V]
     safe_ramp_rate: 1000.0  # slew rate of that ramp [V/s]
     ground_truth_publish_rate: 50.0  # real time: rate of ~/ground_truth, every round(fs/rate)-th sample (the analysis then takes the error of the measured position, published at every sample); >= fs: every sample. Lockstep always publishes every sample [Hz]
+    course_horizon: 0.0  # the sim driver: > 0 makes its D/A a buffered, hardware-timed output that follows the loop's course (write_course: the voltage and its rate) for up to this long after each write, so a stalled loop leaves the stage on its course instead of on its last voltage; 0: each command is held, as on an on-demand or hardware-timed single-point DAQ [s]
+    # joints: []  # the joints of the simulated stage, one axis each (the sim driver's channels), as joint_trajectory_controller's joints; empty: the one joint joint_name. Several joints need the real-time loop (stage_driver), one ControlCycle each in one tick
+    # coupling: []  # several joints: the cross-talk between axes, row-major, coupling[i*N + j] the share of axis j's displacement that axis i's position and sensor show (a flexure XYZ stage: 0.01-0.03); its diagonal 0; empty: none
     thread_priority: 0  # real time: SCHED_FIFO priority of the process (1..99); 0 leaves the scheduler alone. Refused with one log line where the system does not permit it
     cpu_affinity: ''  # real time: CPUs to pin the process to, comma-separated (e.g. '1'); empty: all. Refused with one log line where not permitted
 
@@ -61,6 +64,7 @@
     accelerations: [0.0, 0.0, 0.0]  # acceleration at each waypoint [m/s^2]
     cycles: 1  # times the pattern is run (one cycle is built; 10^9 cycles of the paper pattern are 19 years); a cycle repeated lasts at least one sample (1/fs)
     start_time: 0.0  # time (clock of the node) the trajectory starts at; at most 1e8 s (3 years), so that its stamps fit builtin_interfaces/Time [s]
+    # joints: []  # the joints the trajectory is sent for, each the same points, in one JointTrajectory (a controller of several joints); empty: the one joint joint_name
     lead_samples: 0  # use_sim_time only: on /clock t, publish the points up to t + lead_samples/fs as well, each stamped with its own time, so that a lockstep controller already holds the setpoint when the sample comes and a step is only the plant-controller round trip. Assumes /clock advances by 1/fs per tick; the point of any other tick (first, repeated, earlier, off the grid) is published at once and the lead restarts from it. The reader needs a setpoint backlog (the controller keeps one in sim time); 0: one point per tick, for the tick
     points_per_message: 1  # use_sim_time only: the points sent ahead go out once this many are owed, together in one message (point i at header.stamp + time_from_start), so the controller takes one message per that many samples instead of one per sample; at most lead_samples + 1, and the points up to t + (lead_samples - points_per_message + 1)/fs are out after each tick. The points of a first, repeated or off-grid tick are always one message
 
@@ -113,6 +117,11 @@
     pid_velocity_estimator: filtered_difference  # velocity estimator of the derivative term
     pid_velocity_cutoff_hz: 500.0  # cut-off of 'filtered_difference' for the derivative [Hz]
     pid_alpha_beta: [0.5, 0.1]  # (alpha, beta) of the 'alpha_beta' estimator
+    # joints: []  # the joints this controller drives, as joint_trajectory_controller's joints; empty: the one joint joint_name. Several joints need the real-time loop (stage_driver), one ControlCycle each in one tick
+    allow_partial_joints_goal: false  # a setpoint may name fewer than all joints (the others keep their reference), as joint_trajectory_controller's; false: such a setpoint is refused whole, with its reason
+    position_min: 0.0  # travel limit, lower end: a setpoint point below it is refused whole (the stage stays where it was); a measured position below it for position_limit_timeout is a fault (safe state, ERROR). Default: the simulated stage's sensor range [m]
+    position_max: 4.5e-05  # travel limit, upper end (as position_min) [m]
+    position_limit_timeout: 0.01  # a measured position outside [position_min, position_max] for longer than this is a fault: the safe state (every joint of the loop) and ERROR on /diagnostics [s]
     safe_voltage: 0.0  # voltage published when disabled or in the safe state [V]
     sensor_timeout: 0.004  # no position for this long: hold -- the last output stays, adaptation and integration are frozen, no jump; the first sample back is computed frozen, then the law continues bumplessly [s]
     safe_timeout: 0.5  # no position for this long (longer than sensor_timeout): safe state -- the output ramps from the held voltage to safe_voltage at safe_ramp_rate, ERROR on /diagnostics [s]
@@ -129,6 +138,8 @@
     spin_before_deadline: 0.0  # stage_driver: the loop thread sleeps until this long before each deadline and spins the rest (a tighter tick for a core's worth of CPU) [s]
     loop_publish_rate: 50.0  # stage_driver: rate of the live views position and voltage (the newest sample) and of the ~/samples batches (every sample since the last batch, for the record) [Hz]
     record_samples: true  # stage_driver: publish every sample on ~/samples (std_msgs/Float64MultiArray, one row per sample, the columns of piezo_control.realtime.handover.SAMPLE_FIELDS)
+    late_tick_warn_rate: 5.0  # stage_driver: the host is starving the loop -- WARN on /diagnostics, one log line as it starts and one as it ends -- while more ticks than this per second wake more than a period after their deadline, over the last second of the loop's grid; it ends when that rate falls to half of this. 5/s is 0.2 % of the ticks at 2.5 kHz, what the quiet-host goal allows (BENCHMARKS.md: ticks within one period >= 99.8 %) [1/s]
+    late_tick_error: 0.01  # stage_driver: a tick that wakes later than this after its deadline is a stall: counted (stalls on /diagnostics) and ERROR on /diagnostics from then until ~/reset, as PR2's EtherCAT driver latches its late cycles. The default is 2.5 sensor_timeouts (a tick later than sensor_timeout is already a hold) and above the longest ticks of the quiet-host runs of BENCHMARKS.md. At least 1/fs [s]
 
 /**/recorder:
   ros__parameters:

@@ -6,6 +6,7 @@
     ros2 launch piezo_control closed_loop.launch.py params_file:=/path/to/my.yaml
     ros2 launch piezo_control closed_loop.launch.py lockstep:=true composed:=true  # 1 process
     ros2 launch piezo_control closed_loop.launch.py stage_driver:=sim   # the real-time loop
+    ros2 launch piezo_control closed_loop.launch.py stage_driver:=sim joints:=x,y,z  # XYZ
 
 Arguments: ``namespace`` (default: none), ``use_sim_time`` (``true``/``false``, default: as
 ``lockstep``), ``lockstep`` (``true``/``false``, default false), ``steps`` (stop after that many
@@ -23,6 +24,13 @@ piezo_sim.graph --composed`` does. ``stage_driver`` (default empty) runs, in rea
 controller with that stage driver (the loop in a real-time thread of its process; ``sim``: the
 simulated stage, set by the params file's plant section) and the trajectory publisher, as
 ``python -m piezo_sim.graph --realtime`` does; the controller's exit ends the launch.
+``joints`` (comma-separated, default empty; with ``stage_driver``) makes that one controller
+and one loop drive several joints, the trajectory sending the same points on each, as
+``python -m piezo_sim.graph --realtime --joints x,y,z`` does.
+``enclaves`` (``true``/``false``, default false) starts each process in its SROS2 enclave
+(``--enclave``, ``piezo_control.interfaces.names.ENCLAVES``), for a launch with security
+enforced (``ROS_SECURITY_ENABLE``, ``ROS_SECURITY_STRATEGY``, ``ROS_SECURITY_KEYSTORE``:
+doc/security.md).
 """
 
 import os
@@ -37,7 +45,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from piezo_control.interfaces import names
-from piezo_sim.graph.commands import (lockstep_params, loop_params,
+from piezo_sim.graph.commands import (joints_file, lockstep_params, loop_params,
                                       params_file as write_params_file)
 
 PACKAGE = "piezo_control"
@@ -56,21 +64,40 @@ def _nodes(context, *args, **kwargs):
     remappings = ([(names.CLOCK, names.topic("/" + namespace, "clock"))]
                   if (lockstep and namespace) else [])
     common = {"use_sim_time": _flag(context, "use_sim_time")}
+    enclaves = _flag(context, "enclaves")
+
+    def enclave(executable) -> dict:
+        return ({"ros_arguments": ["--enclave", names.ENCLAVES[executable]]} if enclaves
+                else {})
     # the plant is the loop's stage (and clock): when it ends, so does the launch
     plant_exit = Shutdown(reason=f"{names.PLANT} ended")
 
-    def node(executable, extra=None, **kw):
+    def node(executable, extra=None, files=(), **kw):
         return Node(package=PACKAGE, executable=executable, namespace=namespace or None,
-                    parameters=[params_file, dict(common, **(extra or {}))],
-                    remappings=remappings, output="screen", emulate_tty=True, **kw)
+                    parameters=[params_file, *files, dict(common, **(extra or {}))],
+                    remappings=remappings, output="screen", emulate_tty=True,
+                    **enclave(executable), **kw)
 
     driver = LaunchConfiguration("stage_driver").perform(context).strip()
+    joints = [j.strip() for j in LaunchConfiguration("joints").perform(context).split(",")
+              if j.strip()]
     if driver and not lockstep:
         # the real-time loop: the controller holds the stage (the params file's plant section
-        # sets the sim driver's); when it ends, so does the launch
-        return [node(names.CONTROLLER, loop_params(driver)[names.CONTROLLER],
+        # sets the sim driver's); when it ends, so does the launch. Several joints: the
+        # controller's and the trajectory's joints in a params file of their own, for every
+        # node (the driver's in the controller's process too), each name quoted: launch_ros's
+        # file of a dict writes y bare, which rcl reads as the boolean true (and a -p rule in
+        # ros_arguments changed which params file rcl let win)
+        own, removal = [], []
+        if len(joints) > 1:
+            fd, path = tempfile.mkstemp(prefix="piezo_joints_", suffix=".yaml")
+            os.close(fd)
+            own = [joints_file(joints, path)]
+            removal = [RegisterEventHandler(OnShutdown(on_shutdown=[OpaqueFunction(
+                function=lambda context: _remove(path))]))]
+        return [node(names.CONTROLLER, loop_params(driver)[names.CONTROLLER], files=own,
                      on_exit=Shutdown(reason=f"{names.CONTROLLER} ended")),
-                node(names.TRAJECTORY)]
+                node(names.TRAJECTORY, files=own)] + removal
     # the parameters python -m piezo_sim.graph starts a loop with
     extra = lockstep_params(steps) if lockstep else {names.PLANT: {"lockstep": False,
                                                                   "steps": steps}}
@@ -82,7 +109,8 @@ def _nodes(context, *args, **kwargs):
         write_params_file(extra, own)
         return [Node(package=PACKAGE, executable=names.COMPOSED, namespace=namespace or None,
                      parameters=[params_file, own, common], remappings=remappings,
-                     output="screen", emulate_tty=True, on_exit=plant_exit),
+                     output="screen", emulate_tty=True, on_exit=plant_exit,
+                     **enclave(names.COMPOSED)),
                 RegisterEventHandler(OnShutdown(on_shutdown=[OpaqueFunction(
                     function=lambda context: _remove(own))]))]
     return [node(names.PLANT, extra[names.PLANT], on_exit=plant_exit)] + [
@@ -121,5 +149,13 @@ def generate_launch_description():
                                           "controller with this stage driver (sim: the "
                                           "simulated stage) instead of the plant node; "
                                           "ignored in lockstep, steps does not apply"),
+        DeclareLaunchArgument("joints", default_value="",
+                              description="with stage_driver: the joints of one controller and "
+                                          "one loop, comma-separated (e.g. x,y,z: the sim "
+                                          "stage gets an axis each, the trajectory the same "
+                                          "points on each); empty: the params file's joint"),
+        DeclareLaunchArgument("enclaves", default_value="false", choices=BOOLEAN,
+                              description="start each process in its SROS2 enclave "
+                                          "(--enclave /piezo_control/...; doc/security.md)"),
         OpaqueFunction(function=_nodes),
     ])

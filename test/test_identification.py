@@ -212,31 +212,52 @@ def test_the_node_parameters_of_the_excitation_are_the_design_and_limits_fields(
     for cls in (Design, Limits):
         shared = {f.name: f.default for f in fields(cls) if f.name in defaults}
         assert shared == {n: defaults[n] for n in shared}, cls.__name__
-    assert {f.name for f in fields(Limits)} <= set(defaults)
+    # but the displacement's: the node's are the controller's travel limits, per joint
+    assert {f.name for f in fields(Limits)} - set(defaults) == {"x_min", "x_max"}
+    limits = IDENTIFY.build(defaults).limits
+    assert (limits.x_min, limits.x_max) == (defaults["position_min"], defaults["position_max"])
     assert {f.name for f in fields(Design)} - set(defaults) == {"chirp_f0_hz", "chirp_share",
                                                                "binary_seed"}
 
 
-def test_a_dead_time_of_the_commands_is_the_response_shifted_by_it():
-    """``Simulator(delay=d)`` is the model's own response d before each sample (the commands
-    taking effect d after theirs): checked against the model on a grid 20 times finer."""
-    from piezo_control.identification.model import Simulator
+def test_commands_at_their_own_instants_are_the_model_on_a_finer_grid():
+    """``Simulator(commands=...)``: each command held from the instant it took effect until the
+    next one's, checked against the model on a grid 20 times finer, the instants on it: one
+    command per interval at one instant for all (a dead time) and at one drawn for each; and
+    commands drawn anywhere, two in some intervals, none in others."""
+    from piezo_control.identification.model import Commands, Simulator
     rng = np.random.default_rng(3)
     v = np.repeat(rng.uniform(20.0, 34.0, 60), 3)
-    M, tau = 20, 1 / (2 * math.pi * 5000)
+    n, M, tau = len(v), 20, 1 / (2 * math.pi * 5000)
+
+    def fine(mdl, at, vals):   # on the fine grid: each value from its fine step on, 0 V before
+        fv = np.zeros(n * M)
+        for i, u in zip(at, vals):
+            fv[i:] = u
+        return Simulator(fv, T / M, 1e-6, tau)(mdl)[::M]
+    anywhere = np.sort(rng.choice(n * M, 150, replace=False))
+    cases = [(np.arange(n) * M + 5, v), (np.arange(n) * M + rng.integers(0, M, n), v),
+             (anywhere, rng.uniform(20.0, 34.0, 150))]
+    assert np.any(np.diff(anywhere // M) == 0) and len(np.unique(anywhere // M)) < n
     # linear: exact; with hysteresis: to the model's own accuracy within a sample (its series
-    # in the amplifier's exponential is truncated, and the finer grid splits it differently)
+    # in the amplifier's exponential is truncated, and the finer grid expands it at each step)
     for mdl, rel in ((Model(0.105, 3000.0, 2e6, 0.0, 0.0, 0.0, 1.0), 1e-12),
+                     (Model(1.5, 300.0, 2e6, 0.0, 0.0, 0.0, 1.0), 1e-12),      # underdamped
+                     (Model(0.105, 3000.0, 2e6, 0.3, 0.03, 0.0, 1.0), 1e-9),
                      (Model(0.105, 3000.0, 2e6, 0.1, 0.05, 0.01, 1.0), 1e-4)):
-        fine = Simulator(np.repeat(v, M), T / M, 1e-6, tau)(mdl)
-        for j in (1, 5, 13):                 # d = j T / M
-            y = Simulator(v, T, 1e-6, tau, delay=j * T / M)(mdl)
+        for at, vals in cases:
+            cmd = Commands(at // M, (at % M) * T / M, vals)
+            y = Simulator(v, T, 1e-6, tau, commands=cmd)(mdl)
             assert y[0] == 1e-6
-            assert np.max(np.abs(y[1:] - fine[M - j::M][:len(v) - 1])) < rel * np.ptp(y)
-    assert np.array_equal(Simulator(v, T, 1e-6, tau)(mdl), Simulator(v, T, 1e-6, tau,
-                                                                     delay=0.0)(mdl))
-    # and it is not the undelayed response (the check above can fail)
-    assert np.max(np.abs(Simulator(v, T, 1e-6, tau, delay=5 * T / M)(mdl)
-                         - Simulator(v, T, 1e-6, tau)(mdl))) > 1e-2 * np.ptp(y)
-    with pytest.raises(ValueError, match="delay"):
-        Simulator(v, T, delay=T)
+            assert np.max(np.abs(y - fine(mdl, at, vals))) < rel * np.ptp(y)
+    # and it is not the held response (the check above can fail): a quarter of a period moves
+    # x by more than 1 % of its range
+    held = Simulator(v, T, 1e-6, tau)(mdl)
+    late = Simulator(v, T, 1e-6, tau, commands=Commands.at(v, T / 4))(mdl)
+    assert np.max(np.abs(late - held)) > 1e-2 * np.ptp(y)
+    # every command at its interval's start is the held response, bit for bit
+    assert np.array_equal(Simulator(v, T, 1e-6, tau, commands=Commands.at(v, 0.0))(mdl), held)
+    with pytest.raises(ValueError, match="instant"):
+        Simulator(v, T, commands=Commands.at(v, T))
+    with pytest.raises(ValueError, match="time order"):
+        Simulator(v, T, commands=Commands(np.array([1, 0]), np.array([1e-5, 1e-5]), v[:2]))

@@ -16,7 +16,8 @@ state terms are NaN at the samples without a ``~/state``. The control input is t
 ``v_in`` at every sample, else the ``voltage`` topic (in order, or by reception time). A bag
 that cannot be analysed raises :class:`AnalysisError` with the one line to print. A bag of the
 real-time loop (``<controller>/samples``) is read from that record of every sample instead
-(:mod:`piezo_control.analysis.samples`).
+(:mod:`piezo_control.analysis.samples`); a loop of several joints gives one ``BagData`` per
+joint (:mod:`piezo_control.analysis.joints`; :func:`load_bag` with ``joint``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ JOINT_STATE = _TYPES[names.POSITION]
 TRAJECTORY = _TYPES[names.SETPOINT]
 FLOAT64 = _TYPES[names.VOLTAGE]
 PREFERRED_STATE = f"{names.CONTROLLER}/{names.STATE}"   # when several nodes publish a state
+STATE_NAME = names.STATE
 # (role, last name component, type, name components below the namespace)
 _ROLES = (("position", names.POSITION, JOINT_STATE, 1),
           ("setpoint", names.SETPOINT, TRAJECTORY, 1),
@@ -83,6 +85,9 @@ class BagData:
     voltage_source: str | None = None
     terms: dict = field(default_factory=dict)   # controller state name -> array
     notes: list = field(default_factory=list)
+    # the real-time loop's ticks more than a period late (their stamps), None when the bag
+    # does not say (over topics, or an older bag)
+    late_tick_ns: np.ndarray | None = None
 
     @property
     def error(self) -> np.ndarray:
@@ -195,6 +200,7 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
     from rosbags.typesys import Stores, get_typestore
 
     from piezo_control.analysis import samples as loop_samples
+    from piezo_control.analysis.joints import read_loop
 
     reader = _open_reader(path)
     try:
@@ -202,8 +208,14 @@ def load_bag(path: str, namespace: str | None = None, joint: str | None = None) 
         topics = find_topics(topic_types, namespace)
         loop_topic = loop_samples.samples_topic(topic_types, namespace)
         if loop_topic is not None:    # the real-time loop's own record of every sample
-            rows, columns = loop_samples.read_rows(reader, loop_topic)
-            return loop_samples.bag_data(path, topics, rows, columns)
+            loop = read_loop(reader, topic_types, topics, loop_topic)
+            joints = loop_samples.joints_of(loop[1])
+            if joints is None:
+                return loop_samples.bag_data(path, topics, *loop[:4])
+            if joint is None:
+                raise AnalysisError(f"{path}: the loop drives several joints "
+                                    f"({', '.join(joints)}): choose one with --joint")
+            return loop_samples.bag_data(path, topics, *loop[:4], joint=joint, start_ns=loop[4])
         _check_needed(topics, path, topic_types)
         if reader.message_count == 0:
             raise AnalysisError(f"{path}: the bag is empty (0 messages)")

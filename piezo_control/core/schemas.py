@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from piezo_control.core.law import GAIN_BOUNDS, SWITCHING, Gains, RobustAdaptiveController
-from piezo_control.core.params import Param, ParamError, Schema
+from piezo_control.core.params import JointMap, Param, ParamError, Schema
 from piezo_control.core.pid import Pid, pid_gains_from, pid_params
 from piezo_control.core.rules import NONNEGATIVE, POSITIVE
 from piezo_control.core.trajectory import DEFAULTS as TRAJ, Trajectory
@@ -86,6 +86,20 @@ def loop_params() -> list:
         Param("record_samples", True, "stage_driver: publish every sample on ~/samples "
               "(std_msgs/Float64MultiArray, one row per sample, the columns of "
               "piezo_control.realtime.handover.SAMPLE_FIELDS)", read_only=True),
+        Param("late_tick_warn_rate", 5.0, "stage_driver: the host is starving the loop -- "
+              "WARN on /diagnostics, one log line as it starts and one as it ends -- while more "
+              "ticks than this per second wake more than a period after their deadline, over "
+              "the last second of the loop's grid; it ends when that rate falls to half of "
+              "this. 5/s is 0.2 % of the ticks at 2.5 kHz, what the quiet-host goal allows "
+              "(BENCHMARKS.md: ticks within one period >= 99.8 %)", "1/s", low=0.0,
+              low_open=True, read_only=True),
+        Param("late_tick_error", 0.01, "stage_driver: a tick that wakes later than this after "
+              "its deadline is a stall: counted (stalls on /diagnostics) and ERROR on "
+              "/diagnostics from then until ~/reset, as PR2's EtherCAT driver latches its late "
+              "cycles. The default is 2.5 sensor_timeouts (a tick later than sensor_timeout is "
+              "already a hold) and above the longest ticks of the quiet-host runs of "
+              "BENCHMARKS.md. At least 1/fs", "s", low=0.0, low_open=True, high=10.0,
+              read_only=True),
     ]
 
 
@@ -163,21 +177,57 @@ STATE_EXTRA_DOCS = (
     ("enabled", "1 when the controller drives the output, 0 when disabled or in the safe "
                 "state", "1"),
     ("safe_state", "1 while in the sensor-timeout safe state", "1"),
+    ("tick_late", "real-time loop: how long after its deadline the tick of this sample woke "
+                  "(more than 1/fs: a late tick); NaN over topics (no loop tick)", "s"),
 )
 
 
-def _build_controller(values: Mapping[str, Any]) -> Gains:
+def joints_param(what: str) -> Param:
+    """``joints``: the joints of a node that can drive several (joint_trajectory_controller's
+    parameter of that name); empty: the one joint ``joint_name``."""
+    return Param("joints", (), f"the joints {what}, as joint_trajectory_controller's joints; "
+                 "empty: the one joint joint_name. Several joints need the real-time loop "
+                 "(stage_driver), one ControlCycle each in one tick", type="str[]",
+                 read_only=True)
+
+
+def _check_joint(values: Mapping[str, Any], joint: str, many: bool) -> Gains:
     # both parameter sets are validated whichever runs, so a later switch cannot fail
-    pid_gains_from(values)
-    step, fs = values.get("max_adaptation_step"), values.get("fs")
-    if step and fs and step * fs < 1.0 - 1e-9:
-        # below one sample period the limit would change the law at every regular sample
-        raise ParamError("max_adaptation_step", step, f"must be 0 (no limit) or >= 1/fs = "
-                         f"{1.0 / fs:g} s")
-    return gains_from(values)
+    def named(name: str) -> str:
+        return f"{'gains' if name not in LIMIT_NAMES else 'limits'}.{joint}.{name}" \
+            if many else name
+    try:
+        pid_gains_from(values)
+        step, fs = values.get("max_adaptation_step"), values.get("fs")
+        if step and fs and step * fs < 1.0 - 1e-9:
+            # below one sample period the limit would change the law at every regular sample
+            raise ParamError("max_adaptation_step", step, f"must be 0 (no limit) or >= 1/fs = "
+                             f"{1.0 / fs:g} s")
+        lo, hi = values["position_min"], values["position_max"]
+        if not lo < hi:
+            raise ParamError("position_min", lo, f"must be < position_max = {hi!r}")
+        return gains_from(values)
+    except ParamError as exc:
+        if not many:
+            raise
+        raise ParamError(named(exc.name), exc.value, exc.rule, exc.index) from None
+
+
+def _build_controller(values: Mapping[str, Any]) -> Gains:
+    joints = CONTROLLER.joints(values)
+    if len(joints) > 1 and not values["stage_driver"]:
+        raise ParamError("joints", list(joints), "several joints need the real-time loop: "
+                         "set stage_driver (over topics a controller drives one joint)")
+    stall, fs = values.get("late_tick_error"), values.get("fs")
+    if stall and fs and stall * fs < 1.0 - 1e-9:
+        # the loop counts a stall among its late ticks (more than a period late)
+        raise ParamError("late_tick_error", stall, f"must be >= 1/fs = {1.0 / fs:g} s")
+    gains = [_check_joint(CONTROLLER.values_for(values, j), j, len(joints) > 1) for j in joints]
+    return gains[0]
 
 
 PID_GAIN_NAMES = tuple(p.name for p in pid_params()) + ("v_min", "v_max")
+LIMIT_NAMES = ("position_min", "position_max")
 
 
 def gain_names(values: Mapping[str, Any]) -> tuple:
@@ -210,6 +260,18 @@ CONTROLLER = Schema(
               "'pid': the control_toolbox-style PID baseline (pid_* parameters; same topics, "
               "~/state with the PID's terms)", choices=CONTROLLER_TYPES, read_only=True),
     ] + _gain_params() + pid_params() + [
+        joints_param("this controller drives"),
+        Param("allow_partial_joints_goal", False, "a setpoint may name fewer than all joints "
+              "(the others keep their reference), as joint_trajectory_controller's; false: such "
+              "a setpoint is refused whole, with its reason", read_only=True),
+        Param("position_min", 0.0, "travel limit, lower end: a setpoint point below it is "
+              "refused whole (the stage stays where it was); a measured position below it for "
+              "position_limit_timeout is a fault (safe state, ERROR). Default: the simulated "
+              "stage's sensor range", "m"),
+        Param("position_max", 45e-6, "travel limit, upper end (as position_min)", "m"),
+        Param("position_limit_timeout", 0.01, "a measured position outside [position_min, "
+              "position_max] for longer than this is a fault: the safe state (every joint of "
+              "the loop) and ERROR on /diagnostics", "s", **POSITIVE, high=10.0),
         Param("safe_voltage", 0.0, "voltage published when disabled or in the safe state", "V",
               low=-20.0, high=120.0),
         Param("sensor_timeout", 0.004, "no position for this long: hold -- the last output "
@@ -240,6 +302,10 @@ CONTROLLER = Schema(
     ] + realtime_params(loop=True) + loop_params(),
     _build_controller,
     "The paper's robust adaptive law (eq. 46) on each position sample.",
+    maps=(JointMap("gains", tuple(dict.fromkeys(GAIN_NAMES + PID_GAIN_NAMES)),
+                   "the gains of one joint (the law's, the PID's, the nominal stage, the "
+                   "output limits), as joint_trajectory_controller's gains.<joint>.*"),
+          JointMap("limits", LIMIT_NAMES, "the travel limits of one joint")),
 )
 
 
@@ -247,6 +313,9 @@ MAX_CYCLE_S = 1e8     # 3 years: a cycle's points fit builtin_interfaces' int32 
 
 
 def _build_trajectory(values: Mapping[str, Any]) -> Trajectory:
+    joints = list(values.get("joints") or ())
+    if len(set(joints)) != len(joints) or not all(joints):
+        raise ParamError("joints", joints, "must be distinct, non-empty names")
     batch, lead = values.get("points_per_message", 1), values.get("lead_samples", 0)
     if batch > lead + 1:   # a tick must still see its own point out (timebase.lead_stamps)
         raise ParamError("points_per_message", batch,
@@ -298,6 +367,9 @@ TRAJECTORY_NAMES = tuple(p.name for p in _trajectory_params())
 TRAJECTORY = Schema(
     "trajectory_publisher",
     common_params() + _trajectory_params() + [
+        Param("joints", (), "the joints the trajectory is sent for, each the same points, in "
+              "one JointTrajectory (a controller of several joints); empty: the one joint "
+              "joint_name", type="str[]", read_only=True),
         Param("lead_samples", 0, "use_sim_time only: on /clock t, publish the points up to "
               "t + lead_samples/fs as well, each stamped with its own time, so that a lockstep "
               "controller already holds the setpoint when the sample comes and a step is only "

@@ -2,7 +2,8 @@
 
 ``m x_ddot + b x_dot + k x + v_h + v_dc = u`` with ``h_dot = a u_dot - beta |u_dot| h -
 gamma u_dot |h|`` (``v_h = h``), driven by the stack voltage ``u``. The command ``v`` is held over
-each sample (zero-order hold). ``u`` either equals the held command (ideal amplifier) or follows
+each sample (zero-order hold), or from the instant it took effect (:class:`Commands`: a
+real-time loop's late writes). ``u`` either equals the held command (ideal amplifier) or follows
 it with a known first-order lag ``tau`` (the amplifier's bandwidth is a datasheet figure, not
 identified). Along the monotone path of ``u`` in one sample, ``dh/du = a - c h`` with
 ``c = beta sgn(du) + gamma sgn(h)``, solved exactly (a sign change of ``h`` splits the branch);
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import expm
@@ -103,12 +105,16 @@ def _past_zero(h0: float, du: float, a: float, beta: float, gamma: float, c: flo
 
 
 def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: float,
-                 u0: float, h0: float, terms: int) -> tuple:
+                 u0: float, h0: float, terms: int, lengths=None) -> tuple:
     """``drive`` without ``v_dc`` (``C[:, 0]`` is ``v - h_inf``): ``(C, u, h)`` of the held
-    commands ``vl`` (a list of floats); the branch of ``h`` is solved inline, as
-    :func:`_h_branch` solves it (which it calls where ``c = 0`` or the sign of ``du`` differs)."""
-    ET = math.exp(-T / tau) if tau > 0.0 else 0.0
+    commands ``vl`` (a list of floats), each held for ``T`` or for its own ``lengths[i]`` (s);
+    the branch of ``h`` is solved inline, as :func:`_h_branch` solves it (which it calls where
+    ``c = 0`` or the sign of ``du`` differs)."""
     n = len(vl)
+    if lengths is None:
+        ets = [math.exp(-T / tau) if tau > 0.0 else 0.0] * n
+    else:
+        ets = [math.exp(-L / tau) if tau > 0.0 else 0.0 for L in lengths]
     c0, c1, ds, qs, ks = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
     us, hs = [0.0] * n, [0.0] * n
     u, h = u0, h0
@@ -145,7 +151,7 @@ def _drive_terms(vl: list, T: float, tau: float, a: float, beta: float, gamma: f
         c0[i] = vq - h_inf
         c1[i] = h_inf - h - d
         if lag:
-            u_next = vq - d * ET
+            u_next = vq - d * ets[i]
             if hyst:
                 du = u_next - u
                 if du == 0.0:
@@ -189,38 +195,111 @@ def drive(model: Model, v, T: float, tau: float = 0.0, u0: float = 0.0, h0: floa
     return C, us, hs
 
 
+class Commands(NamedTuple):
+    """Commands at the instants they took effect: ``k[i]`` the sample interval command ``i``
+    took effect in (non-decreasing), ``s[i]`` when inside it (s, in ``[0, T)``, increasing
+    within an interval), ``v[i]`` its value (V). Between two, the stage holds the first; before
+    the first, the rest it started from (``u0``)."""
+
+    k: np.ndarray
+    s: np.ndarray
+    v: np.ndarray
+
+    @classmethod
+    def at(cls, v, switch) -> "Commands":
+        """One command per interval, ``v[k]`` taking effect ``switch`` (s; one for all, or one
+        per interval) into interval ``k``."""
+        v = np.asarray(v, dtype=float)
+        s = np.broadcast_to(np.asarray(switch, dtype=float), v.shape).copy()
+        return cls(np.arange(len(v)), s, v.copy())
+
+    @property
+    def inside(self) -> np.ndarray:
+        """The instants (s) of the commands that took effect inside their intervals."""
+        return self.s[self.s > 0.0]
+
+
 class Simulator:
     """:func:`simulate` for one command sequence ``v`` (and ``T``, ``x0``, ``tau``, ``u0``,
     ``h0``), called with a model: ``Simulator(v, T, x0, tau)(model)`` is ``simulate(model, v, T,
     x0, tau)`` bit for bit. It keeps the drive of the last ``keep`` hysteresis parameters
     ``(a, beta, gamma)``, which is all of the drive that is not linear in ``v_dc``, so models that
-    differ only in ``m``, ``b``, ``k`` or ``v_dc`` (a fit's finite differences) reuse it."""
+    differ only in ``m``, ``b``, ``k`` or ``v_dc`` (a fit's finite differences) reuse it.
+
+    ``commands`` (:class:`Commands`): the commands at the instants they took effect, any number
+    in an interval (``v``, one per interval, is then only the count of intervals). Each command's
+    drive (the amplifier, ``h``) is expanded from its own instant to the next command's, and the
+    mechanics take it piece by piece, one piece per interval it covers, in the modal
+    coordinates of ``m s^2 + b s + k``, so that the sum over the pieces stays two first-order
+    filters (:meth:`_pieces`). ``None``, or every command at the start of its interval: ``v``
+    held per sample, each expanded from its interval's start, and the filters of the whole
+    sample."""
 
     def __init__(self, v, T: float, x0: float = 0.0, tau: float = 0.0, u0: float = 0.0,
-                 h0: float = 0.0, keep: int = 4, delay: float = 0.0):
-        if not 0.0 <= delay < T:
-            raise ValueError(f"delay={delay!r}: must be in [0, T)")
-        self.delay = float(delay)
+                 h0: float = 0.0, keep: int = 4, commands: Commands | None = None):
         self.v = np.asarray(v, dtype=float)
         self._vl = self.v.tolist()
         self.T, self.x0, self.tau, self.u0, self.h0 = T, x0, tau, u0, h0
         self.terms = SERIES_TERMS if tau > 0.0 else 1
         self.keep = keep
         self._drives = {}
+        self._ce = {}
+        self._lengths = None           # how long each command holds (None: T each)
+        self.pieces = None
+        if commands is not None and np.any(np.asarray(commands.s) > 0.0):
+            self._segments(commands)
+
+    def _segments(self, cmd: Commands) -> None:
+        """The drive's commands and their pieces (module docstring of :meth:`_pieces`)."""
+        T, n = self.T, len(self.v)
+        k = np.asarray(cmd.k, dtype=np.int64)
+        s = np.asarray(cmd.s, dtype=float)
+        v = np.asarray(cmd.v, dtype=float)
+        if not (len(k) == len(s) == len(v)) or len(k) == 0:
+            raise ValueError("commands: k, s and v must be of one length, at least one")
+        if not np.all((s >= 0.0) & (s < T)) or np.any(k < 0) or np.any(k >= n):
+            raise ValueError(f"commands: every instant must be in [0, T) = [0, {T!r}) of one "
+                             f"of the {n} intervals")
+        order = k * T + s
+        if np.any(np.diff(order) < 0.0):
+            raise ValueError("commands: not in time order")
+        keep = np.ones(len(v), bool)
+        keep[1:] = v[1:] != v[:-1]                  # the same value again changes nothing
+        if not (k[0] == 0 and s[0] == 0.0):          # before the first: the rest at u0
+            k, s, v = np.r_[0, k], np.r_[0.0, s], np.r_[self.u0, v]
+            keep = np.r_[True, v[1] != self.u0, keep[1:]]
+        k, s, v = k[keep], s[keep], v[keep]
+        start = k * T + s
+        end = np.r_[start[1:], n * T]
+        self._vl, self._lengths = v.tolist(), (end - start).tolist()
+        # the intervals each command covers: from its own to the one its successor starts in
+        last = np.where(np.r_[s[1:], 0.0] > 0.0, np.r_[k[1:], n], np.r_[k[1:], n] - 1)
+        last = np.maximum(last, k)
+        count = last - k + 1
+        seg = np.repeat(np.arange(len(k)), count)
+        kk = k[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+        lo = np.maximum(start[seg], kk * T)
+        hi = np.minimum(end[seg], (kk + 1) * T)
+        on = (hi > lo) & (kk < n)
+        self.pieces = (seg[on], kk[on], (hi - lo)[on], ((kk + 1) * T - hi)[on],
+                       (lo - start[seg])[on])
 
     def drive(self, model: Model) -> np.ndarray:
-        """``C`` of :func:`drive` without ``v_dc`` (shared: not to be written to)."""
+        """``C`` of :func:`drive` without ``v_dc`` (shared: not to be written to); with
+        ``commands``, one row per command, from the instant it took effect."""
         key = (model.a, model.beta, model.gamma)
         C = self._drives.pop(key, None)
         if C is None:
             C = _drive_terms(self._vl, self.T, self.tau, model.a, model.beta, model.gamma,
-                             self.u0, self.h0, self.terms)[0]
+                             self.u0, self.h0, self.terms, self._lengths)[0]
             if len(self._drives) >= self.keep:
                 del self._drives[next(iter(self._drives))]     # the least recently used
         self._drives[key] = C
         return C
 
     def __call__(self, model: Model) -> np.ndarray:
+        if self.pieces is not None:
+            return self._pieces(model)
         v, T, x0 = self.v, self.T, self.x0
         Phi, *Gs = discretise(model, T, self.tau, self.terms)
         C = self.drive(model)
@@ -238,8 +317,6 @@ class Simulator:
 
         delta = np.zeros(len(v))
         delta[0] = 1.0
-        if self.delay > 0.0:
-            return self._delayed(model, Phi, Gs, C, den, tr, delta)
         y = sum(lfilter(num(G), den, C[:, j] - model.v_dc if j == 0 else C[:, j])
                 for j, G in enumerate(Gs))
         # free response from x0 at rest: x_0 = x0, x_1 = Phi00 x0, then the recursion of den
@@ -248,31 +325,85 @@ class Simulator:
         out[1:] += y[1:len(v)] if len(y) >= len(v) else y[1:]
         return out
 
-    def _delayed(self, model, Phi, Gs, C, den, tr, delta) -> np.ndarray:
-        """The positions ``delay`` before each sample instant: the response to the commands
-        taking effect ``delay`` after their samples (the model is time-invariant, hysteresis
-        included: delaying its input delays its output). ``x(t_k - d)`` is the state at
-        ``t_{k-1}`` carried ``T - d`` on: ``y_k = r s_{k-1} + sum_n D_n c_{k-1,n}`` with
-        ``r = [1, 0] Phi(T - d)``, ``D_n = [1, 0] G_n(T - d)``, in the filter form
-        ``[0, D, alpha - D tr, beta + D det]`` of ``z^-1 (r (zI - Phi)^-1 G + D)``."""
-        Pt, *Gt = discretise(model, self.T - self.delay, self.tau, self.terms)
-        r = Pt[0]
-        det = den[2]
-        y = np.zeros(len(self.v))
-        for j, (G, Gd) in enumerate(zip(Gs, Gt)):
-            alpha = r[0] * G[0] + r[1] * G[1]
-            beta = (r[0] * (Phi[0, 1] * G[1] - Phi[1, 1] * G[0])
-                    + r[1] * (Phi[1, 0] * G[0] - Phi[0, 0] * G[1]))
-            D = Gd[0]
-            c = C[:, j] - model.v_dc if j == 0 else C[:, j]
-            y += lfilter([0.0, D, alpha - D * tr, beta + D * det], den, c)
-        # free response from x0 at rest: y_0 = x0 (at rest before the first command), then
-        # r Phi^(k-1) s_0 with s_0 = [x0, 0]
-        s0 = np.array([self.x0, 0.0])
-        f1, f2 = r @ s0, r @ (Phi @ s0)
-        free = lfilter([0.0, f1, f2 - tr * f1], den, delta)
-        free[0] = self.x0
-        return free + y
+    def _pieces(self, model: Model) -> np.ndarray:
+        """Positions at the sample instants of the commands at their own instants. In the
+        modal coordinates ``z_j`` of ``m s^2 + b s + k`` (poles ``p_j``, ``x = z_1 + z_2``) a
+        piece of length ``L`` of interval ``k``, ``R`` before its end, of a command whose drive
+        is ``sum_n c_n exp(-q_n s)`` from its own instant (``q_n = n / tau``), ``e`` after it,
+        adds ``beta_j exp(p_j R) sum_n c_n exp(-q_n e) phi(p_j, q_n, L)`` to ``z_j`` at the
+        interval's end, ``phi = int_0^L exp(p (L - s)) exp(-q s) ds = (exp(p L) - exp(-q L)) /
+        (p + q)``; between the intervals ``z_j`` is the first-order filter of ``exp(p_j T)``.
+        ``v_dc``, constant over the whole interval, adds ``-v_dc phi(p_j, 0, T)``."""
+        T, n = self.T, len(self.v)
+        Cp, CEp = self._piece_drive(model)
+        _, kk, L, R, _ = self.pieces
+        q = self._q
+        m, b, k = model.m, model.b, model.k
+        disc = b * b - 4.0 * m * k
+        root = math.sqrt(disc) if disc >= 0.0 else complex(0.0, math.sqrt(-disc))
+        p = [(-b + root) / (2.0 * m), (-b - root) / (2.0 * m)]
+        gap = p[0] - p[1]
+        if abs(gap) < 1e-6 * abs(p[0]):       # a double pole: split it (an O(gap^2) change)
+            mid = 0.5 * (p[0] + p[1])
+            p = [mid * (1 + 5e-7), mid * (1 - 5e-7)]
+            gap = p[0] - p[1]
+        beta = [1.0 / (m * gap), -1.0 / (m * gap)]          # V^-1 [0, 1/m], V = [[1, 1], p]
+        z0 = [-p[1] * self.x0 / gap, p[0] * self.x0 / gap]  # V^-1 [x0, 0]
+        x = np.zeros(n)
+        for j in range(2):
+            pj = p[j]
+            x_pq = pj + q
+            if np.min(np.abs(x_pq)) * T < 1e-3:     # p_j + q_n near 0: the difference cancels
+                per = np.exp(pj * R) * np.sum(Cp * _phi(pj, q, L), axis=1)
+            else:
+                w = 1.0 / x_pq
+                per = np.exp(pj * R) * (np.exp(pj * L) * (Cp @ w) - CEp @ w)
+            if np.iscomplexobj(per):
+                u = (np.bincount(kk, per.real, n) + 1j * np.bincount(kk, per.imag, n))
+            else:
+                u = np.bincount(kk, per, n)
+            a = np.exp(pj * T)
+            u = beta[j] * (u - model.v_dc * (a - 1.0) / pj)
+            z = np.empty(n, dtype=u.dtype)
+            z[0] = z0[j]
+            if n > 1:
+                z[1:] = lfilter([1.0], [1.0, -a], u[:-1], zi=[a * z0[j]])[0]
+            x += z.real
+        return x
+
+    def _piece_drive(self, model: Model) -> tuple:
+        """The pieces' drive without ``v_dc``: ``(C, C E(L))``, each piece's command's
+        coefficients carried to the piece's start (``exp(-q_n e)``) and those times
+        ``exp(-q_n L)``; kept with the drive (none of it depends on m, b, k)."""
+        C = self.drive(model)
+        got = self._ce.get(id(C))
+        if got is None or got[0] is not C:
+            q = (np.array([0.0] + [j / self.tau for j in range(1, C.shape[1])])
+                 if self.tau > 0.0 else np.zeros(1))
+            self._q = q
+            seg, _, L, _, e = self.pieces
+            Cp = C[seg, :len(q)] * np.exp(-np.outer(e, q))
+            got = (C, Cp, Cp * np.exp(-np.outer(L, q)))
+            if len(self._ce) >= self.keep:
+                del self._ce[next(iter(self._ce))]
+            self._ce[id(C)] = got
+        return got[1:]
+
+
+def _phi(p: complex, q: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """``int_0^L exp(p (L - s)) exp(-q s) ds`` for each ``L`` (rows) and ``q`` (columns):
+    ``(exp(p L) - exp(-q L)) / (p + q)``, the difference of two decaying exponentials, and
+    near ``p + q = 0`` ``exp(p L) L expm1(z) / z`` with ``z = -(p + q) L``."""
+    L = np.asarray(L, dtype=float)[:, None]
+    x = p + q[None, :]
+    z = -x * L
+    far = np.abs(z) > 0.5
+    ep = np.exp(p * L)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        diff = (ep - np.exp(-q[None, :] * L)) / x
+        zz = np.where(far | (z == 0), 1.0, z)
+        rel = np.where(z == 0, 1.0, np.expm1(zz) / zz)
+    return np.where(far, diff, ep * L * rel)
 
 
 def simulate(model: Model, v, T: float, x0: float = 0.0, tau: float = 0.0,
@@ -355,5 +486,5 @@ class ModelStage:
         self.t_ns += self.period_ns
 
 
-__all__ = ["Model", "ModelStage", "NAMES", "Simulator", "discretise", "drive", "loop_area",
-           "simulate", "static_loop"]
+__all__ = ["Commands", "Model", "ModelStage", "NAMES", "Simulator", "discretise", "drive",
+           "loop_area", "simulate", "static_loop"]

@@ -6,10 +6,12 @@ attributes, so the loop is unchanged): the loop reads the stage driver, and for 
 :meth:`Playback.compute` gives the next command of the excitation, which the loop writes from
 its own thread at once (after the last command, the last one holds, as the topic node answers).
 For every command it notes, in arrays allocated once (no allocation per sample), the sample's
-instant (ROS time, as the loop gives it) and the instant just before the loop writes it (the
-loop's clock): a late tick's command takes effect inside its sample's interval, and the record
-says where (:func:`piezo_control.identification.data.on_grid` turns that into the voltage held
-over each interval).
+instant (ROS time, as the loop gives it) and the instant the stage took it (the loop's clock:
+what the driver says, or the middle of its write, when the loop writes through
+:class:`WriteInstants`; else just before the loop writes): a late tick's command takes effect
+inside its sample's interval, and the record says where
+(:func:`piezo_control.identification.data.on_grid` gives every command with the interval it
+took effect in and the instant inside it, which the fit models).
 
 The rules are the identification's, not the law's: open loop needs no sensor to be safe (the
 excitation was checked against the safe range before it started), so a tick without a new
@@ -18,8 +20,16 @@ sample writes nothing new and the stage holds its command; no new sample for
 excitation for good (:attr:`failed` says why) and ramps to ``safe_voltage`` at
 ``safe_ramp_rate``, as the loop's own stop does (:meth:`begin_stop`). There is no law and no
 reference: ``ctrl`` is the playback itself (the loop reads ``ctrl.enabled``, False: no law
-runs; ``ctrl.last_output``; ``ctrl.terms()``, none) and :meth:`accept` refuses setpoints. No
-rclpy.
+runs; ``ctrl.last_output``; ``ctrl.terms()``, none) and :meth:`accept` refuses setpoints.
+
+:class:`JointPlaybacks` is the excitation of several joints through one multi-channel driver,
+one joint after another, as the loop's cycles (one :class:`Playback` per joint, as
+:class:`~piezo_control.core.joints.JointCycles` holds one ``ControlCycle`` per joint): joint
+``i`` plays the excitation over the samples ``[i n, (i + 1) n)`` of the run and holds
+``safe_voltage`` (the rest) over every other joint's, so each joint's record is its own
+excitation with every other axis at rest (its cross-talk a constant offset). The loop's rules
+for several joints apply unchanged: one joint's early end (its channel's gap, a driver error)
+ends every joint's. No rclpy.
 """
 
 from __future__ import annotations
@@ -66,11 +76,17 @@ class Playback:
         self._last_good_ns = None
         self._now = 0
         self._ramp_v, self._ramp_t = self.safe_voltage, 0
+        self._unwritten = False        # a command given, its write not yet timed
 
     @property
     def done(self) -> bool:
         """Every command given."""
         return self.count >= self.n
+
+    @property
+    def ramp_voltage(self) -> float:
+        """The voltage the ramp is at (what the stage holds after a write that failed)."""
+        return self._ramp_v
 
     def terms(self) -> dict:
         return {}
@@ -90,13 +106,21 @@ class Playback:
             self.origin_ns = t_ns
         v = self.commands[i]
         self.stamp_ns[i] = t_ns
-        self.write_ns[i] = self.clock.now_ns()    # the loop writes it next
+        self.write_ns[i] = self.clock.now_ns()    # the loop writes it next (WriteInstants: when)
         self.count = i + 1
+        self._unwritten = True
         self.last_output = v
         return v
 
+    def wrote(self, t_ns: int) -> None:
+        """The stage took the command of the last new sample at ``t_ns`` (loop clock; from
+        :class:`WriteInstants`); later writes of a tick without one change nothing."""
+        if self._unwritten:
+            self._unwritten = False
+            self.write_ns[self.count - 1] = t_ns
+
     # -- gaps and faults ----------------------------------------------------------------------
-    def arrived(self, now_ns: int):
+    def arrived(self, now_ns: int, x: float | None = None):
         self._now = now_ns
         last, self._last_good_ns = self._last_good_ns, now_ns
         return None if last is None else now_ns - last
@@ -125,6 +149,7 @@ class Playback:
     def fault(self, now_ns: int, reason: str) -> float:
         """A stage driver's error: the excitation ends, the output ramps to safe."""
         self._now = now_ns
+        self._unwritten = False        # (that write failed: the ramp's are not the command's)
         if self.failed is None:
             self._end(now_ns, f"{reason} after {self.count} of {self.n} samples")
         return self.ramp(now_ns)
@@ -149,4 +174,104 @@ class Playback:
         return v
 
 
-__all__ = ["Playback"]
+class JointPlaybacks:
+    """The excitation ``commands`` of each of ``joints`` in turn (see the module docstring):
+    ``cycles``, one :class:`Playback` per joint, and what the loop and the node ask of them
+    together; the keywords are :class:`Playback`'s, ``safe_voltage`` the rest the joints not
+    excited hold. ``segments[i]``: ``(first, stop)``, the samples of joint ``i``'s
+    excitation."""
+
+    def __init__(self, joints, commands, clock, *, safe_voltage: float, **kw):
+        commands = [float(v) for v in commands]
+        n, m = len(commands), len(joints)
+        if not n:
+            raise ValueError("the excitation is empty")
+        self.joints = tuple(joints)
+        rest = [float(safe_voltage)] * n
+        self.cycles = [Playback(rest * i + commands + rest * (m - 1 - i), clock,
+                                safe_voltage=safe_voltage, log=self._relay(i), **kw)
+                       for i in range(m)]
+        self.segments = tuple((i * n, (i + 1) * n) for i in range(m))
+        self.n = n * m
+        self._log = _no_log
+        self._ended = []               # the joints' indices, in the order they ended
+
+    def _relay(self, i: int):
+        def log(level: str, text: str) -> None:
+            self._ended.append(i)
+            if len(self._ended) == 1:   # one line: every other joint ends with the first
+                self._log(level, text)
+        return log
+
+    @property
+    def log(self):
+        return self._log
+
+    @log.setter
+    def log(self, fn) -> None:
+        self._log = fn
+
+    @property
+    def count(self) -> int:
+        return self.cycles[0].count
+
+    @property
+    def done(self) -> bool:
+        return all(c.done for c in self.cycles)
+
+    @property
+    def failed(self) -> str | None:
+        """Why the excitation ended early (the first joint's reason; named when the joints'
+        reasons differ), or None."""
+        if not self._ended:
+            return None
+        first = self.cycles[self._ended[0]].failed
+        if all(c.failed == first for c in self.cycles):
+            return first
+        return f"joint {self.joints[self._ended[0]]!r}: {first}"
+
+    def wrote(self, t_ns: int) -> None:
+        for c in self.cycles:
+            c.wrote(t_ns)
+
+    def begin_stop(self, now_ns: int) -> None:
+        for c in self.cycles:
+            c.begin_stop(now_ns)
+
+    def accept(self, goal) -> None:
+        raise ValueError("identification plays its excitation open loop: no setpoints")
+
+
+class WriteInstants:
+    """The stage driver the loop writes through, which tells the playback when each command
+    took effect: the driver's own ``last_write_ns`` after the write when it has one (the sim
+    driver: the instant it applied it), else the middle of the ``write`` call on the loop's
+    clock (a DAQ takes the value during the call). The instant noted in
+    :meth:`Playback.compute` comes before the loop's own steps to the write, and a microsecond
+    of error in the instants puts about 3 % on the fitted mass of the paper stage
+    (``bench.identify_realtime``). ``read``, ``start``, ``stop`` and the rest are the
+    driver's own."""
+
+    def __init__(self, driver, playback: Playback, clock):
+        self._driver, self._playback, self._now = driver, playback, clock.now_ns
+        self._write = driver.write
+        self._own = hasattr(driver, "last_write_ns")
+        self.read, self.start, self.stop = driver.read, driver.start, driver.stop
+
+    def __getattr__(self, name):
+        if name == "write_course":     # the excitation is held commands, each at its instant
+            raise AttributeError(name)
+        return getattr(self._driver, name)
+
+    def write(self, v: float) -> None:
+        if self._own:
+            self._write(v)
+            self._playback.wrote(self._driver.last_write_ns)
+            return
+        now = self._now
+        t0 = now()
+        self._write(v)
+        self._playback.wrote((t0 + now()) // 2)
+
+
+__all__ = ["JointPlaybacks", "Playback", "WriteInstants"]
