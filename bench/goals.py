@@ -381,7 +381,7 @@ def cpu_goal(doc: dict) -> dict:
 
 
 def travel(doc: dict) -> list:
-    """:data:`TRAVEL_GOAL` from the JSON's ``travel`` (``bench.realtime.travel_check``)."""
+    """:data:`TRAVEL_GOAL` from the JSON's ``travel`` (``bench.realtime_xyz.travel_check``)."""
     t = doc.get("travel")
     if not t:
         return [{"goal": TRAVEL_GOAL, "group": "in process", "met": None, "runs": 0,

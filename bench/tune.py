@@ -33,93 +33,23 @@ import math
 import os
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 
 from bench.common import (FINAL_ERROR_MAX_M, REPO, TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML,
                           TUNED_PID_FF_YAML, TUNED_PID_YAML, Candidate, evaluate, machine)
+from bench.tune_space import (LAWS, MARGIN_SCALE, NOMINAL, SPACES, START, margin_plants,
+                              overrides, round_sig, to_gains)
 from piezo_control.core.law import Gains
 from piezo_control.core.stability import check_stability
-from piezo_control.core.pid import PidGains
 from piezo_control.core.trajectory import Trajectory
-from piezo_control.identification.tuning import DRIFT_CYCLES, cycle_errors, repeated
+from piezo_control.identification.drift import DRIFT_CYCLES, STEADY_MAX_M, cycle_errors, repeated
 from piezo_control.realtime import timing
 from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
-from piezo_sim.core.plant import StageParams
 
-STEADY_MAX_M = 0.1e-6
 PAPER_YAML = os.path.join(REPO, "config", "paper.yaml")
 MARGIN_RATIO = 2.0
-MARGIN_SCALE = 0.3
-NOMINAL = StageParams()
 FACTORS = (4.0, 2.0, 1.41, 1.19, 1.09)
-
-# name: (low, high) searched on a log scale, or a tuple of choices (strings); the start point of
-# each search is given below.
-ESTIMATORS = ("backward_difference", "filtered_difference")
-SPACES = {
-    "law": {
-        "k_p": (1e3, 1e7), "k_v": (1.0, 1e4), "k_s": (1.0, 1e4),
-        "K_inv0": (1e2, 1e10), "K_inv1": (1e2, 1e12), "K_inv2": (1e2, 1e15),
-        "K_inv3": (1e3, 1e8), "alpha": (1e-3, 1e-1), "boundary_layer": (1e-3, 1.0),
-        "m_eq": (0.01, 0.104), "d": (1.0, 100.0),
-        "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
-    },
-    "pid": {"p": (1e4, 1e7), "i": (1e7, 1e11), "d": (1.0, 1e4),
-            "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0)},
-    "pid_ff": {"p": (1e4, 1e7), "i": (1e7, 1e11), "d": (1.0, 1e4),
-               "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
-               "ff_velocity": (10.0, 1e4), "ff_acceleration": (1e-3, 1.0)},
-}
-SPACES["law_proof"] = SPACES["law"]
-LAWS = ("law", "law_proof")   # the two tuned sets of the law (constraint 3: law_proof only)
-_G = Gains()
-START = {
-    "law": {"k_p": _G.k_p, "k_v": _G.k_v, "k_s": _G.k_s, "K_inv0": _G.K_inv[0],
-            "K_inv1": _G.K_inv[1], "K_inv2": _G.K_inv[2], "K_inv3": _G.K_inv[3],
-            "alpha": _G.alpha, "boundary_layer": _G.boundary_layer, "m_eq": _G.m_eq,
-            "d": _G.d, "velocity_estimator": _G.velocity_estimator,
-            "velocity_cutoff_hz": _G.velocity_cutoff_hz},
-    # a PID that holds on the busy host of the timing model (p 1e6, i 1e9, d 100 with a
-    # filtered difference, the start before it, rings there)
-    "pid": {"p": 5e5, "i": 1e9, "d": 3000.0, "velocity_estimator": "backward_difference",
-            "velocity_cutoff_hz": 500.0},
-    "pid_ff": {"p": 5e5, "i": 1e9, "d": 3000.0, "velocity_estimator": "backward_difference",
-               "velocity_cutoff_hz": 500.0, "ff_velocity": 3000.0, "ff_acceleration": 0.1},
-}
-START["law_proof"] = START["law"]
-
-
-def round_sig(v: float, sig: int = 3) -> float:
-    """``v`` rounded to ``sig`` significant digits (as the stored YAML holds it)."""
-    if v == 0.0 or not math.isfinite(v):
-        return v
-    return float(f"{v:.{sig - 1}e}")
-
-
-def to_gains(which: str, x: dict):
-    """The Gains / PidGains of a point of the search space."""
-    if which in LAWS:
-        eps_r = _G.epsilon_robust
-        return Gains(k_p=x["k_p"], k_v=x["k_v"], k_s=x["k_s"],
-                     K_inv=(x["K_inv0"], x["K_inv1"], x["K_inv2"], x["K_inv3"]),
-                     alpha=x["alpha"], boundary_layer=x["boundary_layer"], m_eq=x["m_eq"],
-                     d=x["d"], delta_v_hd=max(0.0, x["d"] - eps_r),
-                     velocity_estimator=x["velocity_estimator"],
-                     velocity_cutoff_hz=x["velocity_cutoff_hz"])
-    return PidGains(anti_windup="conditional", **x)
-
-
-def margin_plants() -> list:
-    """The 8 corners of the +-30 % (m, b, k) box around the nominal stage."""
-    out = []
-    for fm in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
-        for fb in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
-            for fk in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
-                out.append(replace(NOMINAL, m=NOMINAL.m * fm, b=NOMINAL.b * fb,
-                                   k=NOMINAL.k * fk))
-    return out
 
 
 class Tuner:
@@ -198,13 +128,9 @@ class Tuner:
         m = evaluate(NOMINAL, Candidate("x", self.kind, gains))
         self.runs += 1
         J = m["max_abs_error_motion_m"]
-        why = None
-        if not m["stable"]:
-            why = "unstable at nominal"
-        elif m["saturated_samples"] != 0:
-            why = "saturates at nominal"
-        elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
-            why = "steady error > 0.1 um at nominal"
+        why = ("unstable at nominal" if not m["stable"] else "saturates at nominal"
+               if m["saturated_samples"] != 0 else "steady error > 0.1 um at nominal"
+               if not m["max_abs_error_steady_m"] <= STEADY_MAX_M else None)
         res = {"J": J if why is None else math.inf, "J_raw": J, "J_lockstep": J,
                "ok": why is None, "why": why, "metrics": m}
         if why is None and self.timing is not None:
@@ -432,25 +358,6 @@ def _jsonable(d: dict) -> dict:
             for k, v in d.items()}
 
 
-def overrides(which: str, x: dict) -> dict:
-    """The controller-node parameters a result overrides (the content of the tuned YAML)."""
-    if which in LAWS:
-        g = to_gains(which, x)
-        return {"k_p": g.k_p, "k_v": g.k_v, "K_inv": list(g.K_inv), "alpha": g.alpha,
-                "m_eq": g.m_eq, "boundary_layer": g.boundary_layer,
-                "delta_v_hd": g.delta_v_hd, "d": g.d, "k_s": g.k_s,
-                "velocity_estimator": g.velocity_estimator,
-                "velocity_cutoff_hz": g.velocity_cutoff_hz}
-    out = {"controller_type": "pid"}
-    g = to_gains(which, x)
-    out.update({"pid_p": g.p, "pid_i": g.i, "pid_d": g.d, "pid_anti_windup": g.anti_windup,
-                "pid_velocity_estimator": g.velocity_estimator,
-                "pid_velocity_cutoff_hz": g.velocity_cutoff_hz})
-    if which == "pid_ff":
-        out.update({"pid_ff_velocity": g.ff_velocity, "pid_ff_acceleration": g.ff_acceleration})
-    return out
-
-
 _FILES = {"law": "config/tuned_law.yaml", "law_proof": "config/tuned_law_proof.yaml",
           "pid": "config/tuned_pid.yaml", "pid_ff": "bench/tuned_pid_ff.yaml"}
 _WHAT = {"law": "the paper's law (eq. 46)",
@@ -543,10 +450,10 @@ def main(argv=None) -> int:
     ap.add_argument("--n-random", type=int, default=None,
                     help="phase 1 candidates (a larger budget: does a result depend on it?)")
     ap.add_argument("--n-starts", type=int, default=3, help="phase 2 start points")
-    ap.add_argument("--timing", default=None, metavar="FILE|none",
-                    help="the timing model candidates are judged under: a JSON/YAML file of "
-                    "lateness figures (piezo_control.realtime.timing.load), or 'none' for "
-                    "lockstep only (default: this machine's, timing.DEFAULT)")
+    ap.add_argument("--timing", default="busy", metavar="busy|quiet|none|FILE",
+                    help="the timing model candidates are judged under: busy (this machine's, "
+                    "timing.DEFAULT), quiet, none (lockstep only) or a JSON/YAML file of "
+                    "lateness figures (piezo_control.realtime.timing.load)")
     ap.add_argument("--timing-seeds", default=",".join(map(str, timing.SEEDS)),
                     help="seeds of the timed runs of every candidate")
     args = ap.parse_args(argv)
@@ -556,15 +463,10 @@ def main(argv=None) -> int:
         seeds = tuple(int(v) for v in args.timing_seeds.split(","))
     except ValueError:
         ap.error(f"--timing-seeds {args.timing_seeds!r}: comma-separated integers")
-    if args.timing is None:
-        model = timing.DEFAULT
-    elif args.timing == "none":
-        model = None
-    else:
-        try:
-            model = timing.load(args.timing)
-        except ValueError as exc:
-            ap.error(str(exc))
+    try:
+        model = timing.named(args.timing)
+    except ValueError as exc:
+        ap.error(str(exc))
     which = tuple(_FILES) if args.which == "all" else (args.which,)
     cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     results = {}

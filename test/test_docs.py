@@ -343,6 +343,8 @@ class Page:
     def file(self, text):
         path = re.sub(r"::\w+$", "", text).rstrip("/")
         pattern = re.sub(r"<[^>]+>", "*", path)
+        if path.startswith("../"):
+            return None                    # outside the repository: the workplace's, not ours
         if glob.glob(os.path.join(ROOT, pattern)):
             return self.test_id(text) if "::" in text else None
         if "/" not in path and (glob.glob(os.path.join(ROOT, "**", pattern), recursive=True)
