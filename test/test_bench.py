@@ -127,15 +127,25 @@ def test_the_tuned_law_has_the_pids_constraints_and_law_proof_also_the_proofs():
     from piezo_control.core.stability import check_stability
     law = common.load_tuned_law(common.TUNED_LAW_YAML)
     proof = common.load_tuned_law(common.TUNED_LAW_PROOF_YAML)
-    assert not check_stability(law, 0.105, 3000.0, 2e6).ok       # the stored sets as stated
+    # the stored sets as their headers state them (the law's need not hold (32)/(34))
+    with open(common.TUNED_LAW_YAML, encoding="utf-8") as fh:
+        holds = "m* > 0 at the nominal plant: hold " in fh.read()
+    assert check_stability(law, 0.105, 3000.0, 2e6).ok == holds
     assert check_stability(proof, 0.105, 3000.0, 2e6).ok
+    # a set outside them (the first timing-tuned law, before the delay margin): the law's
+    # tuner takes it, the proof's refuses it
     from bench.__main__ import _point_of
-    x = _point_of("law", law)
+    x = {"k_p": 313000.0, "k_v": 20.0, "k_s": 4.23, "K_inv0": 6030000.0, "K_inv1": 102000.0,
+         "K_inv2": 7740000.0, "K_inv3": 6200000.0, "alpha": 0.00594, "boundary_layer": 0.917,
+         "m_eq": 0.0109, "d": 22.0, "velocity_estimator": "backward_difference",
+         "velocity_cutoff_hz": 50.5}
+    assert not check_stability(tune.to_gains("law", x), 0.105, 3000.0, 2e6).ok
     ok = tune.Tuner("law").nominal(x)
     assert ok["ok"] and ok["J_lockstep"] < 0.1e-6, ok.get("why")
     assert ok["J"] >= ok["J_lockstep"]           # the objective: the worst with the timed runs
     refused = tune.Tuner("law_proof").nominal(x)
     assert not refused["ok"] and refused["why"] == "check_stability fails at nominal"
+    assert _point_of("law", law)["k_p"] == law.k_p
     assert tune.SPACES["law_proof"] == tune.SPACES["law"]
     assert tune.START["law_proof"] == tune.START["law"]
 
@@ -467,7 +477,7 @@ def _joint(t_ns, e, v, x_d=0.0):
 def test_the_xyz_figures_are_computed_as_defined():
     import numpy as np
 
-    from bench import realtime
+    from bench import realtime, realtime_xyz
     from piezo_control.realtime.handover import ENABLED, SAFE_STATE, sample_fields
     from piezo_sim.core.loop import Config
     cfg = Config.from_yaml(os.path.join(REPO, "config", "paper.yaml"))
@@ -499,8 +509,8 @@ def test_the_xyz_figures_are_computed_as_defined():
         rows[:, col[f"{j}.flags"]] = ENABLED
     rows[100:110, col["x.flags"]] = rows[200, col["x.flags"]] = SAFE_STATE | ENABLED
     rows[400, col["y.flags"]] = SAFE_STATE | ENABLED
-    fig = realtime.xyz_figures(datas, rows, cols, cfg, xy_start_ns=int(t_ns[10]),
-                               end_ns=int(t_ns[-1]))
+    fig = realtime_xyz.xyz_figures(datas, rows, cols, cfg, xy_start_ns=int(t_ns[10]),
+                                   end_ns=int(t_ns[-1]))
     je = fig["joint_errors"]
     assert je["x"]["max_motion_um"] == pytest.approx(0.999)
     assert je["y"]["max_motion_um"] == pytest.approx(0.002)
@@ -576,8 +586,8 @@ def test_the_xyz_goals_are_judged_per_host_and_the_cpu_against_the_quiet_run_of_
 
 
 def test_out_of_travel_setpoints_are_refused_in_process_and_the_stage_stays_bit_for_bit():
-    from bench import goals, realtime
-    t = realtime.travel_check()
+    from bench import goals, realtime_xyz
+    t = realtime_xyz.travel_check()
     assert t["met"] and len(t["refused"]) == 3 and t["refused_without"] == 0
     assert [r["reason"] for r in t["refused"]] == ["beyond the travel limits"] * 3
     assert "x = 30 m above position_max = 4.5e-05 m" in t["refused"][1]["detail"]

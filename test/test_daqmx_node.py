@@ -162,7 +162,11 @@ def test_identify_runs_its_excitation_through_the_driver_and_fits_the_stage(node
     clock: test_daqmx.py)."""
     params, journal = daq({})
     bag, out = tmp_path / "bag", tmp_path / "id.yaml"
-    short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1}
+    # (gains tuned in lockstep only: a real-time fit is a little off the paper's stage, and the
+    # smallest search may find no set that holds under the timing model: that search is
+    # test_tune_identified.py's)
+    short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1,
+             "timing_model": "none"}
     ident = node_procs(IDENTIFY, "--ros-args", "--params-file", PAPER, "--params-file", params,
                        "-p", "stage_driver:=nidaqmx", "-p", f"output:={bag}",
                        "-p", f"params_file:={out}", "-p", "figures:=''",

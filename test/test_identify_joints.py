@@ -148,7 +148,9 @@ def test_three_axes_are_identified_one_after_another_into_one_params_file(tmp_pa
     said = []
     out = identify_joints(st.responses(), tau=TAU, params_file=str(path), stage_driver="sim",
                           source="the xyz stage", n_random=2, n_starts=0, log=said.append,
-                          profile=False)
+                          profile=False, timing_model=None)
+    # (lockstep tuning only: this is the file's plumbing; the search under the timing model is
+    # test_tune_identified.py's)
     fits = {j: o["fit"].model for j, o in out["joints"].items()}
     for j in XYZ:
         assert abs(fits[j].k / K[j] - 1) < 0.01, (j, fits[j].k)

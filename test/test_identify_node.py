@@ -87,7 +87,10 @@ def test_identify_through_the_sim_stage_driver_in_real_time(node_procs, tmp_path
     so the figures are only bounded (the exact equality with lockstep is
     test_identify_loop.py's, under an ideal clock)."""
     bag, params = tmp_path / "bag", tmp_path / "id.yaml"
-    short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1}
+    # (lockstep tuning: a real-time fit is a little off, and the smallest search may then find
+    # no set that holds under the timing model; that search is test_tune_identified.py's)
+    short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.75, "binary_s": 0.1,
+             "timing_model": "none"}
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "--params-file", CONFIG,
                        "-p", "stage_driver:=sim", "-p", f"output:={bag}",
                        "-p", f"params_file:={params}", "-p", "figures:=''",
@@ -146,8 +149,10 @@ def test_identify_a_whole_stage_through_one_driver_and_run_it(node_procs, ros_pr
                      + axes + '/**/identify:\n  ros__parameters:\n'
                      '    joints: ["x", "y"]\n    stage_driver: sim\n')
     bags, params = tmp_path / "bags", tmp_path / "xy.yaml"
+    # (gains tuned in lockstep only: the file's plumbing; the search under the timing model is
+    # test_tune_identified.py's, and the default's through the node the lockstep test's)
     short = {"n_random": 2, "n_starts": 0, "loops": 1, "chirp_s": 0.05, "binary_s": 0.02,
-             "step_hold_s": 0.005}
+             "step_hold_s": 0.005, "timing_model": "none"}
     ident = node_procs("piezo_control.nodes.identify", "--ros-args", "--params-file", CONFIG,
                        "--params-file", str(stage), "-p", f"output:={bags}",
                        "-p", f"params_file:={params}", "-p", "figures:=''",
@@ -169,7 +174,7 @@ def test_identify_a_whole_stage_through_one_driver_and_run_it(node_procs, ros_pr
     again = tmp_path / "again.yaml"
     assert main(["--bag", str(bags), "--joints", "x,y", "--stage-driver", "sim",
                  "--params-file", str(again), "--figures", "", "--source", "the stage",
-                 "--n-random", "2", "--n-starts", "0"]) == 0
+                 "--n-random", "2", "--n-starts", "0", "--timing", "none"]) == 0
     assert again.read_text() == text
     # the controller: one loop for the joints, each with its own identified values
     ctrl = node_procs("piezo_control.nodes.controller", "--ros-args", "--params-file", CONFIG,

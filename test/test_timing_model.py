@@ -58,7 +58,9 @@ def test_the_figures_of_a_run_place_the_late_share_at_a_period_and_the_max_at_on
 
 
 def test_quiet_is_section_9s_quiet_runs_and_the_default_the_busy_host_on_them():
-    with open("bench/results/realtime_loop.json", encoding="utf-8") as fh:
+    # the quiet host's runs of section 9, kept apart from its latest results (which may be a
+    # loaded host's)
+    with open("bench/results/timing_quiet.json", encoding="utf-8") as fh:
         runs = [r for r in json.load(fh)["runs"] if r.get("timing")]
     quiet = [r["timing"] for r in runs if r["mode"] == "quiet"]
     s = timing.QUIET.summary()
@@ -69,7 +71,7 @@ def test_quiet_is_section_9s_quiet_runs_and_the_default_the_busy_host_on_them():
                                                   abs=2e-5)
     d = timing.DEFAULT.summary()
     # 1.45 % late, the worst 12.5 ms, p99.9 1.8 ms; on time as quiet: p50 29.1 us at
-    # p = 0.5 (1 - 0.0145) / (1 - 0.00157) = 0.49355, so the median a little above it
+    # p = 0.5 (1 - 0.0145) / (1 - 0.00157) = 0.49353, so the median a little above it
     assert d["late_over_period"] == pytest.approx(0.0145, abs=2e-5)
     assert (d["late_p999_us"], d["late_max_us"]) == pytest.approx((1800.0, 12500.0))
     assert 29.1 < d["late_p50_us"] < 29.6 and timing.DEFAULT.work == timing.QUIET.work
@@ -219,3 +221,17 @@ def test_the_starvation_cells_cut_short_are_the_starvation_table(paper):
     assert timing.starvation_goal_m("motion", 0.5e-6) == 1e-6
     assert timing.starvation_goal_m("motion", 2e-6) == pytest.approx(2.4e-6)
     assert timing.starvation_goal_m("rest", 5e-6) == 0.1e-6
+
+
+def test_the_delay_margin_is_twice_the_median_lateness_and_work():
+    # DEFAULT's median lateness: between (0.49353, 29.1 us) and (0.97719, 95.5 us), linear in
+    # log(1 - p): 29.1 + 66.4 ln(0.5 / 0.50647) / ln(0.02281 / 0.50647) = 29.376 us; work 59.3
+    r = (1 - 0.0145) / (1 - 0.00157)
+    frac = math.log(0.5 / (1 - 0.5 * r)) / math.log((1 - 0.99 * r) / (1 - 0.5 * r))
+    late = 29.1 + (95.5 - 29.1) * frac
+    assert late == pytest.approx(29.376, abs=1e-3)
+    assert timing.margin_delay_s(timing.DEFAULT) == pytest.approx(2 * (late + 59.3) * US,
+                                                                 rel=1e-9)
+    assert timing.margin_delay_s(timing.QUIET) == pytest.approx(2 * (29.1 + 59.3) * US)
+    d = timing.constant_delay(177e-6)
+    assert list(d.draws_s(5, seed=1)) == [177e-6] * 5

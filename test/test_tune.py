@@ -63,3 +63,20 @@ def test_gains_tuned_in_lockstep_alone_are_refused_under_the_busy_host():
     assert lock["ok"] and lock["J"] < 0.1e-6
     assert not busy["ok"] and busy["J"] == math.inf
     assert busy["why"].endswith("under the timing model (seed 1)")
+
+
+def test_a_set_tuned_to_the_models_delay_has_no_delay_margin():
+    # the first timing-tuned law (no delay margin yet): stable at the model's median delay of
+    # 89 us, ringing at rest at 120 us (0.3 T) on the real clock; the paper's gains hold at
+    # twice the median (177 us)
+    edge = {"k_p": 313000.0, "k_v": 20.0, "k_s": 4.23, "K_inv0": 6030000.0, "K_inv1": 102000.0,
+            "K_inv2": 7740000.0, "K_inv3": 6200000.0, "alpha": 0.00594, "boundary_layer": 0.917,
+            "m_eq": 0.0109, "d": 22.0, "velocity_estimator": "backward_difference",
+            "velocity_cutoff_hz": 50.5}
+    t = tune.Tuner("law")
+    nom = t.nominal(edge)
+    assert nom["ok"]                                   # the nominal and timed runs pass ...
+    ok, _, why = t._delay_margin(edge, nom["J_lockstep"], 0.0)
+    assert not ok and why.startswith("no delay margin") and "177 us" in why   # ... not this
+    paper = _point_of("law", Gains())
+    assert t._delay_margin(paper, t.nominal(paper)["J_lockstep"], 0.0)[0]

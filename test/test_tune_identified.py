@@ -226,3 +226,33 @@ def test_the_long_run_constraint_compares_the_last_cycle_with_the_first(last, st
         pytest.approx((1e-7, last, steady))
     assert (c["first_motion_m"], c["last_motion_m"]) == pytest.approx((1e-7, last))
     assert c["ok"] is ok
+
+
+def test_the_timed_start_is_the_committed_proof_set():
+    # START_TIMED is config/tuned_law_proof.yaml (bench.tune): a rerun that changes the file
+    # must change the start point too
+    import yaml
+    from piezo_control.identification.tuning import START_TIMED
+    with open("config/tuned_law_proof.yaml", encoding="utf-8") as fh:
+        p = yaml.safe_load(fh)["/**/robust_adaptive_controller"]["ros__parameters"]
+    want = {**{n: p[n] for n in ("k_p", "k_v", "k_s", "alpha", "boundary_layer", "m_eq", "d",
+                                 "velocity_estimator", "velocity_cutoff_hz")},
+            **{f"K_inv{i}": v for i, v in enumerate(p["K_inv"])}}
+    assert START_TIMED == want
+
+
+def test_the_identify_node_names_its_host(tmp_path):
+    from piezo_control.core.params import ParamError
+    from piezo_control.identification.schema import IDENTIFY
+    from piezo_control.realtime import timing
+    build = lambda v: IDENTIFY.build(IDENTIFY.validate({"timing_model": v}))   # noqa: E731
+    assert build("busy").timing_model is timing.DEFAULT
+    assert build("quiet").timing_model is timing.QUIET and build("none").timing_model is None
+    f = tmp_path / "pc.yaml"
+    f.write_text("late_p50_us: 20\nlate_p99_us: 80\nwork_p50_us: 40\nwork_p99_us: 70\n")
+    assert build(str(f)).timing_model.summary()["late_p99_us"] == pytest.approx(80)
+    with pytest.raises(ParamError, match="timing_model.*no late_p50_us"):
+        f.write_text("late: 1\n")
+        build(str(f))
+    with pytest.raises(ParamError, match="timing_model.*No such file"):
+        build(str(tmp_path / "missing.yaml"))

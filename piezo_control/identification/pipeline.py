@@ -30,7 +30,7 @@ from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
 from piezo_control.identification.write import joints_yaml_text, yaml_text
 from piezo_control.realtime.timing import DEFAULT as DEFAULT_TIMING
-from piezo_control.realtime.timing import load as load_timing
+from piezo_control.realtime.timing import named as named_timing
 
 PROG = "identify"
 CLIP_RUN = 5            # the same extreme reading this many samples in a row: the sensor clips
@@ -183,10 +183,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--source", default=None)
     ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
     ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
-    ap.add_argument("--timing", default=None, metavar="FILE|none",
-                    help="the host's timing model the gains are judged under (lateness "
-                    "figures, JSON or YAML: piezo_control.realtime.timing.load; 'none': "
-                    "lockstep only; default: the built-in one)")
+    ap.add_argument("--timing", default="busy", metavar="busy|quiet|none|FILE",
+                    help="the host's timing model the gains are judged under: busy (the "
+                    "default, piezo_control.realtime.timing.DEFAULT), quiet, none (lockstep "
+                    "only) or a file of the host's lateness figures (JSON or YAML: "
+                    "piezo_control.realtime.timing.load)")
     return ap
 
 
@@ -194,14 +195,10 @@ def cli(argv=None) -> int:
     """``identify --bag BAG [--params-file F] [--figures P] [--amplifier-bandwidth-hz HZ]``."""
     ap = parser()
     a = ap.parse_args(argv)
-    a.timing_model = DEFAULT_TIMING
-    if a.timing == "none":
-        a.timing_model = None
-    elif a.timing is not None:
-        try:
-            a.timing_model = load_timing(a.timing)
-        except ValueError as exc:
-            ap.error(str(exc))
+    try:
+        a.timing_model = named_timing(a.timing)
+    except ValueError as exc:
+        ap.error(str(exc))
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
     say = lambda s: print(f"{PROG}: {s}", file=sys.stderr)   # noqa: E731

@@ -20,6 +20,7 @@ from piezo_control.core.params import JointMap, Param, ParamError, Schema
 from piezo_control.core.schemas import CONTROLLER, LIMIT_NAMES, loop_params, realtime_params
 from piezo_control.identification.excitation import (Design, ExcitationError, Limits, check,
                                                      design)
+from piezo_control.realtime import timing
 
 NODE_NAME = "identify"
 
@@ -46,6 +47,7 @@ class IdentifyConfig:
     joints: tuple = ()
     joint_limits: tuple = ()
     stage_driver: str = ""
+    timing_model: Any = timing.DEFAULT
 
 
 def _named(cls, values: Mapping[str, Any]) -> dict:
@@ -78,13 +80,18 @@ def _build(values: Mapping[str, Any]) -> IdentifyConfig:
                 check(v, lim, d.v_rest, what)
     except ExcitationError as exc:
         raise ParamError("v_lo/v_hi", (values["v_lo"], values["v_hi"]), str(exc)) from None
+    try:
+        host = timing.named(values["timing_model"])
+    except ValueError as exc:
+        raise ParamError("timing_model", values["timing_model"], str(exc)) from None
     bw = values["amplifier_bandwidth_hz"]
     tau = 0.0 if bw == 0.0 else 1.0 / (2.0 * math.pi * bw)
     return IdentifyConfig(joints[0], values["fs"], limits[0], d, v, tau,
                           values["output"], values["params_file"], values["figures"],
                           values["source"], values["n_random"], values["n_starts"],
                           values["start_timeout"],
-                          values["sample_timeout"], joints, limits, values["stage_driver"])
+                          values["sample_timeout"], joints, limits, values["stage_driver"],
+                          host)
 
 
 _D, _L = Design(), Limits()   # the excitation's parameter defaults are theirs
@@ -156,6 +163,10 @@ IDENTIFY = Schema(NODE_NAME, [
     Param("n_starts", 2, "best candidates the coordinate search of the gains starts from (more: "
           "a better optimum, at the CPU of a search each; 0: no coordinate search, the best "
           "feasible candidate as it is)", low=0, high=100, read_only=True),
+    Param("timing_model", "busy", "the host the gains are judged on besides lockstep: busy "
+          "(a busy 2-core VM, piezo_control.realtime.timing.DEFAULT), quiet, none (lockstep "
+          "only) or a JSON/YAML file of your PC's lateness figures (a preflight's or "
+          "bench.realtime's: late_p50_us, late_p99_us, ...)", read_only=True),
     Param("start_timeout", 30.0, "the longest wait for the stage's first position sample",
           unit="s", low=0.1, high=3600.0, read_only=True),
     Param("sample_timeout", 5.0, "the longest gap between position samples during the run",

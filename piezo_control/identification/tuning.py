@@ -8,8 +8,8 @@ every corner of the identified intervals. Every candidate meets them by construc
 (:meth:`Tuner.clip_round`): ``m_eq`` is searched below the mass's lower bound and ``alpha`` is
 lowered under :func:`alpha_bound`, the bound (32a)/(34b) put on it at the interval's heaviest,
 least damped, softest corner; an interval that is not finite is refused, not capped. The
-search: the paper's gains and the bench's set tuned within (32)/(34) (:data:`START_PROOF`),
-``n_random`` candidates drawn log-normally around the latter (geometric spread
+search: the paper's gains, the bench's set tuned within (32)/(34) (:data:`START_PROOF`) and its
+set tuned within them under the timing model (:data:`START_TIMED`), ``n_random`` candidates drawn log-normally around the latter (geometric spread
 :data:`SPREAD`), all rounded to 3 significant digits, then a coordinate search with shrinking
 factors from the ``n_starts`` best feasible (``n_starts=0``: none, the best feasible candidate
 as it is). The margin box is the bench's +-30 % widened by the identification's uncertainty
@@ -33,11 +33,12 @@ from piezo_control.core.metrics import tracking_metrics, windows_from_setpoints
 from piezo_control.core.timebase import seconds
 from piezo_control.core.trajectory import Trajectory
 from piezo_control.identification import model_driver
+from piezo_control.identification.drift import (DRIFT_CYCLES, DRIFT_RATIO, STEADY_MAX_M,
+                                                cycle_errors, repeated)
 from piezo_control.identification.model import Model, ModelStage
 from piezo_control.realtime import timing
 from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
 
-STEADY_MAX_M = 0.1e-6
 MARGIN_RATIO = 2.0
 MARGIN_SCALE = 0.3
 MARGIN_CAP = 0.9
@@ -61,6 +62,13 @@ START_PROOF = {"k_p": 6.6e6, "k_v": 156.0, "k_s": 96.9, "K_inv0": 3.61e6, "K_inv
                "K_inv2": 9.05e7, "K_inv3": 6.41e6, "alpha": 0.0055, "boundary_layer": 0.299,
                "m_eq": 0.0168, "d": 27.6, "velocity_estimator": "filtered_difference",
                "velocity_cutoff_hz": 59.5}
+# the bench's set tuned under the timing model, within (32)/(34), on the nominal simulated
+# stage (config/tuned_law_proof.yaml): a third, which a small budget needs on a stage near the
+# nominal one, where the paper's gains drift in the long run and START_PROOF has no delay margin
+START_TIMED = {"k_p": 1250.0, "k_v": 50.0, "k_s": 9.38, "K_inv0": 6.48e5, "K_inv1": 2.6e6,
+               "K_inv2": 6.5e5, "K_inv3": 2.6e6, "alpha": 0.01, "boundary_layer": 1.0,
+               "m_eq": 0.1, "d": 1.94, "velocity_estimator": "backward_difference",
+               "velocity_cutoff_hz": 500.0}
 
 
 def round_sig(v: float, sig: int = 3) -> float:
@@ -212,41 +220,6 @@ def margin_models(model: Model, rel: dict, k_drivable: float = math.inf) -> list
 #: error in motion within DRIFT_RATIO of the first's and its steady error within STEADY_MAX_M
 #: (a real-time run repeats the pattern a hundred times a minute; an adaptation that drifts
 #: shows in 20 cycles: the paper's gains 1.065x, a set tuned without this 2.7x)
-DRIFT_CYCLES = 20
-DRIFT_RATIO = 1.1
-
-
-def repeated(trajectory: Trajectory, cycles: int) -> Trajectory:
-    """``trajectory`` (one cycle) repeated ``cycles`` times."""
-    tr = trajectory
-    return Trajectory.from_waypoints(tr.waypoints, tr.move_durations, tr.dwells,
-                                     tr.velocities, tr.accelerations, cycles=cycles,
-                                     start_time=tr.start_time)
-
-
-def cycle_errors(t, x, x_d, x_d_dot, x_d_ddot, trajectory: Trajectory) -> dict:
-    """The first and the last cycle of a run over a repeated ``trajectory``: their RMS and max
-    error in motion, the last one's steady error (``tracking_metrics``' windows over the whole
-    run), and ``ok``: the long-run constraint (:data:`DRIFT_RATIO`, ``STEADY_MAX_M``) met."""
-    t = np.asarray(t, dtype=float)
-    e = np.abs(np.asarray(x, dtype=float) - np.asarray(x_d, dtype=float))
-    motion, steady = windows_from_setpoints(t, x_d_dot, x_d_ddot)
-    n = trajectory.cycles
-    edges = [trajectory.start_time + c * trajectory.period for c in (0, 1, n - 1, n)]
-
-    def part(mask, lo, hi):
-        m = mask & (t >= lo) & (t < hi)
-        return e[m] if m.any() else np.array([math.nan])
-    first, last = part(motion, edges[0], edges[1]), part(motion, edges[2], edges[3] + 1.0)
-    out = {"first_rms_m": float(np.sqrt(np.mean(first ** 2))),
-           "last_rms_m": float(np.sqrt(np.mean(last ** 2))),
-           "first_motion_m": float(np.max(first)), "last_motion_m": float(np.max(last)),
-           "last_steady_m": float(np.max(part(steady, edges[2], edges[3] + 1.0)))}
-    out["ok"] = bool(np.all(np.isfinite(e)) and out["last_rms_m"] <= DRIFT_RATIO
-                     * out["first_rms_m"] and out["last_steady_m"] <= STEADY_MAX_M)
-    return out
-
-
 SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound)
 SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 
@@ -456,7 +429,7 @@ class Tuner:
     def search(self) -> dict:
         rng = np.random.default_rng(self.seed)
         start = self.clip_round(START)
-        pool = [start, self.clip_round(START_PROOF)]
+        pool = [start, self.clip_round(START_PROOF), self.clip_round(START_TIMED)]
         for _ in range(self.n_random):
             x = {}
             for n in self.names:

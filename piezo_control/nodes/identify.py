@@ -406,12 +406,14 @@ def fit_and_write(node: IdentifyNode) -> int:
             from piezo_control.identification.pipeline import identify_joints
             identify_joints(node.responses(), tau=c.tau, params_file=c.params_file,
                             stage_driver=c.stage_driver, figures=c.figures, source=c.source,
-                            n_random=c.n_random, n_starts=c.n_starts, log=_say)
+                            n_random=c.n_random, n_starts=c.n_starts, log=_say,
+                            timing_model=c.timing_model)
             return 0
         t, v, x, commands = node.response()
         identify(t, v, x, tau=c.tau, params_file=c.params_file,
                  figures=c.figures, source=c.source, n_random=c.n_random,
-                 n_starts=c.n_starts, log=_say, commands=commands)
+                 n_starts=c.n_starts, log=_say, commands=commands,
+                 timing_model=c.timing_model)
     except IdentificationError as exc:
         _say(str(exc))
         return 2

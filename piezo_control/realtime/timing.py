@@ -364,7 +364,8 @@ def starvation_cells(controller_values: dict, trajectory, *, driver_values: dict
 
 
 #: this machine quiet: the worst of each figure over the three quiet runs of
-#: ``python -m bench.realtime`` (BENCHMARKS section 9, 2026-12-22)
+#: ``python -m bench.realtime`` (BENCHMARKS section 9, 2026-12-22; their figures are kept in
+#: bench/results/timing_quiet.json)
 QUIET = from_figures(late_p50_us=29.1, late_p99_us=95.5, late_p999_us=752.3,
                      late_max_us=3811.7, late_over_period=0.00157, ticks=150_000,
                      work_p50_us=59.3, work_p99_us=91.1, source="this machine, quiet "
@@ -382,6 +383,20 @@ DEFAULT = TimingModel(
                (1.0 - _LATE_BUSY, T_DEFAULT_S), (0.999, 1.8e-3), (1.0 - 1.0 / 750_000, 12.5e-3))),
     QUIET.work, source="this machine, busy (timing.DEFAULT)")
 
-__all__ = ["DEFAULT", "DELAY_MARGIN", "QUIET", "constant_delay", "margin_delay_s", "MOTION_FLOOR_M", "MOTION_RATIO", "Quantiles", "REST_MAX_M", "SEEDS",
+def named(text: str) -> "TimingModel | None":
+    """The model a parameter or an option names: ``busy`` (:data:`DEFAULT`), ``quiet``
+    (:data:`QUIET`), ``none`` (None: lockstep only) or a file for :func:`load`;
+    ``ValueError`` with one line."""
+    key = text.strip()
+    if key in ("", "busy"):
+        return DEFAULT
+    if key == "quiet":
+        return QUIET
+    if key == "none":
+        return None
+    return load(key)
+
+
+__all__ = ["DEFAULT", "DELAY_MARGIN", "QUIET", "constant_delay", "margin_delay_s", "named", "MOTION_FLOOR_M", "MOTION_RATIO", "Quantiles", "REST_MAX_M", "SEEDS",
            "TickLateness", "TimingModel", "from_dict", "from_figures", "load", "run_metrics",
            "starvation_cells", "starvation_goal_m", "timed_runs"]
