@@ -1,16 +1,28 @@
 """Reproducible gain tuning in the in-process simulator: the PID baseline and the law, by one
 seeded procedure for every controller (``python -m bench.tune [--which law|law_proof|pid|pid_ff|all]
-[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3]``). Objective: the max |x - x_d|
-during motion of the Fig. 3 trajectory on the nominal stage. Constraints: the nominal run
-stable, unsaturated, with steady error <= ``STEADY_MAX_M``; the same gains on the 8 corner
-plants of the +-``MARGIN_SCALE`` (m, b, k) box stable, unsaturated and within ``MARGIN_RATIO``
-of the nominal error; ``law_proof`` also meets the paper's (32), (34) and m* > 0 at the nominal
-plant. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
+[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3] [--timing FILE|none]
+[--timing-seeds 1,2,3]``). Every candidate is judged twice on the nominal stage: in lockstep
+(``evaluate``, the in-process loop) and under a timing model (:mod:`piezo_control.realtime.
+timing`: the real loop, :func:`piezo_control.realtime.starvation.run` with the ``sim`` driver,
+every deadline as late as the host's measured lateness draws it, once per seed of
+``--timing-seeds``; default :data:`piezo_control.realtime.timing.DEFAULT`, this machine's).
+Objective: the max |x - x_d| during motion of the Fig. 3 trajectory, the worst of the lockstep
+run and the timed runs. Constraints: the lockstep run and every timed run stable, unsaturated,
+with steady error <= ``STEADY_MAX_M``; the same gains on the 8 corner plants of the
++-``MARGIN_SCALE`` (m, b, k) box stable, unsaturated and within ``MARGIN_RATIO`` of the nominal
+lockstep error (lockstep); the delay margin (every command ``timing.margin_delay_s``, twice the
+model's median lateness + work, after its sample: stable, unsaturated, within ``MARGIN_RATIO``
+of the lockstep error); the pattern repeated ``DRIFT_CYCLES`` times without drifting; the
+starvation cells' goals
+(:func:`piezo_control.realtime.timing.starvation_cells`: bursts of late ticks in motion and at
+rest, motion <= max(1 um, 1.2 x the oracle), rest <= 0.1 um); ``law_proof`` also meets the
+paper's (32), (34) and m* > 0 at the nominal plant. ``--timing none`` leaves out the timed
+runs, the delay margin and the starvation cells. Search: ``n_random`` log-uniform candidates in :data:`SPACES` (rounded to 3 significant
 digits before evaluation, so the stored numbers are the evaluated ones) from
 ``numpy.random.default_rng(seed)`` plus :data:`START`, then a coordinate search with the step
 factors :data:`FACTORS` from the ``n_starts`` best feasible ones. ``--write`` stores the results
-as ROS parameter files (``config/tuned_*.yaml``, ``bench/tuned_pid_ff.yaml``); BENCHMARKS.md
-states the procedure and the results.
+as ROS parameter files (``config/tuned_*.yaml``, ``bench/tuned_pid_ff.yaml``) whose header says
+what the gains do (:func:`figure_lines`); BENCHMARKS.md states the procedure and the results.
 """
 
 from __future__ import annotations
@@ -18,96 +30,42 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 
-from bench.common import (TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML, TUNED_PID_FF_YAML,
-                          TUNED_PID_YAML, Candidate, evaluate, machine)
+from bench.common import (FINAL_ERROR_MAX_M, REPO, TUNED_LAW_PROOF_YAML, TUNED_LAW_YAML,
+                          TUNED_PID_FF_YAML, TUNED_PID_YAML, Candidate, evaluate, machine)
+from bench.tune_space import (LAWS, MARGIN_SCALE, NOMINAL, SPACES, START, margin_plants,
+                              overrides, round_sig, to_gains)
 from piezo_control.core.law import Gains
 from piezo_control.core.stability import check_stability
-from piezo_control.core.pid import PidGains
-from piezo_sim.core.plant import StageParams
+from piezo_control.core.trajectory import Trajectory
+from piezo_control.identification.drift import DRIFT_CYCLES, STEADY_MAX_M, cycle_errors, repeated
+from piezo_control.realtime import timing
+from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
 
-STEADY_MAX_M = 0.1e-6
+PAPER_YAML = os.path.join(REPO, "config", "paper.yaml")
 MARGIN_RATIO = 2.0
-MARGIN_SCALE = 0.3
-NOMINAL = StageParams()
 FACTORS = (4.0, 2.0, 1.41, 1.19, 1.09)
-
-# name: (low, high) searched on a log scale, or a tuple of choices (strings); the start point of
-# each search is given below.
-ESTIMATORS = ("backward_difference", "filtered_difference")
-SPACES = {
-    "law": {
-        "k_p": (1e3, 1e7), "k_v": (1.0, 1e4), "k_s": (1.0, 1e4),
-        "K_inv0": (1e2, 1e10), "K_inv1": (1e2, 1e12), "K_inv2": (1e2, 1e15),
-        "K_inv3": (1e3, 1e8), "alpha": (1e-3, 1e-1), "boundary_layer": (1e-3, 1.0),
-        "m_eq": (0.01, 0.104), "d": (1.0, 100.0),
-        "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
-    },
-    "pid": {"p": (1e4, 1e7), "i": (1e7, 1e11), "d": (1.0, 1e4),
-            "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0)},
-    "pid_ff": {"p": (1e4, 1e7), "i": (1e7, 1e11), "d": (1.0, 1e4),
-               "velocity_estimator": ESTIMATORS, "velocity_cutoff_hz": (50.0, 1250.0),
-               "ff_velocity": (10.0, 1e4), "ff_acceleration": (1e-3, 1.0)},
-}
-SPACES["law_proof"] = SPACES["law"]
-LAWS = ("law", "law_proof")   # the two tuned sets of the law (constraint 3: law_proof only)
-_G = Gains()
-START = {
-    "law": {"k_p": _G.k_p, "k_v": _G.k_v, "k_s": _G.k_s, "K_inv0": _G.K_inv[0],
-            "K_inv1": _G.K_inv[1], "K_inv2": _G.K_inv[2], "K_inv3": _G.K_inv[3],
-            "alpha": _G.alpha, "boundary_layer": _G.boundary_layer, "m_eq": _G.m_eq,
-            "d": _G.d, "velocity_estimator": _G.velocity_estimator,
-            "velocity_cutoff_hz": _G.velocity_cutoff_hz},
-    "pid": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
-            "velocity_cutoff_hz": 500.0},
-    "pid_ff": {"p": 1e6, "i": 1e9, "d": 100.0, "velocity_estimator": "filtered_difference",
-               "velocity_cutoff_hz": 500.0, "ff_velocity": 3000.0, "ff_acceleration": 0.1},
-}
-START["law_proof"] = START["law"]
-
-
-def round_sig(v: float, sig: int = 3) -> float:
-    """``v`` rounded to ``sig`` significant digits (as the stored YAML holds it)."""
-    if v == 0.0 or not math.isfinite(v):
-        return v
-    return float(f"{v:.{sig - 1}e}")
-
-
-def to_gains(which: str, x: dict):
-    """The Gains / PidGains of a point of the search space."""
-    if which in LAWS:
-        eps_r = _G.epsilon_robust
-        return Gains(k_p=x["k_p"], k_v=x["k_v"], k_s=x["k_s"],
-                     K_inv=(x["K_inv0"], x["K_inv1"], x["K_inv2"], x["K_inv3"]),
-                     alpha=x["alpha"], boundary_layer=x["boundary_layer"], m_eq=x["m_eq"],
-                     d=x["d"], delta_v_hd=max(0.0, x["d"] - eps_r),
-                     velocity_estimator=x["velocity_estimator"],
-                     velocity_cutoff_hz=x["velocity_cutoff_hz"])
-    return PidGains(anti_windup="conditional", **x)
-
-
-def margin_plants() -> list:
-    """The 8 corners of the +-30 % (m, b, k) box around the nominal stage."""
-    out = []
-    for fm in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
-        for fb in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
-            for fk in (1 - MARGIN_SCALE, 1 + MARGIN_SCALE):
-                out.append(replace(NOMINAL, m=NOMINAL.m * fm, b=NOMINAL.b * fb,
-                                   k=NOMINAL.k * fk))
-    return out
 
 
 class Tuner:
     """The search of the module docstring for one controller kind."""
 
     def __init__(self, which: str, seed: int = 1, n_random: int = 1500, n_starts: int = 3,
-                 factors=FACTORS, max_sweeps: int = 3, log=None):
+                 factors=FACTORS, max_sweeps: int = 3, log=None,
+                 timing_model: timing.TimingModel | None = timing.DEFAULT,
+                 seeds=timing.SEEDS, starvation: bool = True,
+                 drift_cycles: int = DRIFT_CYCLES):
         self.which = which
+        self.drift_cycles, self._long_traj = drift_cycles, None
+        self.timing = timing_model
+        self.seeds = tuple(seeds)
+        self.starvation = starvation and timing_model is not None
+        self._loop = None             # (paper controller values, trajectory, plant, factory)
         self.kind = "law" if which in LAWS else "pid"
         self.space = SPACES[which]
         self.names = list(self.space)
@@ -122,6 +80,18 @@ class Tuner:
         self._nominal_cache = {}
         self._feasible_cache = {}
 
+    def timing_text(self) -> str:
+        """The timing model and seeds, as the tuned file's header states them."""
+        if self.timing is None:
+            return "none (lockstep only)"
+        f = self.timing.summary()
+        return (f"{f['source'] or 'a timing model'}: lateness p50 / p99 / p99.9 / max "
+                f"{f['late_p50_us']:.0f} / {f['late_p99_us']:.0f} / {f['late_p999_us']:.0f} / "
+                f"{f['late_max_us']:.0f} us, {100 * f['late_over_period']:.2f} % of ticks > 1 "
+                f"period late, work p50 / p99 {f['work_p50_us']:.0f} / {f['work_p99_us']:.0f} us;"
+                f" seeds {', '.join(map(str, self.seeds))}; delay margin "
+                f"{timing.margin_delay_s(self.timing) * 1e6:.0f} us")
+
     def _key(self, x):
         return tuple(x[n] for n in self.names)
 
@@ -135,11 +105,13 @@ class Tuner:
             out[n] = round_sig(min(max(x[n], lo), hi))
         return out
 
-    def nominal(self, x: dict) -> dict:
-        """Objective and nominal constraints of a point (cached)."""
+    def nominal(self, x: dict, worse_than: float = math.inf) -> dict:
+        """Objective and nominal constraints of a point (cached). Exact when ``J <
+        worse_than``; otherwise ``J`` is only some value ``>= worse_than`` (the timed runs stop
+        at the first whose error passes it; ``exact`` False)."""
         key = self._key(x)
         got = self._nominal_cache.get(key)
-        if got is not None:
+        if got is not None and (got.get("exact", True) or got["J"] >= worse_than):
             return got
         try:
             gains = to_gains(self.which, x)
@@ -156,17 +128,65 @@ class Tuner:
         m = evaluate(NOMINAL, Candidate("x", self.kind, gains))
         self.runs += 1
         J = m["max_abs_error_motion_m"]
-        why = None
-        if not m["stable"]:
-            why = "unstable at nominal"
-        elif m["saturated_samples"] != 0:
-            why = "saturates at nominal"
-        elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
-            why = "steady error > 0.1 um at nominal"
-        res = {"J": J if why is None else math.inf, "J_raw": J, "ok": why is None, "why": why,
-               "metrics": m}
+        why = ("unstable at nominal" if not m["stable"] else "saturates at nominal"
+               if m["saturated_samples"] != 0 else "steady error > 0.1 um at nominal"
+               if not m["max_abs_error_steady_m"] <= STEADY_MAX_M else None)
+        res = {"J": J if why is None else math.inf, "J_raw": J, "J_lockstep": J,
+               "ok": why is None, "why": why, "metrics": m}
+        if why is None and self.timing is not None:
+            res.update(self._timed(x, J, worse_than))
         self._nominal_cache[key] = res
         return res
+
+    def loop_setup(self) -> tuple:
+        """(config/paper.yaml's controller values, its trajectory, its plant values, the
+        ``sim`` driver's factory): what the real loop's runs of a candidate share."""
+        if self._loop is None:
+            from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
+            from piezo_control.interfaces.params_files import load_schema_values
+            from piezo_control.realtime import driver
+            from piezo_sim.core.schema import PLANT
+            self._loop = (load_schema_values(CONTROLLER, PAPER_YAML, ""),
+                          TRAJECTORY.build(load_schema_values(TRAJECTORY, PAPER_YAML, "")),
+                          load_schema_values(PLANT, PAPER_YAML, ""), driver.load("sim"))
+        return self._loop
+
+    def controller_values(self, x: dict) -> dict:
+        """The controller node's parameters of a candidate: config/paper.yaml's, with the
+        tuned file's (:func:`overrides`) on top, as ``--params-file`` stacks them."""
+        from piezo_control.core.schemas import CONTROLLER
+        base = self.loop_setup()[0]
+        return CONTROLLER.validate({**base, **overrides(self.which, x)})
+
+    def _timed(self, x: dict, J_lockstep: float, worse_than: float = math.inf) -> dict:
+        """Timing constraint and objective: the real loop on the nominal stage under the timing
+        model, once per seed (:func:`piezo_control.realtime.timing.timed_runs`); each run
+        finite, unsaturated, steady error <= ``STEADY_MAX_M``, last 50 ms within 1 um. ``J``
+        becomes the largest motion error of the lockstep run and of these. The seeds stop at
+        the first run that fails, or whose error passes ``worse_than``."""
+        _, traj, plant, factory = self.loop_setup()
+        cv = self.controller_values(x)
+        runs, why = [], None
+        for seed in self.seeds:
+            (m,) = timing.timed_runs(cv, traj, self.timing, (seed,), driver_values=plant,
+                                     factory=factory)
+            runs.append(m)
+            self.runs += 1
+            if not m["finite"] or not m["final_error_m"] <= FINAL_ERROR_MAX_M:
+                why = f"unstable under the timing model (seed {m['seed']})"
+            elif m["saturated_samples"] != 0:
+                why = f"saturates under the timing model (seed {m['seed']})"
+            elif not m["max_abs_error_steady_m"] <= STEADY_MAX_M:
+                why = f"steady error > 0.1 um under the timing model (seed {m['seed']})"
+            if why or not m["max_abs_error_motion_m"] < worse_than:
+                break
+        J = max([J_lockstep] + [m["max_abs_error_motion_m"] for m in runs])
+        exact = why is not None or len(runs) == len(self.seeds)
+        timed = {"max_m": J, "rms_m": max(m["rms_error_motion_m"] for m in runs),
+                 "steady_m": max(m["max_abs_error_steady_m"] for m in runs),
+                 "late_ticks": [m["late_ticks"] for m in runs]}
+        return {"J": J if why is None else math.inf, "J_raw": J, "ok": why is None,
+                "why": why, "timed": timed, "exact": exact}
 
     def feasible(self, x: dict) -> tuple:
         """(ok, worst margin-plant ratio, reason): constraint 2 for a nominal-feasible point."""
@@ -183,7 +203,7 @@ class Tuner:
         for sp in self.margin:
             m = evaluate(sp, Candidate("x", self.kind, gains))
             self.runs += 1
-            ratio = m["max_abs_error_motion_m"] / nom["J"]
+            ratio = m["max_abs_error_motion_m"] / nom["J_lockstep"]
             worst = max(worst, ratio)
             if not m["stable"]:
                 res = (False, math.inf, f"unstable at m={sp.m:.4g} b={sp.b:.4g} k={sp.k:.4g}")
@@ -197,8 +217,59 @@ class Tuner:
                 break
         else:
             res = (True, worst, None)
+        if res[0] and self.drift_cycles > 1:
+            res = self._long_run(x, worst)
+        if res[0] and self.timing is not None:
+            res = self._delay_margin(x, nom["J_lockstep"], worst)
+        if res[0] and self.starvation:
+            _, traj, plant, factory = self.loop_setup()
+            cells = timing.starvation_cells(self.controller_values(x), traj, driver_values=plant,
+                                            factory=factory, first_miss=True)
+            self.runs += 1 + len(cells) * len(STARVATION_SEEDS)
+            bad = [c for c in cells if not c["met"]]
+            if bad:
+                c = bad[0]
+                res = (False, worst, f"starvation {c['where']} {c['burst']}: "
+                       f"{c['loop_m'] * 1e6:.3f} um > {c['goal_m'] * 1e6:.3f} um")
         self._feasible_cache[key] = res
         return res
+
+    def _delay_margin(self, x: dict, J_lockstep: float, worst: float) -> tuple:
+        """The delay margin: the real loop with every command ``timing.margin_delay_s`` of the
+        model (2x its median lateness + work) after its sample stable, unsaturated, steady
+        within ``STEADY_MAX_M`` and within ``MARGIN_RATIO`` of the lockstep error."""
+        _, traj, plant, factory = self.loop_setup()
+        d = timing.margin_delay_s(self.timing)
+        (m,) = timing.timed_runs(self.controller_values(x), traj, timing.constant_delay(d),
+                                 (1,), driver_values=plant, factory=factory)
+        self.runs += 1
+        if (m["finite"] and m["saturated_samples"] == 0
+                and m["max_abs_error_steady_m"] <= STEADY_MAX_M
+                and m["max_abs_error_motion_m"] <= MARGIN_RATIO * J_lockstep):
+            return (True, worst, None)
+        return (False, worst, f"no delay margin: {m['max_abs_error_motion_m'] * 1e6:.3f} um in "
+                f"motion, {m['max_abs_error_steady_m'] * 1e6:.3f} um steady with every command "
+                f"{d * 1e6:.0f} us late")
+
+    def _long_run(self, x: dict, worst: float) -> tuple:
+        """The long-run constraint: the pattern repeated ``drift_cycles`` times on the nominal
+        plant, lockstep; the last cycle within ``DRIFT_RATIO`` of the first's RMS in motion, steady
+        within ``STEADY_MAX_M`` (``identification.tuning.cycle_errors``)."""
+        from piezo_sim.core.loop import Config, run
+        if self._long_traj is None:
+            self._long_traj = repeated(Trajectory.paper(), self.drift_cycles)
+        try:
+            r = run(Config(stage=NOMINAL, gains=Gains(), trajectory=self._long_traj),
+                    controller=Candidate("x", self.kind, to_gains(self.which, x)).make())
+        except ValueError:
+            return (False, worst, f"overflows over {self.drift_cycles} cycles")
+        self.runs += 1
+        c = cycle_errors(r.t, r.x_true, r.x_d, r.x_d_dot, r.x_d_ddot, self._long_traj)
+        if c["ok"]:
+            return (True, worst, None)
+        return (False, worst, f"drifts over {self.drift_cycles} cycles: last cycle RMS "
+                f"{c['last_rms_m'] * 1e6:.4f} um in motion against the first's "
+                f"{c['first_rms_m'] * 1e6:.4f}, {c['last_steady_m'] * 1e6:.4f} um steady")
 
     def _coordinate(self, best: dict, best_J: float) -> tuple:
         """Coordinate search from a feasible point (module docstring, phase 2)."""
@@ -217,7 +288,7 @@ class Tuner:
                         x = self.clip_round(x)
                         if x == best:
                             continue
-                        J = self.nominal(x)["J"]
+                        J = self.nominal(x, worse_than=best_J)["J"]
                         if J < best_J and self.feasible(x)[0]:
                             best, best_J, improved = x, J, True
                             break
@@ -272,6 +343,9 @@ class Tuner:
         ok, worst, _ = self.feasible(best)
         return {"which": self.which, "ok": ok, "x": best, "objective_m": best_J,
                 "worst_margin_ratio": worst, "nominal_metrics": _jsonable(nom["metrics"]),
+                "timed": nom.get("timed"), "timing": self.timing_text(),
+                "seeds": list(self.seeds) if self.timing is not None else [],
+                "starvation": self.starvation,
                 "runs": self.runs, "seconds": time.perf_counter() - t0,
                 "history": history, "seed": self.seed, "n_random": self.n_random,
                 "n_starts": self.n_starts,
@@ -284,25 +358,6 @@ def _jsonable(d: dict) -> dict:
             for k, v in d.items()}
 
 
-def overrides(which: str, x: dict) -> dict:
-    """The controller-node parameters a result overrides (the content of the tuned YAML)."""
-    if which in LAWS:
-        g = to_gains(which, x)
-        return {"k_p": g.k_p, "k_v": g.k_v, "K_inv": list(g.K_inv), "alpha": g.alpha,
-                "m_eq": g.m_eq, "boundary_layer": g.boundary_layer,
-                "delta_v_hd": g.delta_v_hd, "d": g.d, "k_s": g.k_s,
-                "velocity_estimator": g.velocity_estimator,
-                "velocity_cutoff_hz": g.velocity_cutoff_hz}
-    out = {"controller_type": "pid"}
-    g = to_gains(which, x)
-    out.update({"pid_p": g.p, "pid_i": g.i, "pid_d": g.d, "pid_anti_windup": g.anti_windup,
-                "pid_velocity_estimator": g.velocity_estimator,
-                "pid_velocity_cutoff_hz": g.velocity_cutoff_hz})
-    if which == "pid_ff":
-        out.update({"pid_ff_velocity": g.ff_velocity, "pid_ff_acceleration": g.ff_acceleration})
-    return out
-
-
 _FILES = {"law": "config/tuned_law.yaml", "law_proof": "config/tuned_law_proof.yaml",
           "pid": "config/tuned_pid.yaml", "pid_ff": "bench/tuned_pid_ff.yaml"}
 _WHAT = {"law": "the paper's law (eq. 46)",
@@ -311,22 +366,38 @@ _WHAT = {"law": "the paper's law (eq. 46)",
          "pid_ff": "the PID baseline (piezo_control.core.pid)"}
 
 
+def figure_lines(result: dict) -> list:
+    """The header lines of a tuned file that state what its gains do (from the evaluations of
+    its point alone, so a test can make them again from the file's gains)."""
+    m = result["nominal_metrics"]
+    out = [f"# Nominal plant, lockstep: max error during motion "
+           f"{m['max_abs_error_motion_m'] * 1e6:.4f} um, steady "
+           f"{m['max_abs_error_steady_m'] * 1e6:.4f} um, max {m['max_voltage_v']:.2f} V, "
+           "no saturation;",
+           f"# worst of the 8 +-30 % (m, b, k) corner plants: x{result['worst_margin_ratio']:.2f} "
+           "of the nominal error."]
+    out.append(f"# Timing model: {result['timing']}.")
+    t = result.get("timed")
+    if t:
+        out.append(f"# Under it (the real loop, nominal plant): max error during motion "
+                   f"{t['max_m'] * 1e6:.4f} um (the objective), RMS {t['rms_m'] * 1e6:.4f} um, "
+                   f"steady {t['steady_m'] * 1e6:.4f} um"
+                   + ("; the starvation cells' goals met." if result.get("starvation") else "."))
+    return out
+
+
 def yaml_text(which: str, result: dict, command: str) -> str:
     """A ROS parameter file with only the overridden controller parameters, and its origin."""
     import yaml
     ov = overrides(which, result["x"])
-    m = result["nominal_metrics"]
     what = _WHAT[which]
     lines = [
         f"# Tuned gains of {what} for the simulated stage: GENERATED by",
         f"#   {command}",
         f"# (seed {result['seed']}, {result['n_random']} random candidates + coordinate search, "
         f"{result['runs']} runs; procedure: bench/tune.py, BENCHMARKS.md).",
-        f"# Nominal plant: max error during motion {m['max_abs_error_motion_m'] * 1e6:.4f} um, "
-        f"steady {m['max_abs_error_steady_m'] * 1e6:.4f} um, max {m['max_voltage_v']:.2f} V, "
-        f"no saturation;",
-        f"# worst of the 8 +-30 % (m, b, k) corner plants: x{result['worst_margin_ratio']:.2f} "
-        "of the nominal error.",
+        *figure_lines(result)]
+    lines += [
         "# Use it on top of config/paper.yaml: --params-file config/paper.yaml --params-file "
         + _FILES[which],
     ]
@@ -350,15 +421,19 @@ def yaml_text(which: str, result: dict, command: str) -> str:
 
 
 def tune(which: str, seed: int = 1, quick: bool = False, log=None, n_random: int | None = None,
-         n_starts: int = 3) -> dict:
-    """Run the tuning of one controller kind (quick: a tiny budget, ``n_random`` candidates
-    (default 12), one start, one sweep at factor 2: a check of the harness, not a tuning)."""
+         n_starts: int = 3, timing_model: timing.TimingModel | None = timing.DEFAULT,
+         seeds=timing.SEEDS) -> dict:
+    """Run the tuning of one controller kind under ``timing_model`` (None: lockstep only, the
+    procedure before the timing model). ``quick``: a tiny budget, ``n_random`` candidates
+    (default 12), one start, one sweep at factor 2, the first of ``seeds`` only: a check of
+    the harness, not a tuning."""
     if quick:
         t = Tuner(which, seed=seed, n_random=12 if n_random is None else n_random, n_starts=1,
-                  factors=(2.0,), max_sweeps=1, log=log)
+                  factors=(2.0,), max_sweeps=1, log=log, timing_model=timing_model,
+                  seeds=tuple(seeds)[:1])
     else:
         t = Tuner(which, seed=seed, n_random=1500 if n_random is None else n_random,
-                  n_starts=n_starts, log=log)
+                  n_starts=n_starts, log=log, timing_model=timing_model, seeds=seeds)
     return t.search()
 
 
@@ -375,15 +450,30 @@ def main(argv=None) -> int:
     ap.add_argument("--n-random", type=int, default=None,
                     help="phase 1 candidates (a larger budget: does a result depend on it?)")
     ap.add_argument("--n-starts", type=int, default=3, help="phase 2 start points")
+    ap.add_argument("--timing", default="busy", metavar="busy|quiet|none|FILE",
+                    help="the timing model candidates are judged under: busy (this machine's, "
+                    "timing.DEFAULT), quiet, none (lockstep only) or a JSON/YAML file of "
+                    "lateness figures (piezo_control.realtime.timing.load)")
+    ap.add_argument("--timing-seeds", default=",".join(map(str, timing.SEEDS)),
+                    help="seeds of the timed runs of every candidate")
     args = ap.parse_args(argv)
     if (args.n_random is not None and args.n_random < 1) or args.n_starts < 1:
         ap.error("--n-random and --n-starts must be >= 1")
+    try:
+        seeds = tuple(int(v) for v in args.timing_seeds.split(","))
+    except ValueError:
+        ap.error(f"--timing-seeds {args.timing_seeds!r}: comma-separated integers")
+    try:
+        model = timing.named(args.timing)
+    except ValueError as exc:
+        ap.error(str(exc))
     which = tuple(_FILES) if args.which == "all" else (args.which,)
     cmd = "python -m bench.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     results = {}
     for w in which:
         res = tune(w, seed=args.seed, quick=args.quick, log=lambda s: print(s, flush=True),
-                   n_random=args.n_random, n_starts=args.n_starts)
+                   n_random=args.n_random, n_starts=args.n_starts, timing_model=model,
+                   seeds=seeds)
         results[w] = res
         if res.get("ok"):
             print(f"{w}: objective {res['objective_m'] * 1e6:.4f} um, worst margin "

@@ -3,6 +3,8 @@ hand-checked numbers, the margin corners, and a feasible set found on fixed stag
 
 import math
 
+import numpy as np
+
 import pytest
 
 from piezo_control.core.stability import check_stability
@@ -102,7 +104,9 @@ def test_the_search_finds_a_feasible_set(model, box, rel):
     res = t.search()
     assert res["ok"], res
     assert t.proof_holds(res["gains"]) and t.feasible(res["x"])
-    assert 0.0 < res["objective_m"] < 1e-6
+    # the worst of the lockstep run and three runs on the busy host of timing.DEFAULT (1.45 %
+    # of the ticks late, up to 12.5 ms): the paper's gains there, 1.47 um
+    assert 0.0 < res["objective_m"] < 3e-6
 
 
 def test_no_starts_take_the_best_feasible_candidate_without_a_coordinate_search():
@@ -136,3 +140,119 @@ def test_the_profile_interval_feeds_the_box_and_an_open_upper_end_is_refused():
     assert box["m"] == (0.027, math.inf)
     with pytest.raises(ValueError, match="m .* not bounded"):
         Tuner(NOMINAL, box, rel, fs=FS, tau=TAU, **TINY)
+
+
+# --- the model under the real loop, and the timing model in the search --------------------------
+
+def test_a_piecewise_interval_is_the_ode_with_the_command_switched_inside_it():
+    # eq. (2) without hysteresis, the amplifier's lag: m x'' + b x' + k x = u - v_dc,
+    # tau u' = v - u, with v = 10 V until 123 us into the 400 us interval, then 50 V
+    from scipy.integrate import solve_ivp
+    from piezo_control.identification.model_driver import PiecewiseModelStage
+    mdl = Model(m=0.105, b=3000.0, k=2e6, v_dc=2.0)
+    st = PiecewiseModelStage(mdl, FS, TAU, x0=0.0)
+
+    def f(t, y, v):
+        x, xd, u = y
+        return [xd, (u - mdl.v_dc - mdl.b * xd - mdl.k * x) / mdl.m, (v - y[2]) / TAU]
+    y = [0.0, 0.0, 0.0]
+    for k in range(5):
+        st.step_piecewise(10.0, [(123_000, 50.0)])
+        a = solve_ivp(f, (0, 123e-6), y, args=(10.0,), rtol=1e-11, atol=1e-16, method="LSODA")
+        b = solve_ivp(f, (123e-6, 400e-6), a.y[:, -1], args=(50.0,), rtol=1e-11, atol=1e-16,
+                      method="LSODA")
+        y = b.y[:, -1]
+        assert st.x == pytest.approx(y[0], rel=1e-7, abs=1e-14)
+    # a switch at the interval's start is the whole step with the new command, bit for bit
+    p, q = PiecewiseModelStage(NOMINAL, FS, TAU), PiecewiseModelStage(NOMINAL, FS, TAU)
+    for k in range(10):
+        p.step_piecewise(3.0 * k, [(0, 7.0 * k)])
+        q.step(7.0 * k)
+    assert (p.x, p._v, p._u, p._h) == (q.x, q._v, q._u, q._h)
+
+
+def test_on_time_the_model_under_the_real_loop_is_the_lockstep_run():
+    from piezo_control.identification import model_driver
+    from piezo_control.realtime import starvation as sv
+    from piezo_control.identification.tuning import closed_loop
+    t = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, **TINY)
+    g = to_gains(t.clip_round(START_PROOF))
+    lock = closed_loop(NOMINAL, g, FS, TAU)
+    run = sv.run(t.controller_values(g), t.trajectory, factory=model_driver.factory(
+        NOMINAL, FS, TAU))
+    x = run.rows[:t.reference.steps, sv._COL["x_true"]]
+    x_d = run.rows[:t.reference.steps, sv._COL["x_d"]]
+    # the loop's reference is the trajectory's knots (joint_trajectory), the same to 1e-19 m
+    assert np.max(np.abs(x_d - np.array(t.reference.x_d))) < 1e-18
+    e = np.abs(x - np.array(t.reference.x_d))[np.array(t.reference.motion)]
+    assert e.max() == pytest.approx(lock["max_abs_error_motion_m"], rel=1e-9)
+
+
+def test_the_search_judges_a_candidate_under_the_timing_model():
+    from piezo_control.realtime import timing
+    x = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, **TINY).clip_round(START_PROOF)
+    lock = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, timing_model=None, **TINY)
+    timed = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, **TINY)
+    J0, m0 = lock.nominal(x)
+    J1, m1 = timed.nominal(x)
+    assert lock.runs == 1 and timed.runs == 1 + len(timing.SEEDS)
+    assert J0 == m0["max_abs_error_motion_m"] and "timed" not in m0
+    # the objective: the worst of the lockstep run and the timed runs
+    assert J1 == max([J0] + [r["max_abs_error_motion_m"] for r in m1["timed"]]) > J0
+    # a host that delays every command by 0.35 T: this set rings, and is refused
+    slow = timing.TimingModel(timing.Quantiles(samples=(140e-6,)))
+    bad = Tuner(NOMINAL, point(NOMINAL), {}, fs=FS, tau=TAU, timing_model=slow, **TINY)
+    assert bad.nominal(x)[0] == math.inf
+
+
+@pytest.mark.parametrize("last, steady, ok", [(1.05e-7, 5e-8, True), (1.15e-7, 5e-8, False),
+                                              (1.05e-7, 1.1e-7, False)])
+def test_the_long_run_constraint_compares_the_last_cycle_with_the_first(last, steady, ok):
+    from piezo_control.core.metrics import windows_from_setpoints
+    from piezo_control.core.trajectory import Trajectory
+    from piezo_control.identification.tuning import cycle_errors, repeated
+    tr = repeated(Trajectory.paper(), 3)
+    assert tr.cycles == 3 and tr.period == pytest.approx(0.602)
+    t = np.arange(int(tr.duration * FS) + 1) / FS
+    ref = np.array([tr.sample(v) for v in t])
+    motion, rest = windows_from_setpoints(t, ref[:, 1], ref[:, 2])
+    e = np.zeros(len(t))
+    first, third = t < 0.602, t >= 2 * 0.602
+    e[motion & first] = 1e-7           # the first cycle: 0.1 um in motion, nothing at rest
+    e[motion & third] = last           # the last: 1.05 or 1.15 x that (DRIFT_RATIO 1.1) ...
+    e[rest & third] = steady           # ... and 0.05 or 0.11 um steady (STEADY_MAX_M 0.1)
+    c = cycle_errors(t, ref[:, 0] + e, ref[:, 0], ref[:, 1], ref[:, 2], tr)
+    assert (c["first_rms_m"], c["last_rms_m"], c["last_steady_m"]) == \
+        pytest.approx((1e-7, last, steady))
+    assert (c["first_motion_m"], c["last_motion_m"]) == pytest.approx((1e-7, last))
+    assert c["ok"] is ok
+
+
+def test_the_timed_start_is_the_committed_proof_set():
+    # START_TIMED is config/tuned_law_proof.yaml (bench.tune): a rerun that changes the file
+    # must change the start point too
+    import yaml
+    from piezo_control.identification.tuning import START_TIMED
+    with open("config/tuned_law_proof.yaml", encoding="utf-8") as fh:
+        p = yaml.safe_load(fh)["/**/robust_adaptive_controller"]["ros__parameters"]
+    want = {**{n: p[n] for n in ("k_p", "k_v", "k_s", "alpha", "boundary_layer", "m_eq", "d",
+                                 "velocity_estimator", "velocity_cutoff_hz")},
+            **{f"K_inv{i}": v for i, v in enumerate(p["K_inv"])}}
+    assert START_TIMED == want
+
+
+def test_the_identify_node_names_its_host(tmp_path):
+    from piezo_control.core.params import ParamError
+    from piezo_control.identification.schema import IDENTIFY
+    from piezo_control.realtime import timing
+    build = lambda v: IDENTIFY.build(IDENTIFY.validate({"timing_model": v}))   # noqa: E731
+    assert build("busy").timing_model is timing.DEFAULT
+    assert build("quiet").timing_model is timing.QUIET and build("none").timing_model is None
+    f = tmp_path / "pc.yaml"
+    f.write_text("late_p50_us: 20\nlate_p99_us: 80\nwork_p50_us: 40\nwork_p99_us: 70\n")
+    assert build(str(f)).timing_model.summary()["late_p99_us"] == pytest.approx(80)
+    with pytest.raises(ParamError, match="timing_model.*no late_p50_us"):
+        f.write_text("late: 1\n")
+        build(str(f))
+    with pytest.raises(ParamError, match="timing_model.*No such file"):
+        build(str(tmp_path / "missing.yaml"))

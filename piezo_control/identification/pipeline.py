@@ -29,6 +29,8 @@ import numpy as np
 from piezo_control.identification.fit import IdentificationError, fit
 from piezo_control.identification.tuning import BUDGET, Tuner, uncertainty
 from piezo_control.identification.write import joints_yaml_text, yaml_text
+from piezo_control.realtime.timing import DEFAULT as DEFAULT_TIMING
+from piezo_control.realtime.timing import named as named_timing
 
 PROG = "identify"
 CLIP_RUN = 5            # the same extreme reading this many samples in a row: the sensor clips
@@ -36,11 +38,14 @@ CLIP_RUN = 5            # the same extreme reading this many samples in a row: t
 
 def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
              source: str = "the stage", n_random: int = BUDGET["n_random"],
-             n_starts: int = BUDGET["n_starts"], log=None, commands=None) -> dict:
+             n_starts: int = BUDGET["n_starts"], log=None, commands=None,
+             timing_model=DEFAULT_TIMING) -> dict:
     """Fit (:func:`fit_response`), tune and write; returns ``{"fit", "tuning", "params_file",
-    "figures"}``."""
+    "figures"}``. ``timing_model``: the host the gains are judged on
+    (:mod:`piezo_control.realtime.timing`; None: lockstep only)."""
     say = log or (lambda s: None)
-    r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say)
+    r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say,
+                           timing_model=timing_model)
     text = yaml_text(r, res["gains"], source)       # refuses failed checks before any write
     paths = []
     if figures:
@@ -52,13 +57,14 @@ def identify(t, v, x, *, tau: float, params_file: str, figures: str = "",
     return {"fit": r, "tuning": res, "params_file": params_file, "figures": paths}
 
 
-def _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say, **kw):
+def _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say,
+                  timing_model=DEFAULT_TIMING, **kw):
     r = fit_response(t, v, x, tau=tau, commands=commands, log=say, **kw)
     for n in r.notes:
         say(n)
     box, rel = uncertainty(r)
     try:
-        res = Tuner(r.model, box, rel, fs=r.fs, tau=tau,
+        res = Tuner(r.model, box, rel, fs=r.fs, tau=tau, timing_model=timing_model,
                     **{**BUDGET, "n_random": n_random, "n_starts": n_starts}).search()
     except ValueError as exc:
         raise IdentificationError(f"no gains: {exc}") from None
@@ -70,7 +76,7 @@ def _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, say, **kw):
 def identify_joints(responses: dict, *, tau: float, params_file: str, stage_driver: str,
                     figures: str = "", source: str = "the stage",
                     n_random: int = BUDGET["n_random"], n_starts: int = BUDGET["n_starts"],
-                    log=None, profile: bool = True) -> dict:
+                    log=None, profile: bool = True, timing_model=DEFAULT_TIMING) -> dict:
     """Every joint of ``responses`` (``{joint: (t, v, x, commands)}``, in the controller's
     ``joints`` order) fitted and tuned as :func:`identify` does one, then one file of them
     all; ``figures``: ``<figures>_<joint>_*.png``; ``profile=False``: Jacobian intervals only
@@ -83,7 +89,7 @@ def identify_joints(responses: dict, *, tau: float, params_file: str, stage_driv
         said = lambda s, j=joint: say(f"joint {j!r}: {s}")   # noqa: E731
         try:
             r, res = _fit_and_tune(t, v, x, tau, commands, n_random, n_starts, said,
-                                   profile=profile)
+                                   timing_model=timing_model, profile=profile)
         except IdentificationError as exc:
             raise IdentificationError(f"joint {joint!r}: {exc}") from None
         out[joint] = {"fit": r, "tuning": res, "figures": [], "response": (t, v, x)}
@@ -177,12 +183,22 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--source", default=None)
     ap.add_argument("--n-random", type=int, default=BUDGET["n_random"])
     ap.add_argument("--n-starts", type=int, default=BUDGET["n_starts"])
+    ap.add_argument("--timing", default="busy", metavar="busy|quiet|none|FILE",
+                    help="the host's timing model the gains are judged under: busy (the "
+                    "default, piezo_control.realtime.timing.DEFAULT), quiet, none (lockstep "
+                    "only) or a file of the host's lateness figures (JSON or YAML: "
+                    "piezo_control.realtime.timing.load)")
     return ap
 
 
 def cli(argv=None) -> int:
     """``identify --bag BAG [--params-file F] [--figures P] [--amplifier-bandwidth-hz HZ]``."""
-    a = parser().parse_args(argv)
+    ap = parser()
+    a = ap.parse_args(argv)
+    try:
+        a.timing_model = named_timing(a.timing)
+    except ValueError as exc:
+        ap.error(str(exc))
     from piezo_control.identification.data import load_response
     tau = 0.0 if a.amplifier_bandwidth_hz <= 0 else 1 / (2 * math.pi * a.amplifier_bandwidth_hz)
     say = lambda s: print(f"{PROG}: {s}", file=sys.stderr)   # noqa: E731
@@ -192,7 +208,7 @@ def cli(argv=None) -> int:
         t, v, x, commands = load_response(a.bag, a.joint)
         out = identify(t, v, x, tau=tau, params_file=a.params_file, figures=a.figures,
                        source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
-                       log=say, commands=commands)
+                       log=say, commands=commands, timing_model=a.timing_model)
     except IdentificationError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
@@ -217,7 +233,7 @@ def _cli_joints(a, tau: float, say) -> int:
         identify_joints(responses, tau=tau, params_file=a.params_file,
                         stage_driver=a.stage_driver, figures=a.figures,
                         source=a.source or a.bag, n_random=a.n_random, n_starts=a.n_starts,
-                        log=say)
+                        log=say, timing_model=a.timing_model)
     except IdentificationError as exc:
         say(str(exc))
         return 2

@@ -8,8 +8,8 @@ every corner of the identified intervals. Every candidate meets them by construc
 (:meth:`Tuner.clip_round`): ``m_eq`` is searched below the mass's lower bound and ``alpha`` is
 lowered under :func:`alpha_bound`, the bound (32a)/(34b) put on it at the interval's heaviest,
 least damped, softest corner; an interval that is not finite is refused, not capped. The
-search: the paper's gains and the bench's set tuned within (32)/(34) (:data:`START_PROOF`),
-``n_random`` candidates drawn log-normally around the latter (geometric spread
+search: the paper's gains, the bench's set tuned within (32)/(34) (:data:`START_PROOF`) and its
+set tuned within them under the timing model (:data:`START_TIMED`), ``n_random`` candidates drawn log-normally around the latter (geometric spread
 :data:`SPREAD`), all rounded to 3 significant digits, then a coordinate search with shrinking
 factors from the ``n_starts`` best feasible (``n_starts=0``: none, the best feasible candidate
 as it is). The margin box is the bench's +-30 % widened by the identification's uncertainty
@@ -32,9 +32,13 @@ from piezo_control.core.stability import check_stability
 from piezo_control.core.metrics import tracking_metrics, windows_from_setpoints
 from piezo_control.core.timebase import seconds
 from piezo_control.core.trajectory import Trajectory
+from piezo_control.identification import model_driver
+from piezo_control.identification.drift import (DRIFT_CYCLES, DRIFT_RATIO, STEADY_MAX_M,
+                                                cycle_errors, repeated)
 from piezo_control.identification.model import Model, ModelStage
+from piezo_control.realtime import timing
+from piezo_control.realtime.starvation import SEEDS as STARVATION_SEEDS
 
-STEADY_MAX_M = 0.1e-6
 MARGIN_RATIO = 2.0
 MARGIN_SCALE = 0.3
 MARGIN_CAP = 0.9
@@ -58,6 +62,13 @@ START_PROOF = {"k_p": 6.6e6, "k_v": 156.0, "k_s": 96.9, "K_inv0": 3.61e6, "K_inv
                "K_inv2": 9.05e7, "K_inv3": 6.41e6, "alpha": 0.0055, "boundary_layer": 0.299,
                "m_eq": 0.0168, "d": 27.6, "velocity_estimator": "filtered_difference",
                "velocity_cutoff_hz": 59.5}
+# the bench's set tuned under the timing model, within (32)/(34), on the nominal simulated
+# stage (config/tuned_law_proof.yaml): a third, which a small budget needs on a stage near the
+# nominal one, where the paper's gains drift in the long run and START_PROOF has no delay margin
+START_TIMED = {"k_p": 1250.0, "k_v": 50.0, "k_s": 9.38, "K_inv0": 6.48e5, "K_inv1": 2.6e6,
+               "K_inv2": 6.5e5, "K_inv3": 2.6e6, "alpha": 0.01, "boundary_layer": 1.0,
+               "m_eq": 0.1, "d": 1.94, "velocity_estimator": "backward_difference",
+               "velocity_cutoff_hz": 500.0}
 
 
 def round_sig(v: float, sig: int = 3) -> float:
@@ -112,6 +123,7 @@ class Reference:
     def __init__(self, trajectory: Trajectory | None = None, fs: float = 2500.0):
         from piezo_control.core.timebase import period_ns
         traj = trajectory or Trajectory.paper()
+        self.trajectory = traj
         self.fs = fs
         self.steps = int(round(traj.duration * fs)) + 1
         dt = period_ns(fs)
@@ -204,6 +216,10 @@ def margin_models(model: Model, rel: dict, k_drivable: float = math.inf) -> list
             for kk in (model.k * (1 - s["k"]), k_hi)]
 
 
+#: the long-run constraint: the pattern repeated this often (lockstep), its last cycle's RMS
+#: error in motion within DRIFT_RATIO of the first's and its steady error within STEADY_MAX_M
+#: (a real-time run repeats the pattern a hundred times a minute; an adaptation that drifts
+#: shows in 20 cycles: the paper's gains 1.065x, a set tuned without this 2.7x)
 SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound)
 SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 
@@ -229,8 +245,14 @@ class Tuner:
     def __init__(self, model: Model, box: dict, rel: dict, fs: float = 2500.0, tau: float = 0.0,
                  seed: int = 1, n_random: int = 1500, n_starts: int = 3,
                  factors=(4.0, 2.0, 1.41, 1.19, 1.09), max_sweeps: int = 3,
-                 repair: bool = True, spread: float | None = SPREAD):
+                 repair: bool = True, spread: float | None = SPREAD,
+                 timing_model: timing.TimingModel | None = timing.DEFAULT,
+                 seeds=timing.SEEDS, starvation: bool = True,
+                 drift_cycles: int = DRIFT_CYCLES):
         self.model, self.fs, self.tau = model, fs, tau
+        self.drift_cycles, self._long_ref = drift_cycles, None
+        self.timing, self.seeds = timing_model, tuple(seeds)
+        self.starvation = starvation and timing_model is not None
         self.repair, self.spread = repair, spread
         self.box = box
         self.space = dict(SPACE)
@@ -247,6 +269,8 @@ class Tuner:
         traj = Trajectory.paper()
         x_top = max(traj.sample(i / fs)[0] for i in range(int(traj.duration * fs) + 1))
         self.reference = Reference(traj, fs)
+        self.trajectory = traj
+        self.driver = model_driver.factory(model, fs, tau, _G.v_min, _G.v_max)
         self.k_drivable = drivable_k(model, x_top, _G.v_max)
         self.margin = margin_models(model, rel, self.k_drivable)
         self.seed, self.n_random, self.n_starts = seed, n_random, n_starts
@@ -302,35 +326,110 @@ class Tuner:
                     ok = (not m.get("abandoned") and m["stable"] and m["saturated_samples"] == 0
                           and m["max_abs_error_steady_m"] <= STEADY_MAX_M)
                     res = (m["max_abs_error_motion_m"] if ok else math.inf, m, True)
+                    if ok and self.timing is not None:
+                        res = self._timed(x, g, res[0], m, worse_than)
         self._nom[key] = res
         return res[:2]
+
+    def controller_values(self, g: Gains) -> dict:
+        """The controller node's parameters of gains ``g`` on this model: the schema's
+        defaults at ``fs``, the file identify writes on top (the model's ``m_hat``, ``b_hat``,
+        ``k_hat``, which the late-tick rules use, and the gains)."""
+        from piezo_control.core.schemas import CONTROLLER
+        mdl = self.model
+        return CONTROLLER.validate({
+            **CONTROLLER.defaults(), "fs": self.fs, "m_hat": mdl.m, "b_hat": mdl.b,
+            "k_hat": mdl.k, "k_p": g.k_p, "k_v": g.k_v, "K_inv": list(g.K_inv),
+            "alpha": g.alpha, "m_eq": g.m_eq, "boundary_layer": g.boundary_layer,
+            "delta_v_hd": g.delta_v_hd, "d": g.d, "k_s": g.k_s,
+            "velocity_estimator": g.velocity_estimator,
+            "velocity_cutoff_hz": g.velocity_cutoff_hz})
+
+    def _timed(self, x, g: Gains, J: float, m: dict, worse_than: float) -> tuple:
+        """The timing constraint and objective: the real loop on the model (its driver,
+        :mod:`~piezo_control.identification.model_driver`) under the timing model, once per
+        seed; each run finite, unsaturated, steady error <= ``STEADY_MAX_M``, the last 50 ms
+        within ``FINAL_ERROR_MAX_M``. ``(J, metrics, exact)``: ``J`` the largest motion error
+        of the lockstep run and these, a lower bound (not exact) once a run passes
+        ``worse_than``."""
+        runs = timing.timed_runs(self.controller_values(g), self.trajectory, self.timing,
+                                 self.seeds, factory=self.driver, stop_above=worse_than)
+        self.runs += len(runs)
+        J = max([J] + [r["max_abs_error_motion_m"] for r in runs])
+        m = {**m, "timed": runs}
+        if not J < worse_than:
+            return (J, m, False)
+        for r in runs:
+            if (not r["finite"] or not r["final_error_m"] <= FINAL_ERROR_MAX_M
+                    or r["saturated_samples"] != 0
+                    or not r["max_abs_error_steady_m"] <= STEADY_MAX_M):
+                return (math.inf, m, True)
+        return (J, m, True)
 
     def feasible(self, x):
         key = tuple(x[n] for n in self.names)
         if key in self._feas:
             return self._feas[key]
-        J, _ = self.nominal(x)
+        J, m = self.nominal(x)
         ok = math.isfinite(J)
         if ok:
             g = to_gains(x)
-            # a margin run fails once its motion error exceeds MARGIN_RATIO * J, or it saturates
-            limit = math.nextafter(MARGIN_RATIO * J, math.inf)
+            J_lockstep = m["max_abs_error_motion_m"]
+            # a margin run fails once its motion error exceeds MARGIN_RATIO times the nominal
+            # lockstep error, or it saturates
+            limit = math.nextafter(MARGIN_RATIO * J_lockstep, math.inf)
             for i, mdl in enumerate(self.margin):
                 m = closed_loop(mdl, g, self.fs, self.tau, reference=self.reference,
                                 motion_limit=limit, saturation_ends=True)
                 self.runs += 1
                 if (m.get("abandoned") or not m["stable"] or m["saturated_samples"] != 0
-                        or m["max_abs_error_motion_m"] > MARGIN_RATIO * J):
+                        or m["max_abs_error_motion_m"] > MARGIN_RATIO * J_lockstep):
                     ok = False
                     self.margin.insert(0, self.margin.pop(i))   # the next check starts here
                     break
+        if ok and self.drift_cycles > 1:
+            ok = self._long_run(to_gains(x))
+        if ok and self.timing is not None:
+            d = timing.margin_delay_s(self.timing)
+            (r,) = timing.timed_runs(self.controller_values(to_gains(x)), self.trajectory,
+                                     timing.constant_delay(d), (1,), factory=self.driver)
+            self.runs += 1
+            ok = (r["finite"] and r["saturated_samples"] == 0
+                  and r["max_abs_error_steady_m"] <= STEADY_MAX_M
+                  and r["max_abs_error_motion_m"] <= MARGIN_RATIO * J_lockstep)
+        if ok and self.starvation:
+            cells = timing.starvation_cells(self.controller_values(to_gains(x)),
+                                            self.trajectory, factory=self.driver,
+                                            first_miss=True)
+            self.runs += 1 + len(cells) * len(STARVATION_SEEDS)
+            ok = all(c["met"] for c in cells)
         self._feas[key] = ok
         return ok
+
+    def _long_run(self, g: Gains) -> bool:
+        """The long-run constraint (:func:`cycle_errors`) on the model, in lockstep."""
+        if self._long_ref is None:
+            self._long_ref = Reference(repeated(self.trajectory, self.drift_cycles), self.fs)
+        ref = self._long_ref
+        stage = ModelStage(self.model, self.fs, self.tau, g.v_min, g.v_max)
+        ctrl = RobustAdaptiveController(g)
+        x = np.empty(ref.steps)
+        try:
+            for i in range(ref.steps):
+                y = stage.measure()
+                x[i] = y
+                stage.step(ctrl.update(ref.t[i], y, ref.x_d[i], ref.x_d_dot[i],
+                                       ref.x_d_ddot[i]))
+        except (ValueError, OverflowError):
+            return False
+        self.runs += 1
+        return cycle_errors(ref.t, x, ref.x_d, ref.x_d_dot, ref.x_d_ddot,
+                            ref.trajectory)["ok"]
 
     def search(self) -> dict:
         rng = np.random.default_rng(self.seed)
         start = self.clip_round(START)
-        pool = [start, self.clip_round(START_PROOF)]
+        pool = [start, self.clip_round(START_PROOF), self.clip_round(START_TIMED)]
         for _ in range(self.n_random):
             x = {}
             for n in self.names:
@@ -382,5 +481,5 @@ class Tuner:
         return best, best_J
 
 
-__all__ = ["BUDGET", "Reference", "Tuner", "closed_loop", "margin_models", "to_gains",
-           "uncertainty"]
+__all__ = ["BUDGET", "DRIFT_CYCLES", "DRIFT_RATIO", "Reference", "Tuner", "closed_loop",
+           "cycle_errors", "margin_models", "repeated", "to_gains", "uncertainty"]
