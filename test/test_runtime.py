@@ -206,4 +206,5 @@ def test_help_prints_the_parameters_and_exits_0_without_ros(key, tmp_path):
         assert "\n   or: identify [-h] --bag BAG" in r.stdout
         table = r.stdout.split("parameters of identify", 1)[1].split("\n\n", 1)[0]
         listed = {ln.split()[0] for ln in table.splitlines()[1:] if ln.startswith("  ")}
-        assert listed == {p.name for p in IDENTIFY}
+        assert listed == {p.name for p in IDENTIFY} | {f"{m.prefix}.<joint>.<name>"
+                                                       for m in IDENTIFY.maps.values()}

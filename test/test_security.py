@@ -252,10 +252,10 @@ def graph_snapshot(node, skip=(), hidden=False) -> dict:
 
 
 def read_graph(probe, enclaves, children=(), ready=(), timeout=120.0, skip=("test_probe",),
-               hidden=False):
-    """The graph (:func:`graph_snapshot`) once every enclave of ``enclaves`` is on it, every
-    latched Bool of ``ready`` (a recorder's ``~/ready``) is true and nothing has changed for
-    :data:`STABLE_POLLS` polls."""
+               hidden=False, nodes=()):
+    """The graph (:func:`graph_snapshot`) once every enclave of ``enclaves`` and every node of
+    ``nodes`` (full names) is on it, every latched Bool of ``ready`` (a recorder's ``~/ready``)
+    is true and nothing has changed for :data:`STABLE_POLLS` polls."""
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Bool
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -272,14 +272,15 @@ def read_graph(probe, enclaves, children=(), ready=(), timeout=120.0, skip=("tes
                 assert ch.alive(), f"{ch.name} exited early:\n{ch.stderr()[-2000:]}"
             snap = graph_snapshot(probe.node, skip, hidden)
             complete = snap is not None and set(enclaves) <= {e for e, _ in snap} and (
-                done >= set(ready))
+                done >= set(ready)) and set(nodes) <= {n for _, n in snap}
             same = same + 1 if complete and snap == last else 0
             last = snap
             if same >= STABLE_POLLS:
                 return snap
             assert time.monotonic() < end, (
                 f"the graph did not settle in {timeout:g} s: enclaves {sorted(enclaves)}, "
-                f"ready {sorted(done)} of {sorted(ready)}, last {sorted(snap or {})}")
+                f"ready {sorted(done)} of {sorted(ready)}, nodes {sorted(nodes)}, "
+                f"last {sorted(snap or {})}")
     finally:
         for s in subs:
             probe.node.destroy_subscription(s)
@@ -368,6 +369,12 @@ RUNS = {
 }
 
 
+# nodes a run must show before it is read: identify through a stage driver starts the stage's
+# parameter node (piezo_plant) beside its own, later than the others on a loaded machine
+SLOW_NODES = {"identify, planners": ("/" + AXIS + "/piezo_plant",),
+              "identify driver, planner": ("/piezo_plant",)}
+
+
 def run_and_read(start, log_dir, what: str) -> dict:
     """Start a run in a fresh domain, read its graph, stop it: the graph snapshot."""
     domain = allocate_domain()
@@ -381,7 +388,7 @@ def run_and_read(start, log_dir, what: str) -> dict:
         enclaves = {enclave_of(ch.cmd[2]) for ch in children}
         ready = [names.node_topic(ch.name.rsplit("/", 1)[0], names.RECORDER, names.READY)
                  for ch in children if ch.name.endswith("/" + names.RECORDER)]
-        return read_graph(probe, enclaves, children, ready)
+        return read_graph(probe, enclaves, children, ready, nodes=SLOW_NODES.get(what, ()))
     except AssertionError as exc:
         raise AssertionError(f"run {what!r}: {exc}") from None
     finally:
@@ -404,7 +411,27 @@ def by_enclave(snapshots) -> dict:
 @pytest.fixture(scope="module")
 def observed(tmp_path_factory) -> dict:
     """{"runs": run -> snapshot, "enclaves": enclave -> pairs} of every run of :data:`RUNS`, and
-    a ros2 command line node's name and pairs ("cli_node", "cli")."""
+    a ros2 command line node's name and pairs ("cli_node", "cli"). Made once per test session:
+    under pytest-xdist the first worker to need it reads the graphs (a minute of runs) and the
+    others wait for its pickle, as pytest-xdist's docs share a session fixture."""
+    import fcntl
+    import pickle
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent                         # this session's, every worker's
+    with open(shared / "security_observed.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cache = shared / "security_observed.pickle"
+        if cache.exists():
+            with open(cache, "rb") as fh:
+                return pickle.load(fh)
+        out = _observe(tmp_path_factory)
+        with open(cache, "wb") as fh:
+            pickle.dump(out, fh)
+        return out
+
+
+def _observe(tmp_path_factory) -> dict:
     runs = {}
     for what, start in RUNS.items():
         t0 = time.monotonic()
