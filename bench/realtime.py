@@ -182,11 +182,12 @@ def _window(data, start_ns: int):
 
 def from_bag(bag: str, cfg, runner) -> dict:
     """The figures of a recorded run from its bag: every tick of ``~/samples`` from the start
-    of the last trajectory the bag holds (the one the run followed), and how much of the
-    runner's own collection (``runner``, an ``AxisResult``) the bag holds."""
+    of the run its setpoints make (:func:`bench.replay.run_start_ns`: the last trajectory, and the blocks
+    before it that it continues), and how much of the runner's own collection (``runner``, an
+    ``AxisResult``) the bag holds."""
     from rosbags.rosbag2 import Reader
 
-    from bench.replay import setpoint_trajectories
+    from bench.replay import run_start_ns, setpoint_trajectories
     from piezo_control.analysis import analyze, samples
     from piezo_sim.graph.results import loop_timing
     data = analyze.load_bag(bag)          # the analysis's samples: every tick with a sample
@@ -195,7 +196,7 @@ def from_bag(bag: str, cfg, runner) -> dict:
         rows, columns = samples.read_rows(reader, topic)
     col = {n: i for i, n in enumerate(columns)}
     trajs = setpoint_trajectories(bag)
-    start = trajs[-1].start_ns if trajs else int(data.t_ns[0])
+    start = run_start_ns(trajs) if trajs else int(data.t_ns[0])
     win = _window(data, start)
     if not len(win.t_ns):
         raise ValueError(f"{bag}: no sample after the trajectory's start")

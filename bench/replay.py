@@ -199,6 +199,18 @@ def setpoint_trajectories(bag: str) -> list:
     return trajs
 
 
+def run_start_ns(trajs) -> int:
+    """The start of the run a bag's setpoint messages (in order) make: the last one's, or, when
+    it continues earlier ones (a long run is sent in blocks of cycles, each starting before the
+    previous one ends), the first block's of that chain."""
+    start = trajs[-1].start_ns
+    for prev in reversed(trajs[:-1]):
+        if not prev.start_ns < start <= prev.start_ns + prev.points[-1].t_ns:
+            break
+        start = prev.start_ns
+    return start
+
+
 def controller_reference(bag: str, t_ns) -> tuple:
     """``(ref, start_ns)``: ``ref[i] = (x_d, x_d_dot, x_d_ddot)`` at ``t_ns[i]`` as the
     controller builds its reference -- the bag's setpoint messages accepted in order (a later

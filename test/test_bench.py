@@ -620,3 +620,19 @@ def test_the_xyz_runs_render_with_each_joint_and_the_cpu_ratio():
     assert len(row) == 1
     assert ("| 0.800 / 0.150 | 0.300 / 0.900 / 0.200 | 0.0100 / 0.0100 / 0.0100 | 99.90 % | "
             "99.90 % | 0 | 105 / 60 (1.75) | 0 |") in row[0]
+
+
+def test_a_run_sent_in_blocks_is_analysed_from_its_first_block():
+    # a long run's trajectory comes in blocks of cycles, each sent before the previous ends: the
+    # analysis starts at the first block, not the last (a 5-minute run is not its last minute);
+    # an earlier trajectory the run did not continue is left out
+    from bench.replay import run_start_ns
+    from piezo_control.core.joint_trajectory import JointTrajectory, Point
+    s = 1_000_000_000
+    old = JointTrajectory(1 * s, [Point(0, 0.0), Point(s, 1e-6)])           # ends at 2 s
+    blocks = [JointTrajectory(k * 60 * s + 5 * s, [Point(0, 0.0), Point(60 * s, 1e-6)])
+              for k in range(5)]                                          # 5 s, 65 s, ... 245 s
+    assert run_start_ns([old] + blocks) == 5 * s
+    assert run_start_ns(blocks[-1:]) == 245 * s
+    gap = [blocks[0], JointTrajectory(70 * s, [Point(0, 0.0), Point(s, 0.0)]), blocks[2]]
+    assert run_start_ns(gap) == 125 * s                 # 70 s + 1 s ends before 125 s
