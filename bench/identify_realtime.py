@@ -61,8 +61,8 @@ from dataclasses import replace
 import numpy as np
 import yaml
 
-from bench.identify_clock import (PARAMS, STARVED, T_NS, cause, exact, host, host_over, ideal,
-                                  plant_values, stages, truth)
+from bench.identify_clock import (PARAMS, STARVED, T_NS, _command_figures, cause, exact, host,
+                                  host_over, ideal, plant_values, stages, truth)
 from bench.identify_realtime_md import markdown
 
 HERE = os.path.dirname(os.path.abspath(__file__))
