@@ -38,7 +38,10 @@ def main(argv=None) -> int:
             cpu, how = int(fh.read()) * 1e-9, "cgroup cpuacct, every process"
         with open(os.path.join(CPUACCT, "cgroup.procs"), "w") as fh:   # leave, then remove it
             fh.write(str(os.getpid()))
-        os.rmdir(group)
+        try:
+            os.rmdir(group)
+        except OSError:              # a straggler still in it (named below): leave the group
+            print(f"suite: {group} left behind: processes still in it")
     else:
         ru = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu, how = ru.ru_utime + ru.ru_stime, "RUSAGE_CHILDREN: forked nodes not counted"

@@ -135,6 +135,28 @@ def pytest_configure(config):
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
+def pytest_sessionfinish(session, exitstatus):
+    """Stop the ros2 daemons that the CLI tests' ``ros2`` commands started in this worker's
+    domains: ros2cli leaves one running per domain, and they outlived the suite
+    (``python -m bench.suite`` names such processes)."""
+    import signal
+    first, size = _block()
+    mine = {str(d) for d in range(first, first + size)}
+    for pid in (p for p in os.listdir("/proc") if p.isdigit()) if os.path.isdir("/proc") else ():
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                args = fh.read().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if any("ros2cli.daemon.daemonize" in a for a in args) and "--ros-domain-id" in args:
+            k = args.index("--ros-domain-id") + 1
+            if k < len(args) and args[k] in mine:
+                try:
+                    os.kill(int(pid), signal.SIGTERM)
+                except OSError:
+                    pass
+
+
 def pytest_collection_modifyitems(config, items):
     def rank(item):
         nodeid = item.nodeid.split("/")[-1]
