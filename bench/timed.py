@@ -10,7 +10,8 @@ config/paper.yaml): the real loop with the ``sim`` driver on the paper pattern u
 held out), with each run's max error in motion (the median and the worst over the seeds), the
 RMS in motion pooled over them and the worst steady error; and the pattern repeated
 ``--cycles`` times on time (the long run: the first and the last cycle's RMS in motion, as a
-minute of real time repeats it a hundred times). Deterministic, the same on any machine.
+minute of real time repeats it a hundred times), and :data:`BUSY_CYCLES` times under the busy
+host (late ticks over many cycles). Deterministic, the same on any machine.
 Writes ``bench/results/timed.json`` and ``.md`` (BENCHMARKS section 15).
 """
 
@@ -30,6 +31,7 @@ from bench.starvation import PAPER, controller_values
 FILES = ("config/tuned_law.yaml", "config/tuned_law_proof.yaml", "config/identified_sim.yaml",
          "config/tuned_pid.yaml")
 JSON = os.path.join(REPO, "bench", "results", "timed.json")
+BUSY_CYCLES = 20          # the long run under the busy host (12 s of the pattern)
 MD = os.path.join(REPO, "bench", "results", "timed.md")
 
 
@@ -70,6 +72,13 @@ def judge(over: str | None, seeds, cycles: int) -> dict:
     c = cycle_errors(t[keep], run.rows[keep, sv._COL["x_true"]], ref[:, 0], ref[:, 1], ref[:, 2],
                      long)
     out["long_run"] = {"cycles": cycles, **c}
+    # the same long run under the busy host: a real minute repeats the pattern 100 times with
+    # late ticks, which one cycle under the model or a long run on time does not
+    (b,) = timing.timed_runs(cv, repeated(tr, BUSY_CYCLES), timing.DEFAULT, seeds[:1],
+                             driver_values=pv, factory=f)
+    out["busy_long"] = {"cycles": BUSY_CYCLES, "seed": seeds[0],
+                        "max_m": b["max_abs_error_motion_m"], "rms_m": b["rms_error_motion_m"],
+                        "steady_m": b["max_abs_error_steady_m"]}
     return out
 
 
@@ -80,14 +89,17 @@ def markdown(res: dict) -> str:
              "Max in motion: median / worst over the seeds; RMS in motion pooled over them; "
              f"steady: the worst. Long run: the pattern {res['cycles']} times on time, the RMS "
              "in motion of its first / last cycle.", "",
+             f"Busy, {BUSY_CYCLES} cycles: the pattern repeated under the busy host (seed "
+             f"{res['seeds'][0]}), max / RMS in motion, steady.", "",
              "| gains | quiet: max | RMS | steady | busy: max | RMS | steady | long run: RMS "
-             "first / last |", "|---|---|---|---|---|---|---|---|"]
+             f"first / last | busy, {BUSY_CYCLES} cycles |", "|---" * 9 + "|"]
     for r in res["sets"]:
-        q, b, lr = r["quiet"], r["busy"], r["long_run"]
+        q, b, lr, bl = r["quiet"], r["busy"], r["long_run"], r["busy_long"]
         lines.append(f"| `{r['file']}` | {um(q['max_median_m'])} / {um(q['max_m'])} | "
                      f"{um(q['rms_m'])} | {um(q['steady_m'], 4)} | {um(b['max_median_m'])} / "
                      f"{um(b['max_m'])} | {um(b['rms_m'])} | {um(b['steady_m'], 4)} | "
-                     f"{um(lr['first_rms_m'], 4)} / {um(lr['last_rms_m'], 4)} |")
+                     f"{um(lr['first_rms_m'], 4)} / {um(lr['last_rms_m'], 4)} | "
+                     f"{um(bl['max_m'])} / {um(bl['rms_m'])} / {um(bl['steady_m'], 4)} |")
     return "\n".join(lines) + "\n"
 
 
