@@ -8,6 +8,7 @@ the bench's definition of *stable* (:data:`STABLE_RULE`).
 from __future__ import annotations
 
 import datetime
+import json
 import math
 import os
 import platform
@@ -187,3 +188,15 @@ def jsonable(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return str(obj)
     return obj
+
+
+def write_results(res: dict, json_path: str, md_path: str, markdown) -> str:
+    """A bench's result as its JSON (:func:`jsonable`) and its Markdown (``markdown(res)``,
+    which ``bench.report`` renders again from the JSON); the Markdown, printed and returned."""
+    with open(json_path, "w", encoding="utf-8") as fh:
+        json.dump(jsonable(res), fh, indent=1)
+    text = markdown(res)
+    with open(md_path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    print(text)
+    return text

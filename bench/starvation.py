@@ -17,14 +17,13 @@ recorded. Goals: motion <= max(1 um, 1.2 x the oracle), rest <= 0.1 um.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import yaml
 
-from bench.common import REPO, jsonable, machine
+from bench.common import REPO, machine, write_results
 from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
 from piezo_control.interfaces.params_files import load_schema_values
 from piezo_control.realtime import starvation as sv
@@ -99,12 +98,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     res = measure(tuple(int(s) for s in a.seeds.split(",")))
     res["wall_s"] = time.perf_counter() - t0
-    with open(a.json, "w", encoding="utf-8") as fh:
-        json.dump(jsonable(res), fh, indent=1)
-    text = markdown(res)
-    with open(a.md, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    print(text)
+    write_results(res, a.json, a.md, markdown)
     return 0
 
 

@@ -18,14 +18,13 @@ Writes ``bench/results/timed.json`` and ``.md`` (BENCHMARKS section 15).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import numpy as np
 
-from bench.common import REPO, jsonable, machine
+from bench.common import REPO, machine, write_results
 from bench.starvation import PAPER, controller_values
 
 FILES = ("config/tuned_law.yaml", "config/tuned_law_proof.yaml", "config/identified_sim.yaml",
@@ -122,12 +121,7 @@ def main(argv=None) -> int:
     res = {"machine": machine(), "seeds": list(seeds), "cycles": a.cycles,
            "sets": [judge(over, seeds, a.cycles) for over in [None] + list(a.files)]}
     res["wall_s"] = time.perf_counter() - t0
-    with open(a.json, "w", encoding="utf-8") as fh:
-        json.dump(jsonable(res), fh, indent=1)
-    text = markdown(res)
-    with open(a.md, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    print(text)
+    write_results(res, a.json, a.md, markdown)
     return 0
 
 
