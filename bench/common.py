@@ -195,6 +195,7 @@ def write_results(res: dict, json_path: str, md_path: str, markdown) -> str:
     which ``bench.report`` renders again from the JSON); the Markdown, printed and returned."""
     with open(json_path, "w", encoding="utf-8") as fh:
         json.dump(jsonable(res), fh, indent=1)
+        fh.write("\n")
     text = markdown(res)
     with open(md_path, "w", encoding="utf-8") as fh:
         fh.write(text)

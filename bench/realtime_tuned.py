@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 import tempfile
@@ -35,7 +34,7 @@ import yaml
 
 from bench import realtime as rt
 from bench import realtime_topics
-from bench.common import REPO, jsonable
+from bench.common import REPO, write_results
 
 RESULTS = os.path.join(REPO, "bench", "results")
 TUNED = os.path.join(REPO, "config", "tuned_law.yaml")
@@ -218,13 +217,8 @@ def main(argv=None) -> int:
             doc["pairs"].append(pair)
     doc["verdicts"] = judge(doc["pairs"])
     os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "realtime_tuned.json"), "w", encoding="utf-8") as fh:
-        json.dump(jsonable(doc), fh, indent=1)
-        fh.write("\n")
-    text = markdown(doc)
-    with open(os.path.join(a.out, "realtime_tuned.md"), "w", encoding="utf-8") as fh:
-        fh.write(text)
-    print(text)
+    write_results(doc, os.path.join(a.out, "realtime_tuned.json"),
+                  os.path.join(a.out, "realtime_tuned.md"), markdown)
     return 0
 
 
