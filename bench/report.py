@@ -250,7 +250,8 @@ def _tuning(w, T: dict) -> None:
       "`sim` driver under the ideal clock, every deadline woken as late as the model draws "
       "it, lateness plus the loop's work, seeded per deadline, once per seed); the default "
       f"model is `piezo_control.realtime.timing.DEFAULT`, {T.get('timing') or 'this machine on a busy day'} "
-      "(`--timing FILE` takes a user's figures, `--timing none` is lockstep alone);")
+      "(`--timing FILE` takes a user's figures, `--timing quiet` this machine quiet, "
+      "`--timing none` is lockstep alone);")
     w("* **objective**: max |x - x_d| during motion, the worst of the lockstep run and the "
       "timed runs, minimised;")
     w(f"* **constraints**: the lockstep run and every timed run stable, no saturated sample, "

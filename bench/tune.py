@@ -1,6 +1,6 @@
 """Reproducible gain tuning in the in-process simulator: the PID baseline and the law, by one
 seeded procedure for every controller (``python -m bench.tune [--which law|law_proof|pid|pid_ff|all]
-[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3] [--timing FILE|none]
+[--seed 1] [--quick] [--write] [--n-random 1500] [--n-starts 3] [--timing busy|quiet|none|FILE]
 [--timing-seeds 1,2,3]``). Every candidate is judged twice on the nominal stage: in lockstep
 (``evaluate``, the in-process loop) and under a timing model (:mod:`piezo_control.realtime.
 timing`: the real loop, :func:`piezo_control.realtime.starvation.run` with the ``sim`` driver,
