@@ -183,11 +183,11 @@ def _window(data, start_ns: int):
 def from_bag(bag: str, cfg, runner) -> dict:
     """The figures of a recorded run from its bag: every tick of ``~/samples`` from the start
     of the run its setpoints make (:func:`bench.replay.run_start_ns`: the last trajectory, and the blocks
-    before it that it continues), and how much of the runner's own collection (``runner``, an
+    before it that it continues, from the trajectory's last ``~/origin`` on), and how much of the runner's own collection (``runner``, an
     ``AxisResult``) the bag holds."""
     from rosbags.rosbag2 import Reader
 
-    from bench.replay import run_start_ns, setpoint_trajectories
+    from bench.replay import last_origin_ns, run_start_ns, setpoint_trajectories
     from piezo_control.analysis import analyze, samples
     from piezo_sim.graph.results import loop_timing
     data = analyze.load_bag(bag)          # the analysis's samples: every tick with a sample
@@ -196,7 +196,7 @@ def from_bag(bag: str, cfg, runner) -> dict:
         rows, columns = samples.read_rows(reader, topic)
     col = {n: i for i, n in enumerate(columns)}
     trajs = setpoint_trajectories(bag)
-    start = run_start_ns(trajs) if trajs else int(data.t_ns[0])
+    start = run_start_ns(trajs, last_origin_ns(bag)) if trajs else int(data.t_ns[0])
     win = _window(data, start)
     if not len(win.t_ns):
         raise ValueError(f"{bag}: no sample after the trajectory's start")

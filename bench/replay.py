@@ -199,16 +199,36 @@ def setpoint_trajectories(bag: str) -> list:
     return trajs
 
 
-def run_start_ns(trajs) -> int:
+def run_start_ns(trajs, origin_ns: int | None = None) -> int:
     """The start of the run a bag's setpoint messages (in order) make: the last one's, or, when
     it continues earlier ones (a long run is sent in blocks of cycles, each starting before the
-    previous one ends), the first block's of that chain."""
+    previous one ends), the first block's of that chain; never before ``origin_ns``, the
+    trajectory publisher's last ``~/origin`` (a ``~/restart`` also starts a trajectory within
+    the last one's span, and is a new run, not a block)."""
     start = trajs[-1].start_ns
     for prev in reversed(trajs[:-1]):
         if not prev.start_ns < start <= prev.start_ns + prev.points[-1].t_ns:
             break
         start = prev.start_ns
-    return start
+    return start if origin_ns is None else max(start, int(origin_ns))
+
+
+def last_origin_ns(bag: str) -> int | None:
+    """The last ``~/origin`` (builtin_interfaces/Time) of the bag's trajectory publisher, or
+    None where the bag has none."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from piezo_control.core.timebase import stamp_ns
+    from piezo_control.interfaces import names
+    store = get_typestore(Stores.ROS2_JAZZY)
+    last = None
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.msgtype == "builtin_interfaces/msg/Time"
+                 and c.topic.endswith(f"/{names.TRAJECTORY}/{names.ORIGIN}")]
+        for conn, _, raw in reader.messages(connections=conns):
+            last = stamp_ns(store.deserialize_cdr(raw, conn.msgtype))
+    return last
 
 
 def controller_reference(bag: str, t_ns) -> tuple:

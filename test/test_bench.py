@@ -636,3 +636,9 @@ def test_a_run_sent_in_blocks_is_analysed_from_its_first_block():
     assert run_start_ns(blocks[-1:]) == 245 * s
     gap = [blocks[0], JointTrajectory(70 * s, [Point(0, 0.0), Point(s, 0.0)]), blocks[2]]
     assert run_start_ns(gap) == 125 * s                 # 70 s + 1 s ends before 125 s
+    # a ~/restart inside the last trajectory's span is a new run, not a block: the trajectory
+    # publisher's last ~/origin bounds the chain
+    restarted = [blocks[0], JointTrajectory(30 * s, [Point(0, 0.0), Point(60 * s, 1e-6)])]
+    assert run_start_ns(restarted) == 5 * s                 # by the spans alone: a block
+    assert run_start_ns(restarted, origin_ns=30 * s) == 30 * s
+    assert run_start_ns([old] + blocks, origin_ns=5 * s) == 5 * s   # blocks share the origin

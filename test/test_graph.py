@@ -743,6 +743,20 @@ def test_one_loop_of_three_joints_records_every_sample_of_every_joint_in_one_bag
         n = len(r.t_ns)
         assert np.array_equal(d.t_ns[:n], r.t_ns), r.joint
         assert np.array_equal(d.x[:n], r.x_true) and np.array_equal(d.x_d[:n], r.x_d)
+    # the runner's ~/restart was the run's only start (autostart false): every setpoint message
+    # of the bag is the one trajectory from the one origin, no jump to a restarted run
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from bench.replay import last_origin_ns
+    from piezo_control.core.timebase import stamp_ns
+    bag = os.path.join(rec, "bag")
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == "/setpoint"]
+        starts = {stamp_ns(store.deserialize_cdr(raw, c.msgtype).header.stamp)
+                  for c, _, raw in reader.messages(connections=conns)}
+    assert starts == {last_origin_ns(bag)}
     assert _analyse(rec, results) == 0
     doc = yaml.safe_load(open(os.path.join(rec, "analysis", "metrics.json")))
     assert sorted(doc["joints"]) == ["x", "y", "z"] and doc["xy"]["samples"] > 0

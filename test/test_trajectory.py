@@ -745,3 +745,32 @@ def test_the_real_time_node_sends_the_knots_once_stamped_with_its_origin(node_pr
     again = origins[-1].sec * 1_000_000_000 + origins[-1].nanosec
     assert again > first
     assert got[1].header.stamp.sec * 1_000_000_000 + got[1].header.stamp.nanosec == again
+
+
+def test_with_autostart_false_the_real_time_node_sends_nothing_until_its_restart(
+        node_procs, ros_probe):
+    # a harness (the graph runner) or an operator starts the run once everything is connected:
+    # before the first ~/restart no knots and no origin go out, so the reference cannot jump
+    # from a run already under way to the restarted one
+    from builtin_interfaces.msg import Time
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory
+
+    node_procs("piezo_control.nodes.trajectory", "--ros-args", "-p", "use_sim_time:=false",
+               "-p", "autostart:=false", name="trajectory")
+    got, origins = [], []
+    sub = ros_probe.node.create_subscription(JointTrajectory, "/setpoint", got.append, 10)
+    latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros_probe.node.create_subscription(Time, "/trajectory_publisher/origin", origins.append,
+                                       latched)
+    ros_probe.spin_until(lambda: sub.get_publisher_count() >= 1, timeout=120.0,
+                         what="the trajectory publisher")
+    ros_probe.spin_for(1.0)                # a reader matched for a second: still nothing
+    assert got == [] and origins == []
+    assert ros_probe.call(Trigger, "/trajectory_publisher/restart", Trigger.Request()).success
+    ros_probe.spin_until(lambda: got and origins, what="the knots after the restart")
+    o = origins[-1]
+    assert (got[0].header.stamp.sec, got[0].header.stamp.nanosec) == (o.sec, o.nanosec)

@@ -370,6 +370,10 @@ TRAJECTORY = Schema(
         Param("joints", (), "the joints the trajectory is sent for, each the same points, in "
               "one JointTrajectory (a controller of several joints); empty: the one joint "
               "joint_name", type="str[]", read_only=True),
+        Param("autostart", True, "real time only: start the trajectory as soon as a reader "
+              "of setpoint matches (true), or only at ~/restart (false: a run that a recorder, "
+              "an operator or a test harness starts once everything is connected, so that the "
+              "reference never jumps from a first start to a restart)", read_only=True),
         Param("lead_samples", 0, "use_sim_time only: on /clock t, publish the points up to "
               "t + lead_samples/fs as well, each stamped with its own time, so that a lockstep "
               "controller already holds the setpoint when the sample comes and a step is only "

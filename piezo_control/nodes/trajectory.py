@@ -6,6 +6,7 @@ Publishes ``setpoint`` (trajectory_msgs/JointTrajectory), the latched ``~/origin
 (builtin_interfaces/Time: the origin of the trajectory in force) and ``/diagnostics``; the values
 come from :class:`piezo_control.core.trajectory.Trajectory`. In real time it sends the
 trajectory's knots, stamped with its origin, once (or in blocks of cycles, one block ahead),
+from when its first reader matches (``autostart: false``: from its first ``~/restart``),
 latched, and again whenever a new reader matches (rclpy's publisher ``matched`` event): the
 controller's reader is volatile (joint_trajectory_controller's QoS, so that planners with
 rclpy's default QoS match it without a warning) and gets no history, and the same message again
@@ -69,7 +70,9 @@ class TrajectoryNode(Node):
         self.batch = v["points_per_message"]
         self._next_ns = None           # lockstep: stamp of the first point not yet published
         self._blocks = None            # real time: the knots not sent yet (KnotBlocks)
-        self._waiting_subscriber = not self.lockstep
+        # real time: the first reader starts the run, or (autostart false) only ~/restart does
+        self._waiting_subscriber = not self.lockstep and v["autostart"]
+        self._waiting_restart = not self.lockstep and not v["autostart"]
         self._in_force = deque(maxlen=2)   # real time: the last knot messages sent (stamp, points)
         self._readers = 0                  # real time: readers matched when they were sent
 
@@ -236,7 +239,7 @@ class TrajectoryNode(Node):
             self._publish_origin()
         else:
             now = self.get_clock().now().nanoseconds
-            self._waiting_subscriber = False
+            self._waiting_subscriber = self._waiting_restart = False
             self._start_knots(now)
         response.success = True
         response.message = (f"restarted at t = {seconds(self.origin_ns):.9f} s "
@@ -248,8 +251,9 @@ class TrajectoryNode(Node):
         rate = self._rate.rate()
         level, message = OK, "publishing"
         if self.published == 0:
-            level, message = ((OK, "waiting for /clock") if self.lockstep
-                              else (OK, "waiting for a subscriber"))
+            level, message = (OK, "waiting for /clock" if self.lockstep else
+                              "waiting for ~/restart (autostart false)" if self._waiting_restart
+                              else "waiting for a subscriber")
         elif self._blocks is not None and self._blocks.late:
             level, message = WARN, (f"knots sent late ({self._blocks.late} blocks after their "
                                     "start): cycles too short for the poll")

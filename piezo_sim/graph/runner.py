@@ -233,20 +233,26 @@ def _start_axis(a: Axis, config: str, log_dir: str, env: dict, lockstep: bool, s
     # lockstep --record: the plant waits for its recorder's ~/ready, so the bag (and the
     # recorder's sim-time clock, which follows /clock) starts at sample 0
     wait_for = f"{names.RECORDER}/{names.READY}" if record else ""
+    # real time: the trajectory waits for this runner's ~/restart (autostart false), so the
+    # run starts once everything is connected and its reference never jumps to a restart
+    start = {names.TRAJECTORY: {"autostart": False}}
     if composed:   # one process: each node's own parameters in a file section
         # (rcl matches a -p node:name:=value rule only in the root namespace)
-        own = files + ([params_file(lockstep_params(steps, wait_for=wait_for),
-                                    axis_file(a, log_dir, "lockstep"))] if lockstep else [])
+        own = files + [params_file(lockstep_params(steps, wait_for=wait_for), axis_file(
+            a, log_dir, "lockstep")) if lockstep else params_file(start, axis_file(
+                a, log_dir, "start"))]
         started.append(Child(f"{a.ns}/{names.COMPOSED}", node_command(
             COMPOSED_MODULE, own, a.ns, lockstep, {}, remaps), env, log_dir))
     elif loop:      # the stage is in the controller's process
         for name, module in LOOP_NODES:
             started.append(Child(f"{a.ns}/{name}", node_command(
-                module, files, a.ns, False, loop_params(joints=a.joints)[name], remaps), env,
+                module, files, a.ns, False, dict(loop_params(joints=a.joints)[name],
+                                                 **start.get(name, {})), remaps), env,
                 log_dir))
     else:
         for name, module in NODES:
-            params = lockstep_params(steps, wait_for=wait_for)[name] if lockstep else {}
+            params = (lockstep_params(steps, wait_for=wait_for) if lockstep else start).get(
+                name, {})
             started.append(Child(f"{a.ns}/{name}", node_command(
                 module, files, a.ns, lockstep, params, remaps), env, log_dir))
     return started
@@ -273,12 +279,12 @@ def _every_node_reported(diagnostics: Mapping, axis: Axis) -> bool:
 
 
 def _restart_when_connected(node, executor, never, collectors, children, deadline) -> None:
-    """Real time: the trajectory runs from its node's start, maybe before the loop (and this
-    runner) is connected; wait for every topic of every axis, the trajectory's first
-    ``~/origin`` and, with ``--record``, the recorder's ``~/ready`` (else the bag starts
-    whenever discovery lets the recorder in: seconds into the run on a loaded machine), then
-    ``~/restart`` each trajectory and keep the samples from the origin it publishes then on
-    (``restart_ns``)."""
+    """Real time: the trajectory waits for its ``~/restart`` (``autostart: false``); wait for
+    every topic of every axis and, with ``--record``, the recorder's ``~/ready`` (else the bag
+    starts whenever discovery lets the recorder in: seconds into the run on a loaded machine),
+    then ``~/restart`` each trajectory and keep the samples from the origin it publishes then
+    on (``restart_ns``). The run's first start is that restart: its reference starts from the
+    controller's hold, as in lockstep, never jumps from a trajectory already under way."""
     from std_srvs.srv import Trigger
 
     def spin_until(predicate, what: str) -> None:
@@ -290,7 +296,7 @@ def _restart_when_connected(node, executor, never, collectors, children, deadlin
 
     for c in collectors:
         spin_until(lambda: c.matched(names.GROUND_TRUTH, names.POSITION, names.SETPOINT,
-                                     names.VOLTAGE) and c.voltage and c.origins,
+                                     names.VOLTAGE) and c.voltage,
                    "the real-time loop to connect")
         spin_until(lambda: c.recorder_ready, "the recorder's ~/ready")
         client = node.create_client(
