@@ -697,6 +697,9 @@ def test_the_real_time_loop_runs_in_the_controllers_process_and_every_node_exits
     assert len(r.x_true) >= 100 and np.all(np.isfinite(r.x_true))
     assert np.all(np.diff(r.t_ns) > 0) and np.all((r.t_ns - r.t_ns[0]) % 400_000 == 0)
     assert np.all(np.isfinite(r.v_in)) and np.all(r.v_in <= 120.0) and np.all(r.v_in >= -20.0)
+    # the run starts at its first knot, as lockstep's (x_d 5 um, at rest): the knots reached the
+    # controller before it, not a ramp from the controller's hold after it
+    assert (r.x_d[0], r.x_d_dot[0]) == (5e-6, 0.0)
     m = r.metrics
     assert m["x_source"] == "ground_truth" and 0.0 < m["grid_sampled"] <= 1.0
     assert m["ticks"] >= len(r.x_true) and m["late_p50_us"] <= m["late_max_us"]
@@ -744,19 +747,21 @@ def test_one_loop_of_three_joints_records_every_sample_of_every_joint_in_one_bag
         assert np.array_equal(d.t_ns[:n], r.t_ns), r.joint
         assert np.array_equal(d.x[:n], r.x_true) and np.array_equal(d.x_d[:n], r.x_d)
     # the runner's ~/restart was the run's only start (autostart false): every setpoint message
-    # of the bag is the one trajectory from the one origin, no jump to a restarted run
+    # of the bag is the one trajectory from the one origin (its knots START_LEAD_S after it,
+    # so that they reach the controller before their first point), no jump to a restarted run
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
     from bench.replay import last_origin_ns
     from piezo_control.core.timebase import stamp_ns
+    from piezo_sim.graph.runner import START_LEAD_S
     bag = os.path.join(rec, "bag")
     store = get_typestore(Stores.ROS2_JAZZY)
     with Reader(bag) as reader:
         conns = [c for c in reader.connections if c.topic == "/setpoint"]
         starts = {stamp_ns(store.deserialize_cdr(raw, c.msgtype).header.stamp)
                   for c, _, raw in reader.messages(connections=conns)}
-    assert starts == {last_origin_ns(bag)}
+    assert starts == {last_origin_ns(bag) + round(START_LEAD_S * 1e9)}
     assert _analyse(rec, results) == 0
     doc = yaml.safe_load(open(os.path.join(rec, "analysis", "metrics.json")))
     assert sorted(doc["joints"]) == ["x", "y", "z"] and doc["xy"]["samples"] > 0

@@ -60,10 +60,12 @@ def read_loop(reader, topic_types: dict, topics: Topics, loop_topic: str) -> tup
 
 
 def trajectory_start_ns(reader, topic_types: dict, topics: Topics) -> int | None:
-    """When the trajectory the run followed started, from an open rosbags reader: the last
-    ``<ns>/<trajectory_publisher>/origin`` in the bag (the trajectory in force, after a
-    ``~/restart``), else the first ``setpoint`` message's ``header.stamp`` (its reception
-    when the stamp is 0: joint_trajectory_controller's "start now"); None without either."""
+    """When the trajectory the run followed started, from an open rosbags reader: the first
+    ``setpoint`` message stamped at or after the last ``<ns>/<trajectory_publisher>/origin``
+    in the bag (the trajectory in force, after a ``~/restart``; its knots start there, or its
+    ``start_time`` later), that origin if none is; without an origin the first ``setpoint``
+    message's ``header.stamp`` (its reception when the stamp is 0: joint_trajectory_controller's
+    "start now"); None without either."""
     from rosbags.typesys import Stores, get_typestore
 
     deser = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
@@ -75,14 +77,22 @@ def trajectory_start_ns(reader, topic_types: dict, topics: Topics) -> int | None
         for conn, _t, raw in reader.messages(connections=conns):
             last = stamp_ns(deser(raw, conn.msgtype))
         if last is not None:
-            return last
+            first = [s for s in _setpoint_stamps(reader, deser, topics) if s >= last]
+            return min(first) if first else last
+    for stamp in _setpoint_stamps(reader, deser, topics):
+        return stamp
+    return None
+
+
+def _setpoint_stamps(reader, deser, topics: Topics):
+    """The ``header.stamp`` of each ``setpoint`` message in the bag, in order (its reception
+    when the stamp is 0)."""
     if topics.setpoint is None:
-        return None
+        return
     conns = [c for c in reader.connections if c.topic == topics.setpoint]
     for conn, bag_t, raw in reader.messages(connections=conns):
         stamp = stamp_ns(deser(raw, conn.msgtype).header.stamp)
-        return stamp if stamp else int(bag_t)
-    return None
+        yield stamp if stamp else int(bag_t)
 
 
 def until(data: BagData, end_ns: int) -> BagData:

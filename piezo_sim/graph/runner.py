@@ -50,6 +50,9 @@ from piezo_sim.graph.commands import (COMPOSED_MODULE, LOOP_NODES, NODES, RECORD
 from piezo_sim.graph.progress import Progress
 from piezo_sim.graph.results import GraphError, lockstep_result, loop_result, realtime_result
 
+#: real time: the run's knots start this long after the runner's ~/restart (the trajectory's
+#: start_time), above the 16-30 ms the knots took here to reach the controller after it
+START_LEAD_S = 0.25
 RECORD_SETTLE_S = 30.0   # lockstep --record: how long the recorder may take to hold every message
 
 
@@ -89,7 +92,7 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
             timeout = 60.0 + steps * len(axes) / 100.0
     else:
         if duration is None:
-            duration = max(c.trajectory.duration for c in configs) + 0.1
+            duration = max(c.trajectory.duration for c in configs) + 0.1 + START_LEAD_S
         if timeout is None:
             timeout = 60.0 + duration * 3
     env = child_env(env)
@@ -234,8 +237,11 @@ def _start_axis(a: Axis, config: str, log_dir: str, env: dict, lockstep: bool, s
     # recorder's sim-time clock, which follows /clock) starts at sample 0
     wait_for = f"{names.RECORDER}/{names.READY}" if record else ""
     # real time: the trajectory waits for this runner's ~/restart (autostart false), so the
-    # run starts once everything is connected and its reference never jumps to a restart
-    start = {names.TRAJECTORY: {"autostart": False}}
+    # run starts once everything is connected and its reference never jumps to a restart; its
+    # knots are stamped START_LEAD_S ahead, so they reach the controller before their first
+    # point (one that arrives after it starts with a ramp from the controller's hold instead)
+    start = {names.TRAJECTORY: {"autostart": False, "start_time": round(
+        axis_config(config, a).trajectory.start_time + START_LEAD_S, 9)}}
     if composed:   # one process: each node's own parameters in a file section
         # (rcl matches a -p node:name:=value rule only in the root namespace)
         own = files + [params_file(lockstep_params(steps, wait_for=wait_for), axis_file(
