@@ -38,6 +38,9 @@ JSON holds):
   paper pattern repeated (the config: config/paper.yaml, the stage in its plant section, the
   written parameters in the controller's); the paper's gains on the same stage beside it;
   steal and load beside each.
+* ``timed``: each of those runs again in process under the quiet host's timing model
+  (``tracking_timed``: deterministic, the pattern as often as in the real-time run), beside
+  it: what the model of this host predicts.
 
 ``--ticks``: the loop's per-tick cost under the ideal clock (no sleeping), the law's
 ``ControlCycle`` and the excitation's ``Playback`` with the sim driver, best of 5. Writes
@@ -71,7 +74,7 @@ CONFIG = os.path.join(ROOT, "config", "paper.yaml")
 RESULTS = os.path.join(HERE, "results")
 SECTION = "/**/robust_adaptive_controller"
 PLANT = "/**/piezo_plant"
-PARTS = ("cause", "exact", "lockstep", "ideal", "realtime", "tracking")
+PARTS = ("cause", "exact", "lockstep", "ideal", "realtime", "tracking", "timed")
 
 
 # --- real time ---------------------------------------------------------------------------------
@@ -176,6 +179,25 @@ def tracking_lockstep(p, controller: dict | None) -> dict:
     m = evaluate(p, Candidate("gains", "law", gains_from(values)))
     return {"motion_max_um": m["max_abs_error_motion_m"] * 1e6,
             "rest_max_um": m["max_abs_error_steady_m"] * 1e6, "stable": m["stable"]}
+
+
+def tracking_timed(p, controller: dict | None, duration: float) -> dict:
+    """The same gains on the same stage in process under the quiet host's timing model
+    (``piezo_control.realtime.timing.QUIET``, seed 1: the real loop under the ideal clock, each
+    deadline as late as the model draws it), the pattern repeated as in the real-time run:
+    what the model of this host's lateness predicts for it (deterministic)."""
+    from piezo_control.core.schemas import CONTROLLER, TRAJECTORY
+    from piezo_control.realtime import timing
+    from piezo_sim.core.schema import PLANT
+    one = TRAJECTORY.build(TRAJECTORY.defaults()).duration
+    tv = dict(TRAJECTORY.defaults(), cycles=int(duration / one) + 1)
+    trajectory = TRAJECTORY.build(TRAJECTORY.validate(tv))
+    values = CONTROLLER.validate({**CONTROLLER.defaults(), **(controller or {})})
+    m = timing.timed_runs(values, trajectory, timing.QUIET, seeds=(1,),
+                          driver_values={**PLANT.defaults(), **plant_values(p)})[0]
+    return {"motion_max_um": m["max_abs_error_motion_m"] * 1e6,
+            "rest_max_um": m["max_abs_error_steady_m"] * 1e6, "cycles": tv["cycles"],
+            "model": "quiet", "seed": 1}
 
 
 # --- the loop's per-tick cost under the ideal clock ---------------------------------------------
@@ -303,6 +325,14 @@ def main(argv=None) -> int:
                           flush=True)
                     save()
             res["dates"]["tracking"] = stamp()
+    if "timed" in parts:       # in process, for every real-time tracking run the JSON holds
+        for t in res.get("tracking", []):
+            ctrl = next((r.get("controller") for r in res.get("realtime", [])
+                         if r["stage"] == t["stage"]), None) if t["gains"] == "identified" \
+                else None
+            t["timed"] = tracking_timed(todo[t["stage"]], ctrl, args.duration)
+        res["dates"]["timed"] = stamp()
+        save()
     if args.ticks:
         res["tick_cost"] = tick_cost(args.ticks)
     save()

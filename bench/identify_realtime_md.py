@@ -131,12 +131,14 @@ def markdown(res: dict) -> str:
                   f"{TRACKING_GOALS['motion_max_um']} um, rest max <= "
                   f"{TRACKING_GOALS['rest_max_um']} um.", "",
                   "| stage | gains | motion max / RMS (um) | rest max (um) | grid sampled | "
-                  "ticks > 1 period late | steal / load | lockstep: motion / rest max (um) |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "ticks > 1 period late | steal / load | lockstep: motion / rest max (um) | "
+                  "in process, quiet host's timing model: motion / rest max (um) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for r in res["tracking"]:
             h = r["host"]
-            ls = r.get("lockstep")
+            ls, tm = r.get("lockstep"), r.get("timed")
             ls = f" {ls['motion_max_um']:.3f} / {ls['rest_max_um']:.3f} |" if ls else " |"
+            ls += f" {tm['motion_max_um']:.3f} / {tm['rest_max_um']:.3f} |" if tm else " |"
             if "error" in r:
                 lines.append(f"| {r['stage']} | {r['gains']} | failed (exit "
                              f"{r['exit_code']}) | | | | {h['steal']:.1%} / "
