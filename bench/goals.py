@@ -224,6 +224,14 @@ LOOP_GOALS = (
      "quiet host", ("tuned",), "rms_motion_um", 0.05),
     ("quiet host, stretch, config/tuned_law.yaml: p99.9 error in motion <= 0.2 um",
      "quiet host", ("tuned",), "p999_motion_um", 0.2),
+    # the design beyond a held output: the stage's D/A follows the law's course while a tick
+    # is late (a buffered, hardware-timed output; bench.realtime's buffered mode)
+    ("quiet host, buffered output (course_horizon 10 ms): max error in motion <= 1 um",
+     "quiet host", ("buffered",), "max_motion_um", 1.0),
+    ("quiet host, buffered output (course_horizon 10 ms): p99.9 error in motion <= 0.5 um",
+     "quiet host", ("buffered",), "p999_motion_um", 0.5),
+    ("quiet host, buffered output (course_horizon 10 ms): max error at rest <= 0.06 um",
+     "quiet host", ("buffered",), "max_rest_um", 0.06),
     # the whole stage: one controller, one loop for x, y, z (each axis: the worst of the three)
     ("quiet host, 3 joints in one loop: XY path max error <= 1 um", "quiet host", ("xyz",),
      "xy_max_um", 1.0),

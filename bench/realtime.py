@@ -16,6 +16,9 @@ quiet, hog, ...: a change of the host's load falls on every mode alike):
   ``~/samples`` (the same rows, ``piezo_sim.graph.results.loop_result``);
 * ``no_fifo``: ``thread_priority: 0`` (the default scheduler), reported apart;
 * ``tuned``: ``quiet`` with ``config/tuned_law.yaml`` (the stretch goal);
+* ``buffered``: ``quiet`` with the sim driver's D/A a buffered, hardware-timed output
+  (``course_horizon`` :data:`BUFFERED_HORIZON_S`: while a tick is late the output follows the
+  law's course, ``write_course``), what a DAQ with samples written ahead gives;
 * ``xyz``: the whole stage, one controller of the joints ``x``, ``y``, ``z`` with one loop
   (``python -m piezo_sim.examples.xyz --realtime``'s stage, :func:`piezo_sim.examples.xyz.
   record_one_loop`: the planner's XY square, its approach, square and retract repeated to cover
@@ -86,7 +89,10 @@ FIFO_PRIORITY = 50         # ros2_control's controller_manager default thread_pr
 PAPER = os.path.join(REPO, "config", "paper.yaml")
 # xyz right after quiet: the three joints' CPU per tick is set against the one joint's run
 # of the same minutes
-MODES = ("quiet", "xyz", "hog", "xyz_hog", "no_recorder", "no_fifo", "tuned", "over_topics")
+MODES = ("quiet", "xyz", "hog", "xyz_hog", "no_recorder", "no_fifo", "tuned", "buffered",
+         "over_topics")
+PLANT = "piezo_plant"
+BUFFERED_HORIZON_S = 0.01  # buffered: the sim driver's course_horizon (a hardware-timed output)
 JOINTS = ("x", "y", "z")
 RUNS = 5                   # runs of each mode
 SMOKE = {"duration": 3.0, "modes": ("quiet", "no_recorder"), "runs": 1}
@@ -240,6 +246,8 @@ def overrides_of(mode: str) -> dict:
     if mode == "tuned":
         with open(TUNED_LAW, encoding="utf-8") as fh:
             ctrl.update(yaml.safe_load(fh)[f"/**/{CONTROLLER}"]["ros__parameters"])
+    if mode == "buffered":      # the stage's output follows the law's course while a tick is late
+        return {CONTROLLER: ctrl, PLANT: {"course_horizon": BUFFERED_HORIZON_S}}
     return {CONTROLLER: ctrl}
 
 
