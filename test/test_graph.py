@@ -780,3 +780,51 @@ def test_the_real_time_graph_over_topics_runs_and_every_node_exits_0(config, ros
     print("real-time plant timer:", {k: plant.get(k) for k in
                                      ("rate_hz", "samples", "deadline_misses", "max_interval_s")},
           "max error in motion (um):", r.metrics["max_abs_error_motion_m"] * 1e6)
+
+
+HUNG_TEARDOWN = """
+import sys, threading, time
+from rclpy.node import Node
+from piezo_control.ros.process import main
+
+class Stuck(Node):
+    def __init__(self, **kw):
+        super().__init__("stuck_node", **kw)
+        self.create_timer(0.05, lambda: None)
+    def destroy_node(self):          # the middleware's teardown that never returns
+        time.sleep(60)
+
+sys.exit(main(Stuck, "stuck_node", ["stuck_node"], teardown_timeout=0.5,
+              until=lambda node: True))
+"""
+
+
+def test_a_teardown_that_hangs_ends_with_the_nodes_code_and_one_line(ros_domain):
+    # Fast DDS has blocked a node's destroy_node() for over 10 s at exit (a service's
+    # destruction), and the graph runner then killed it (-9): a node with nothing to save
+    # (teardown_timeout) exits with its own code after the timeout instead
+    import subprocess
+    import sys
+    import time
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", HUNG_TEARDOWN], env=node_env(ros_domain),
+                       capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - t0
+    assert p.returncode == 0, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if "teardown did not return" in ln]
+    assert lines == ["stuck_node: the middleware's teardown did not return within 0.5 s; "
+                     "exiting without it (the node's work is done)"], p.stderr
+    assert took < 30.0, took                 # not the 60 s of the stuck teardown
+
+
+def test_the_nodes_with_nothing_to_save_guard_their_teardown_and_the_others_do_not():
+    # the controller (a stage to leave safe), the recorder (a bag to close) and identify (a
+    # file to write) must finish their teardown, however long it takes
+    import inspect
+
+    from piezo_control.nodes import controller, identify, recorder, trajectory
+    from piezo_sim.nodes import composed, plant
+    for mod in (trajectory, plant):
+        assert "teardown_timeout=TEARDOWN_S" in inspect.getsource(mod.main), mod.__name__
+    for mod in (controller, identify, recorder, composed):
+        assert "teardown_timeout" not in inspect.getsource(mod.main), mod.__name__

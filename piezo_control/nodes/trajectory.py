@@ -38,7 +38,7 @@ from piezo_control.ros.clock import SimClockFeed, steady_clock
 from piezo_control.ros.diagnostics import (OK, WARN, Diagnostics, RateMeter, guarded,
                                            guarded_service)
 from piezo_control.ros.parameters import SchemaParameters
-from piezo_control.ros.process import main as run_main
+from piezo_control.ros.process import TEARDOWN_S, main as run_main
 from piezo_control.ros.qos import latched_qos, loop_qos
 
 NODE_NAME = "trajectory_publisher"
@@ -273,7 +273,8 @@ class TrajectoryNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``trajectory_publisher``."""
-    return run_main(TrajectoryNode, NODE_NAME, args, schemas=[TRAJECTORY])
+    return run_main(TrajectoryNode, NODE_NAME, args, schemas=[TRAJECTORY],
+                    teardown_timeout=TEARDOWN_S)
 
 
 if __name__ == "__main__":

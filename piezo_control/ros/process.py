@@ -3,7 +3,11 @@ pipe), rclpy init, the node(s) built (a :class:`~piezo_control.ros.parameters.St
 one line on stderr and exit code 2; arguments rcl cannot parse, and a node the middleware
 cannot create, likewise), spinning until SIGINT or SIGTERM, then each node's exit report, ``destroy_node()`` (the node leaves the graph),
 ``rclpy.try_shutdown()`` and exit code 0, however many SIGINT/SIGTERM come during the teardown
-(from then on they are ignored); a bug is its traceback and exit code 1. A signal only sets a stop flag (taken
+(from then on they are ignored); a bug is its traceback and exit code 1. A node with nothing to
+save or make safe at its end (``teardown_timeout``: the trajectory and the simulated plant) does
+not wait on the middleware's teardown beyond that long: Fast DDS's destruction of a service has
+been seen to block for more than 10 s at exit; the node then says so in one line and exits
+with its code. A signal only sets a stop flag (taken
 by a watcher thread, which also wakes the executor), checked between executor slices of at most
 :data:`SPIN_SLICE_S`: rclpy's own handlers shut the context down under a running callback, and
 the EventsExecutor's ``spin()`` never returns on them.
@@ -35,6 +39,8 @@ from piezo_control.core.params import Schema
 from piezo_control.ros.parameters import StartupError, help_text
 
 SPIN_SLICE_S = 0.1         # the longest the spin loop stays in the executor between checks
+TEARDOWN_S = 5.0           # teardown_timeout of the nodes that take one: within the graph
+                           # runner's 10 s stop timeout
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -125,7 +131,8 @@ def print_help(text: str) -> int:
 
 def main(node_factory: Callable[..., Any], node_name: str, args=None,
          schemas: Sequence[Schema] = (), until: Callable[[Any], bool] | None = None,
-         after: Callable[[Any], int] | None = None) -> int:
+         after: Callable[[Any], int] | None = None,
+         teardown_timeout: float | None = None) -> int:
     """Run the node (or the sequence of nodes) ``node_factory(context=...)`` builds, on one
     executor, and return the exit code (see the module docstring). A node with a finite job
     ends it with ``until(node)`` (checked every slice: spinning stops when true) and
@@ -149,7 +156,7 @@ def main(node_factory: Callable[..., Any], node_name: str, args=None,
             print(f"{node_name}: invalid arguments: {_rcl_reason(exc)}", file=sys.stderr,
                   flush=True)
             return 2
-        return _run(node_factory, node_name, context, watcher, until, after)
+        return _run(node_factory, node_name, context, watcher, until, after, teardown_timeout)
     finally:
         # The process ends now, and a stop signal has nothing left to stop. Ignored (SIG_IGN),
         # not the previous handlers: ``ros2 launch`` in a terminal gets a node two SIGINTs (the
@@ -213,7 +220,25 @@ class _SignalWatcher:
         os.close(self._write)
 
 
-def _run(node_factory, node_name: str, context, watcher, until=None, after=None) -> int:
+def _teardown_guard(node_name: str, timeout: float | None, code: Callable[[], int]):
+    """A daemon timer that ends the process with ``code()`` should the teardown take longer
+    than ``timeout`` (None: no guard); ``cancel()`` it once the teardown returned."""
+    if timeout is None:
+        return None
+
+    def fire() -> None:
+        print(f"{node_name}: the middleware's teardown did not return within {timeout:g} s; "
+              "exiting without it (the node's work is done)", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(code())
+    guard = threading.Timer(timeout, fire)
+    guard.daemon = True
+    guard.start()
+    return guard
+
+
+def _run(node_factory, node_name: str, context, watcher, until=None, after=None,
+         teardown_timeout: float | None = None) -> int:
     stop = watcher.stop
     nodes: list = []
     first = None
@@ -239,6 +264,7 @@ def _run(node_factory, node_name: str, context, watcher, until=None, after=None)
         code = 1
     finally:
         _exit_reports(nodes)
+        guard = _teardown_guard(node_name, teardown_timeout, lambda: code)
         if executor is not None:
             for node in nodes:
                 executor.remove_node(node)
@@ -248,6 +274,8 @@ def _run(node_factory, node_name: str, context, watcher, until=None, after=None)
             node.destroy_node()
         del nodes
         rclpy.try_shutdown(context=context)
+        if guard is not None:
+            guard.cancel()
     if code == 0 and after is not None and first is not None:
         code = after(first)
     return code

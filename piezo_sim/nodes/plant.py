@@ -30,7 +30,7 @@ from piezo_control.ros.clock import SimClockFeed, steady_clock
 from piezo_control.ros.diagnostics import (ERROR, OK, WARN, Diagnostics, LatencyHistogram,
                                            RateMeter, Rejects, guarded, guarded_service)
 from piezo_control.ros.parameters import SchemaParameters, StartupError
-from piezo_control.ros.process import main as run_main
+from piezo_control.ros.process import TEARDOWN_S, main as run_main
 from piezo_control.ros.qos import OBSERVE_DEPTH, latched_qos, loop_qos, observe_qos
 from piezo_control.core.timebase import seconds, set_stamp
 from piezo_control.ros.realtime import apply_realtime
@@ -468,7 +468,7 @@ class PlantNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``piezo_plant``."""
-    return run_main(PlantNode, NODE_NAME, args, schemas=[PLANT])
+    return run_main(PlantNode, NODE_NAME, args, schemas=[PLANT], teardown_timeout=TEARDOWN_S)
 
 
 if __name__ == "__main__":
