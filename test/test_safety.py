@@ -1256,6 +1256,15 @@ def test_fuzzed_run_time_parameters_of_the_controller(node_procs, ros_probe):
     start = dict(CTRL_VALUES, diagnostics_period=0.05)
     state = fuzz_parameters(ros_probe, CTRL, CONTROLLER, start, check, on_accept)
     assert state["accepted"] > 0 and state["refused"] > 0
+    # the fuzz may have left travel limits that exclude the sample below (x 5 um, x_d 6 um):
+    # its setpoint would be refused whole, and the sample never answered; back to the defaults
+    # (one at a time, in the order the rule position_min < position_max lets through)
+    limits = {n: CONTROLLER.defaults()[n] for n in ("position_min", "position_max")}
+    for order in (("position_min", "position_max"), ("position_max", "position_min")):
+        if all(ros_probe.set_parameters(f"/{CTRL}", {n: limits[n]})[0].successful
+               for n in order):
+            break
+    assert ros_probe.get_parameters(f"/{CTRL}", list(limits)) == limits
     s = loop.sample(3)          # still computing, with what was accepted, within its limits
     try:
         expected = model.update(seconds(3 * PERIOD_NS), 5e-6, 6e-6, 0.0, 0.0)
