@@ -53,22 +53,14 @@ def xyz_from_bag(bag: str, cfg, cycles: int) -> dict:
     """:func:`xyz_figures` of an ``xyz`` run's bag (``cycles`` of the planner's path)."""
     from rosbags.rosbag2 import Reader
 
-    from piezo_control.analysis import analyze, samples
-    from piezo_control.analysis.joints import until
+    from piezo_control.analysis import samples
     from piezo_sim.examples import xyz
-    datas = analyze.load_joints(bag)
-    if set(datas) != set(JOINTS):
-        raise ValueError(f"expected the joints {list(JOINTS)} in ~/samples, found "
-                         f"{sorted(map(str, datas))}")
-    late = [n for d in datas.values() for n in d.notes if n.startswith("the bag begins")]
-    if late:
-        raise ValueError(late[0])
-    end = xyz.path_end_ns(datas, cycles)       # the path and its tail, as the example cuts it
-    datas = {j: until(datas[j], end) for j in JOINTS}
+    datas = xyz.load_path(bag, cycles)         # the path and its tail, as the example cuts it
     with Reader(bag) as reader:
         topic = samples.samples_topic({c.topic: c.msgtype for c in reader.connections})
         rows, columns = samples.read_rows(reader, topic)
-    return xyz_figures(datas, rows, columns, cfg, xyz._xy_start(datas["x"], datas["y"]), end)
+    return xyz_figures(datas, rows, columns, cfg, xyz._xy_start(datas["x"], datas["y"]),
+                       xyz.path_end_ns(datas, cycles))
 
 
 T_NS = 400_000

@@ -121,14 +121,12 @@ def _xy_start(dx, dy) -> int:
     return int(max(dx.t_ns[0], dy.t_ns[0])) + int(SETTLE_S * 1e9)
 
 
-def _run_one_loop(config: str, out: str, timeout: float, figures: bool,
-                  cycles: int = 1) -> dict:
-    """``--realtime``: one controller process, one loop for x, y, z, one recorder, one bag."""
-    from piezo_control.analysis import analyze, xy
+def load_path(bag: str, cycles: int = 1) -> dict:
+    """Joint -> ``BagData`` of a one-loop bag of x, y and z, cut at the end of ``cycles`` of
+    the path and its tail, as lockstep runs it (the bag goes on while the nodes stop);
+    ``RuntimeError`` naming the bag when it lacks a joint or begins after the path."""
+    from piezo_control.analysis import analyze
     from piezo_control.analysis.joints import until
-
-    run_ = record_one_loop(config, out, timeout, cycles)
-    bag = run_["bag"]
     datas = analyze.load_joints(bag)
     if set(datas) != set(JOINTS):
         raise RuntimeError(f"{bag}: expected the joints {list(JOINTS)} in the loop's "
@@ -136,9 +134,18 @@ def _run_one_loop(config: str, out: str, timeout: float, figures: bool,
     late = [n for d in datas.values() for n in d.notes if n.startswith("the bag begins")]
     if late:
         raise RuntimeError(f"{bag}: {late[0]}")
-    # the path and its tail, as lockstep runs it (the bag goes on while the nodes stop)
     end = path_end_ns(datas, cycles)
-    datas = {j: until(d, end) for j, d in datas.items()}
+    return {j: until(datas[j], end) for j in JOINTS}
+
+
+def _run_one_loop(config: str, out: str, timeout: float, figures: bool,
+                  cycles: int = 1) -> dict:
+    """``--realtime``: one controller process, one loop for x, y, z, one recorder, one bag."""
+    from piezo_control.analysis import analyze, xy
+
+    run_ = record_one_loop(config, out, timeout, cycles)
+    bag = run_["bag"]
+    datas = load_path(bag, cycles)
     res = analyze.analyze_joints(datas, os.path.join(out, "analysis"), xy_pair=("x", "y"),
                                  figures=figures,
                                  xy_start_ns=_xy_start(datas["x"], datas["y"]))
