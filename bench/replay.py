@@ -214,21 +214,15 @@ def run_start_ns(trajs, origin_ns: int | None = None) -> int:
 
 
 def last_origin_ns(bag: str) -> int | None:
-    """The last ``~/origin`` (builtin_interfaces/Time) of the bag's trajectory publisher, or
-    None where the bag has none."""
+    """The last ``~/origin`` of the bag's trajectory publisher, or None where the bag has
+    none (:func:`piezo_control.analysis.joints.last_origin_ns`)."""
     from rosbags.rosbag2 import Reader
-    from rosbags.typesys import Stores, get_typestore
 
-    from piezo_control.core.timebase import stamp_ns
-    from piezo_control.interfaces import names
-    store = get_typestore(Stores.ROS2_JAZZY)
-    last = None
+    from piezo_control.analysis import joints
+    from piezo_control.analysis.bag import find_topics
     with Reader(bag) as reader:
-        conns = [c for c in reader.connections if c.msgtype == "builtin_interfaces/msg/Time"
-                 and c.topic.endswith(f"/{names.TRAJECTORY}/{names.ORIGIN}")]
-        for conn, _, raw in reader.messages(connections=conns):
-            last = stamp_ns(store.deserialize_cdr(raw, conn.msgtype))
-    return last
+        types = {c.topic: c.msgtype for c in reader.connections}
+        return joints.last_origin_ns(reader, types, find_topics(types))
 
 
 def controller_reference(bag: str, t_ns) -> tuple:

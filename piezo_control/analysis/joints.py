@@ -69,19 +69,30 @@ def trajectory_start_ns(reader, topic_types: dict, topics: Topics) -> int | None
     from rosbags.typesys import Stores, get_typestore
 
     deser = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
-    ns = "" if topics.namespace == "/" else topics.namespace
-    origin = f"{ns}/{names.TRAJECTORY}/{names.ORIGIN}"
-    if topic_types.get(origin) == TIME:
-        last = None
-        conns = [c for c in reader.connections if c.topic == origin]
-        for conn, _t, raw in reader.messages(connections=conns):
-            last = stamp_ns(deser(raw, conn.msgtype))
-        if last is not None:
-            first = [s for s in _setpoint_stamps(reader, deser, topics) if s >= last]
-            return min(first) if first else last
+    last = last_origin_ns(reader, topic_types, topics)
+    if last is not None:
+        first = [s for s in _setpoint_stamps(reader, deser, topics) if s >= last]
+        return min(first) if first else last
     for stamp in _setpoint_stamps(reader, deser, topics):
         return stamp
     return None
+
+
+def last_origin_ns(reader, topic_types: dict, topics: Topics) -> int | None:
+    """The last ``<ns>/<trajectory_publisher>/origin`` (builtin_interfaces/Time) in an open
+    rosbags reader, or None where the bag has none."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ns = "" if topics.namespace == "/" else topics.namespace
+    origin = f"{ns}/{names.TRAJECTORY}/{names.ORIGIN}"
+    if topic_types.get(origin) != TIME:
+        return None
+    deser = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
+    last = None
+    for conn, _t, raw in reader.messages(
+            connections=[c for c in reader.connections if c.topic == origin]):
+        last = stamp_ns(deser(raw, conn.msgtype))
+    return last
 
 
 def _setpoint_stamps(reader, deser, topics: Topics):
@@ -110,4 +121,4 @@ def until(data: BagData, end_ns: int) -> BagData:
         late_tick_ns=None if late is None else late[late <= end_ns])
 
 
-__all__ = ["load_joints", "read_loop", "trajectory_start_ns", "until"]
+__all__ = ["last_origin_ns", "load_joints", "read_loop", "trajectory_start_ns", "until"]
