@@ -146,6 +146,7 @@ def _within(r) -> float:
 
 HOG_MODES = ("hog", "xyz_hog")     # the modes run beside one busy process
 XYZ_MODES = ("xyz", "xyz_hog")     # one controller, one loop for the joints x, y, z
+BUFFERED_HORIZON_S = 0.01          # the buffered mode: the sim driver's course_horizon
 
 
 def condition(r: dict) -> str:
@@ -226,12 +227,11 @@ LOOP_GOALS = (
      "quiet host", ("tuned",), "p999_motion_um", 0.2),
     # the design beyond a held output: the stage's D/A follows the law's course while a tick
     # is late (a buffered, hardware-timed output; bench.realtime's buffered mode)
-    ("quiet host, buffered output (course_horizon 10 ms): max error in motion <= 1 um",
-     "quiet host", ("buffered",), "max_motion_um", 1.0),
-    ("quiet host, buffered output (course_horizon 10 ms): p99.9 error in motion <= 0.5 um",
-     "quiet host", ("buffered",), "p999_motion_um", 0.5),
-    ("quiet host, buffered output (course_horizon 10 ms): max error at rest <= 0.06 um",
-     "quiet host", ("buffered",), "max_rest_um", 0.06),
+    *((f"quiet host, buffered output (course_horizon {BUFFERED_HORIZON_S * 1e3:g} ms): "
+       f"{what}", "quiet host", ("buffered",), figure, limit)
+      for what, figure, limit in (("max error in motion <= 1 um", "max_motion_um", 1.0),
+                                  ("p99.9 error in motion <= 0.5 um", "p999_motion_um", 0.5),
+                                  ("max error at rest <= 0.06 um", "max_rest_um", 0.06))),
     # the whole stage: one controller, one loop for x, y, z (each axis: the worst of the three)
     ("quiet host, 3 joints in one loop: XY path max error <= 1 um", "quiet host", ("xyz",),
      "xy_max_um", 1.0),

@@ -326,10 +326,9 @@ def main(argv=None) -> int:
                     save()
             res["dates"]["tracking"] = stamp()
     if "timed" in parts:       # in process, for every real-time tracking run the JSON holds
+        written = {r["stage"]: r.get("controller") for r in res.get("realtime", [])}
         for t in res.get("tracking", []):
-            ctrl = next((r.get("controller") for r in res.get("realtime", [])
-                         if r["stage"] == t["stage"]), None) if t["gains"] == "identified" \
-                else None
+            ctrl = written.get(t["stage"]) if t["gains"] == "identified" else None
             t["timed"] = tracking_timed(todo[t["stage"]], ctrl, args.duration)
         res["dates"]["timed"] = stamp()
         save()

@@ -17,8 +17,8 @@ quiet, hog, ...: a change of the host's load falls on every mode alike):
 * ``no_fifo``: ``thread_priority: 0`` (the default scheduler), reported apart;
 * ``tuned``: ``quiet`` with ``config/tuned_law.yaml`` (the stretch goal);
 * ``buffered``: ``quiet`` with the sim driver's D/A a buffered, hardware-timed output
-  (``course_horizon`` :data:`BUFFERED_HORIZON_S`: while a tick is late the output follows the
-  law's course, ``write_course``), what a DAQ with samples written ahead gives;
+  (``course_horizon`` :data:`bench.goals.BUFFERED_HORIZON_S`: while a tick is late the output
+  follows the law's course, ``write_course``), what a DAQ with samples written ahead gives;
 * ``xyz``: the whole stage, one controller of the joints ``x``, ``y``, ``z`` with one loop
   (``python -m piezo_sim.examples.xyz --realtime``'s stage, :func:`piezo_sim.examples.xyz.
   record_one_loop`: the planner's XY square, its approach, square and retract repeated to cover
@@ -52,8 +52,8 @@ default, no recorder) sampling the controller's RSS (with the loop's process) ev
 one recorded run of ``quiet`` for ``--duration`` (300 s by default), the 5-minute goal. The
 goals of the loop (:func:`bench.goals.realtime_loop`: the median and the worst of each figure
 over the runs of a host condition) are judged in the output. Every command also runs
-:func:`bench.realtime_xyz.travel_check` (in process, the ideal clock: out-of-travel setpoints sent to the loop of
-three joints; ``travel`` in the JSON).
+:func:`bench.realtime_xyz.travel_check` (in process, the ideal clock: out-of-travel setpoints
+sent to the loop of three joints; ``travel`` in the JSON).
 
 Writes ``OUT/realtime_loop.json`` and ``OUT/realtime_loop.md`` (the tables of BENCHMARKS.md's
 section, rendered by :func:`bench.realtime_md.markdown`). A run of some parts (``--only MODE``,
@@ -79,9 +79,9 @@ import yaml
 
 from bench import realtime_topics
 from bench.common import REPO, jsonable
-from bench.goals import HOG_MODES, XYZ_MODES
+from bench.goals import BUFFERED_HORIZON_S, HOG_MODES, XYZ_MODES
 from bench.realtime_md import markdown
-from bench.traces import MIB, process_cpu_us, rss_growth, summed as _summed
+from bench.traces import MIB, SETTLE_S, process_cpu_us, rss_growth, summed
 
 RESULTS = os.path.join(REPO, "bench", "results")
 TUNED_LAW = os.path.join(REPO, "config", "tuned_law.yaml")
@@ -93,13 +93,11 @@ PAPER = os.path.join(REPO, "config", "paper.yaml")
 MODES = ("quiet", "xyz", "hog", "xyz_hog", "no_recorder", "no_fifo", "tuned", "buffered",
          "over_topics")
 PLANT = "piezo_plant"
-BUFFERED_HORIZON_S = 0.01  # buffered: the sim driver's course_horizon (a hardware-timed output)
 JOINTS = ("x", "y", "z")
 RUNS = 5                   # runs of each mode
 SMOKE = {"duration": 3.0, "modes": ("quiet", "no_recorder"), "runs": 1}
 LONG_S = 300.0             # --long: the 5-minute run
 RSS_EVERY_S = 5.0
-SETTLE_S = 60.0
 MEMORY_S = 600.0
 # one busy process, as `python -c 'while True: pass'`, with an end of its own
 HOG = "import time\nend = time.monotonic() + {limit}\nwhile time.monotonic() < end: pass"
@@ -147,9 +145,9 @@ def _window(data, start_ns: int):
 
 def from_bag(bag: str, cfg, runner) -> dict:
     """The figures of a recorded run from its bag: every tick of ``~/samples`` from the start
-    of the run its setpoints make (:func:`bench.replay.run_start_ns`: the last trajectory, and the blocks
-    before it that it continues, from the trajectory's last ``~/origin`` on), and how much of the runner's own collection (``runner``, an
-    ``AxisResult``) the bag holds."""
+    of the run its setpoints make (:func:`bench.replay.run_start_ns`: the last trajectory, and
+    the blocks before it that it continues, from the trajectory's last ``~/origin`` on), and
+    how much of the runner's own collection (``runner``, an ``AxisResult``) the bag holds."""
     from rosbags.rosbag2 import Reader
 
     from bench.replay import last_origin_ns, run_start_ns, setpoint_trajectories
@@ -249,7 +247,7 @@ def loop_run(mode: str, duration: float, tmp: str, index: int = 0,
     out.update(_loop_figures(watch, r.diagnostics.get(CONTROLLER, {}), cfg.stage.fs,
                              (r.t_ns[0], r.t_ns[-1])))
     if mode == "memory":
-        out["trace"] = _summed(watch.trace.get("controller", []), watch.trace.get("loop", []))
+        out["trace"] = summed(watch.trace.get("controller", []), watch.trace.get("loop", []))
     return out
 
 
@@ -270,7 +268,7 @@ def _loop_figures(watch, ctrl: dict, fs: float, span_ns) -> dict:
     CPU of its processes and the host over the run's samples (``span_ns``: the first and last,
     ROS time)."""
     # the controller's process and, with loop_process (the default), the loop's own
-    trace = _summed(watch.trace.get("controller", []), watch.trace.get("loop", []))
+    trace = summed(watch.trace.get("controller", []), watch.trace.get("loop", []))
     # the run: the samples' instants (ROS time: the system clock) on the watch's clock
     t_from, t_to = (float(k) * 1e-9 - watch.wall_offset for k in span_ns)
     return {

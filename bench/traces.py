@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 MIB = 1024 * 1024
+SETTLE_S = 60.0           # the memory goal counts the RSS growth after the first minute
 
 
 def process_cpu_us(trace: list, t_from: float, t_to: float, per_s: float) -> float:
@@ -33,7 +34,7 @@ def summed(a: list, b: list) -> list:
     return out
 
 
-def rss_growth(trace: list, settle_s: float = 60.0) -> dict:
+def rss_growth(trace: list, settle_s: float = SETTLE_S) -> dict:
     """RSS growth of a process from its ``(t, cpu s, rss bytes)`` trace: at ``settle_s`` after
     its first point, at the end, the largest after it, and the growth (largest - at settle)."""
     if not trace:

@@ -254,7 +254,7 @@ class Tuner:
     def _long_run(self, x: dict, worst: float) -> tuple:
         """The long-run constraint: the pattern repeated ``drift_cycles`` times on the nominal
         plant, lockstep; the last cycle within ``DRIFT_RATIO`` of the first's RMS in motion, steady
-        within ``STEADY_MAX_M`` (``identification.tuning.cycle_errors``)."""
+        within ``STEADY_MAX_M`` (``identification.drift.cycle_errors``)."""
         from piezo_sim.core.loop import Config, run
         if self._long_traj is None:
             self._long_traj = repeated(Trajectory.paper(), self.drift_cycles)

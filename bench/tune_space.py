@@ -9,14 +9,13 @@ parameters a tuned file holds. No rclpy.
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 from piezo_control.core.law import Gains
 from piezo_control.core.pid import PidGains
+from piezo_control.identification.tuning import MARGIN_SCALE, round_sig
 from piezo_sim.core.plant import StageParams
 
-MARGIN_SCALE = 0.3
 NOMINAL = StageParams()
 
 # name: (low, high) searched on a log scale, or a tuple of choices (strings); the start point of
@@ -53,13 +52,6 @@ START = {
                "velocity_cutoff_hz": 500.0, "ff_velocity": 3000.0, "ff_acceleration": 0.1},
 }
 START["law_proof"] = START["law"]
-
-
-def round_sig(v: float, sig: int = 3) -> float:
-    """``v`` rounded to ``sig`` significant digits (as the stored YAML holds it)."""
-    if v == 0.0 or not math.isfinite(v):
-        return v
-    return float(f"{v:.{sig - 1}e}")
 
 
 def to_gains(which: str, x: dict):
