@@ -19,6 +19,9 @@ from piezo_control.core.metrics import windows_from_setpoints
 from piezo_control.core.trajectory import Trajectory
 
 STEADY_MAX_M = 0.1e-6     # the tuner's steady-error constraint, here and for every run
+#: the pattern repeated this often (lockstep): a real-time run repeats it a hundred times a
+#: minute, and an adaptation that drifts shows in 20 cycles (the last cycle's RMS in motion:
+#: the paper's gains 1.065x the first's, a set tuned without this constraint 2.7x)
 DRIFT_CYCLES = 20
 DRIFT_RATIO = 1.1
 

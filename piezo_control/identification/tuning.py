@@ -9,9 +9,9 @@ every corner of the identified intervals. Every candidate meets them by construc
 lowered under :func:`alpha_bound`, the bound (32a)/(34b) put on it at the interval's heaviest,
 least damped, softest corner; an interval that is not finite is refused, not capped. The
 search: the paper's gains, the bench's set tuned within (32)/(34) (:data:`START_PROOF`) and its
-set tuned within them under the timing model (:data:`START_TIMED`), ``n_random`` candidates drawn log-normally around the latter (geometric spread
-:data:`SPREAD`), all rounded to 3 significant digits, then a coordinate search with shrinking
-factors from the ``n_starts`` best feasible (``n_starts=0``: none, the best feasible candidate
+set tuned within them under the timing model (:data:`START_TIMED`), ``n_random`` candidates
+drawn log-normally around :data:`START_PROOF` (geometric spread :data:`SPREAD`), all rounded
+to 3 significant digits, then a coordinate search with shrinking factors from the ``n_starts`` best feasible (``n_starts=0``: none, the best feasible candidate
 as it is). The margin box is the bench's +-30 % widened by the identification's uncertainty
 (per parameter ``0.3 + the 95 % half-width (relative)``, at most 0.9); its stiff corners are
 held to the stiffest plant the amplifier can drive to the trajectory's top
@@ -216,10 +216,6 @@ def margin_models(model: Model, rel: dict, k_drivable: float = math.inf) -> list
             for kk in (model.k * (1 - s["k"]), k_hi)]
 
 
-#: the long-run constraint: the pattern repeated this often (lockstep), its last cycle's RMS
-#: error in motion within DRIFT_RATIO of the first's and its steady error within STEADY_MAX_M
-#: (a real-time run repeats the pattern a hundred times a minute; an adaptation that drifts
-#: shows in 20 cycles: the paper's gains 1.065x, a set tuned without this 2.7x)
 SAFETY = 0.99     # alpha at most this share of its (32)/(34) bound (alpha_bound)
 SPREAD = 3.0      # geometric standard deviation of the random candidates around START_PROOF
 

@@ -72,7 +72,6 @@ class TrajectoryNode(Node):
         self._blocks = None            # real time: the knots not sent yet (KnotBlocks)
         # real time: the first reader starts the run, or (autostart false) only ~/restart does
         self._waiting_subscriber = not self.lockstep and v["autostart"]
-        self._waiting_restart = not self.lockstep and not v["autostart"]
         self._in_force = deque(maxlen=2)   # real time: the last knot messages sent (stamp, points)
         self._readers = 0                  # real time: readers matched when they were sent
 
@@ -239,7 +238,7 @@ class TrajectoryNode(Node):
             self._publish_origin()
         else:
             now = self.get_clock().now().nanoseconds
-            self._waiting_subscriber = self._waiting_restart = False
+            self._waiting_subscriber = False
             self._start_knots(now)
         response.success = True
         response.message = (f"restarted at t = {seconds(self.origin_ns):.9f} s "
@@ -252,8 +251,8 @@ class TrajectoryNode(Node):
         level, message = OK, "publishing"
         if self.published == 0:
             level, message = (OK, "waiting for /clock" if self.lockstep else
-                              "waiting for ~/restart (autostart false)" if self._waiting_restart
-                              else "waiting for a subscriber")
+                              "waiting for a subscriber" if self._waiting_subscriber else
+                              "waiting for ~/restart (autostart false)")
         elif self._blocks is not None and self._blocks.late:
             level, message = WARN, (f"knots sent late ({self._blocks.late} blocks after their "
                                     "start): cycles too short for the poll")

@@ -122,9 +122,9 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
     bar = None
     state = "failed"
     try:
-        for a in axes:
+        for a, c in zip(axes, configs):
             children += _start_axis(a, config, log_dir, env, lockstep, steps, record, len(axes),
-                                    composed, loop)
+                                    composed, loop, c.trajectory.start_time)
         if not lockstep:   # start the trajectory once this runner sees the whole loop
             _restart_when_connected(node, executor, never, collectors, children, deadline)
         if progress:
@@ -214,8 +214,10 @@ def run_graph(config: str, axes: Sequence[Axis] = (Axis(),), lockstep: bool = Tr
 
 
 def _start_axis(a: Axis, config: str, log_dir: str, env: dict, lockstep: bool, steps,
-                record, n_axes: int, composed: bool, loop: bool = False) -> list:
-    """Start one axis's processes (recorder first); returns their :class:`Child` objects.
+                record, n_axes: int, composed: bool, loop: bool = False,
+                start_time: float = 0.0) -> list:
+    """Start one axis's processes (recorder first); returns their :class:`Child` objects
+    (``start_time``: the axis's trajectory's, from its config).
 
     All at once: discovery may lag by seconds, but in lockstep the plant resends an unanswered
     sample 0 and every writer is transient-local, so neither the loop nor this runner can miss a
@@ -240,8 +242,8 @@ def _start_axis(a: Axis, config: str, log_dir: str, env: dict, lockstep: bool, s
     # run starts once everything is connected and its reference never jumps to a restart; its
     # knots are stamped START_LEAD_S ahead, so they reach the controller before their first
     # point (one that arrives after it starts with a ramp from the controller's hold instead)
-    start = {names.TRAJECTORY: {"autostart": False, "start_time": round(
-        axis_config(config, a).trajectory.start_time + START_LEAD_S, 9)}}
+    start = {names.TRAJECTORY: {"autostart": False,
+                                "start_time": round(start_time + START_LEAD_S, 9)}}
     if composed:   # one process: each node's own parameters in a file section
         # (rcl matches a -p node:name:=value rule only in the root namespace)
         own = files + [params_file(lockstep_params(steps, wait_for=wait_for), axis_file(
